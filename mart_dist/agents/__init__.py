@@ -1,0 +1,1 @@
+"""Agents: the Policy protocol and its implementations."""

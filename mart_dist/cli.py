@@ -1,0 +1,51 @@
+"""``mart <job> --config configs/<job>.yaml``: every job validates its config before any work."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .config import BuildMemoryConfig, ConfigError, ReferenceEffectConfig, load_config
+from .schemas import SchemaError
+
+
+def _build_memory(cfg: BuildMemoryConfig) -> None:
+    from .memory import build_memory, format_summary
+
+    summaries = build_memory(cfg)
+    print(f"\nexpert memory written to {cfg.output_dir}")
+    print(format_summary(summaries))
+    test = next(s for s in summaries if s.split == "test")
+    print(f"abstraction on the test memory: {test.mean_steps:.2f} steps -> {test.mean_milestones:.2f} milestones")
+
+
+def _reference_effect(cfg: ReferenceEffectConfig) -> None:
+    from .reference_effect import format_results, run_reference_effect
+
+    results = run_reference_effect(cfg)
+    print(f"\nreference-following explorer on the {cfg.split} split, {cfg.repeats} repeats per task")
+    print(format_results(results))
+
+
+JOBS = {
+    "build-memory": (BuildMemoryConfig, _build_memory),
+    "reference-effect": (ReferenceEffectConfig, _reference_effect),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="mart", description=__doc__)
+    parser.add_argument("job", choices=sorted(JOBS))
+    parser.add_argument("--config", required=True, help="YAML config of the job")
+    args = parser.parse_args(argv)
+    cls, run = JOBS[args.job]
+    try:
+        cfg = load_config(args.config, cls)
+        run(cfg)
+    except (ConfigError, SchemaError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""Typed job configs: one YAML file per job, validated into pydantic objects before any work.
+
+A bad file, an unknown key, a wrong type or an out-of-range value raises :class:`ConfigError`
+whose message names the file, the field path and the offending value; the CLI turns it into a
+non-zero exit, so nothing is written before the config is valid.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be turned into a valid job config."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FamilyWeights(_Strict):
+    """Relative frequency of each task family in the generated benchmark."""
+
+    goto: float = Field(2.0, ge=0)
+    pickup: float = Field(1.0, ge=0)
+    open: float = Field(0.5, ge=0)
+    put_next: float = Field(1.0, ge=0)
+    sequence: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _some_positive(self) -> "FamilyWeights":
+        if sum(self.model_dump().values()) <= 0:
+            raise ValueError("at least one family weight must be positive")
+        return self
+
+
+class BenchmarkConfig(_Strict):
+    """The embedded BabyAI benchmark: scenes, tasks and splits, all derived from ``seed``."""
+
+    seed: int = 0
+    train_scenes: int = Field(50, ge=1, le=100_000)
+    test_scenes: int = Field(20, ge=1, le=100_000)
+    tasks_per_scene: int = Field(4, ge=1, le=64)
+    num_rows: int = Field(3, ge=1, le=4)
+    num_cols: int = Field(3, ge=1, le=4)
+    room_size: int = Field(5, ge=5, le=10)
+    objects_per_scene: int = Field(12, ge=2, le=64)
+    p_other_room: float = Field(0.75, ge=0, le=1)
+    families: FamilyWeights = FamilyWeights()
+    tile_size: int = Field(8, ge=4, le=64)
+    first_observation: Literal["panorama", "egocentric"] = "panorama"
+
+
+class RayConfig(_Strict):
+    """Where Ray runs. ``address: null`` starts a local Ray with ``num_cpus`` unless RAY_ADDRESS is set."""
+
+    address: str | None = None
+    num_cpus: int = Field(2, ge=1)
+    num_actors: int = Field(2, ge=1, le=10_000)
+    actor_num_cpus: float = Field(0.5, gt=0)
+
+
+class PlannerConfig(_Strict):
+    max_steps: int = Field(256, ge=1, le=10_000)
+
+
+class ExplorerConfig(_Strict):
+    """The reference-following explorer (the embedded default policy)."""
+
+    epsilon: float = Field(0.05, ge=0, le=1)
+    frontier_noise: float = Field(3.0, ge=0)
+    anchor_weight: float = Field(8.0, ge=0)
+    follow_reference: bool = True
+
+
+class EpisodeConfig(_Strict):
+    horizon_per_subtask: int = Field(40, ge=1, le=10_000)  # the step limit H of one sub-task
+
+
+class BuildMemoryConfig(_Strict):
+    """Job ``build-memory``: the benchmark's task tables and the planner's expert memory per split."""
+
+    output_dir: Path
+    benchmark: BenchmarkConfig = BenchmarkConfig()
+    planner: PlannerConfig = PlannerConfig()
+    ray: RayConfig = RayConfig()
+    store_images: bool = True
+
+
+class ReferenceEffectConfig(_Strict):
+    """Job ``reference-effect``: explorer SR/steps with no, a same-scene and a misleading reference."""
+
+    memory_dir: Path
+    split: Literal["train", "test"] = "test"
+    repeats: int = Field(5, ge=1, le=1000)
+    seed: int = 0
+    max_tasks: int | None = Field(None, ge=1)
+    episode: EpisodeConfig = EpisodeConfig()
+    explorer: ExplorerConfig = ExplorerConfig()
+    ray: RayConfig = RayConfig()
+
+
+C = TypeVar("C", bound=BaseModel)
+
+
+def load_config(path: str | Path, cls: type[C]) -> C:
+    """Read ``path`` (YAML) into ``cls``; every failure is a :class:`ConfigError` naming the file."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(raw).__name__}")
+    try:
+        return cls.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(f"{path}: invalid config\n{_describe(e)}") from None
+
+
+def _describe(err: ValidationError) -> str:
+    lines = []
+    for item in err.errors():
+        field = ".".join(str(p) for p in item["loc"]) or "<root>"
+        value = item.get("input")
+        shown = "<missing>" if item["type"] == "missing" else repr(value)
+        lines.append(f"  field '{field}': {item['msg']} (value: {shown})")
+    return "\n".join(lines)

@@ -1,0 +1,405 @@
+"""The ``babyai`` backend: minigrid's BabyAI ``RoomGridLevel`` behind the text action protocol.
+
+Scenes and tasks come from :mod:`.babyai_benchmark` (the task's ``spec``); success and sub-task
+success come from BabyAI's own verifier classes (``GoToInstr``, ``PickupInstr``, ``OpenInstr``,
+``PutNextInstr``), one per sub-task, checked after every primitive action.
+"""
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+from minigrid.core.world_object import Ball, Box, Door, Key
+from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
+from minigrid.envs.babyai.core.verifier import (
+    GoToInstr,
+    ObjDesc,
+    OpenInstr,
+    PickupInstr,
+    PutNextInstr,
+)
+
+from ..records import Task
+from .base import Observation, StepInfo
+
+_OBJ_CLASSES = {"ball": Ball, "box": Box, "key": Key}
+DIR_NAMES = ("east", "south", "west", "north")
+ACTION_TEMPLATES = [
+    "MoveAhead",
+    "RotateLeft_90",
+    "RotateRight_90",
+    "Take <object id>",
+    "Put <object id> next to <object id>",
+    "Put <object id>",
+    "Open <door id>",
+    "Close <door id>",
+]
+# Cell codes in metadata['cells']: what a map-building policy needs, no simulator types.
+FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
+
+_ID = r"([a-z]+ [a-z]+ \d+)"
+_PATTERNS = [
+    (re.compile(r"^moveahead$"), "forward"),
+    (re.compile(r"^rotate(left|right)(?:_(\d+))?$"), "rotate"),
+    (re.compile(rf"^(?:take|pickup|pick up) {_ID}$"), "take"),
+    (re.compile(rf"^put {_ID} next to {_ID}$"), "put_next"),
+    (re.compile(rf"^put {_ID}(?: down)?$"), "put"),
+    (re.compile(rf"^open {_ID}$"), "open"),
+    (re.compile(rf"^close {_ID}$"), "close"),
+]
+
+
+def parse_action(text: str) -> tuple[str, tuple[str, ...]] | None:
+    """Normalise case, spacing and trailing punctuation; ``None`` when nothing matches."""
+    t = re.sub(r"\s+", " ", str(text).strip().strip(".!;,'\"`").lower())
+    t = re.sub(r"^(rotate) ?(left|right)", r"\1\2", t).replace("move ahead", "moveahead")
+    for pattern, verb in _PATTERNS:
+        m = pattern.match(t)
+        if m:
+            return verb, tuple(g for g in m.groups() if g is not None)
+    return None
+
+
+def instr_for(sub: dict):
+    desc = ObjDesc(sub["obj"][0], sub["obj"][1])
+    kind = sub["kind"]
+    if kind == "goto":
+        return GoToInstr(desc)
+    if kind == "pickup":
+        return PickupInstr(desc)
+    if kind == "open":
+        return OpenInstr(desc)
+    if kind == "put_next":
+        return PutNextInstr(desc, ObjDesc(sub["fixed"][0], sub["fixed"][1]))
+    raise ValueError(f"unknown sub-task kind {kind!r}")
+
+
+class SceneLevel(RoomGridLevel):
+    """A BabyAI level whose layout is fixed by a task spec; only the agent's start is random."""
+
+    def __init__(self, spec: dict[str, Any]):
+        self.spec = spec
+        super().__init__(
+            room_size=spec["room_size"],
+            num_rows=spec["num_rows"],
+            num_cols=spec["num_cols"],
+            max_steps=10**6,  # the episode runner owns the horizon
+        )
+
+    def gen_mission(self):
+        for d in self.spec["doors"]:
+            i, j = d["room"]
+            room = self.get_room(i, j)
+            room.door_pos[d["dir"]] = tuple(d["pos"])
+            self.add_door(i, j, door_idx=d["dir"], color=d["color"], locked=False)
+        for o in self.spec["objects"]:
+            obj = _OBJ_CLASSES[o["type"]](o["color"])
+            x, y = o["pos"]
+            self.put_obj(obj, x, y)
+            self.room_from_pos(x, y).objs.append(obj)
+        self.place_agent(*self.spec["start_room"])
+        # BabyAI's grammar nests at most two clauses, so the mission is the current sub-task
+        # (a planner swaps it per sub-task); progress is verified by BabyAIEnv's own instances.
+        self.instrs = instr_for(self.spec["subtasks"][0])
+
+    def validate_instrs(self, instr):
+        # Layouts were validated at generation time (connectivity, unique targets).
+        return None
+
+
+class BabyAIEnv:
+    """:class:`~mart_dist.envs.base.Environment` over :class:`SceneLevel`."""
+
+    name = "babyai"
+
+    def __init__(self, tile_size: int = 8, first_observation: str = "panorama"):
+        self.tile_size = tile_size
+        self.first_observation = first_observation
+        self.level: SceneLevel | None = None
+        self.task: Task | None = None
+
+    # -- protocol ---------------------------------------------------------------------------
+    def reset(self, task: Task, seed: int) -> Observation:
+        self.task = task
+        spec = task.spec_dict
+        self.level = SceneLevel(spec)
+        self.level.reset(seed=int(seed))
+        self._ids = self._assign_ids()
+        self._verifiers = [instr_for(s) for s in spec["subtasks"]]
+        self._done = [False] * len(self._verifiers)
+        self._current = 0
+        self._verifiers[0].reset_verifier(self.level)
+        if self.first_observation == "panorama":
+            return self._panorama()
+        return self._observe("You are at the start of the task.")
+
+    def step(self, action: str) -> tuple[Observation, StepInfo]:
+        if self.level is None:
+            raise RuntimeError("step() before reset()")
+        index = self._current
+        if index >= len(self._verifiers):
+            return self._result(index, False, False, "the task is already complete")
+        parsed = parse_action(action)
+        if parsed is None:
+            return self._result(index, False, False, f"cannot parse action {action!r}; valid forms: {', '.join(ACTION_TEMPLATES)}")
+        primitive, error = self._translate(*parsed)
+        if error:
+            return self._result(index, False, False, error)
+        self.level.step(primitive)
+        if primitive == self.level.actions.drop:
+            self.level.update_objs_poss(self._verifiers[index])
+        status = self._verifiers[index].verify(primitive)
+        done_now = status == "success"
+        if done_now:
+            self._done[index] = True
+            self._current += 1
+            if self._current < len(self._verifiers):
+                self._verifiers[self._current].reset_verifier(self.level)
+        return self._result(index, True, done_now, None, action)
+
+    def action_templates(self) -> list[str]:
+        return list(ACTION_TEMPLATES)
+
+    def close(self) -> None:
+        if self.level is not None:
+            self.level.close()
+        self.level = None
+
+    # -- actions ----------------------------------------------------------------------------
+    def _translate(self, verb: str, args: tuple[str, ...]):
+        lv = self.level
+        A = lv.actions
+        if verb == "forward":
+            front = lv.grid.get(*lv.front_pos)
+            if front is not None and not front.can_overlap():
+                what = "a closed door" if front.type == "door" else f"the {self._describe(front)}"
+                return None, f"cannot move ahead: blocked by {what}"
+            return A.forward, None
+        if verb == "rotate":
+            if len(args) > 1 and args[1] != "90":
+                return None, f"can only rotate by 90 degrees, not {args[1]}"
+            return (A.left if args[0] == "left" else A.right), None
+        front = lv.grid.get(*lv.front_pos)
+        if verb == "take":
+            obj, err = self._lookup(args[0])
+            if err:
+                return None, err
+            if lv.carrying is not None:
+                return None, f"cannot take {args[0]}: already holding {self._describe(lv.carrying)}"
+            if obj.type == "door":
+                return None, f"cannot take {args[0]}: doors cannot be picked up"
+            if front is not obj:
+                return None, f"cannot take {args[0]}: it is not directly in front of you"
+            return A.pickup, None
+        if verb in ("put", "put_next"):
+            held, err = self._lookup(args[0])
+            if err:
+                return None, err
+            if lv.carrying is not held:
+                return None, f"cannot put {args[0]}: you are not holding it"
+            if front is not None:
+                return None, "cannot put anything down: the cell in front of you is not empty"
+            if verb == "put_next":
+                other, err = self._lookup(args[1])
+                if err:
+                    return None, err
+                fx, fy = lv.front_pos
+                ox, oy = other.cur_pos
+                if abs(fx - ox) + abs(fy - oy) != 1:
+                    return None, f"cannot put {args[0]} next to {args[1]}: the cell in front of you is not next to it"
+            return A.drop, None
+        # open / close
+        obj, err = self._lookup(args[0])
+        if err:
+            return None, err
+        if obj.type != "door":
+            return None, f"cannot {verb} {args[0]}: only doors can be opened or closed"
+        if front is not obj:
+            return None, f"cannot {verb} {args[0]}: it is not directly in front of you"
+        if obj.is_open == (verb == "open"):
+            return None, f"cannot {verb} {args[0]}: it is already {'open' if obj.is_open else 'closed'}"
+        return A.toggle, None
+
+    def _lookup(self, object_id: str):
+        for obj, oid in self._ids.items():
+            if oid == object_id:
+                held = self.level.carrying is obj
+                if not held and obj.cur_pos is None:
+                    break
+                return obj, None
+        return None, f"there is no object '{object_id}' in this scene"
+
+    # -- observations -----------------------------------------------------------------------
+    def _assign_ids(self) -> dict:
+        """Numeric IDs per colour+type in scene order: stable within (and across) episodes of a scene."""
+        objs = [
+            self.level.grid.get(x, y)
+            for y in range(self.level.grid.height)
+            for x in range(self.level.grid.width)
+        ]
+        objs = [o for o in objs if o is not None and o.type in ("ball", "box", "key", "door")]
+        counts: dict[str, int] = {}
+        ids = {}
+        for o in objs:
+            key = f"{o.color} {o.type}"
+            counts[key] = counts.get(key, 0) + 1
+            ids[o] = f"{key} {counts[key]}"
+        return ids
+
+    def _describe(self, obj) -> str:
+        return self._ids.get(obj, f"{obj.color} {obj.type}")
+
+    def _visible(self) -> tuple[list[dict], list[list[int]]]:
+        lv = self.level
+        _, vis = lv.gen_obs_grid()
+        objects, cells = [], []
+        n = lv.agent_view_size
+        ax, ay = lv.agent_pos
+        for y in range(max(0, ay - n), min(lv.grid.height, ay + n + 1)):
+            for x in range(max(0, ax - n), min(lv.grid.width, ax + n + 1)):
+                v = lv.get_view_coords(x, y)
+                if not (0 <= v[0] < n and 0 <= v[1] < n and vis[v[0], v[1]]):
+                    continue
+                cell = lv.grid.get(x, y)
+                if cell is None:
+                    cells.append([x, y, FLOOR])
+                elif cell.type == "wall":
+                    cells.append([x, y, WALL])
+                elif cell.type == "door":
+                    cells.append([x, y, DOOR_OPEN if cell.is_open else DOOR_CLOSED])
+                    objects.append(self._object_entry(cell, x, y))
+                else:
+                    cells.append([x, y, OBJECT])
+                    objects.append(self._object_entry(cell, x, y))
+        return objects, cells
+
+    def _object_entry(self, obj, x: int, y: int) -> dict:
+        entry = {"id": self._describe(obj), "type": obj.type, "color": obj.color, "x": int(x), "y": int(y)}
+        if obj.type == "door":
+            entry["open"] = bool(obj.is_open)
+        return entry
+
+    def _relative(self, x: int, y: int) -> str:
+        lv = self.level
+        dx, dy = x - lv.agent_pos[0], y - lv.agent_pos[1]
+        fwd = int(dx * lv.dir_vec[0] + dy * lv.dir_vec[1])
+        right = int(dx * lv.right_vec[0] + dy * lv.right_vec[1])
+        parts = []
+        if fwd:
+            parts.append(f"{abs(fwd)} {'ahead' if fwd > 0 else 'behind'}")
+        if right:
+            parts.append(f"{abs(right)} {'right' if right > 0 else 'left'}")
+        return ", ".join(parts) or "here"
+
+    def _objects_text(self, objects: list[dict]) -> str:
+        if not objects:
+            return "You see no objects."
+        items = []
+        for o in sorted(objects, key=lambda o: o["id"]):
+            state = f", {'open' if o['open'] else 'closed'}" if "open" in o else ""
+            items.append(f"{o['id']} ({self._relative(o['x'], o['y'])}{state})")
+        return "You see: " + "; ".join(items) + "."
+
+    def _metadata(self, objects, cells) -> dict[str, Any]:
+        lv = self.level
+        room = lv.room_from_pos(*lv.agent_pos)
+        rs = lv.room_size
+        return {
+            "agent": {"x": int(lv.agent_pos[0]), "y": int(lv.agent_pos[1]), "dir": int(lv.agent_dir)},
+            "room": [int(room.top[0] // (rs - 1)), int(room.top[1] // (rs - 1))],
+            "carrying": self._describe(lv.carrying) if lv.carrying is not None else None,
+            "visible": objects,
+            "cells": cells,
+            "subtask_index": self._current,
+            "subtasks_done": list(self._done),
+        }
+
+    def _holding_text(self) -> str:
+        c = self.level.carrying
+        return f"You are holding {self._describe(c)}." if c is not None else "You are holding nothing."
+
+    def _observe(self, first_line: str) -> Observation:
+        objects, cells = self._visible()
+        image = self.level.get_pov_render(self.tile_size)
+        facing = DIR_NAMES[self.level.agent_dir]
+        feedback = f"{first_line} You face {facing}. {self._objects_text(objects)} {self._holding_text()}"
+        return Observation(np.ascontiguousarray(image, dtype=np.uint8), feedback, self._metadata(objects, cells))
+
+    def _panorama(self) -> Observation:
+        """The first observation looks around once (front, right, back, left), as a THOR first
+        image shows the room: without it no retriever could tell which scene the agent is in."""
+        lv = self.level
+        start_dir = lv.agent_dir
+        images, objects, cells = [], {}, {}
+        for k in range(4):
+            lv.agent_dir = (start_dir + k) % 4
+            images.append(lv.get_pov_render(self.tile_size))
+            objs, cs = self._visible()
+            objects.update({(o["x"], o["y"]): o for o in objs})
+            cells.update({(c[0], c[1]): c for c in cs})
+        lv.agent_dir = start_dir
+        top = np.concatenate([images[0], images[1]], axis=1)
+        bottom = np.concatenate([images[2], images[3]], axis=1)
+        image = np.ascontiguousarray(np.concatenate([top, bottom], axis=0), dtype=np.uint8)
+        obj_list = list(objects.values())
+        feedback = (
+            f"You look around the room you start in. You face {DIR_NAMES[start_dir]}. "
+            f"{self._objects_text(obj_list)} {self._holding_text()}"
+        )
+        return Observation(image, feedback, self._metadata(obj_list, list(cells.values())))
+
+    def _result(self, index: int, valid: bool, done_now: bool, error: str | None, action: str = ""):
+        if valid:
+            head = f"Last action '{action}' succeeded."
+            if done_now:
+                head += f" Sub-task {index + 1} complete."
+        else:
+            head = f"Last action failed: {error}."
+        obs = self._observe(head)
+        info = StepInfo(
+            valid=valid,
+            error=error,
+            subtask_index=index,
+            subtask_done=done_now,
+            subtasks_done=list(self._done),
+            success=all(self._done),
+        )
+        return obs, info
+
+    def action_text(self, primitive: int, prefer_next_to: str | None = None) -> str:
+        """The text action for a minigrid primitive (how planner trajectories are recorded)."""
+        lv = self.level
+        A = lv.actions
+        front = lv.grid.get(*lv.front_pos)
+        if primitive == A.left:
+            return "RotateLeft_90"
+        if primitive == A.right:
+            return "RotateRight_90"
+        if primitive == A.forward:
+            return "MoveAhead"
+        if primitive == A.pickup and front is not None:
+            return f"Take {self._describe(front)}"
+        if primitive == A.toggle and front is not None:
+            return f"{'Close' if getattr(front, 'is_open', False) else 'Open'} {self._describe(front)}"
+        if primitive == A.drop and lv.carrying is not None:
+            held = self._describe(lv.carrying)
+            fx, fy = lv.front_pos
+            near = []
+            for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                cell = lv.grid.get(fx + dx, fy + dy)
+                if cell is not None and cell.type in _OBJ_CLASSES and cell is not lv.carrying:
+                    near.append(self._describe(cell))
+            if near:
+                name = next((n for n in near if prefer_next_to and n.startswith(prefer_next_to + " ")), near[0])
+                return f"Put {held} next to {name}"
+            return f"Put {held}"
+        raise ValueError(f"no text action for primitive {primitive!r} here")
+
+    def mission_surface(self) -> str:
+        """BabyAI's own rendering of the sub-tasks (a check that our instruction text agrees)."""
+        return ", then ".join(v.surface(self.level) for v in self._verifiers)
+
+    @property
+    def current_subtask(self) -> int:
+        return self._current

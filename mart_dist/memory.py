@@ -1,0 +1,154 @@
+"""Stage 1: the benchmark's task tables and the planner-driven expert memory, per split.
+
+Layout of ``output_dir``::
+
+    tasks/{train,test}.parquet     the tasks table
+    memory/{train,test}.parquet    the memory table (one expert trajectory per solved task)
+    manifest.json                  the benchmark config and the summary figures
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import ray
+from ray.util import ActorPool
+from tqdm import tqdm
+
+from . import schemas
+from .abstraction import MilestoneAbstractor, compression
+from .config import BenchmarkConfig, BuildMemoryConfig
+from .envs import make_env
+from .envs.babyai_benchmark import generate_benchmark, instruction_overlap
+from .images import encode_png
+from .planners import expert_rollout
+from .ray_runtime import actor_count, init_ray
+from .records import Step, Task, Trajectory
+from .seeds import stable_seed
+
+SPLITS = ("train", "test")
+
+
+def env_kwargs(bench: BenchmarkConfig) -> dict:
+    return {"tile_size": bench.tile_size, "first_observation": bench.first_observation}
+
+
+@ray.remote
+class PlannerWorker:
+    """Holds one simulator and rolls the expert planner out on the tasks it is given."""
+
+    def __init__(self, env_name: str, kwargs: dict, max_steps: int, store_images: bool):
+        self.env = make_env(env_name, **kwargs)
+        self.rollout, self.source = expert_rollout(env_name)
+        self.max_steps, self.store_images = max_steps, store_images
+        self.abstractor = MilestoneAbstractor()
+
+    def collect(self, task: Task) -> tuple[str, Trajectory | None, str | None]:
+        try:
+            observations, actions, success = self.rollout(
+                self.env, task, stable_seed(task.task_id, "expert"), self.max_steps
+            )
+        except Exception as e:  # noqa: BLE001 - reported per task, counted as dropped
+            return task.task_id, None, f"{type(e).__name__}: {e}"
+        if not success:
+            return task.task_id, None, f"planner did not finish within {self.max_steps} steps"
+        steps = [
+            Step(
+                index=i,
+                feedback=obs.feedback,
+                action=actions[i] if i < len(actions) else "",
+                metadata=obs.metadata_json(),
+                image=encode_png(obs.image) if self.store_images else None,
+            )
+            for i, obs in enumerate(observations)
+        ]
+        traj = Trajectory(
+            traj_id=f"{task.task_id}-{self.source}",
+            task_id=task.task_id,
+            split=task.split,
+            scene_id=task.scene_id,
+            instruction=task.instruction,
+            source=self.source,
+            steps=steps,
+        )
+        traj.abstraction = self.abstractor(traj, task)
+        return task.task_id, traj, None
+
+
+@dataclass
+class SplitSummary:
+    split: str
+    tasks: int
+    solved: int
+    dropped: int
+    mean_steps: float
+    mean_milestones: float
+    instruction_overlap: float
+
+    @property
+    def planner_success(self) -> float:
+        return self.solved / self.tasks if self.tasks else 0.0
+
+
+def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
+    out = Path(cfg.output_dir)
+    benchmark = generate_benchmark(cfg.benchmark)
+    init_ray(cfg.ray)
+    summaries = []
+    for split in SPLITS:
+        tasks = benchmark[split]
+        schemas.write_records("tasks", tasks, out / "tasks" / f"{split}.parquet")
+        trajectories, errors = _collect(cfg, tasks, split)
+        schemas.write_records("memory", trajectories, out / "memory" / f"{split}.parquet")
+        by_id = {t.task_id: t for t in tasks}
+        steps, milestones = compression(trajectories, MilestoneAbstractor(), by_id)
+        summaries.append(
+            SplitSummary(split, len(tasks), len(trajectories), len(errors), steps, milestones, instruction_overlap(tasks))
+        )
+        for task_id, err in sorted(errors.items())[:10]:
+            print(f"dropped {task_id}: {err}")
+    manifest = {
+        "benchmark": cfg.benchmark.model_dump(mode="json"),
+        "env": "babyai",
+        "env_kwargs": env_kwargs(cfg.benchmark),
+        "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries],
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return summaries
+
+
+def _collect(cfg: BuildMemoryConfig, tasks: list[Task], split: str) -> tuple[list[Trajectory], dict[str, str]]:
+    n = actor_count(cfg.ray, len(tasks))
+    workers = [
+        PlannerWorker.options(num_cpus=cfg.ray.actor_num_cpus).remote(
+            "babyai", env_kwargs(cfg.benchmark), cfg.planner.max_steps, cfg.store_images
+        )
+        for _ in range(n)
+    ]
+    pool = ActorPool(workers)
+    results: dict[str, Trajectory] = {}
+    errors: dict[str, str] = {}
+    bar = tqdm(total=len(tasks), desc=f"expert memory ({split})", unit="task")
+    for task_id, traj, err in pool.map_unordered(lambda w, t: w.collect.remote(t), tasks):
+        if traj is None:
+            errors[task_id] = err
+        else:
+            results[task_id] = traj
+        bar.update(1)
+        bar.set_postfix(solved=len(results), dropped=len(errors), refresh=False)
+    bar.close()
+    for w in workers:
+        ray.kill(w)
+    order = [t.task_id for t in tasks if t.task_id in results]
+    return [results[i] for i in order], errors
+
+
+def format_summary(summaries: list[SplitSummary]) -> str:
+    head = f"{'split':<6} {'tasks':>6} {'solved':>7} {'dropped':>8} {'planner SR':>11} {'steps':>7} {'milestones':>11} {'shared instr':>13}"
+    rows = [
+        f"{s.split:<6} {s.tasks:>6} {s.solved:>7} {s.dropped:>8} {s.planner_success:>11.3f} "
+        f"{s.mean_steps:>7.2f} {s.mean_milestones:>11.2f} {s.instruction_overlap:>13.2f}"
+        for s in summaries
+    ]
+    return "\n".join([head, *rows])

@@ -1,0 +1,43 @@
+"""Expert trajectories on the ``babyai`` backend from minigrid's ``BabyAIBot`` planner.
+
+The bot plans one sub-task at a time (BabyAI's grammar nests at most two clauses); its
+primitive actions are recorded as the text actions the agent would have to say.
+"""
+from __future__ import annotations
+
+from minigrid.utils.baby_ai_bot import BabyAIBot
+
+from ..envs.babyai import BabyAIEnv, instr_for
+from ..envs.base import Observation
+from ..records import Task
+
+SOURCE = "babyai_bot"
+
+
+def run_bot(env: BabyAIEnv, task: Task, seed: int, max_steps: int) -> tuple[list[Observation], list[str], bool]:
+    """Roll the planner out; returns observations (one more than actions), actions, success."""
+    obs = env.reset(task, seed)
+    subs = task.spec_dict["subtasks"]
+    observations, actions = [obs], []
+    bot, bot_for = None, -1
+    success = False
+    while len(actions) < max_steps:
+        k = env.current_subtask
+        if k != bot_for:
+            env.level.instrs = instr_for(subs[k])
+            env.level.instrs.reset_verifier(env.level)
+            bot, bot_for = BabyAIBot(env.level), k
+        primitive = bot.replan()
+        if primitive == env.level.actions.done:
+            break  # the bot believes it is done but the verifier disagrees
+        fixed = subs[k].get("fixed")
+        text = env.action_text(primitive, prefer_next_to=f"{fixed[1]} {fixed[0]}" if fixed else None)
+        obs, info = env.step(text)
+        observations.append(obs)
+        actions.append(text)
+        if not info.valid:
+            raise RuntimeError(f"{task.task_id}: planner action {text!r} rejected: {info.error}")
+        if info.success:
+            success = True
+            break
+    return observations, actions, success

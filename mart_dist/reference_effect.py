@@ -1,0 +1,131 @@
+"""Does the reference matter? The explorer's SR and steps with no reference, the best same-scene
+reference and the most similar-sounding reference from another scene (paper Fig. 2's point).
+
+(b) "best same-scene": among trajectories of the task's own scene whose abstraction for this
+task shows a target, the one that sees it earliest (chosen a priori, not by measured SR).
+(c) "similar text, other scene": the other-scene trajectory whose instruction is most similar
+(difflib ratio; ties by traj_id). AS counts failed episodes at the step limit, as the paper does.
+"""
+from __future__ import annotations
+
+import difflib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import ray
+from ray.util import ActorPool
+from tqdm import tqdm
+
+from . import schemas
+from .abstraction import MilestoneAbstractor
+from .agents.base import Reference
+from .agents.explorer import ReferenceFollowingExplorer
+from .config import ExplorerConfig, ReferenceEffectConfig
+from .envs import make_env
+from .episode import run_episode
+from .ray_runtime import actor_count, init_ray
+from .records import Task, Trajectory
+from .seeds import stable_seed
+
+CONDITIONS = ("no reference", "same scene (best)", "similar text, other scene")
+
+
+def same_scene_reference(task: Task, memory: list[Trajectory], abstractor=MilestoneAbstractor()) -> Trajectory | None:
+    best, best_step = None, None
+    for traj in memory:
+        if traj.scene_id != task.scene_id:
+            continue
+        seen = [m.step_index for m in abstractor(traj, task) if "target_seen" in m.kind]
+        if seen and (best_step is None or (min(seen), traj.traj_id) < best_step):
+            best, best_step = traj, (min(seen), traj.traj_id)
+    return best
+
+
+def similar_text_reference(task: Task, memory: list[Trajectory]) -> Trajectory | None:
+    others = [t for t in memory if t.scene_id != task.scene_id]
+    if not others:
+        return None
+    ratio = lambda t: difflib.SequenceMatcher(None, t.instruction, task.instruction).ratio()  # noqa: E731
+    return max(others, key=lambda t: (ratio(t), t.traj_id))
+
+
+@ray.remote
+class EpisodeWorker:
+    def __init__(self, env_name: str, env_kwargs: dict, explorer: ExplorerConfig, horizon: int):
+        self.env = make_env(env_name, **env_kwargs)
+        self.policy = ReferenceFollowingExplorer(**explorer.model_dump())
+        self.horizon = horizon
+
+    def run(self, job: tuple[str, Task, Reference | None, int]) -> tuple[str, str, dict]:
+        condition, task, reference, seed = job
+        retrieve = (lambda t, k, obs: reference) if reference is not None else None
+        r = run_episode(self.env, self.policy, task, seed, self.horizon, retrieve)
+        limit = self.horizon * len(task.subtasks)
+        return condition, task.task_id, {
+            "success": r.success,
+            "steps": r.steps if r.success else limit,
+            "subtask_successes": r.subtask_successes,
+        }
+
+
+@dataclass
+class ConditionResult:
+    condition: str
+    episodes: int
+    sr: float
+    avg_steps: float
+    sr_sub: float
+
+
+def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
+    root = Path(cfg.memory_dir)
+    manifest = json.loads((root / "manifest.json").read_text())
+    tasks = schemas.read_records("tasks", root / "tasks" / f"{cfg.split}.parquet", Task)
+    memory = schemas.read_records("memory", root / "memory" / f"{cfg.split}.parquet", Trajectory)
+    solved = {t.task_id for t in memory}
+    tasks = [t for t in tasks if t.task_id in solved][: cfg.max_tasks]
+    abstractor = MilestoneAbstractor()
+    jobs = []
+    for task in tasks:
+        refs = (None, same_scene_reference(task, memory), similar_text_reference(task, memory))
+        for condition, traj in zip(CONDITIONS, refs):
+            if condition != CONDITIONS[0] and traj is None:
+                continue
+            reference = Reference(traj.traj_id, traj.instruction, abstractor(traj, task)) if traj else None
+            for r in range(cfg.repeats):
+                jobs.append((condition, task, reference, stable_seed(cfg.seed, task.task_id, r)))
+    init_ray(cfg.ray)
+    n = actor_count(cfg.ray, len(jobs))
+    workers = [
+        EpisodeWorker.options(num_cpus=cfg.ray.actor_num_cpus).remote(
+            manifest["env"], manifest["env_kwargs"], cfg.explorer, cfg.episode.horizon_per_subtask
+        )
+        for _ in range(n)
+    ]
+    outcomes: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
+    for condition, _, out in tqdm(
+        ActorPool(workers).map_unordered(lambda w, j: w.run.remote(j), jobs), total=len(jobs), desc="episodes"
+    ):
+        outcomes[condition].append(out)
+    for w in workers:
+        ray.kill(w)
+    return [_summarise(c, outcomes[c]) for c in CONDITIONS if outcomes[c]]
+
+
+def _summarise(condition: str, rows: list[dict]) -> ConditionResult:
+    subs = [s for r in rows for s in r["subtask_successes"]]
+    return ConditionResult(
+        condition,
+        len(rows),
+        float(np.mean([r["success"] for r in rows])),
+        float(np.mean([r["steps"] for r in rows])),
+        float(np.mean(subs)),
+    )
+
+
+def format_results(results: list[ConditionResult]) -> str:
+    head = f"{'reference':<28} {'episodes':>9} {'SR':>7} {'SR-Sub':>7} {'AS':>7}"
+    rows = [f"{r.condition:<28} {r.episodes:>9} {r.sr:>7.3f} {r.sr_sub:>7.3f} {r.avg_steps:>7.1f}" for r in results]
+    return "\n".join([head, *rows])

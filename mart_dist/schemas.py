@@ -1,0 +1,190 @@
+"""Versioned pyarrow schemas for every table, with validating readers and atomic writers.
+
+Each table's schema lives here and only here. Files carry their table name and schema version
+in the Parquet key-value metadata, so a reader can tell a foreign or outdated file from a
+corrupt one and say which. Writers go through a temp file in the target directory and
+``os.replace``, so a crash never leaves a half-written table under the final name.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .records import from_row, to_row
+
+_META_TABLE = b"mart_dist.table"
+_META_VERSION = b"mart_dist.version"
+
+
+class SchemaError(ValueError):
+    """A file that is not a readable, current mart-dist table of the expected kind."""
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    name: str
+    version: int
+    schema: pa.Schema
+
+    def with_metadata(self) -> pa.Schema:
+        return self.schema.with_metadata(
+            {_META_TABLE: self.name.encode(), _META_VERSION: str(self.version).encode()}
+        )
+
+
+_STEP = pa.struct(
+    [
+        pa.field("index", pa.int32(), nullable=False),
+        pa.field("feedback", pa.string(), nullable=False),
+        pa.field("action", pa.string(), nullable=False),
+        pa.field("metadata", pa.string(), nullable=False),  # JSON: pose, visible objects, ...
+        pa.field("image", pa.binary()),  # PNG bytes; null when images are not stored
+    ]
+)
+
+_MILESTONE = pa.struct(
+    [
+        pa.field("description", pa.string(), nullable=False),
+        pa.field("step_index", pa.int32(), nullable=False),
+        pa.field("feedback", pa.string(), nullable=False),
+        pa.field("actions", pa.string(), nullable=False),
+        pa.field("kind", pa.string(), nullable=False),
+        pa.field("metadata", pa.string(), nullable=False),
+    ]
+)
+
+TABLES: dict[str, TableSpec] = {
+    "tasks": TableSpec(
+        "tasks",
+        1,
+        pa.schema(
+            [
+                pa.field("task_id", pa.string(), nullable=False),
+                pa.field("split", pa.string(), nullable=False),
+                pa.field("env", pa.string(), nullable=False),
+                pa.field("scene_id", pa.string(), nullable=False),
+                pa.field("instruction", pa.string(), nullable=False),
+                pa.field("subtasks", pa.list_(pa.string()), nullable=False),
+                pa.field("family", pa.string(), nullable=False),
+                pa.field("targets", pa.list_(pa.string()), nullable=False),
+                pa.field("spec", pa.string(), nullable=False),
+            ]
+        ),
+    ),
+    "memory": TableSpec(
+        "memory",
+        1,
+        pa.schema(
+            [
+                pa.field("traj_id", pa.string(), nullable=False),
+                pa.field("task_id", pa.string(), nullable=False),
+                pa.field("split", pa.string(), nullable=False),
+                pa.field("scene_id", pa.string(), nullable=False),
+                pa.field("instruction", pa.string(), nullable=False),
+                pa.field("source", pa.string(), nullable=False),
+                pa.field("steps", pa.list_(_STEP), nullable=False),
+                pa.field("n_steps", pa.int32(), nullable=False),
+                pa.field("abstraction", pa.list_(_MILESTONE), nullable=False),
+            ]
+        ),
+    ),
+}
+
+
+def spec(name: str) -> TableSpec:
+    try:
+        return TABLES[name]
+    except KeyError:
+        raise KeyError(f"unknown table '{name}'; known: {sorted(TABLES)}") from None
+
+
+def to_arrow(name: str, rows: Iterable[dict[str, Any]]) -> pa.Table:
+    """Build a table of kind ``name``; a missing field or wrong type raises :class:`SchemaError`."""
+    s = spec(name)
+    rows = list(rows)
+    try:
+        return pa.Table.from_pylist(rows, schema=s.with_metadata())
+    except (pa.ArrowInvalid, pa.ArrowTypeError, KeyError, TypeError) as e:
+        raise SchemaError(f"rows do not fit table '{name}' v{s.version}: {e}") from None
+
+
+def write_table(name: str, rows: Iterable[dict[str, Any]] | pa.Table, path: str | Path) -> Path:
+    """Validate and write atomically (temp file in the same directory, then rename)."""
+    path = Path(path)
+    table = rows if isinstance(rows, pa.Table) else to_arrow(name, rows)
+    _check_schema(name, table.schema, str(path))
+    table = table.replace_schema_metadata(spec(name).with_metadata().metadata)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_records(name: str, records: Iterable[Any], path: str | Path) -> Path:
+    return write_table(name, (to_row(r) for r in records), path)
+
+
+def read_table(name: str, path: str | Path) -> pa.Table:
+    """Read one file, or every ``*.parquet`` shard of a directory, validating each."""
+    path = Path(path)
+    if path.is_dir():
+        shards = sorted(p for p in path.glob("*.parquet"))
+        if not shards:
+            raise SchemaError(f"{path}: directory holds no '{name}' shards (*.parquet)")
+        return pa.concat_tables([_read_one(name, p) for p in shards])
+    return _read_one(name, path)
+
+
+def read_records(name: str, path: str | Path, cls: type) -> list[Any]:
+    return [from_row(cls, row) for row in read_table(name, path).to_pylist()]
+
+
+def _read_one(name: str, path: Path) -> pa.Table:
+    if not path.exists():
+        raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise SchemaError(f"{path}: not a readable Parquet file ({e})") from None
+    _check_schema(name, table.schema, str(path))
+    return table
+
+
+def _check_schema(name: str, schema: pa.Schema, where: str) -> None:
+    s = spec(name)
+    meta = schema.metadata or {}
+    found = meta.get(_META_TABLE)
+    if found is not None and found.decode() != name:
+        raise SchemaError(f"{where}: holds table '{found.decode()}', expected '{name}'")
+    version = meta.get(_META_VERSION)
+    if version is not None and int(version) != s.version:
+        raise SchemaError(
+            f"{where}: table '{name}' has schema version {int(version)}, this code reads v{s.version}"
+        )
+    if found is None and version is None and not _same_fields(schema, s.schema):
+        raise SchemaError(f"{where}: not a mart-dist '{name}' table (no mart_dist metadata)")
+    if not _same_fields(schema, s.schema):
+        expected = {f.name: str(f.type) for f in s.schema}
+        got = {f.name: str(f.type) for f in schema}
+        diff = {
+            k: (expected.get(k, "<absent>"), got.get(k, "<absent>"))
+            for k in expected.keys() | got.keys()
+            if expected.get(k) != got.get(k)
+        }
+        raise SchemaError(f"{where}: fields differ from '{name}' v{s.version} (expected, found): {diff}")
+
+
+def _same_fields(a: pa.Schema, b: pa.Schema) -> bool:
+    return [(f.name, f.type) for f in a] == [(f.name, f.type) for f in b]
