@@ -1,0 +1,136 @@
+import numpy as np
+import pytest
+
+from mart_dist.config import BenchmarkConfig
+from mart_dist.envs import Environment, make_env
+from mart_dist.envs.babyai import parse_action
+from mart_dist.envs.babyai_benchmark import generate_benchmark, instruction_overlap
+from mart_dist.planners.babyai_bot import run_bot
+
+
+@pytest.mark.parametrize(
+    "text, parsed",
+    [
+        ("MoveAhead", ("forward", ())),
+        ("  move ahead. ", ("forward", ())),
+        ("RotateLeft_90", ("rotate", ("left", "90"))),
+        ("rotate right_90", ("rotate", ("right", "90"))),
+        ("RotateRight_45", ("rotate", ("right", "45"))),
+        ("Take  Red Ball 1.", ("take", ("red ball 1",))),
+        ("Put red ball 1 next to blue box 2", ("put_next", ("red ball 1", "blue box 2"))),
+        ("put red ball 1 down", ("put", ("red ball 1",))),
+        ("Open grey door 2!", ("open", ("grey door 2",))),
+        ("dance", None),
+        ("Take the ball", None),
+    ],
+)
+def test_parse_action(text, parsed):
+    assert parse_action(text) == parsed
+
+
+@pytest.fixture
+def env():
+    e = make_env("babyai")
+    yield e
+    e.close()
+
+
+def test_protocol_and_observation(env, smoke_benchmark):
+    assert isinstance(env, Environment)
+    task = smoke_benchmark["test"][0]
+    obs = env.reset(task, seed=1)
+    assert obs.image.dtype == np.uint8 and obs.image.shape == (112, 112, 3)  # 2x2 panorama of 56px views
+    assert obs.feedback.startswith("You look around") and "You are holding nothing." in obs.feedback
+    assert {"agent", "visible", "cells", "carrying"} <= set(obs.metadata)
+    assert env.mission_surface() == task.instruction  # BabyAI's own surface form agrees
+
+
+def test_invalid_actions_are_failed_steps_not_exceptions(env, smoke_benchmark):
+    task = smoke_benchmark["test"][0]
+    start = dict(env.reset(task, seed=1).metadata["agent"])
+    some_object = next(i for i in env._ids.values() if "door" not in i)
+    for action, why in [
+        ("jump over the wall", "cannot parse action"),
+        ("RotateLeft_45", "only rotate by 90"),
+        ("Take purple unicorn 1", "no object 'purple unicorn 1'"),
+        (f"Put {some_object}", "not holding it"),
+    ]:
+        obs, info = env.step(action)
+        assert not info.valid and why in info.error and why in obs.feedback
+        assert obs.metadata["agent"] == start  # nothing moved
+    # walk into the wall: MoveAhead until it is refused
+    for _ in range(12):
+        obs, info = env.step("MoveAhead")
+        if not info.valid:
+            break
+    assert not info.valid and "blocked by" in info.error
+
+
+def test_take_and_open_need_the_object_in_front(env, smoke_benchmark):
+    task = smoke_benchmark["test"][0]
+    obs = env.reset(task, seed=3)
+    ids = [o["id"] for o in obs.metadata["visible"]]
+    door = next(i for i in ids if "door" in i)
+    thing = next((i for i in ids if "door" not in i), None)
+    obs, info = env.step(f"Take {door}")
+    assert not info.valid and ("doors cannot be picked up" in info.error or "not directly in front" in info.error)
+    if thing:
+        front = env.level.grid.get(*env.level.front_pos)
+        if front is None or env._ids.get(front) != thing:
+            _, info = env.step(f"Take {thing}")
+            assert not info.valid and "not directly in front" in info.error
+    _, info = env.step(f"Open {thing or door}") if thing else env.step(f"Close {door}")
+    assert not info.valid
+
+
+def test_benchmark_is_deterministic_and_seed_dependent():
+    cfg = BenchmarkConfig(train_scenes=3, test_scenes=2, tasks_per_scene=3)
+    a, b = generate_benchmark(cfg), generate_benchmark(cfg)
+    assert a == b
+    c = generate_benchmark(cfg.model_copy(update={"seed": 1}))
+    assert [t.spec for t in c["train"]] != [t.spec for t in a["train"]]
+    train_scenes = {t.scene_id for t in a["train"]}
+    assert not train_scenes & {t.scene_id for t in a["test"]}
+    assert len({t.spec for t in a["test"]}) == len(a["test"])
+
+
+def test_instructions_repeat_across_scenes():
+    tasks = generate_benchmark(BenchmarkConfig(train_scenes=30, test_scenes=1))["train"]
+    assert instruction_overlap(tasks) > 0.3
+    per_scene = {}
+    for t in tasks:
+        per_scene.setdefault(t.scene_id, []).append(t)
+    assert all(len(v) > 1 for v in per_scene.values())
+
+
+def test_episodes_are_deterministic_given_seed(env, smoke_benchmark):
+    task = smoke_benchmark["train"][2]
+    o1, a1, s1 = run_bot(env, task, 11, 256)
+    o2, a2, s2 = run_bot(env, task, 11, 256)
+    assert a1 == a2 and [o.feedback for o in o1] == [o.feedback for o in o2]
+    assert all(np.array_equal(x.image, y.image) for x, y in zip(o1, o2))
+    starts = {tuple(env.reset(task, s).metadata["agent"].values()) for s in range(8)}
+    assert len(starts) > 1  # the start pose is random per episode seed
+
+
+def test_planner_trajectory_replays_to_verifier_success(env, smoke_benchmark):
+    """A recorded planner trajectory, replayed as text in a fresh env, succeeds by BabyAI's verifier
+    at exactly its last action and not before."""
+    for task in smoke_benchmark["test"]:
+        _, actions, success = run_bot(env, task, 5, 256)
+        assert success
+        fresh = make_env("babyai")
+        fresh.reset(task, 5)
+        for i, a in enumerate(actions):
+            _, info = fresh.step(a)
+            assert info.valid, (task.task_id, a, info.error)
+            assert info.success == (i == len(actions) - 1)
+        assert all(info.subtasks_done) and len(info.subtasks_done) == len(task.subtasks)
+
+
+def test_ids_are_stable_within_a_scene(env, smoke_benchmark):
+    task = smoke_benchmark["test"][0]
+    env.reset(task, 1)
+    first = {o.cur_pos: i for o, i in env._ids.items()}
+    env.reset(task, 2)
+    assert {o.cur_pos: i for o, i in env._ids.items()} == first
