@@ -81,15 +81,16 @@ class ReferenceFollowingExplorer:
         self._update_map(meta)
         goal = parse_instruction(instruction)
         pose = (meta["agent"]["x"], meta["agent"]["y"], meta["agent"]["dir"])
-        self._update_hints(goal, reference, instruction)
+        carrying = meta.get("carrying")
+        placing = goal.kind == "put_next" and carrying is not None and _name(carrying) == goal.target
+        self._update_hints(goal.fixed if placing else goal.target, reference, instruction)
         self._spend_hints(pose)
         if self.rng.random() < self.epsilon:
             return Decision(str(self.rng.choice(["RotateLeft_90", "RotateRight_90", "MoveAhead"])), "random move")
-        carrying = meta.get("carrying")
         wanted = goal.target if goal.kind in ("pickup", "put_next") else None
         if carrying and wanted and _name(carrying) != wanted:
             return self._put_down(pose, carrying)
-        if goal.kind == "put_next" and carrying:
+        if placing:
             return self._place_next_to(pose, carrying, goal.fixed)
         target_id = self._known(goal.target)
         if target_id is not None:
@@ -120,17 +121,17 @@ class ReferenceFollowingExplorer:
         return self.cells.get(cell) in (FLOOR, DOOR_OPEN, DOOR_CLOSED)
 
     # -- reference hints --------------------------------------------------------------------
-    def _update_hints(self, goal: Goal, reference: Reference | None, instruction: str) -> None:
-        key = (instruction, reference.traj_id if reference else None)
+    def _update_hints(self, sought: str, reference: Reference | None, instruction: str) -> None:
+        """Hints: where the reference's milestones saw the object sought now."""
+        key = (instruction, sought, reference.traj_id if reference else None)
         if key != self._hint_key:
             self._hint_key = key
             self.hints, self.anchors = [], []
             if reference is not None and self.follow_reference:
-                names = {goal.target}
                 for m in reference.milestones:
                     for o in m.meta.get("visible", []):
                         p = (o["x"], o["y"])
-                        if _name(o["id"]) in names and p not in self.hints:
+                        if _name(o["id"]) == sought and p not in self.hints:
                             self.hints.append(p)
 
     def _spend_hints(self, pose) -> None:
