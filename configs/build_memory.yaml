@@ -1,9 +1,9 @@
-# Expert memory of the default embedded benchmark (200 train / 80 test tasks).
+# Expert memory of the default embedded benchmark (200 train / 160 test tasks).
 output_dir: runs/local
 benchmark:
   seed: 0
   train_scenes: 50
-  test_scenes: 20
+  test_scenes: 40
   tasks_per_scene: 4
 planner:
   max_steps: 256

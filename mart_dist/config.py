@@ -42,7 +42,7 @@ class BenchmarkConfig(_Strict):
 
     seed: int = 0
     train_scenes: int = Field(50, ge=1, le=100_000)
-    test_scenes: int = Field(20, ge=1, le=100_000)
+    test_scenes: int = Field(40, ge=1, le=100_000)
     tasks_per_scene: int = Field(4, ge=1, le=64)
     num_rows: int = Field(3, ge=1, le=4)
     num_cols: int = Field(3, ge=1, le=4)
@@ -51,6 +51,13 @@ class BenchmarkConfig(_Strict):
     p_other_room: float = Field(0.75, ge=0, le=1)
     families: FamilyWeights = FamilyWeights()
     tile_size: int = Field(8, ge=4, le=64)
+    view_size: int = Field(7, ge=3, le=11)  # the agent sees view_size x view_size cells ahead
+
+    @model_validator(mode="after")
+    def _odd_view(self) -> "BenchmarkConfig":
+        if self.view_size % 2 == 0:
+            raise ValueError(f"view_size must be odd (minigrid's egocentric view), got {self.view_size}")
+        return self
     first_observation: Literal["panorama", "egocentric"] = "panorama"
 
 
@@ -73,6 +80,7 @@ class ExplorerConfig(_Strict):
     epsilon: float = Field(0.05, ge=0, le=1)
     frontier_noise: float = Field(3.0, ge=0)
     anchor_weight: float = Field(8.0, ge=0)
+    scan_steps: int = Field(3, ge=0, le=3)
     follow_reference: bool = True
 
 

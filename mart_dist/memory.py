@@ -31,7 +31,7 @@ SPLITS = ("train", "test")
 
 
 def env_kwargs(bench: BenchmarkConfig) -> dict:
-    return {"tile_size": bench.tile_size, "first_observation": bench.first_observation}
+    return {"tile_size": bench.tile_size, "first_observation": bench.first_observation, "view_size": bench.view_size}
 
 
 @ray.remote

@@ -77,6 +77,18 @@ class ConditionResult:
     sr: float
     avg_steps: float
     sr_sub: float
+    per_task_sr: dict[str, float]
+
+
+def contrast(a: ConditionResult, b: ConditionResult, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """SR(a) - SR(b) over the tasks both ran, with a 95% task-level paired bootstrap interval."""
+    tasks = sorted(a.per_task_sr.keys() & b.per_task_sr.keys())
+    d = np.array([a.per_task_sr[t] - b.per_task_sr[t] for t in tasks])
+    if d.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, size=(resamples, d.size))].mean(axis=1)
+    return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
 def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
@@ -105,10 +117,10 @@ def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
         for _ in range(n)
     ]
     outcomes: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
-    for condition, _, out in tqdm(
+    for condition, task_id, out in tqdm(
         ActorPool(workers).map_unordered(lambda w, j: w.run.remote(j), jobs), total=len(jobs), desc="episodes"
     ):
-        outcomes[condition].append(out)
+        outcomes[condition].append(dict(out, task_id=task_id))
     for w in workers:
         ray.kill(w)
     return [_summarise(c, outcomes[c]) for c in CONDITIONS if outcomes[c]]
@@ -116,16 +128,55 @@ def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
 
 def _summarise(condition: str, rows: list[dict]) -> ConditionResult:
     subs = [s for r in rows for s in r["subtask_successes"]]
+    by_task: dict[str, list[bool]] = {}
+    for r in rows:
+        by_task.setdefault(r["task_id"], []).append(r["success"])
     return ConditionResult(
         condition,
         len(rows),
         float(np.mean([r["success"] for r in rows])),
         float(np.mean([r["steps"] for r in rows])),
         float(np.mean(subs)),
+        {t: float(np.mean(v)) for t, v in sorted(by_task.items())},
     )
+
+
+def save_results(results: list[ConditionResult], out_dir: Path) -> Path:
+    """``reference_effect.json`` and a bar chart ``reference_effect.png`` (SR and AS per condition)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "reference_effect.json").write_text(json.dumps([r.__dict__ for r in results], indent=2))
+    # the table as printed, contrasts included
+    (out_dir / "reference_effect.txt").write_text(format_results(results) + "\n")
+    fig, (ax_sr, ax_as) = plt.subplots(1, 2, figsize=(9, 3.2))
+    names = [r.condition.replace(", ", ",\n") for r in results]
+    ax_sr.bar(names, [r.sr for r in results], color=["grey", "tab:green", "tab:red"][: len(results)])
+    ax_sr.set_ylabel("SR")
+    ax_sr.set_ylim(0, 1)
+    ax_as.bar(names, [r.avg_steps for r in results], color=["grey", "tab:green", "tab:red"][: len(results)])
+    ax_as.set_ylabel("AS (failures at the limit)")
+    for ax in (ax_sr, ax_as):
+        ax.tick_params(axis="x", labelsize=8)
+    fig.suptitle("Reference-following explorer: does the reference matter?")
+    fig.tight_layout()
+    path = out_dir / "reference_effect.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def format_results(results: list[ConditionResult]) -> str:
     head = f"{'reference':<28} {'episodes':>9} {'SR':>7} {'SR-Sub':>7} {'AS':>7}"
     rows = [f"{r.condition:<28} {r.episodes:>9} {r.sr:>7.3f} {r.sr_sub:>7.3f} {r.avg_steps:>7.1f}" for r in results]
-    return "\n".join([head, *rows])
+    lines = [head, *rows]
+    by_name = {r.condition: r for r in results}
+    none, same, other = (by_name.get(c) for c in CONDITIONS)
+    for label, a, b in (("same scene - none", same, none), ("none - other scene", none, other)):
+        if a and b:
+            d, lo, hi = contrast(a, b)
+            lines.append(f"SR {label}: {d:+.3f} (95% task bootstrap {lo:+.3f} .. {hi:+.3f})")
+    return "\n".join(lines)

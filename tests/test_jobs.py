@@ -4,7 +4,7 @@ import json
 from mart_dist import schemas
 from mart_dist.cli import main
 from mart_dist.config import ReferenceEffectConfig, load_config
-from mart_dist.reference_effect import CONDITIONS, run_reference_effect
+from mart_dist.reference_effect import CONDITIONS, run_reference_effect, save_results
 from mart_dist.images import decode_png
 from mart_dist.records import Task, Trajectory
 
@@ -35,6 +35,9 @@ def test_build_memory_and_reference_effect(ray_local, tmp_path, capsys):
     assert [r.condition for r in results] == list(CONDITIONS)
     assert all(r.episodes == 8 for r in results)  # 4 tasks x 2 repeats, one row per episode
     assert all(0 <= r.sr <= 1 and 0 <= r.sr_sub <= 1 for r in results)
+    plot = save_results(results, tmp_path / "eff")
+    assert plot.stat().st_size > 1000
+    assert [r["condition"] for r in json.loads((tmp_path / "eff" / "reference_effect.json").read_text())] == list(CONDITIONS)
 
 
 def test_reference_effect_on_missing_memory_fails_cleanly(tmp_path, capsys):

@@ -58,8 +58,10 @@ class ReferenceFollowingExplorer:
         epsilon: float = 0.05,
         frontier_noise: float = 1.5,
         anchor_weight: float = 1.0,
+        scan_steps: int = 3,
         follow_reference: bool = True,
     ):
+        self.scan_steps = scan_steps
         self.epsilon = epsilon
         self.anchor_weight = anchor_weight
         self.frontier_noise = frontier_noise
@@ -74,6 +76,7 @@ class ReferenceFollowingExplorer:
         self._hint_key: tuple | None = None
         self.extent = (0, 0)
         self.anchors: list[tuple[int, int]] = []
+        self.scan = 0
 
     # -- the decision ---------------------------------------------------------------------
     def act(self, instruction: str, observation: Observation, history: list[Turn], reference: Reference | None) -> Decision:
@@ -95,6 +98,9 @@ class ReferenceFollowingExplorer:
         target_id = self._known(goal.target)
         if target_id is not None:
             return self._approach(pose, target_id, goal)
+        if self.scan > 0:
+            self.scan -= 1
+            return Decision("RotateLeft_90", "the reference saw it here; looking around")
         return self._explore(pose)
 
     # -- map --------------------------------------------------------------------------------
@@ -105,8 +111,8 @@ class ReferenceFollowingExplorer:
         self.objects = {k: p for k, p in self.objects.items() if p not in seen}
         for o in meta.get("visible", []):
             self.objects[o["id"]] = (o["x"], o["y"])
-        if self.cells:
-            self.extent = (max(c[0] for c in self.cells) + 1, max(c[1] for c in self.cells) + 1)
+        if "grid" in meta:
+            self.extent = tuple(meta["grid"])
 
     def _known(self, name: str) -> str | None:
         for oid in sorted(self.objects):
@@ -126,7 +132,7 @@ class ReferenceFollowingExplorer:
         key = (instruction, sought, reference.traj_id if reference else None)
         if key != self._hint_key:
             self._hint_key = key
-            self.hints, self.anchors = [], []
+            self.hints, self.anchors, self.scan = [], [], 0
             if reference is not None and self.follow_reference:
                 for m in reference.milestones:
                     for o in m.meta.get("visible", []):
@@ -140,7 +146,11 @@ class ReferenceFollowingExplorer:
         x, y, _ = pose
         while self.hints:
             h = self.hints[0]
-            if abs(h[0] - x) + abs(h[1] - y) <= 1 or self._path((x, y), self._around(h), optimistic=True) is None:
+            if abs(h[0] - x) + abs(h[1] - y) <= 1:
+                self.anchors.append(self.hints.pop(0))
+                self.scan = self.scan_steps  # it should be here: look around before giving up
+                continue
+            if self._path((x, y), self._around(h), optimistic=True) is None:
                 self.anchors.append(self.hints.pop(0))
                 continue
             break

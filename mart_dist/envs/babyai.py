@@ -78,13 +78,14 @@ def instr_for(sub: dict):
 class SceneLevel(RoomGridLevel):
     """A BabyAI level whose layout is fixed by a task spec; only the agent's start is random."""
 
-    def __init__(self, spec: dict[str, Any]):
+    def __init__(self, spec: dict[str, Any], view_size: int = 7):
         self.spec = spec
         super().__init__(
             room_size=spec["room_size"],
             num_rows=spec["num_rows"],
             num_cols=spec["num_cols"],
             max_steps=10**6,  # the episode runner owns the horizon
+            agent_view_size=view_size,
         )
 
     def gen_mission(self):
@@ -113,8 +114,9 @@ class BabyAIEnv:
 
     name = "babyai"
 
-    def __init__(self, tile_size: int = 8, first_observation: str = "panorama"):
+    def __init__(self, tile_size: int = 8, first_observation: str = "panorama", view_size: int = 7):
         self.tile_size = tile_size
+        self.view_size = view_size
         self.first_observation = first_observation
         self.level: SceneLevel | None = None
         self.task: Task | None = None
@@ -123,7 +125,7 @@ class BabyAIEnv:
     def reset(self, task: Task, seed: int) -> Observation:
         self.task = task
         spec = task.spec_dict
-        self.level = SceneLevel(spec)
+        self.level = SceneLevel(spec, self.view_size)
         self.level.reset(seed=int(seed))
         self._ids = self._assign_ids()
         self._verifiers = [instr_for(s) for s in spec["subtasks"]]
@@ -308,6 +310,7 @@ class BabyAIEnv:
         return {
             "agent": {"x": int(lv.agent_pos[0]), "y": int(lv.agent_pos[1]), "dir": int(lv.agent_dir)},
             "room": [int(room.top[0] // (rs - 1)), int(room.top[1] // (rs - 1))],
+            "grid": [int(lv.grid.width), int(lv.grid.height)],
             "carrying": self._describe(lv.carrying) if lv.carrying is not None else None,
             "visible": objects,
             "cells": cells,
