@@ -15,10 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..envs.base import Observation
+from ..envs.base import DOOR_CLOSED, DOOR_OPEN, FLOOR, Observation
 from .base import Decision, Reference, Turn
 
-FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
 _DIRS = ((1, 0), (0, 1), (-1, 0), (0, -1))  # east, south, west, north (minigrid's order)
 _OBJ = r"(?:the )?([a-z]+ (?:ball|box|key|door))"
 _GRAMMAR = [

@@ -21,7 +21,7 @@ from minigrid.envs.babyai.core.verifier import (
 )
 
 from ..records import Task
-from .base import Observation, StepInfo
+from .base import DOOR_CLOSED, DOOR_OPEN, FLOOR, OBJECT, WALL, Observation, StepInfo
 
 _OBJ_CLASSES = {"ball": Ball, "box": Box, "key": Key}
 DIR_NAMES = ("east", "south", "west", "north")
@@ -35,8 +35,6 @@ ACTION_TEMPLATES = [
     "Open <door id>",
     "Close <door id>",
 ]
-# Cell codes in metadata['cells']: what a map-building policy needs, no simulator types.
-FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
 
 _ID = r"([a-z]+ [a-z]+ \d+)"
 _PATTERNS = [

@@ -18,6 +18,11 @@ import numpy as np
 from ..records import Task
 
 
+# Cell codes of ``metadata['cells']`` for grid-world backends: what a map-building policy
+# needs, without simulator types.
+FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
+
+
 @dataclass
 class Observation:
     image: np.ndarray  # HxWx3 uint8, egocentric
