@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .config import BuildMemoryConfig, ConfigError, ReferenceEffectConfig, load_config
+from .config import BuildMemoryConfig, CollectConfig, ConfigError, ReferenceEffectConfig, load_config
 from .schemas import SchemaError
 
 
@@ -28,7 +28,16 @@ def _reference_effect(cfg: ReferenceEffectConfig) -> None:
     print(f"plot and figures: {plot.parent}")
 
 
+def _collect_preferences(cfg: CollectConfig) -> None:
+    from .rollout.collect import collect_preferences, format_summary
+
+    summary = collect_preferences(cfg)
+    print(f"\npreference collection in {cfg.output_dir}")
+    print(format_summary(summary))
+
+
 JOBS = {
+    "collect-preferences": (CollectConfig, _collect_preferences),
     "build-memory": (BuildMemoryConfig, _build_memory),
     "reference-effect": (ReferenceEffectConfig, _reference_effect),
 }
@@ -43,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, cls)
         run(cfg)
-    except (ConfigError, SchemaError) as e:
+    except (ConfigError, SchemaError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

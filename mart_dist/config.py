@@ -111,6 +111,62 @@ class ReferenceEffectConfig(_Strict):
     ray: RayConfig = RayConfig()
 
 
+class PlanConfig(_Strict):
+    """The rollout plan: per train task, K references x R repeats, plus R no-reference episodes."""
+
+    references_per_task: int = Field(8, ge=2, le=256)  # K
+    repeats: int = Field(4, ge=1, le=1000)  # R
+    strategy: Literal["uniform", "stratified"] = "stratified"
+    same_scene_fraction: float = Field(0.5, ge=0, le=1)  # stratified: share of same-scene references
+    seed: int = 0
+    max_tasks: int | None = Field(None, ge=1)
+
+
+class FaultConfig(_Strict):
+    """How simulator failures are contained; none of them is ever an agent's task failure."""
+
+    step_timeout_s: float = Field(30.0, gt=0)
+    episode_timeout_s: float = Field(600.0, gt=0)
+    max_attempts: int = Field(3, ge=1, le=100)  # per episode, the simulator restarted in between
+    max_actor_deaths: int = Field(3, ge=1, le=100)  # per episode, before it is an infra_error
+
+
+class FaultInjection(_Strict):
+    """Deterministic simulator faults for tests and drills (see mart_dist.envs.faults)."""
+
+    crash_once: list[str] = []  # episode ids whose first attempt raises mid-episode
+    crash_always: list[str] = []  # episode ids whose every attempt raises
+    hang_once: list[str] = []  # episode ids whose first attempt hangs in step()
+    hang_s: float = Field(3600.0, gt=0)
+    kill_actor_once: list[str] = []  # episode ids whose first attempt kills the actor process
+    slow_step_s: float = Field(0.0, ge=0)  # added to every step (to interrupt jobs mid-way)
+
+
+class MlflowConfig(_Strict):
+    enabled: bool = True
+    tracking_uri: str | None = None  # default: sqlite:///<output_dir>/../mlflow.db
+    experiment: str = "mart-dist"
+    run_name: str | None = None
+
+
+class CollectConfig(_Strict):
+    """Job ``collect-preferences``: K-reference rollouts -> episodes, SR table, preference pairs."""
+
+    memory_dir: Path
+    output_dir: Path
+    split: Literal["train", "test"] = "train"
+    plan: PlanConfig = PlanConfig()
+    episode: EpisodeConfig = EpisodeConfig()
+    explorer: ExplorerConfig = ExplorerConfig()
+    ray: RayConfig = RayConfig()
+    faults: FaultConfig = FaultConfig()
+    fault_injection: FaultInjection | None = None
+    mlflow: MlflowConfig = MlflowConfig()
+    shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
+    max_in_flight_per_actor: int = Field(2, ge=1, le=64)
+    store_images: bool = False
+
+
 C = TypeVar("C", bound=BaseModel)
 
 

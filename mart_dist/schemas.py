@@ -94,6 +94,61 @@ TABLES: dict[str, TableSpec] = {
             ]
         ),
     ),
+    "episodes": TableSpec(
+        "episodes",
+        1,
+        pa.schema(
+            [
+                pa.field("episode_id", pa.string(), nullable=False),
+                pa.field("task_id", pa.string(), nullable=False),
+                pa.field("subtask_index", pa.int32()),  # null: the whole task, sub-tasks in order
+                pa.field("reference_id", pa.string()),  # null: no reference (the plain agent)
+                pa.field("repeat", pa.int32(), nullable=False),
+                pa.field("seed", pa.int64(), nullable=False),
+                pa.field("status", pa.string(), nullable=False),  # success | failure | infra_error
+                pa.field("success", pa.bool_(), nullable=False),
+                pa.field("subtask_successes", pa.list_(pa.bool_()), nullable=False),
+                pa.field("steps", pa.int32(), nullable=False),
+                pa.field("actions", pa.list_(pa.string()), nullable=False),
+                pa.field("feedback", pa.list_(pa.string()), nullable=False),
+                pa.field("images", pa.list_(pa.binary())),  # PNG per observation, behind a flag
+                pa.field("policy", pa.string(), nullable=False),
+                pa.field("env", pa.string(), nullable=False),
+                pa.field("attempts", pa.int32(), nullable=False),
+                pa.field("error", pa.string()),
+                pa.field("wall_time_s", pa.float64(), nullable=False),
+                pa.field("worker_id", pa.string(), nullable=False),
+            ]
+        ),
+    ),
+    "sr": TableSpec(
+        "sr",
+        1,
+        pa.schema(
+            [
+                pa.field("task_id", pa.string(), nullable=False),
+                pa.field("reference_id", pa.string()),  # null: no reference
+                pa.field("episodes", pa.int32(), nullable=False),  # valid (non-infra) episodes
+                pa.field("successes", pa.int32(), nullable=False),
+                pa.field("infra_errors", pa.int32(), nullable=False),
+                pa.field("sr", pa.float64()),  # null when no valid episode is left
+            ]
+        ),
+    ),
+    "pairs": TableSpec(
+        "pairs",
+        1,
+        pa.schema(
+            [
+                pa.field("task_id", pa.string(), nullable=False),
+                pa.field("chosen_id", pa.string(), nullable=False),
+                pa.field("rejected_id", pa.string(), nullable=False),
+                pa.field("sr_chosen", pa.float64(), nullable=False),
+                pa.field("sr_rejected", pa.float64(), nullable=False),
+                pa.field("margin", pa.float64(), nullable=False),
+            ]
+        ),
+    ),
 }
 
 

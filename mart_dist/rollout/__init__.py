@@ -1,0 +1,1 @@
+"""Distributed rollouts: the deterministic plan, the simulator-holding Ray actors, the driver."""

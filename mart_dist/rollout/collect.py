@@ -1,0 +1,292 @@
+"""Stage 2: K-reference rollouts on Ray actors -> episodes, SR table and preference pairs.
+
+Layout of ``output_dir``::
+
+    plan.json                   size and identity of the plan (a rerun must match it)
+    episodes/part-*.parquet     episode rows, written atomically as work completes
+    sr.parquet                  success rate per (task, reference); reference null = no reference
+    pairs.parquet               preference pairs (ties dropped)
+    sr_spread.png               histogram of per-task SR spread over references
+
+Rerunning with the same ``output_dir`` skips every episode already on disk, so a job killed at
+any point and rerun ends with exactly one row per planned episode. A dead actor is replaced and
+its in-flight episodes are rescheduled; an episode that keeps killing actors ends as
+``infra_error``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import ray
+from ray.exceptions import RayActorError, RayTaskError
+from tqdm import tqdm
+
+from .. import schemas
+from ..config import CollectConfig
+from ..preferences import INFRA, preference_pairs, sr_spread, sr_table
+from ..ray_runtime import actor_count, init_ray
+from ..records import Task, Trajectory
+from ..tracking import mlflow_run
+from .plan import PlannedEpisode, make_plan
+from .worker import POLICY_NAME, RolloutWorker
+
+FLUSH_SECONDS = 30.0
+
+
+class PlanMismatch(ValueError):
+    """The output directory holds episodes of another plan."""
+
+
+@dataclass
+class CollectSummary:
+    planned: int
+    skipped: int  # already on disk when the job started
+    ran: int
+    episodes: int  # rows on disk at the end
+    sr_no_reference: float
+    sr_with_reference: float
+    infra_error_rate: float
+    pairs: int
+    tasks: int
+    tasks_with_spread: float  # fraction of tasks whose references' SR differ
+    episodes_per_s: float
+    env_steps_per_s: float
+    actor_replacements: int
+    extra: dict = field(default_factory=dict)
+
+
+def load_inputs(cfg: CollectConfig) -> tuple[dict, list[Task], list[Trajectory]]:
+    root = Path(cfg.memory_dir)
+    manifest_path = root / "manifest.json"
+    if not manifest_path.exists():
+        raise schemas.SchemaError(f"{manifest_path}: no such file (run build-memory first)")
+    manifest = json.loads(manifest_path.read_text())
+    tasks = schemas.read_records("tasks", root / "tasks" / f"{cfg.split}.parquet", Task)
+    memory = schemas.read_records("memory", root / "memory" / f"{cfg.split}.parquet", Trajectory)
+    for traj in memory:  # actors need poses and feedback, not pixels
+        for s in traj.steps:
+            s.image = None
+    solved = {t.task_id for t in memory}
+    return manifest, [t for t in tasks if t.task_id in solved], memory
+
+
+class ShardWriter:
+    """Buffers episode rows and writes them as atomic Parquet shards."""
+
+    def __init__(self, directory: Path, every: int):
+        self.dir, self.every = directory, every
+        self.rows: list[dict] = []
+        self.last = time.monotonic()
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for stale in self.dir.glob(".*.tmp"):  # left by a job killed mid-write
+            stale.unlink()
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        if len(self.rows) >= self.every or time.monotonic() - self.last > FLUSH_SECONDS:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.rows:
+            schemas.write_table("episodes", self.rows, self.dir / f"part-{time.time_ns()}.parquet")
+            self.rows = []
+        self.last = time.monotonic()
+
+
+def existing_episodes(directory: Path) -> list[dict]:
+    if not directory.exists() or not any(directory.glob("*.parquet")):
+        return []
+    return schemas.read_table("episodes", directory).to_pylist()
+
+
+def collect_preferences(cfg: CollectConfig) -> CollectSummary:
+    manifest, tasks, memory = load_inputs(cfg)
+    plan = make_plan(tasks, memory, cfg.plan)
+    out = Path(cfg.output_dir)
+    _check_plan(out, plan, cfg)
+    done = existing_episodes(out / "episodes")
+    planned_ids = {e.episode_id for e in plan}
+    strangers = {r["episode_id"] for r in done} - planned_ids
+    if strangers:
+        raise PlanMismatch(f"{out / 'episodes'}: {len(strangers)} episodes are not in this plan (another config wrote here)")
+    done_ids = {r["episode_id"] for r in done}
+    todo = [e for e in plan if e.episode_id not in done_ids]
+    used = {t.task_id for t in tasks[: cfg.plan.max_tasks]}
+    tasks = [t for t in tasks if t.task_id in used]
+    with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.name}") as run:
+        ran, replacements, steps, elapsed = _run(cfg, manifest, tasks, memory, todo, out, len(plan), len(done_ids))
+        rows = existing_episodes(out / "episodes")
+        summary = _summarise(rows, len(plan), len(done_ids), ran, elapsed, steps, replacements)
+        _write_tables(rows, out)
+        if run is not None:
+            _log_to_mlflow(summary, out)
+    return summary
+
+
+def _check_plan(out: Path, plan: list[PlannedEpisode], cfg: CollectConfig) -> None:
+    ident = {
+        "episodes": len(plan),
+        "first": plan[0].episode_id if plan else None,
+        "last": plan[-1].episode_id if plan else None,
+        "plan": cfg.plan.model_dump(mode="json"),
+        "split": cfg.split,
+        "memory_dir": str(cfg.memory_dir),
+    }
+    path = out / "plan.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if {k: old.get(k) for k in ("episodes", "first", "last")} != {k: ident[k] for k in ("episodes", "first", "last")}:
+            raise PlanMismatch(f"{path}: output_dir holds another plan ({old.get('episodes')} episodes); use a new output_dir")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(ident, indent=2))
+
+
+def _run(cfg, manifest, tasks, memory, todo, out, planned, skipped) -> tuple[int, int, int, float]:
+    """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the actors were up)."""
+    if not todo:
+        return 0, 0, 0, 0.0
+    init_ray(cfg.ray)
+    tasks_ref, memory_ref = ray.put(tasks), ray.put(memory)
+    n = actor_count(cfg.ray, len(todo))
+
+    def spawn(i: int):
+        return RolloutWorker.options(num_cpus=cfg.ray.actor_num_cpus).remote(
+            cfg, manifest["env"], manifest["env_kwargs"], tasks_ref, memory_ref, i
+        )
+
+    actors = {i: (spawn(i), 0) for i in range(n)}
+    ray.get([a.ready.remote() for a, _ in actors.values()])
+    inflight: dict = {}  # ObjectRef -> (actor index, generation, episode)
+    queue: deque[PlannedEpisode] = deque(todo)
+    deaths: Counter = Counter()
+    writer = ShardWriter(out / "episodes", cfg.shard_episodes)
+    replacements = ran = steps = successes = infra = valid = 0
+    bar = tqdm(total=planned, initial=skipped, desc="rollouts", unit="ep", smoothing=0.05)
+    t0 = time.monotonic()
+    try:
+        while queue or inflight:
+            for i, (actor, gen) in actors.items():
+                while queue and sum(1 for v in inflight.values() if v[0] == i) < cfg.max_in_flight_per_actor:
+                    ep = queue.popleft()
+                    inflight[actor.run.remote(ep, deaths[ep.episode_id])] = (i, gen, ep)
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
+            for ref in ready:
+                i, gen, ep = inflight.pop(ref)
+                try:
+                    row = ray.get(ref)
+                except RayActorError as e:
+                    deaths[ep.episode_id] += 1
+                    if actors[i][1] == gen:  # first news of this death: replace the actor once
+                        ray.kill(actors[i][0], no_restart=True)
+                        actors[i] = (spawn(i), gen + 1)
+                        replacements += 1
+                    if deaths[ep.episode_id] < cfg.faults.max_actor_deaths:
+                        queue.appendleft(ep)
+                        continue
+                    row = _infra_row(ep, tasks, manifest["env"], f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}")
+                except RayTaskError as e:  # a bug in the worker, not the agent's failure
+                    row = _infra_row(ep, tasks, manifest["env"], f"worker error: {e}")
+                writer.add(row)
+                ran += 1
+                steps += row["steps"]
+                if row["status"] == INFRA:
+                    infra += 1
+                else:
+                    valid += 1
+                    successes += row["success"]
+                bar.update(1)
+                bar.set_postfix(
+                    sr=f"{successes / max(valid, 1):.2f}", infra=infra, eps=f"{ran / (time.monotonic() - t0):.1f}/s", refresh=False
+                )
+    finally:
+        writer.flush()  # whatever completed is kept, also on Ctrl-C
+        bar.close()
+        for actor, _ in actors.values():
+            ray.kill(actor, no_restart=True)
+    return ran, replacements, steps, time.monotonic() - t0
+
+
+def _infra_row(ep: PlannedEpisode, tasks: list[Task], env: str, error: str) -> dict:
+    n_sub = next(len(t.subtasks) for t in tasks if t.task_id == ep.task_id)
+    return {
+        "episode_id": ep.episode_id, "task_id": ep.task_id, "subtask_index": None, "reference_id": ep.reference_id,
+        "repeat": ep.repeat, "seed": ep.seed, "status": INFRA, "success": False, "subtask_successes": [False] * n_sub,
+        "steps": 0, "actions": [], "feedback": [], "images": None, "policy": POLICY_NAME, "env": env,
+        "attempts": 0, "error": error, "wall_time_s": 0.0, "worker_id": "driver",
+    }  # fmt: skip
+
+
+def _summarise(rows, planned, skipped, ran, elapsed, steps, replacements) -> CollectSummary:
+    valid = [r for r in rows if r["status"] != INFRA]
+    plain = [r["success"] for r in valid if r["reference_id"] is None]
+    with_ref = [r["success"] for r in valid if r["reference_id"] is not None]
+    srs = sr_table(rows)
+    spread = sr_spread(srs)
+    return CollectSummary(
+        planned=planned,
+        skipped=skipped,
+        ran=ran,
+        episodes=len(rows),
+        sr_no_reference=float(np.mean(plain)) if plain else float("nan"),
+        sr_with_reference=float(np.mean(with_ref)) if with_ref else float("nan"),
+        infra_error_rate=(len(rows) - len(valid)) / len(rows) if rows else 0.0,
+        pairs=len(preference_pairs(srs)),
+        tasks=len(spread),
+        tasks_with_spread=float(np.mean([v > 0 for v in spread.values()])) if spread else 0.0,
+        episodes_per_s=ran / elapsed if elapsed else 0.0,
+        env_steps_per_s=steps / elapsed if elapsed else 0.0,
+        actor_replacements=replacements,
+    )
+
+
+def _write_tables(rows: list[dict], out: Path) -> None:
+    srs = sr_table(rows)
+    schemas.write_table("sr", srs, out / "sr.parquet")
+    schemas.write_table("pairs", preference_pairs(srs), out / "pairs.parquet")
+    _plot_spread(sr_spread(srs), out / "sr_spread.png")
+
+
+def _plot_spread(spread: dict[str, float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.hist(list(spread.values()), bins=np.linspace(0, 1, 11), color="tab:blue", edgecolor="white")
+    ax.set_xlabel("max - min SR over a task's references")
+    ax.set_ylabel("tasks")
+    ax.set_title("Does the reference change the success rate?")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _log_to_mlflow(summary: CollectSummary, out: Path) -> None:
+    import mlflow
+
+    metrics = {k: v for k, v in summary.__dict__.items() if isinstance(v, (int, float)) and np.isfinite(v)}
+    mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+    for name in ("sr.parquet", "pairs.parquet", "sr_spread.png", "plan.json"):
+        mlflow.log_artifact(str(out / name))
+
+
+def format_summary(s: CollectSummary) -> str:
+    return "\n".join(
+        [
+            f"episodes on disk       {s.episodes} / {s.planned} planned ({s.skipped} skipped as done, {s.ran} run now)",
+            f"SR without reference   {s.sr_no_reference:.3f}",
+            f"SR with reference      {s.sr_with_reference:.3f}",
+            f"infra error rate       {s.infra_error_rate:.4f}",
+            f"preference pairs       {s.pairs} over {s.tasks} tasks",
+            f"tasks with SR spread   {s.tasks_with_spread:.3f} (references' SR differ)",
+            f"throughput             {s.episodes_per_s:.1f} episodes/s, {s.env_steps_per_s:.0f} env steps/s",
+            f"actor replacements     {s.actor_replacements}",
+        ]
+    )

@@ -1,0 +1,64 @@
+"""The rollout plan: for each task, K references x R repeats plus R no-reference episodes.
+
+Episode identity is a pure function of (task, reference, repeat, seed), so the same config
+always yields the same plan and a rerun can tell done episodes from missing ones. Repeat r
+uses the same start seed for every reference of a task (common random numbers): differences
+between references are then not blurred by different start poses.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import PlanConfig
+from ..records import Task, Trajectory
+from ..seeds import stable_seed
+
+
+@dataclass(frozen=True)
+class PlannedEpisode:
+    episode_id: str
+    task_id: str
+    reference_id: str | None
+    repeat: int
+    seed: int
+
+
+def episode_id(task_id: str, reference_id: str | None, repeat: int, seed: int) -> str:
+    key = f"{task_id}\x1f{reference_id or '<none>'}\x1f{repeat}\x1f{seed}"
+    return hashlib.blake2b(key.encode(), digest_size=10).hexdigest()
+
+
+def choose_references(task: Task, memory: list[Trajectory], cfg: PlanConfig) -> list[str]:
+    """K distinct memory trajectories for ``task``.
+
+    uniform: K drawn uniformly from the memory. stratified: round(K * same_scene_fraction) from the
+    task's own scene (as many as exist), the rest from other scenes, so that the success rates of a
+    task's references differ and yield preference pairs.
+    """
+    k = min(cfg.references_per_task, len(memory))
+    rng = np.random.default_rng(stable_seed(cfg.seed, "references", task.task_id))
+    ids = sorted(t.traj_id for t in memory)
+    if cfg.strategy == "uniform":
+        return sorted(rng.choice(ids, size=k, replace=False).tolist())
+    same = sorted(t.traj_id for t in memory if t.scene_id == task.scene_id)
+    other = sorted(t.traj_id for t in memory if t.scene_id != task.scene_id)
+    n_same = min(len(same), round(k * cfg.same_scene_fraction))
+    n_other = min(len(other), k - n_same)
+    n_same = min(len(same), k - n_other)  # top up from the same scene when other scenes run short
+    picked = rng.choice(same, size=n_same, replace=False).tolist() if n_same else []
+    picked += rng.choice(other, size=n_other, replace=False).tolist() if n_other else []
+    return sorted(picked)
+
+
+def make_plan(tasks: list[Task], memory: list[Trajectory], cfg: PlanConfig) -> list[PlannedEpisode]:
+    plan = []
+    for task in tasks[: cfg.max_tasks]:
+        refs: list[str | None] = [None, *choose_references(task, memory, cfg)]
+        for repeat in range(cfg.repeats):
+            seed = stable_seed(cfg.seed, "start", task.task_id, repeat)
+            for ref in refs:
+                plan.append(PlannedEpisode(episode_id(task.task_id, ref, repeat, seed), task.task_id, ref, repeat, seed))
+    return plan

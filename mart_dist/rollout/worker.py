@@ -1,0 +1,127 @@
+"""The rollout actor: one long-lived simulator and one policy, episodes in, episode rows out.
+
+A simulator that raises or hangs is restarted inside the actor and the episode retried, up to
+``faults.max_attempts``; an episode that still fails is returned as ``infra_error`` with the
+errors, never as a task failure. The memory and tasks are shipped once per actor (object
+store), and abstractions are cached per (reference, task).
+"""
+from __future__ import annotations
+
+import os
+import socket
+import time
+from typing import Any
+
+import ray
+
+from ..abstraction import MilestoneAbstractor
+from ..agents.base import Reference
+from ..agents.explorer import ReferenceFollowingExplorer
+from ..config import CollectConfig
+from ..envs import make_env
+from ..envs.faults import FaultInjectingEnv
+from ..episode import run_episode
+from ..images import encode_png
+from ..records import Task, Trajectory
+from .guarded_env import GuardedEnv
+from .plan import PlannedEpisode
+
+POLICY_NAME = ReferenceFollowingExplorer.name
+
+
+@ray.remote
+class RolloutWorker:
+    def __init__(self, cfg: CollectConfig, env_name: str, env_kwargs: dict, tasks: list[Task], memory: list[Trajectory], index: int):
+        self.cfg = cfg
+        self.env_name = env_name
+        self.tasks = {t.task_id: t for t in tasks}
+        self.memory = {t.traj_id: t for t in memory}
+        self.worker_id = f"w{index}@{socket.gethostname()}:{os.getpid()}"
+
+        def factory():
+            env = make_env(env_name, **env_kwargs)
+            return FaultInjectingEnv(env, cfg.fault_injection) if cfg.fault_injection else env
+
+        self.env = GuardedEnv(factory, cfg.faults.step_timeout_s, cfg.faults.episode_timeout_s)
+        self.policy = ReferenceFollowingExplorer(**cfg.explorer.model_dump())
+        self.abstractor = MilestoneAbstractor()
+        self._abstractions: dict[tuple[str, str], Reference] = {}
+
+    def ready(self) -> str:
+        return self.worker_id
+
+    def _reference(self, traj_id: str | None, task: Task) -> Reference | None:
+        if traj_id is None:
+            return None
+        key = (traj_id, task.task_id)
+        if key not in self._abstractions:
+            traj = self.memory[traj_id]
+            self._abstractions[key] = Reference(traj.traj_id, traj.instruction, self.abstractor(traj, task))
+        return self._abstractions[key]
+
+    def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> dict[str, Any]:
+        task = self.tasks[ep.task_id]
+        reference = self._reference(ep.reference_id, task)
+        retrieve = (lambda t, k, obs: reference) if reference is not None else None
+        start, errors = time.monotonic(), []
+        for attempt in range(1, self.cfg.faults.max_attempts + 1):
+            if hasattr(self.env.env, "arm"):
+                self.env.env.arm(ep.episode_id, attempt, actor_deaths)
+            try:
+                frames: list = []
+                env = _Recorder(self.env, frames) if self.cfg.store_images else self.env
+                result = run_episode(env, self.policy, task, ep.seed, self.cfg.episode.horizon_per_subtask, retrieve)
+            except Exception as e:  # noqa: BLE001 - any failure here is infrastructure, not the agent
+                errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
+                self.env.restart()
+                continue
+            return self._row(ep, task, "success" if result.success else "failure", result, attempt, None, start, frames)
+        return self._row(ep, task, "infra_error", None, self.cfg.faults.max_attempts, "; ".join(errors), start, [])
+
+    def _row(self, ep, task, status, result, attempts, error, start, frames) -> dict[str, Any]:
+        return {
+            "episode_id": ep.episode_id,
+            "task_id": ep.task_id,
+            "subtask_index": None,
+            "reference_id": ep.reference_id,
+            "repeat": ep.repeat,
+            "seed": ep.seed,
+            "status": status,
+            "success": bool(result and result.success),
+            "subtask_successes": list(result.subtask_successes) if result else [False] * len(task.subtasks),
+            "steps": result.steps if result else 0,
+            "actions": result.actions if result else [],
+            "feedback": result.feedback if result else [],
+            "images": [encode_png(f) for f in frames] if self.cfg.store_images and result else None,
+            "policy": POLICY_NAME,
+            "env": self.env_name,
+            "attempts": attempts,
+            "error": error,
+            "wall_time_s": time.monotonic() - start,
+            "worker_id": self.worker_id,
+        }
+
+
+class _Recorder:
+    """Keeps the images of the current attempt (only when images are stored)."""
+
+    def __init__(self, env, frames: list):
+        self.env, self.frames = env, frames
+        self.name = env.name
+
+    def reset(self, task, seed):
+        self.frames.clear()
+        obs = self.env.reset(task, seed)
+        self.frames.append(obs.image)
+        return obs
+
+    def step(self, action):
+        obs, info = self.env.step(action)
+        self.frames.append(obs.image)
+        return obs, info
+
+    def action_templates(self):
+        return self.env.action_templates()
+
+    def close(self):
+        self.env.close()
