@@ -21,3 +21,21 @@ def smoke_benchmark():
     from mart_dist.envs.babyai_benchmark import generate_benchmark
 
     return generate_benchmark(BenchmarkConfig(train_scenes=4, test_scenes=3, tasks_per_scene=3))
+
+
+@pytest.fixture(scope="session")
+def small_memory(tmp_path_factory, ray_local):
+    """A built memory (3 train scenes x 3 tasks, 2 test scenes x 3) through the real job."""
+    from mart_dist.config import BenchmarkConfig, BuildMemoryConfig, RayConfig
+    from mart_dist.memory import build_memory
+
+    out = tmp_path_factory.mktemp("memory")
+    build_memory(
+        BuildMemoryConfig(
+            output_dir=out,
+            benchmark=BenchmarkConfig(train_scenes=3, test_scenes=2, tasks_per_scene=3),
+            ray=RayConfig(num_actors=2, actor_num_cpus=0.5),
+            store_images=False,
+        )
+    )
+    return out

@@ -75,7 +75,8 @@ class RolloutWorker:
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 self.env.restart()
                 continue
-            return self._row(ep, task, "success" if result.success else "failure", result, attempt, None, start, frames)
+            status = "success" if result.success else "failure"
+            return self._row(ep, task, status, result, attempt, "; ".join(errors) or None, start, frames)
         return self._row(ep, task, "infra_error", None, self.cfg.faults.max_attempts, "; ".join(errors), start, [])
 
     def _row(self, ep, task, status, result, attempts, error, start, frames) -> dict[str, Any]:

@@ -1,0 +1,88 @@
+"""Rollout throughput on this machine, as ratios measured in one run (machines are noisy).
+
+  1. aggregate env steps/s with 2 actors vs 1 actor            (goal >= 1.8x on 2 cores)
+  2. the Ray path (1 actor) vs a plain in-process loop            (goal >= 0.9x)
+
+Usage: python bench/rollout_scaling.py [--memory runs/local] [--tasks 30]
+The memory must exist (mart build-memory); the same planned episodes run in every mode.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from mart_dist.abstraction import MilestoneAbstractor
+from mart_dist.agents.base import Reference
+from mart_dist.agents.explorer import ReferenceFollowingExplorer
+from mart_dist.config import CollectConfig
+from mart_dist.envs import make_env
+from mart_dist.episode import run_episode
+from mart_dist.rollout.collect import collect_preferences, existing_episodes, load_inputs
+from mart_dist.rollout.plan import make_plan
+
+
+def in_process(cfg: CollectConfig) -> tuple[float, int, float]:
+    manifest, tasks, memory = load_inputs(cfg)
+    plan = make_plan(tasks, memory, cfg.plan)
+    by_task, by_traj = {t.task_id: t for t in tasks}, {t.traj_id: t for t in memory}
+    env = make_env(manifest["env"], **manifest["env_kwargs"])
+    policy, ab = ReferenceFollowingExplorer(**cfg.explorer.model_dump()), MilestoneAbstractor()
+    start, steps = time.perf_counter(), 0
+    for ep in plan:
+        task = by_task[ep.task_id]
+        ref = None
+        if ep.reference_id:
+            traj = by_traj[ep.reference_id]
+            ref = Reference(traj.traj_id, traj.instruction, ab(traj, task))
+        r = run_episode(env, policy, task, ep.seed, cfg.episode.horizon_per_subtask, (lambda t, k, o, ref=ref: ref) if ref else None)
+        steps += r.steps
+    elapsed = time.perf_counter() - start
+    return steps / elapsed, len(plan), elapsed
+
+
+def on_ray(cfg: CollectConfig, actors: int) -> tuple[float, float, float]:
+    with tempfile.TemporaryDirectory() as d:
+        c = cfg.model_copy(update={"output_dir": Path(d) / "collect", "ray": cfg.ray.model_copy(update={"num_actors": actors})})
+        s = collect_preferences(c)
+        busy = sum(r["wall_time_s"] for r in existing_episodes(c.output_dir / "episodes"))
+    elapsed = s.ran / s.episodes_per_s
+    return s.env_steps_per_s, elapsed, busy / (elapsed * actors)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--memory", default="runs/local")
+    ap.add_argument("--tasks", type=int, default=30)
+    args = ap.parse_args()
+    cfg = CollectConfig.model_validate(
+        {
+            "memory_dir": args.memory,
+            "output_dir": "unused",
+            "plan": {"references_per_task": 4, "repeats": 2, "max_tasks": args.tasks},
+            "ray": {"num_cpus": 2, "actor_num_cpus": 1.0, "num_actors": 2},
+            "mlflow": {"enabled": False},
+            "shard_episodes": 10_000,
+        }
+    )
+    plain, n, plain_s = in_process(cfg)
+    one, one_s, one_util = on_ray(cfg, 1)
+    two, two_s, two_util = on_ray(cfg, 2)
+    print(f"{n} episodes per mode")
+    print(f"in-process loop : {plain:8.0f} env steps/s  ({plain_s:.1f} s)")
+    print(f"Ray, 1 actor    : {one:8.0f} env steps/s  ({one_s:.1f} s, actors busy {one_util:.0%})")
+    print(f"Ray, 2 actors   : {two:8.0f} env steps/s  ({two_s:.1f} s, actors busy {two_util:.0%})")
+    r_scale, r_ray = two / one, one / plain
+    print(f"2 actors / 1 actor      = {r_scale:.2f}x  (goal >= 1.8x) {'OK' if r_scale >= 1.8 else 'MISSED'}")
+    print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.9x) {'OK' if r_ray >= 0.9 else 'MISSED'}")
+    if r_scale < 1.8 or r_ray < 0.9:
+        print(
+            "where time goes: 'actors busy' is the share of wall time actors spent inside episodes; the rest is "
+            "scheduling, result transfer and the driver. Per-step cost inside an actor includes the guarded "
+            "env's thread hand-off (timeouts)."
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Distributed collection in Ray local mode: plan, resume, dead actors, simulator faults."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from mart_dist import schemas
+from mart_dist.config import CollectConfig, FaultInjection, PlanConfig
+from mart_dist.preferences import preference_pairs, sr_table
+from mart_dist.records import Task, Trajectory
+from mart_dist.rollout.collect import PlanMismatch, collect_preferences, load_inputs
+from mart_dist.rollout.plan import make_plan
+
+PLAN = {"references_per_task": 4, "repeats": 2, "max_tasks": 3}
+
+
+def _cfg(memory, out, **kw) -> CollectConfig:
+    base = {
+        "memory_dir": str(memory),
+        "output_dir": str(out),
+        "plan": PLAN,
+        "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+        "mlflow": {"enabled": False},
+        "shard_episodes": 4,
+    }
+    base.update(kw)
+    return CollectConfig.model_validate(base)
+
+
+def _episodes(out):
+    return schemas.read_table("episodes", out / "episodes").to_pylist()
+
+
+@pytest.fixture(scope="module")
+def clean(small_memory, tmp_path_factory):
+    out = tmp_path_factory.mktemp("clean") / "collect"
+    collect_preferences(_cfg(small_memory, out))
+    return {r["episode_id"]: r for r in _episodes(out)}
+
+
+def test_plan_is_deterministic_and_mixes_scenes(small_memory):
+    _, tasks, memory = load_inputs(_cfg(small_memory, "x"))
+    cfg = PlanConfig(**PLAN)
+    plan = make_plan(tasks, memory, cfg)
+    assert plan == make_plan(tasks, memory, cfg)
+    assert len(plan) == 3 * 2 * (4 + 1) and len({e.episode_id for e in plan}) == len(plan)
+    scene = {t.traj_id: t.scene_id for t in memory}
+    task_scene = {t.task_id: t.scene_id for t in tasks}
+    for task_id in {e.task_id for e in plan}:
+        refs = {e.reference_id for e in plan if e.task_id == task_id} - {None}
+        same = sum(scene[r] == task_scene[task_id] for r in refs)
+        assert len(refs) == 4 and 0 < same < 4  # stratified: both kinds
+        seeds = {(e.repeat, e.seed) for e in plan if e.task_id == task_id}
+        assert len(seeds) == 2  # one start seed per repeat, shared by every reference
+    uniform = make_plan(tasks, memory, cfg.model_copy(update={"strategy": "uniform"}))
+    assert len(uniform) == len(plan) and uniform != plan
+
+
+def test_sr_and_pairs_math():
+    def ep(task, ref, ok, status=None):
+        return {"task_id": task, "reference_id": ref, "success": ok, "status": status or ("success" if ok else "failure")}
+
+    rows = [ep("t", "a", True), ep("t", "a", True), ep("t", "b", True), ep("t", "b", False),
+            ep("t", "c", True), ep("t", "c", False), ep("t", "c", False, "infra_error"),
+            ep("t", None, False), ep("t", None, True), ep("u", "a", False)]  # fmt: skip
+    srs = {(r["task_id"], r["reference_id"]): r for r in sr_table(rows)}
+    assert srs[("t", "a")]["sr"] == 1.0 and srs[("t", "b")]["sr"] == 0.5
+    assert srs[("t", "c")]["sr"] == 0.5 and srs[("t", "c")]["infra_errors"] == 1 and srs[("t", "c")]["episodes"] == 2
+    assert srs[("t", None)]["sr"] == 0.5
+    pairs = preference_pairs(sr_table(rows))
+    # a > b, a > c; b == c is a tie; u has one reference; None never pairs
+    assert sorted((p["chosen_id"], p["rejected_id"], p["margin"]) for p in pairs) == [("a", "b", 0.5), ("a", "c", 0.5)]
+
+
+def test_collect_tracks_in_mlflow_and_rerun_skips_done(small_memory, tmp_path, clean):
+    out = tmp_path / "run" / "collect"
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cfg = _cfg(small_memory, out, mlflow={"enabled": True, "tracking_uri": uri, "experiment": "t"})
+    s = collect_preferences(cfg)
+    rows = _episodes(out)
+    assert s.planned == s.episodes == len(rows) == len(clean) and s.ran == s.planned
+    assert {r["episode_id"]: r["success"] for r in rows} == {k: v["success"] for k, v in clean.items()}  # deterministic
+    assert s.pairs == len(schemas.read_table("pairs", out / "pairs.parquet"))
+    assert schemas.read_table("sr", out / "sr.parquet").num_rows == 3 * 5
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run = client.search_runs([client.get_experiment_by_name("t").experiment_id])[0]
+    assert run.data.params["plan.references_per_task"] == "4" and run.data.metrics["episodes"] == s.episodes
+    assert "sr_no_reference" in run.data.metrics and "infra_error_rate" in run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"sr.parquet", "pairs.parquet", "sr_spread.png"} <= artifacts
+
+    again = collect_preferences(cfg.model_copy(update={"mlflow": cfg.mlflow.model_copy(update={"enabled": False})}))
+    assert again.skipped == again.planned and again.ran == 0 and len(_episodes(out)) == len(rows)
+
+
+def test_other_plan_in_same_output_dir_is_refused(small_memory, tmp_path):
+    out = tmp_path / "collect"
+    collect_preferences(_cfg(small_memory, out, plan={**PLAN, "max_tasks": 1}))
+    with pytest.raises(PlanMismatch, match="another plan"):
+        collect_preferences(_cfg(small_memory, out))
+
+
+def test_killed_actor_is_replaced_and_its_episodes_rescheduled(small_memory, tmp_path, clean):
+    victims = sorted(clean)[:3]
+    out = tmp_path / "collect"
+    s = collect_preferences(_cfg(small_memory, out, fault_injection={"kill_actor_once": victims}))
+    rows = _episodes(out)
+    ids = [r["episode_id"] for r in rows]
+    assert len(ids) == len(set(ids)) == len(clean) and s.actor_replacements >= 1
+    for v in victims:
+        row = next(r for r in rows if r["episode_id"] == v)
+        assert row["status"] != "infra_error" and row["success"] == clean[v]["success"]
+
+
+def test_injected_crashes_retry_or_become_infra_errors(small_memory, tmp_path, clean):
+    ids = sorted(clean)
+    once, always, hang = ids[:2], ids[2:4], ids[4:5]
+    out = tmp_path / "collect"
+    faults = FaultInjection(crash_once=once, crash_always=always, hang_once=hang, hang_s=30)
+    collect_preferences(
+        _cfg(small_memory, out, fault_injection=faults.model_dump(), faults={"step_timeout_s": 1.0, "max_attempts": 2})
+    )
+    rows = {r["episode_id"]: r for r in _episodes(out)}
+    assert len(rows) == len(clean)
+    for i in once + hang:
+        assert rows[i]["attempts"] == 2 and rows[i]["status"] != "infra_error"
+        assert rows[i]["success"] == clean[i]["success"] and rows[i]["actions"] == clean[i]["actions"]
+    for i in always:
+        assert rows[i]["status"] == "infra_error" and not rows[i]["success"]
+        assert "injected simulator crash" in rows[i]["error"]
+    assert "did not return within 1.0 s" in rows[hang[0]]["error"]  # earlier attempts stay on record
+    assert all("injected simulator crash" in rows[i]["error"] for i in once)
+    # success rates are those of the clean run without the lost episodes: infra errors change nothing
+    expected = sr_table([r for k, r in clean.items() if k not in always])
+    got = schemas.read_table("sr", out / "sr.parquet").to_pylist()
+    strip = lambda rs: {(r["task_id"], r["reference_id"]): (r["episodes"], r["successes"], r["sr"]) for r in rs}  # noqa: E731
+    assert strip(got) == strip(expected)
+    assert sum(r["infra_errors"] for r in got) == len(always)
+
+
+def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_local):
+    out = tmp_path / "collect"
+    cfg = _cfg(small_memory, out, fault_injection={"slow_step_s": 0.01}).model_dump(mode="json")
+    path = tmp_path / "job.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    env = dict(os.environ, RAY_ADDRESS=ray_local.get_runtime_context().gcs_address)
+    proc = subprocess.Popen([sys.executable, "jobs/collect_preferences.py", "--config", str(path)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "episodes").glob("part-*.parquet"))) < 2:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = _episodes(out)
+    total = 3 * 2 * 5
+    assert 0 < len(partial) < total  # really interrupted mid-way
+    s = collect_preferences(CollectConfig.model_validate(dict(cfg, fault_injection=None)))
+    rows = _episodes(out)
+    assert s.skipped == len(partial) and s.ran == total - len(partial)
+    assert len(rows) == total and len({r["episode_id"] for r in rows}) == total
