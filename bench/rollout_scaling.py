@@ -78,9 +78,9 @@ def main() -> None:
     print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.9x) {'OK' if r_ray >= 0.9 else 'MISSED'}")
     if r_scale < 1.8 or r_ray < 0.9:
         print(
-            "where time goes: 'actors busy' is the share of wall time actors spent inside episodes; the rest is "
-            "scheduling, result transfer and the driver. Per-step cost inside an actor includes the guarded "
-            "env's thread hand-off (timeouts)."
+            "where time goes: 'actors busy' is the share of wall time the actors spent inside episodes; the rest "
+            "is scheduling and result transfer. On 2 cores the driver, raylet and GCS share the CPUs with the "
+            "actors, so per-episode time inside busy actors also grows with 2 actors."
         )
 
 

@@ -165,3 +165,42 @@ def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_
     rows = _episodes(out)
     assert s.skipped == len(partial) and s.ran == total - len(partial)
     assert len(rows) == total and len({r["episode_id"] for r in rows}) == total
+
+
+@pytest.mark.parametrize("in_thread", [False, True])
+def test_guarded_env_times_out_a_hang_and_restarts(small_memory, in_thread):
+    """Both timeout mechanisms: the interval timer (main thread) and the daemon-thread hand-off."""
+    import threading
+
+    from mart_dist.envs import make_env
+    from mart_dist.envs.faults import FaultInjectingEnv
+    from mart_dist.rollout.guarded_env import GuardedEnv, SimulatorTimeout
+
+    task = schemas.read_records("tasks", small_memory / "tasks" / "train.parquet", Task)[0]
+    result = {}
+
+    def body():
+        g = GuardedEnv(lambda: FaultInjectingEnv(make_env("babyai"), FaultInjection(hang_once=["e"], hang_s=20)), 0.5, 60)
+        result["mode"] = g.mode
+        g.env.arm("e", 1, 0)
+        g.reset(task, 1)
+        start = time.monotonic()
+        try:
+            for _ in range(5):
+                g.step("RotateLeft_90")
+        except SimulatorTimeout as e:
+            result["error"], result["waited"] = str(e), time.monotonic() - start
+        g.restart()
+        g.env.arm("e", 2, 0)
+        g.reset(task, 1)
+        result["after"] = [g.step("RotateLeft_90")[1].valid for _ in range(5)]
+
+    if in_thread:
+        t = threading.Thread(target=body)
+        t.start()
+        t.join(30)
+    else:
+        body()
+    assert result["mode"] == ("thread" if in_thread else "alarm")
+    assert "did not return within 0.5 s" in result["error"] and result["waited"] < 5
+    assert result["after"] == [True] * 5

@@ -1,13 +1,16 @@
 """An environment behind per-call and per-episode timeouts, restartable in place.
 
-Calls run on a daemon thread owned by the current simulator instance. A call that does not
-return within ``step_timeout_s`` raises :class:`SimulatorTimeout`; the stuck thread is
-abandoned with its simulator and ``restart()`` builds a fresh pair. Daemon threads cannot keep
-the actor process alive at exit, so a hung simulator never blocks shutdown.
+On the main thread (where a Ray actor runs its methods) a call is bounded by a real-time
+interval timer: SIGALRM interrupts it, blocking I/O and sleeps included, at the cost of two
+system calls per step. Elsewhere (or without SIGALRM) each call runs on a daemon thread owned by
+the current simulator and a late call is abandoned with it; that costs a thread hand-off per
+step. Either way a timeout raises :class:`SimulatorTimeout`, and ``restart()`` builds a fresh
+simulator.
 """
 from __future__ import annotations
 
 import queue
+import signal
 import threading
 import time
 from typing import Any, Callable
@@ -19,7 +22,11 @@ class SimulatorTimeout(TimeoutError):
     pass
 
 
-class _Caller:
+def _describe(fn: Callable) -> str:
+    return getattr(fn, "__name__", repr(fn))
+
+
+class _ThreadCaller:
     def __init__(self) -> None:
         self._in: queue.Queue = queue.Queue()
         self._out: queue.Queue = queue.Queue()
@@ -38,10 +45,31 @@ class _Caller:
         try:
             ok, value = self._out.get(timeout=timeout)
         except queue.Empty:
-            raise SimulatorTimeout(f"{getattr(fn, '__name__', fn)} did not return within {timeout:.1f} s") from None
+            raise SimulatorTimeout(f"{_describe(fn)} did not return within {timeout:.1f} s") from None
         if not ok:
             raise value
         return value
+
+
+class _AlarmCaller:
+    def __init__(self) -> None:
+        signal.signal(signal.SIGALRM, self._on_alarm)
+        self._what = ""
+
+    def _on_alarm(self, signum, frame):
+        raise SimulatorTimeout(self._what)
+
+    def call(self, timeout: float, fn: Callable, *args: Any) -> Any:
+        self._what = f"{_describe(fn)} did not return within {timeout:.1f} s"
+        signal.setitimer(signal.ITIMER_REAL, timeout)
+        try:
+            return fn(*args)
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+
+
+def _use_alarm() -> bool:
+    return hasattr(signal, "SIGALRM") and threading.current_thread() is threading.main_thread()
 
 
 class GuardedEnv:
@@ -49,18 +77,18 @@ class GuardedEnv:
         self.factory = factory
         self.step_timeout_s, self.episode_timeout_s = step_timeout_s, episode_timeout_s
         self.restarts = 0
+        self.mode = "alarm" if _use_alarm() else "thread"
         self._start()
 
     def _start(self) -> None:
-        self._caller = _Caller()
+        self._caller = _AlarmCaller() if self.mode == "alarm" else _ThreadCaller()
         self.env = self._caller.call(self.step_timeout_s * 4, self.factory)  # builds may be slow
         self.name = self.env.name
         self._deadline = float("inf")
 
     def restart(self) -> None:
-        old, caller = self.env, self._caller
         try:
-            caller.call(self.step_timeout_s, old.close)
+            self._caller.call(self.step_timeout_s, self.env.close)
         except BaseException:  # noqa: BLE001 - a broken simulator may not even close
             pass
         self.restarts += 1
