@@ -19,10 +19,10 @@ def _build_memory(cfg: BuildMemoryConfig) -> None:
 
 
 def _reference_effect(cfg: ReferenceEffectConfig) -> None:
-    from .reference_effect import format_results, run_reference_effect, save_results
+    from .reference_effect import format_results, output_dir, run_reference_effect, save_results
 
     results = run_reference_effect(cfg)
-    plot = save_results(results, cfg.memory_dir / "reference_effect" / cfg.split)
+    plot = save_results(results, output_dir(cfg))
     print(f"\nreference-following explorer on the {cfg.split} split, {cfg.repeats} repeats per task")
     print(format_results(results))
     print(f"plot and figures: {plot.parent}")

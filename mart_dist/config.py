@@ -68,6 +68,7 @@ class RayConfig(_Strict):
     num_cpus: int = Field(2, ge=1)
     num_actors: int = Field(2, ge=1, le=10_000)
     actor_num_cpus: float = Field(0.5, gt=0)
+    actor_num_gpus: float = Field(0.0, ge=0)  # e.g. 0.25 for AI2-THOR CloudRendering actors
 
 
 class PlannerConfig(_Strict):
@@ -102,6 +103,7 @@ class ReferenceEffectConfig(_Strict):
     """Job ``reference-effect``: explorer SR/steps with no, a same-scene and a misleading reference."""
 
     memory_dir: Path
+    output_dir: Path | None = None  # default: <memory_dir>/reference_effect/<split>
     split: Literal["train", "test"] = "test"
     repeats: int = Field(5, ge=1, le=1000)
     seed: int = 0

@@ -23,7 +23,7 @@ from .envs import make_env
 from .envs.babyai_benchmark import generate_benchmark, instruction_overlap
 from .images import encode_png
 from .planners import expert_rollout
-from .ray_runtime import actor_count, init_ray
+from .ray_runtime import actor_count, actor_options, init_ray
 from .records import Step, Task, Trajectory
 from .seeds import stable_seed
 
@@ -121,7 +121,7 @@ def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
 def _collect(cfg: BuildMemoryConfig, tasks: list[Task], split: str) -> tuple[list[Trajectory], dict[str, str]]:
     n = actor_count(cfg.ray, len(tasks))
     workers = [
-        PlannerWorker.options(num_cpus=cfg.ray.actor_num_cpus).remote(
+        PlannerWorker.options(**actor_options(cfg.ray)).remote(
             "babyai", env_kwargs(cfg.benchmark), cfg.planner.max_steps, cfg.store_images
         )
         for _ in range(n)

@@ -22,3 +22,8 @@ def init_ray(cfg: RayConfig) -> None:
 
 def actor_count(cfg: RayConfig, n_items: int) -> int:
     return max(1, min(cfg.num_actors, n_items))
+
+
+def actor_options(cfg: RayConfig) -> dict:
+    """Resources of one simulator-holding actor (fractions let several share a CPU or GPU)."""
+    return {"num_cpus": cfg.actor_num_cpus, "num_gpus": cfg.actor_num_gpus}

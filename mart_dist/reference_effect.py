@@ -14,19 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import ray
-from ray.util import ActorPool
-from tqdm import tqdm
 
-from . import schemas
 from .abstraction import MilestoneAbstractor
-from .agents.base import Reference
-from .agents.explorer import ReferenceFollowingExplorer
-from .config import ExplorerConfig, ReferenceEffectConfig
-from .envs import make_env
-from .episode import run_episode
-from .ray_runtime import actor_count, init_ray
+from .config import CollectConfig, ReferenceEffectConfig
+from .preferences import INFRA
 from .records import Task, Trajectory
+from .rollout.collect import load_inputs, run_plan
+from .rollout.plan import PlannedEpisode, episode_id
 from .seeds import stable_seed
 
 CONDITIONS = ("no reference", "same scene (best)", "similar text, other scene")
@@ -51,25 +45,6 @@ def similar_text_reference(task: Task, memory: list[Trajectory]) -> Trajectory |
     return max(others, key=lambda t: (ratio(t), t.traj_id))
 
 
-@ray.remote
-class EpisodeWorker:
-    def __init__(self, env_name: str, env_kwargs: dict, explorer: ExplorerConfig, horizon: int):
-        self.env = make_env(env_name, **env_kwargs)
-        self.policy = ReferenceFollowingExplorer(**explorer.model_dump())
-        self.horizon = horizon
-
-    def run(self, job: tuple[str, Task, Reference | None, int]) -> tuple[str, str, dict]:
-        condition, task, reference, seed = job
-        retrieve = (lambda t, k, obs: reference) if reference is not None else None
-        r = run_episode(self.env, self.policy, task, seed, self.horizon, retrieve)
-        limit = self.horizon * len(task.subtasks)
-        return condition, task.task_id, {
-            "success": r.success,
-            "steps": r.steps if r.success else limit,
-            "subtask_successes": r.subtask_successes,
-        }
-
-
 @dataclass
 class ConditionResult:
     condition: str
@@ -91,38 +66,38 @@ def contrast(a: ConditionResult, b: ConditionResult, resamples: int = 2000, seed
     return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
+def output_dir(cfg: ReferenceEffectConfig) -> Path:
+    return cfg.output_dir or Path(cfg.memory_dir) / "reference_effect" / cfg.split
+
+
 def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
-    root = Path(cfg.memory_dir)
-    manifest = json.loads((root / "manifest.json").read_text())
-    tasks = schemas.read_records("tasks", root / "tasks" / f"{cfg.split}.parquet", Task)
-    memory = schemas.read_records("memory", root / "memory" / f"{cfg.split}.parquet", Trajectory)
-    solved = {t.task_id for t in memory}
-    tasks = [t for t in tasks if t.task_id in solved][: cfg.max_tasks]
-    abstractor = MilestoneAbstractor()
-    jobs = []
-    for task in tasks:
+    """Runs on the collection's rollout actors (same fault handling; episodes kept on disk)."""
+    out = output_dir(cfg)
+    run_cfg = CollectConfig(
+        memory_dir=cfg.memory_dir, output_dir=out, split=cfg.split, episode=cfg.episode,
+        explorer=cfg.explorer, ray=cfg.ray, mlflow={"enabled": False},
+    )  # fmt: skip
+    manifest, tasks, memory = load_inputs(run_cfg)
+    plan, condition_of = [], {}
+    for task in tasks[: cfg.max_tasks]:
         refs = (None, same_scene_reference(task, memory), similar_text_reference(task, memory))
         for condition, traj in zip(CONDITIONS, refs):
             if condition != CONDITIONS[0] and traj is None:
                 continue
-            reference = Reference(traj.traj_id, traj.instruction, abstractor(traj, task)) if traj else None
             for r in range(cfg.repeats):
-                jobs.append((condition, task, reference, stable_seed(cfg.seed, task.task_id, r)))
-    init_ray(cfg.ray)
-    n = actor_count(cfg.ray, len(jobs))
-    workers = [
-        EpisodeWorker.options(num_cpus=cfg.ray.actor_num_cpus).remote(
-            manifest["env"], manifest["env_kwargs"], cfg.explorer, cfg.episode.horizon_per_subtask
-        )
-        for _ in range(n)
-    ]
+                seed = stable_seed(cfg.seed, task.task_id, r)
+                ep = PlannedEpisode(episode_id(task.task_id, traj and traj.traj_id, r, seed), task.task_id, traj and traj.traj_id, r, seed)
+                plan.append(ep)
+                condition_of[ep.episode_id] = condition
+    rows, _ = run_plan(run_cfg, manifest, tasks, memory, plan)
+    n_sub = {t.task_id: len(t.subtasks) for t in tasks}
+    limit = cfg.episode.horizon_per_subtask
     outcomes: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
-    for condition, task_id, out in tqdm(
-        ActorPool(workers).map_unordered(lambda w, j: w.run.remote(j), jobs), total=len(jobs), desc="episodes"
-    ):
-        outcomes[condition].append(dict(out, task_id=task_id))
-    for w in workers:
-        ray.kill(w)
+    for row in rows:
+        if row["status"] == INFRA:  # never a task failure
+            continue
+        steps = row["steps"] if row["success"] else limit * n_sub[row["task_id"]]
+        outcomes[condition_of[row["episode_id"]]].append(dict(row, steps=steps))
     return [_summarise(c, outcomes[c]) for c in CONDITIONS if outcomes[c]]
 
 

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from .. import schemas
 from ..config import CollectConfig
 from ..preferences import INFRA, preference_pairs, sr_spread, sr_table
-from ..ray_runtime import actor_count, init_ray
+from ..ray_runtime import actor_count, actor_options, init_ray
 from ..records import Task, Trajectory
 from ..tracking import mlflow_run
 from .plan import PlannedEpisode, make_plan
@@ -104,24 +104,39 @@ def existing_episodes(directory: Path) -> list[dict]:
     return schemas.read_table("episodes", directory).to_pylist()
 
 
+@dataclass
+class RunStats:
+    planned: int
+    skipped: int
+    ran: int
+    replacements: int
+    env_steps: int
+    seconds: float
+
+
+def run_plan(cfg: CollectConfig, manifest: dict, tasks: list[Task], memory: list[Trajectory], plan: list[PlannedEpisode]):
+    """Run the episodes of ``plan`` not yet in ``cfg.output_dir``; returns (all rows on disk, stats)."""
+    out = Path(cfg.output_dir)
+    _check_plan(out, plan, cfg)
+    done_ids = {r["episode_id"] for r in existing_episodes(out / "episodes")}
+    strangers = done_ids - {e.episode_id for e in plan}
+    if strangers:
+        raise PlanMismatch(f"{out / 'episodes'}: {len(strangers)} episodes are not in this plan (another config wrote here)")
+    todo = [e for e in plan if e.episode_id not in done_ids]
+    used = {e.task_id for e in plan}
+    tasks = [t for t in tasks if t.task_id in used]
+    ran, replacements, steps, seconds = _run(cfg, manifest, tasks, memory, todo, out, len(plan), len(done_ids))
+    stats = RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
+    return existing_episodes(out / "episodes"), stats
+
+
 def collect_preferences(cfg: CollectConfig) -> CollectSummary:
     manifest, tasks, memory = load_inputs(cfg)
     plan = make_plan(tasks, memory, cfg.plan)
     out = Path(cfg.output_dir)
-    _check_plan(out, plan, cfg)
-    done = existing_episodes(out / "episodes")
-    planned_ids = {e.episode_id for e in plan}
-    strangers = {r["episode_id"] for r in done} - planned_ids
-    if strangers:
-        raise PlanMismatch(f"{out / 'episodes'}: {len(strangers)} episodes are not in this plan (another config wrote here)")
-    done_ids = {r["episode_id"] for r in done}
-    todo = [e for e in plan if e.episode_id not in done_ids]
-    used = {t.task_id for t in tasks[: cfg.plan.max_tasks]}
-    tasks = [t for t in tasks if t.task_id in used]
     with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.name}") as run:
-        ran, replacements, steps, elapsed = _run(cfg, manifest, tasks, memory, todo, out, len(plan), len(done_ids))
-        rows = existing_episodes(out / "episodes")
-        summary = _summarise(rows, len(plan), len(done_ids), ran, elapsed, steps, replacements)
+        rows, stats = run_plan(cfg, manifest, tasks, memory, plan)
+        summary = _summarise(rows, stats)
         _write_tables(rows, out)
         if run is not None:
             _log_to_mlflow(summary, out)
@@ -129,19 +144,22 @@ def collect_preferences(cfg: CollectConfig) -> CollectSummary:
 
 
 def _check_plan(out: Path, plan: list[PlannedEpisode], cfg: CollectConfig) -> None:
+    """Episodes on disk are reused only for the same plan and the same episode-shaping settings."""
     ident = {
         "episodes": len(plan),
         "first": plan[0].episode_id if plan else None,
         "last": plan[-1].episode_id if plan else None,
-        "plan": cfg.plan.model_dump(mode="json"),
         "split": cfg.split,
         "memory_dir": str(cfg.memory_dir),
+        "episode": cfg.episode.model_dump(mode="json"),
+        "explorer": cfg.explorer.model_dump(mode="json"),
     }
     path = out / "plan.json"
     if path.exists():
         old = json.loads(path.read_text())
-        if {k: old.get(k) for k in ("episodes", "first", "last")} != {k: ident[k] for k in ("episodes", "first", "last")}:
-            raise PlanMismatch(f"{path}: output_dir holds another plan ({old.get('episodes')} episodes); use a new output_dir")
+        changed = sorted(k for k in ident if old.get(k) != ident[k])
+        if changed:
+            raise PlanMismatch(f"{path}: output_dir holds another plan (differs in: {', '.join(changed)}); use a new output_dir")
         return
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(ident, indent=2))
@@ -156,7 +174,7 @@ def _run(cfg, manifest, tasks, memory, todo, out, planned, skipped) -> tuple[int
     n = actor_count(cfg.ray, len(todo))
 
     def spawn(i: int):
-        return RolloutWorker.options(num_cpus=cfg.ray.actor_num_cpus).remote(
+        return RolloutWorker.options(**actor_options(cfg.ray)).remote(
             cfg, manifest["env"], manifest["env_kwargs"], tasks_ref, memory_ref, i
         )
 
@@ -222,16 +240,16 @@ def _infra_row(ep: PlannedEpisode, tasks: list[Task], env: str, error: str) -> d
     }  # fmt: skip
 
 
-def _summarise(rows, planned, skipped, ran, elapsed, steps, replacements) -> CollectSummary:
+def _summarise(rows: list[dict], stats: RunStats) -> CollectSummary:
     valid = [r for r in rows if r["status"] != INFRA]
     plain = [r["success"] for r in valid if r["reference_id"] is None]
     with_ref = [r["success"] for r in valid if r["reference_id"] is not None]
     srs = sr_table(rows)
     spread = sr_spread(srs)
     return CollectSummary(
-        planned=planned,
-        skipped=skipped,
-        ran=ran,
+        planned=stats.planned,
+        skipped=stats.skipped,
+        ran=stats.ran,
         episodes=len(rows),
         sr_no_reference=float(np.mean(plain)) if plain else float("nan"),
         sr_with_reference=float(np.mean(with_ref)) if with_ref else float("nan"),
@@ -239,9 +257,9 @@ def _summarise(rows, planned, skipped, ran, elapsed, steps, replacements) -> Col
         pairs=len(preference_pairs(srs)),
         tasks=len(spread),
         tasks_with_spread=float(np.mean([v > 0 for v in spread.values()])) if spread else 0.0,
-        episodes_per_s=ran / elapsed if elapsed else 0.0,
-        env_steps_per_s=steps / elapsed if elapsed else 0.0,
-        actor_replacements=replacements,
+        episodes_per_s=stats.ran / stats.seconds if stats.seconds else 0.0,
+        env_steps_per_s=stats.env_steps / stats.seconds if stats.seconds else 0.0,
+        actor_replacements=stats.replacements,
     )
 
 
