@@ -134,7 +134,7 @@ def collect_preferences(cfg: CollectConfig) -> CollectSummary:
     manifest, tasks, memory = load_inputs(cfg)
     plan = make_plan(tasks, memory, cfg.plan)
     out = Path(cfg.output_dir)
-    with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.name}") as run:
+    with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.parent.name}") as run:
         rows, stats = run_plan(cfg, manifest, tasks, memory, plan)
         summary = _summarise(rows, stats)
         _write_tables(rows, out)
