@@ -111,6 +111,7 @@ TABLES: dict[str, TableSpec] = {
                 pa.field("steps", pa.int32(), nullable=False),
                 pa.field("actions", pa.list_(pa.string()), nullable=False),
                 pa.field("feedback", pa.list_(pa.string()), nullable=False),
+                pa.field("start_image", pa.binary()),  # PNG of the first observation (the retriever's o_1)
                 pa.field("images", pa.list_(pa.binary())),  # PNG per observation, behind a flag
                 pa.field("policy", pa.string(), nullable=False),
                 pa.field("env", pa.string(), nullable=False),

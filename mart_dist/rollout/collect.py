@@ -235,7 +235,7 @@ def _infra_row(ep: PlannedEpisode, tasks: list[Task], env: str, error: str) -> d
     return {
         "episode_id": ep.episode_id, "task_id": ep.task_id, "subtask_index": None, "reference_id": ep.reference_id,
         "repeat": ep.repeat, "seed": ep.seed, "status": INFRA, "success": False, "subtask_successes": [False] * n_sub,
-        "steps": 0, "actions": [], "feedback": [], "images": None, "policy": POLICY_NAME, "env": env,
+        "steps": 0, "actions": [], "feedback": [], "start_image": None, "images": None, "policy": POLICY_NAME, "env": env,
         "attempts": 0, "error": error, "wall_time_s": 0.0, "worker_id": "driver",
     }  # fmt: skip
 

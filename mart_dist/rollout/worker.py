@@ -69,7 +69,7 @@ class RolloutWorker:
                 self.env.env.arm(ep.episode_id, attempt, actor_deaths)
             try:
                 frames: list = []
-                env = _Recorder(self.env, frames) if self.cfg.store_images else self.env
+                env = _Recorder(self.env, frames, first_only=not self.cfg.store_images)
                 result = run_episode(env, self.policy, task, ep.seed, self.cfg.episode.horizon_per_subtask, retrieve)
             except Exception as e:  # noqa: BLE001 - any failure here is infrastructure, not the agent
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
@@ -93,6 +93,7 @@ class RolloutWorker:
             "steps": result.steps if result else 0,
             "actions": result.actions if result else [],
             "feedback": result.feedback if result else [],
+            "start_image": encode_png(frames[0]) if frames else None,
             "images": [encode_png(f) for f in frames] if self.cfg.store_images and result else None,
             "policy": POLICY_NAME,
             "env": self.env_name,
@@ -104,10 +105,10 @@ class RolloutWorker:
 
 
 class _Recorder:
-    """Keeps the images of the current attempt (only when images are stored)."""
+    """Keeps the images of the current attempt: all of them, or the first observation only."""
 
-    def __init__(self, env, frames: list):
-        self.env, self.frames = env, frames
+    def __init__(self, env, frames: list, first_only: bool):
+        self.env, self.frames, self.first_only = env, frames, first_only
         self.name = env.name
 
     def reset(self, task, seed):
@@ -118,7 +119,8 @@ class _Recorder:
 
     def step(self, action):
         obs, info = self.env.step(action)
-        self.frames.append(obs.image)
+        if not self.first_only:
+            self.frames.append(obs.image)
         return obs, info
 
     def action_templates(self):
