@@ -4,7 +4,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .config import BuildMemoryConfig, CollectConfig, ConfigError, ReferenceEffectConfig, load_config
+from .config import (
+    BuildMemoryConfig,
+    CollectConfig,
+    ConfigError,
+    ReferenceEffectConfig,
+    TrainRetrieverConfig,
+    load_config,
+)
 from .schemas import SchemaError
 
 
@@ -36,7 +43,16 @@ def _collect_preferences(cfg: CollectConfig) -> None:
     print(format_summary(summary))
 
 
+def _train_retriever(cfg: TrainRetrieverConfig) -> None:
+    from .train.job import format_summary, train_retriever
+
+    summary = train_retriever(cfg)
+    print(f"\nretriever trained; scorer saved in {cfg.output_dir / 'scorer'}")
+    print(format_summary(summary))
+
+
 JOBS = {
+    "train-retriever": (TrainRetrieverConfig, _train_retriever),
     "collect-preferences": (CollectConfig, _collect_preferences),
     "build-memory": (BuildMemoryConfig, _build_memory),
     "reference-effect": (ReferenceEffectConfig, _reference_effect),

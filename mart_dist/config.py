@@ -169,6 +169,87 @@ class CollectConfig(_Strict):
     store_images: bool = False
 
 
+class LocalModelConfig(_Strict):
+    """A tiny LLaVA built from configs in code (random init)."""
+
+    hidden: int = Field(64, ge=8)
+    intermediate: int = Field(128, ge=8)
+    layers: int = Field(2, ge=1)
+    heads: int = Field(4, ge=1)
+    max_positions: int = Field(2048, ge=64)
+    vision_hidden: int = Field(32, ge=8)
+    vision_layers: int = Field(1, ge=1)
+    vision_heads: int = Field(2, ge=1)
+    image_size: int = Field(32, ge=8)
+    patch_size: int = Field(8, ge=2)
+    seed: int = 0
+
+
+class LoraSettings(_Strict):
+    enabled: bool = True
+    r: int = Field(16, ge=1)
+    alpha: int = Field(32, ge=1)
+    dropout: float = Field(0.05, ge=0, lt=1)
+    # Only the language model's attention projections (a bare 'q_proj' would also hit CLIP).
+    target_modules: str = r"language_model\..*\.(q_proj|k_proj|v_proj|o_proj)"
+
+
+class ScorerModelConfig(_Strict):
+    """The retriever backbone. ``model_name_or_path: null`` builds the local tiny model."""
+
+    backbone: Literal["llava", "llava_next"] = "llava"
+    model_name_or_path: str | None = None  # e.g. llava-hf/llava-v1.6-mistral-7b-hf or a local dir
+    local: LocalModelConfig = LocalModelConfig()
+    template: str = "compact"  # a built-in name (compact | paper) or a path to a template file
+    max_milestone_images: int = Field(2, ge=0, le=64)
+    use_images: bool = True
+    max_length: int = Field(1024, ge=16)
+    lora: LoraSettings = LoraSettings()
+    train_projector: bool = False
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    gradient_checkpointing: bool = False
+
+
+class OptimConfig(_Strict):
+    epochs: int = Field(8, ge=1, le=10_000)
+    lr: float = Field(5e-4, gt=0)
+    projector_lr: float | None = Field(None, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    warmup_ratio: float = Field(0.05, ge=0, lt=1)
+    scheduler: Literal["cosine", "linear", "constant"] = "cosine"
+    tasks_per_batch: int = Field(4, ge=1)  # per worker and step
+    loss: Literal["listwise", "pairwise"] = "listwise"
+    center_rewards_coefficient: float = Field(0.0, ge=0)
+    margin_scale: float = Field(0.0, ge=0)  # margin = scale * (SR_w - SR_l)
+    max_grad_norm: float = Field(1.0, gt=0)
+    max_train_tasks: int | None = Field(None, ge=1)  # a quick subset
+    val_fraction: float = Field(0.2, gt=0, lt=1)  # of scenes, held out
+    decisive_margin: float = Field(0.5, gt=0, le=1)
+    seed: int = 0
+
+
+class DistributedConfig(_Strict):
+    num_workers: int = Field(2, ge=1)
+    use_gpu: bool = False
+    cpus_per_worker: float = Field(1.0, gt=0)
+    strategy: Literal["ddp", "deepspeed"] = "ddp"
+    zero_stage: int = Field(2, ge=0, le=3)
+
+
+class TrainRetrieverConfig(_Strict):
+    """Job ``train-retriever``: Bradley-Terry fine-tuning of the MLLM scorer with Ray Train."""
+
+    memory_dir: Path
+    collect_dir: Path
+    output_dir: Path
+    model: ScorerModelConfig = ScorerModelConfig()
+    optim: OptimConfig = OptimConfig()
+    distributed: DistributedConfig = DistributedConfig()
+    ray: RayConfig = RayConfig()
+    mlflow: MlflowConfig = MlflowConfig()
+    similarity_baseline: bool = True  # also score validation with MiniLM text cosine
+
+
 C = TypeVar("C", bound=BaseModel)
 
 

@@ -5,6 +5,7 @@ like a secret is dropped, and secrets never enter configs anyway (they come from
 """
 from __future__ import annotations
 
+import os
 import re
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,7 +30,8 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
 
 
 def tracking_uri(cfg: MlflowConfig, run_root: Path) -> str:
-    return cfg.tracking_uri or f"sqlite:///{(Path(run_root) / 'mlflow.db').resolve()}"
+    """The config's URI, else MLFLOW_TRACKING_URI (clusters), else a sqlite store in ``run_root``."""
+    return cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(Path(run_root) / 'mlflow.db').resolve()}"
 
 
 @contextmanager

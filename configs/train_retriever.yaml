@@ -1,0 +1,25 @@
+# The default local scorer: a tiny LLaVA from scratch, LoRA on its language model's attention,
+# listwise Bradley-Terry over each task's unique references, 2 CPU workers (DDP, gloo).
+memory_dir: runs/local
+collect_dir: runs/local/collect
+output_dir: runs/local/retriever
+model:
+  backbone: llava
+  model_name_or_path: null      # a hub id or directory selects real weights (see train_retriever_llava_next_7b.yaml)
+  template: compact
+  max_milestone_images: 2
+  lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}
+optim:
+  epochs: 16
+  lr: 5.0e-4
+  warmup_ratio: 0.05
+  scheduler: cosine
+  tasks_per_batch: 4
+  loss: listwise
+distributed:
+  num_workers: 2
+  strategy: ddp
+ray:
+  num_cpus: 2
+mlflow:
+  enabled: true

@@ -1,0 +1,121 @@
+"""Training data for the scorer: one group per task, its references as unique items.
+
+A group holds the task's references (each rendered once as a prompt: current task, the task's
+first observation o_1 from its repeat-0 no-reference episode, the reference's abstraction for
+this task with milestone images) and the task's preference pairs as index pairs into them.
+Train and validation are split by scene, so validation scenes are never seen in training.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import schemas
+from ..abstraction import MilestoneAbstractor
+from ..images import decode_png
+from ..records import Task, Trajectory
+from .prompting import Prompt, load_template, render
+
+
+class DataError(ValueError):
+    """Training data that cannot train anything (no pairs, no validation scenes, ...)."""
+
+
+@dataclass
+class Group:
+    task_id: str
+    scene_id: str
+    ref_ids: list[str]
+    srs: list[float]
+    prompts: list[Prompt]
+    pairs: list[tuple[int, int]] = field(default_factory=list)  # (chosen, rejected) item indices
+    instruction: str = ""
+    ref_instructions: list[str] = field(default_factory=list)
+
+    def margins(self) -> list[float]:
+        return [self.srs[w] - self.srs[l] for w, l in self.pairs]
+
+
+def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int, val_fraction: float,
+                max_train_tasks: int | None = None) -> tuple[list[Group], list[Group]]:  # fmt: skip
+    memory_dir, collect_dir = Path(memory_dir), Path(collect_dir)
+    pairs = schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist()
+    if not pairs:
+        raise DataError(f"{collect_dir / 'pairs.parquet'}: no preference pairs (no task's references differ in SR)")
+    srs = schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist()
+    tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
+    memory = {t.traj_id: t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)}
+    starts = _start_observations(collect_dir)
+    by_task = defaultdict(list)
+    for r in srs:
+        if r["reference_id"] is not None and r["sr"] is not None:
+            by_task[r["task_id"]].append(r)
+    pairs_by_task = defaultdict(list)
+    for p in pairs:
+        pairs_by_task[p["task_id"]].append(p)
+    template = load_template(model_cfg.template)
+    abstractor = MilestoneAbstractor()
+    groups = []
+    for task_id in sorted(pairs_by_task):
+        task = tasks[task_id]
+        feedback, image = starts[task_id]
+        refs = sorted(by_task[task_id], key=lambda r: r["reference_id"])
+        index = {r["reference_id"]: i for i, r in enumerate(refs)}
+        prompts = [_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs]
+        groups.append(
+            Group(
+                task_id, task.scene_id, [r["reference_id"] for r in refs], [r["sr"] for r in refs], prompts,
+                [(index[p["chosen_id"]], index[p["rejected_id"]]) for p in pairs_by_task[task_id]],
+                task.instruction, [memory[r["reference_id"]].instruction for r in refs],
+            )
+        )  # fmt: skip
+    scenes = sorted({g.scene_id for g in groups})
+    if len(scenes) < 2:
+        raise DataError(f"{collect_dir}: pairs come from {len(scenes)} scene(s); a scene-level validation split needs 2")
+    rng = np.random.default_rng(split_seed)
+    n_val = min(len(scenes) - 1, max(1, math.ceil(val_fraction * len(scenes))))
+    val_scenes = set(rng.permutation(scenes)[:n_val].tolist())
+    train = [g for g in groups if g.scene_id not in val_scenes][:max_train_tasks]
+    val = [g for g in groups if g.scene_id in val_scenes]
+    return train, val
+
+
+def _start_observations(collect_dir: Path) -> dict[str, tuple[str, np.ndarray | None]]:
+    """o_1 of each task: the first observation of its no-reference episode of repeat 0."""
+    table = schemas.read_table("episodes", collect_dir / "episodes").select(
+        ["task_id", "reference_id", "repeat", "feedback", "start_image", "status"]
+    )
+    out = {}
+    for r in table.to_pylist():
+        if r["reference_id"] is None and r["repeat"] == 0 and r["feedback"]:
+            out[r["task_id"]] = (r["feedback"][0], decode_png(r["start_image"]) if r["start_image"] else None)
+    return out
+
+
+def _prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg) -> Prompt:
+    milestones = abstractor(traj, task)
+    images = [
+        decode_png(traj.steps[m.step_index].image) if cfg.use_images and traj.steps[m.step_index].image else None
+        for m in milestones
+    ]
+    return render(
+        template, task.instruction, feedback, image if cfg.use_images else None,
+        traj.instruction, milestones, images, cfg.max_milestone_images,
+    )  # fmt: skip
+
+
+def encode(processor, prompts: list[Prompt], max_length: int):
+    """Tokenise a batch (right padding) and preprocess its images, in prompt order."""
+    images = [img for p in prompts for img in p.images]
+    kwargs = {"images": images} if images else {}
+    batch = processor(text=[p.text for p in prompts], padding=True, return_tensors="pt", **kwargs)
+    if batch["input_ids"].shape[1] > max_length:
+        raise DataError(
+            f"a prompt is {batch['input_ids'].shape[1]} tokens, over model.max_length={max_length}; "
+            "shorten the template or lower model.max_milestone_images"
+        )
+    return batch

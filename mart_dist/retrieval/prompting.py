@@ -1,0 +1,86 @@
+"""The retriever's prompt: current task and observation first, then the reference's milestones.
+
+A template file holds a header and, after a ``--- milestone ---`` line, the block repeated for
+each milestone. Fields: ``{task}``, ``{ref_task}``, ``{feedback}``, ``{objects}`` (the object IDs
+a feedback names, a compact stand-in for it), ``{image}`` (the image placeholder), and per
+milestone ``{index}``, ``{description}``, ``{kind}``, ``{actions}``. Images come in prompt order:
+the current observation, then one per milestone that has an image slot left
+(``max_milestone_images``); later milestones keep their text without an image.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from ..records import Milestone
+
+TEMPLATE_DIR = Path(__file__).parent / "templates"
+IMAGE_TOKEN = "<image>"
+_SPLIT = "--- milestone ---"
+_OBJECT_ID = re.compile(r"\b([a-z]+ (?:ball|box|key|door) \d+)\b")
+
+
+@dataclass(frozen=True)
+class Template:
+    name: str
+    header: str
+    milestone: str
+
+
+@lru_cache(maxsize=None)
+def load_template(name_or_path: str) -> Template:
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = TEMPLATE_DIR / f"{name_or_path}.txt"
+    if not path.exists():
+        known = sorted(p.stem for p in TEMPLATE_DIR.glob("*.txt"))
+        raise FileNotFoundError(f"prompt template '{name_or_path}' not found ({path}); built-in: {known}")
+    text = path.read_text()
+    if _SPLIT not in text:
+        raise ValueError(f"{path}: a template needs a '{_SPLIT}' line before the per-milestone block")
+    header, block = text.split(_SPLIT, 1)
+    return Template(path.stem, header.strip(), block.strip())
+
+
+def objects_in(feedback: str) -> str:
+    """The object IDs named in a feedback text, in order, without repeats."""
+    return " ".join(dict.fromkeys(m.replace(" ", "_") for m in _OBJECT_ID.findall(feedback.lower())))
+
+
+@dataclass
+class Prompt:
+    text: str
+    images: list[np.ndarray]
+
+
+def render(
+    template: Template,
+    task: str,
+    feedback: str,
+    image: np.ndarray | None,
+    ref_task: str,
+    milestones: list[Milestone],
+    milestone_images: list[np.ndarray | None],
+    max_milestone_images: int,
+) -> Prompt:
+    images = [image] if image is not None else []
+    blocks = []
+    for i, (m, img) in enumerate(zip(milestones, milestone_images)):
+        use = img is not None and len(images) - (image is not None) < max_milestone_images
+        if use:
+            images.append(img)
+        blocks.append(
+            template.milestone.format(
+                index=i, description=m.description, kind=m.kind.replace("+", " "), feedback=m.feedback,
+                objects=objects_in(m.feedback), actions=m.actions, image=IMAGE_TOKEN if use else "",
+            )
+        )  # fmt: skip
+    text = template.header.format(
+        task=task, ref_task=ref_task, feedback=feedback, objects=objects_in(feedback),
+        image=IMAGE_TOKEN if image is not None else "", milestones="\n".join(blocks),
+    )  # fmt: skip
+    return Prompt(re.sub(r"[ \t]+", " ", text), images)

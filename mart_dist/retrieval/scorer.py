@@ -1,0 +1,127 @@
+"""q_theta: a LLaVA-family backbone with a Bradley-Terry score head (paper 3.3, appendix A.1).
+
+``score = w . h_last + b`` where ``h_last`` is the final hidden state of the last non-pad token,
+found from the attention mask (right and left padding both work). The backbone's language-model
+head is not used, so it is not kept. LoRA (peft) goes on the language model's attention
+projections; the score head, and optionally the multimodal projector, are trained in full.
+
+A trained scorer is saved as ``adapter/`` (peft) + ``score_head.safetensors`` (+ the projector)
++ the processor + ``scorer.json`` (base model and prompt settings); :func:`load_scorer` needs
+only that directory and the base model, not the training code.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from transformers import AutoModelForImageTextToText, AutoProcessor
+
+from ..config import ScorerModelConfig
+
+SCORER_FILE = "scorer.json"
+HEAD_FILE = "score_head.safetensors"
+PROJECTOR_FILE = "projector.safetensors"
+BACKBONE_FILE = "backbone.safetensors"  # full fine-tuning only
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def last_token_index(attention_mask: torch.Tensor) -> torch.Tensor:
+    """Index of the last 1 in each row of the mask (works for right and left padding)."""
+    positions = torch.arange(1, attention_mask.shape[1] + 1, device=attention_mask.device)
+    return (attention_mask.long() * positions).argmax(dim=1)
+
+
+class BTScorer(nn.Module):
+    def __init__(self, backbone: nn.Module, hidden_size: int):
+        super().__init__()
+        self.backbone = backbone  # LlavaModel / LlavaNextModel (vision tower, projector, language model)
+        self.score_head = nn.Linear(hidden_size, 1)
+        nn.init.normal_(self.score_head.weight, std=1.0 / (hidden_size + 1))
+        nn.init.zeros_(self.score_head.bias)
+
+    def forward(self, input_ids, attention_mask, **vision: Any) -> torch.Tensor:
+        out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, **vision)
+        hidden = out.last_hidden_state
+        last = last_token_index(attention_mask)
+        pooled = hidden[torch.arange(hidden.shape[0], device=hidden.device), last]
+        return self.score_head(pooled.to(self.score_head.weight.dtype)).squeeze(-1)
+
+    def projector(self) -> nn.Module:
+        return _inner(self.backbone).multi_modal_projector
+
+
+def _inner(backbone: nn.Module) -> nn.Module:
+    """The LlavaModel under a peft wrapper (or the model itself)."""
+    return backbone.get_base_model() if hasattr(backbone, "get_base_model") else backbone
+
+
+def load_backbone(path: str, cfg: ScorerModelConfig) -> tuple[nn.Module, Any, int]:
+    """(LlavaModel without LM head, processor, hidden size) from an HF directory or hub id."""
+    full = AutoModelForImageTextToText.from_pretrained(path, dtype=_DTYPES[cfg.dtype])
+    expected = {"llava": "llava", "llava_next": "llava_next"}[cfg.backbone]
+    if full.config.model_type != expected:
+        raise ValueError(f"{path}: model_type '{full.config.model_type}' but config asks for backbone '{cfg.backbone}'")
+    processor = AutoProcessor.from_pretrained(path)
+    return full.model, processor, full.config.text_config.hidden_size
+
+
+def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
+    backbone, processor, hidden = load_backbone(path, cfg)
+    if cfg.gradient_checkpointing:
+        backbone.gradient_checkpointing_enable()
+        backbone.enable_input_require_grads()
+    if cfg.lora.enabled:
+        from peft import LoraConfig, get_peft_model
+
+        lcfg = LoraConfig(r=cfg.lora.r, lora_alpha=cfg.lora.alpha, lora_dropout=cfg.lora.dropout, target_modules=cfg.lora.target_modules)
+        backbone = get_peft_model(backbone, lcfg)
+    else:
+        for p in backbone.parameters():
+            p.requires_grad_(True)
+    scorer = BTScorer(backbone, hidden)
+    if cfg.lora.enabled:
+        for p in scorer.projector().parameters():
+            p.requires_grad_(cfg.train_projector)
+    return scorer, processor
+
+
+def save_scorer(scorer: BTScorer, processor: Any, out_dir: str | Path, base_model: str, cfg: ScorerModelConfig) -> Path:
+    from safetensors.torch import save_file
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.lora.enabled:
+        scorer.backbone.save_pretrained(out / "adapter")
+    else:
+        save_file({k: v.detach().cpu().contiguous() for k, v in scorer.backbone.state_dict().items()}, out / BACKBONE_FILE)
+    save_file({k: v.detach().cpu().contiguous() for k, v in scorer.score_head.state_dict().items()}, out / HEAD_FILE)
+    if cfg.train_projector:
+        save_file({k: v.detach().cpu().contiguous() for k, v in scorer.projector().state_dict().items()}, out / PROJECTOR_FILE)
+    processor.save_pretrained(out / "processor")
+    (out / SCORER_FILE).write_text(json.dumps({"base_model": str(base_model), "model": cfg.model_dump(mode="json")}, indent=2))
+    return out
+
+
+def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
+    """Load a saved scorer for inference (eval mode)."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    meta = json.loads((path / SCORER_FILE).read_text())
+    cfg = ScorerModelConfig.model_validate(meta["model"])
+    backbone, _, hidden = load_backbone(meta["base_model"], cfg)
+    if cfg.lora.enabled:
+        from peft import PeftModel
+
+        backbone = PeftModel.from_pretrained(backbone, path / "adapter")
+    else:
+        backbone.load_state_dict(load_file(path / BACKBONE_FILE))
+    scorer = BTScorer(backbone, hidden)
+    scorer.score_head.load_state_dict(load_file(path / HEAD_FILE))
+    if (path / PROJECTOR_FILE).exists():
+        scorer.projector().load_state_dict(load_file(path / PROJECTOR_FILE))
+    processor = AutoProcessor.from_pretrained(path / "processor")
+    return scorer.eval(), processor, cfg

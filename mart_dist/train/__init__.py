@@ -1,0 +1,1 @@
+"""Retriever training: Bradley-Terry losses and the Ray Train job."""

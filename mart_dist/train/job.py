@@ -1,0 +1,208 @@
+"""Job ``train-retriever``: checks the data, builds the base model if local, runs Ray Train.
+
+Layout of ``output_dir``::
+
+    base_model/          the local tiny LLaVA (when model.model_name_or_path is null)
+    ray_train/           Ray Train's run (checkpoints); a rerun resumes from the latest
+    scorer/              the final adapter + score head + processor (load with load_scorer)
+    mlflow_run_id.txt    the MLflow run of this training (also in scorer/)
+    learning_curve.png   validation metrics per epoch, with the baselines
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..config import TrainRetrieverConfig
+from ..retrieval.data import DataError, load_groups
+from ..retrieval.prompting import load_template
+from ..tracking import flatten, tracking_uri
+from .loop import evaluate
+
+RUN_ID_FILE = "mlflow_run_id.txt"
+
+
+def base_model_path(cfg: TrainRetrieverConfig, texts: list[str]) -> str:
+    if cfg.model.model_name_or_path:
+        return cfg.model.model_name_or_path
+    out = (Path(cfg.output_dir) / "base_model").resolve()
+    if not (out / "config.json").exists():
+        from ..retrieval.local_model import build_local_model
+
+        build_local_model(out, texts, cfg.model.local, cfg.model.backbone)
+    return str(out)
+
+
+def _mlflow_run(cfg: TrainRetrieverConfig) -> dict | None:
+    """Create (or, on a rerun, reopen) the training's MLflow run; params are the whole config."""
+    if not cfg.mlflow.enabled:
+        return None
+    import mlflow
+
+    out = Path(cfg.output_dir)
+    uri = tracking_uri(cfg.mlflow, out.parent)
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    id_file = out / RUN_ID_FILE
+    if id_file.exists():
+        return {"uri": uri, "run_id": id_file.read_text().strip()}
+    exp = client.get_experiment_by_name(cfg.mlflow.experiment)
+    exp_id = exp.experiment_id if exp else client.create_experiment(
+        cfg.mlflow.experiment, artifact_location=(out.parent / "mlartifacts").resolve().as_uri()
+    )
+    run = client.create_run(exp_id, run_name=cfg.mlflow.run_name or f"train-{out.name}")
+    from mlflow.entities import Param
+
+    items = [Param(k, v) for k, v in flatten(cfg.model_dump(mode="json")).items()]
+    for i in range(0, len(items), 100):
+        client.log_batch(run.info.run_id, params=items[i : i + 100])
+    out.mkdir(parents=True, exist_ok=True)
+    id_file.write_text(run.info.run_id)
+    return {"uri": uri, "run_id": run.info.run_id}
+
+
+def similarity_baseline(val, decisive_margin: float) -> dict[str, float]:
+    from ..retrieval.similarity import text_cosine
+
+    scores = text_cosine([g.instruction for g in val], [g.ref_instructions for g in val])
+    return evaluate(scores, val, decisive_margin)
+
+
+def train_retriever(cfg: TrainRetrieverConfig) -> dict:
+    from ray.train import CheckpointConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    # workers run elsewhere (another cwd, another node): give them absolute paths
+    cfg = cfg.model_copy(update={k: Path(getattr(cfg, k)).resolve() for k in ("memory_dir", "collect_dir", "output_dir")})
+    load_template(cfg.model.template)  # a bad template name fails here, not in a worker
+    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, cfg.optim.seed, cfg.optim.val_fraction, cfg.optim.max_train_tasks)
+    if not train or not any(g.pairs for g in train):
+        raise DataError(f"{cfg.collect_dir}: no training pairs after the scene split")
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    texts = [p.text for g in train + val for p in g.prompts] + [load_template(cfg.model.template).header]
+    base = base_model_path(cfg, texts)
+    baseline = similarity_baseline(val, cfg.optim.decisive_margin) if cfg.similarity_baseline else {}
+    run = _mlflow_run(cfg)
+    if run and baseline:
+        from mlflow import MlflowClient
+
+        MlflowClient(run["uri"]).log_batch(run["run_id"], metrics=_metrics({f"text_sim_{k}": v for k, v in baseline.items()}))
+    from ..ray_runtime import init_ray
+
+    init_ray(cfg.ray)
+    d = cfg.distributed
+    trainer = TorchTrainer(
+        _train_loop_entry,
+        train_loop_config={"cfg": cfg.model_dump(mode="json"), "base_model": base, "mlflow": run},
+        scaling_config=ScalingConfig(num_workers=d.num_workers, use_gpu=d.use_gpu, resources_per_worker={"CPU": d.cpus_per_worker}),
+        run_config=RunConfig(name="train", storage_path=str((out / "ray_train").resolve()), checkpoint_config=CheckpointConfig(num_to_keep=2)),
+        torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
+    )
+    try:
+        result = trainer.fit()
+    except Exception as e:  # Ray wraps worker errors; name the cause
+        raise RuntimeError(f"training failed: {_root_cause(e)} (checkpoints kept in {out / 'ray_train'})") from None
+    final = out / "scorer"
+    if final.exists():
+        shutil.rmtree(final)
+    with result.checkpoint.as_directory() as ckpt:
+        shutil.copytree(Path(ckpt) / "scorer", final)
+    summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": result.metrics, "text_similarity": baseline}
+    history = _history(run)
+    if run:
+        (final / RUN_ID_FILE).write_text(run["run_id"])
+        summary["mlflow_run_id"] = run["run_id"]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    plot = _plot(history, baseline, out / "learning_curve.png") if history else None
+    if run:
+        from mlflow import MlflowClient
+
+        client = MlflowClient(run["uri"])
+        client.log_artifacts(run["run_id"], str(final), "scorer")
+        if plot:
+            client.log_artifact(run["run_id"], str(plot))
+        client.set_terminated(run["run_id"])
+    summary["history"] = history
+    return summary
+
+
+def _train_loop_entry(config):
+    from .loop import train_loop
+
+    train_loop(config)
+
+
+def _metrics(d: dict[str, float]):
+    import time
+
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    return [Metric(k, float(v), now, 0) for k, v in d.items() if isinstance(v, (int, float)) and math.isfinite(v)]
+
+
+def _history(run: dict | None) -> dict[str, list[tuple[int, float]]]:
+    if not run:
+        return {}
+    from mlflow import MlflowClient
+
+    client = MlflowClient(run["uri"])
+    keys = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "items_per_s")
+    return {k: sorted((m.step, m.value) for m in client.get_metric_history(run["run_id"], k)) for k in keys}
+
+
+def _plot(history, baseline, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, key, title in zip(axes, ("val_decisive_acc", "val_top1_regret", "train_loss"), ("decisive-pair accuracy", "top-1 regret", "train BT loss")):
+        pts = history.get(key, [])
+        if pts:
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label="MART scorer")
+        if key in baseline:
+            ax.axhline(baseline[key], color="tab:red", linestyle="--", label="text similarity (MiniLM)")
+        ax.set_xlabel("epoch (0 = untrained)")
+        ax.set_title(title)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _root_cause(e: BaseException) -> str:
+    """The worker's own exception line out of Ray's wrapped traceback."""
+    import re
+
+    lines = re.findall(r"^(?:\S+\.)?(\w+(?:Error|Loss|Exception): .*)$", str(e), flags=re.MULTILINE)
+    return lines[-1][:500] if lines else f"{type(e).__name__}: {str(e)[:500]}"
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"train tasks {summary['train_tasks']}, validation tasks {summary['val_tasks']} (unseen scenes)"]
+    h = summary.get("history", {})
+    if h.get("val_decisive_acc"):
+        lines.append(f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7}")
+        rows = {k: dict(v) for k, v in h.items()}
+        for ep in sorted(rows["val_decisive_acc"]):
+            lines.append(
+                f"{ep:>5} {rows['train_loss'].get(ep, float('nan')):>10.4f} {rows['val_bt_loss'].get(ep, float('nan')):>9.4f} "
+                f"{rows['val_pair_acc'].get(ep, float('nan')):>9.3f} {rows['val_decisive_acc'][ep]:>9.3f} "
+                f"{rows['val_top1_regret'].get(ep, float('nan')):>7.3f}"
+            )
+    b = summary.get("text_similarity") or {}
+    if b:
+        lines.append(
+            f"text similarity (MiniLM cosine): pair acc {b['val_pair_acc']:.3f}, decisive {b['val_decisive_acc']:.3f}, "
+            f"regret {b['val_top1_regret']:.3f}"
+        )
+    if "mlflow_run_id" in summary:
+        lines.append(f"MLflow run {summary['mlflow_run_id']}")
+    return "\n".join(lines)

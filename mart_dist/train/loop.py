@@ -1,0 +1,255 @@
+"""The per-worker training loop (Ray Train), the evaluation metrics, and checkpoints.
+
+Every worker loads the same groups and takes its shard of the train tasks each epoch; shards are
+padded to the same number of steps so that DDP/DeepSpeed collectives stay in lockstep. Rank 0
+evaluates the validation scenes after every epoch (and once before training: the untrained
+scorer), logs to MLflow, and reports metrics plus a checkpoint to Ray Train (once per epoch:
+each report costs ~2 s here).
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..config import TrainRetrieverConfig
+from ..retrieval.data import Group, encode, load_groups
+from ..retrieval.scorer import BTScorer, build_scorer, save_scorer
+from .losses import bt_loss, gather_pairs
+
+STATE_FILE = "train_state.pt"
+
+
+class NonFiniteLoss(FloatingPointError):
+    pass
+
+
+def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: float) -> dict[str, float]:
+    """Validation BT loss, pairwise accuracy (all / decisive pairs) and top-1 regret.
+
+    Top-1 regret of a task = max SR over its references - SR of the top-scored reference.
+    A tie in score counts as half right.
+    """
+    losses, right, dec_right, dec_n, regrets = [], [], [], 0, []
+    for s, g in zip(scores, groups):
+        for (w, l_), m in zip(g.pairs, g.margins()):
+            d = float(s[w] - s[l_])
+            losses.append(float(np.logaddexp(0.0, -d)))
+            ok = 1.0 if d > 0 else 0.5 if d == 0 else 0.0
+            right.append(ok)
+            if m >= decisive_margin - 1e-9:
+                dec_right.append(ok)
+                dec_n += 1
+        regrets.append(max(g.srs) - g.srs[int(np.argmax(s))])
+    return {
+        "val_bt_loss": float(np.mean(losses)),
+        "val_pair_acc": float(np.mean(right)),
+        "val_decisive_acc": float(np.mean(dec_right)) if dec_right else float("nan"),
+        "val_top1_regret": float(np.mean(regrets)),
+        "val_pairs": float(len(right)),
+        "val_decisive_pairs": float(dec_n),
+    }
+
+
+@torch.no_grad()
+def score_groups(model: BTScorer, processor, groups: list[Group], max_length: int, batch: int = 32) -> list[np.ndarray]:
+    model.eval()
+    flat = [(gi, p) for gi, g in enumerate(groups) for p in g.prompts]
+    out = np.empty(len(flat), dtype=np.float64)
+    for i in range(0, len(flat), batch):
+        enc = encode(processor, [p for _, p in flat[i : i + batch]], max_length)
+        out[i : i + batch] = model(**enc).float().cpu().numpy()
+    scores, k = [], 0
+    for g in groups:
+        scores.append(out[k : k + len(g.prompts)])
+        k += len(g.prompts)
+    return scores
+
+
+def batch_loss(model, processor, groups: list[Group], cfg: TrainRetrieverConfig) -> tuple[torch.Tensor, int]:
+    """Loss of one batch of tasks and the number of sequences the model ran."""
+    o, max_len = cfg.optim, cfg.model.max_length
+    if o.loss == "listwise":
+        enc = encode(processor, [p for g in groups for p in g.prompts], max_len)
+        flat = model(**enc)
+        scores, k = [], 0
+        for g in groups:
+            scores.append(flat[k : k + len(g.prompts)])
+            k += len(g.prompts)
+        s_w, s_l = gather_pairs(scores, [g.pairs for g in groups])
+        n = len(flat)
+    else:
+        chosen = [g.prompts[w] for g in groups for w, _ in g.pairs]
+        rejected = [g.prompts[l_] for g in groups for _, l_ in g.pairs]
+        # one call over both sides (DDP wants one forward per backward); still 2 sequences per pair
+        both = model(**encode(processor, chosen + rejected, max_len))
+        s_w, s_l = both[: len(chosen)], both[len(chosen) :]
+        n = 2 * len(chosen)
+    margins = torch.tensor([m for g in groups for m in g.margins()], dtype=s_w.dtype) * o.margin_scale
+    return bt_loss(s_w, s_l, margins if o.margin_scale else None, o.center_rewards_coefficient), n
+
+
+def _trainable(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {n: p.detach().cpu().clone() for n, p in model.named_parameters() if p.requires_grad}
+
+
+def _param_groups(model: BTScorer, cfg: TrainRetrieverConfig) -> list[dict]:
+    projector = {id(p) for p in model.projector().parameters()}
+    main = [p for p in model.parameters() if p.requires_grad and id(p) not in projector]
+    proj = [p for p in model.parameters() if p.requires_grad and id(p) in projector]
+    groups = [{"params": main, "lr": cfg.optim.lr}]
+    if proj:
+        groups.append({"params": proj, "lr": cfg.optim.projector_lr or cfg.optim.lr})
+    return groups
+
+
+def deepspeed_config(cfg: TrainRetrieverConfig) -> dict[str, Any]:
+    return {
+        "train_micro_batch_size_per_gpu": cfg.optim.tasks_per_batch,
+        "gradient_accumulation_steps": 1,
+        "gradient_clipping": cfg.optim.max_grad_norm,
+        "zero_optimization": {"stage": cfg.distributed.zero_stage},
+        "bf16": {"enabled": cfg.model.dtype == "bfloat16"},
+        "zero_allow_untested_optimizer": True,
+    }
+
+
+def train_loop(config: dict[str, Any]) -> None:
+    import ray.train
+
+    cfg = TrainRetrieverConfig.model_validate(config["cfg"])
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    torch.manual_seed(cfg.optim.seed)
+    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, cfg.optim.seed, cfg.optim.val_fraction, cfg.optim.max_train_tasks)
+    model, processor = build_scorer(config["base_model"], cfg.model)
+    optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
+    per_rank = math.ceil(len(train) / world)
+    steps_per_epoch = math.ceil(per_rank / cfg.optim.tasks_per_batch)
+    total = steps_per_epoch * cfg.optim.epochs
+    from transformers import get_scheduler
+
+    scheduler = get_scheduler(cfg.optim.scheduler if cfg.optim.scheduler != "constant" else "constant_with_warmup",
+                              optimizer, num_warmup_steps=math.ceil(cfg.optim.warmup_ratio * total), num_training_steps=total)  # fmt: skip
+    start_epoch, step = _restore(model, optimizer, scheduler, cfg)
+    engine = None
+    if cfg.distributed.strategy == "deepspeed":
+        import deepspeed
+
+        engine, optimizer, _, scheduler = deepspeed.initialize(
+            model=model, optimizer=optimizer, lr_scheduler=scheduler, config=deepspeed_config(cfg), dist_init_required=False
+        )
+        runner = engine
+    else:
+        runner = ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False}) if world > 1 else model
+    logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
+    if start_epoch == 0:
+        _end_of_epoch(model, processor, val, cfg, 0, step, {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}, rank, logger, None)
+    for epoch in range(start_epoch, cfg.optim.epochs):
+        model.train()
+        order = np.random.default_rng([cfg.optim.seed, epoch]).permutation(len(train))
+        mine = [train[order[(rank + world * i) % len(train)]] for i in range(per_rank)]
+        losses, items, t0 = [], 0, time.monotonic()
+        for b in range(steps_per_epoch):
+            batch = mine[b * cfg.optim.tasks_per_batch : (b + 1) * cfg.optim.tasks_per_batch] or mine[: cfg.optim.tasks_per_batch]
+            loss, n = batch_loss(runner, processor, batch, cfg)
+            _check_finite(loss, world, epoch, b)
+            if engine is not None:
+                engine.backward(loss)
+                engine.step()
+            else:
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.optim.max_grad_norm)
+                optimizer.step()
+                scheduler.step()
+            losses.append(float(loss.detach()))
+            items += n
+            step += 1
+        train_metrics = {
+            "train_loss": float(np.mean(losses)),
+            "lr": float(scheduler.get_last_lr()[0]),
+            "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
+        }
+        _end_of_epoch(model, processor, val, cfg, epoch + 1, step, train_metrics, rank, logger, (optimizer, scheduler, engine, config))
+
+
+def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None:
+    bad = torch.tensor([0.0 if torch.isfinite(loss.detach()).all() else 1.0])
+    if world > 1:
+        torch.distributed.all_reduce(bad)
+    if bad.item():
+        raise NonFiniteLoss(f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept")
+
+
+def _end_of_epoch(model, processor, val, cfg, epoch, step, train_metrics, rank, logger, state) -> None:
+    import ray.train
+
+    metrics = {"epoch": epoch, "step": step, **train_metrics}
+    if rank == 0:
+        metrics.update(evaluate(score_groups(model, processor, val, cfg.model.max_length), val, cfg.optim.decisive_margin))
+        if logger:
+            logger.log(metrics, epoch)
+    if state is None:
+        ray.train.report(metrics)
+        return
+    optimizer, scheduler, engine, config = state
+    with tempfile.TemporaryDirectory() as d:
+        if rank == 0:
+            torch.save(
+                {
+                    "epoch": epoch, "step": step, "trainable": _trainable(model),
+                    "optimizer": optimizer.state_dict() if engine is None else None,
+                    "scheduler": scheduler.state_dict() if engine is None else None,
+                },
+                Path(d) / STATE_FILE,
+            )  # fmt: skip
+            save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model)
+            ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d))
+        else:
+            ray.train.report(metrics)
+
+
+def _restore(model, optimizer, scheduler, cfg) -> tuple[int, int]:
+    """Resume from Ray Train's latest checkpoint, if this run has one. (With DeepSpeed only the
+    weights come back; optimizer moments restart.)"""
+    import ray.train
+
+    ckpt = ray.train.get_checkpoint()
+    if ckpt is None:
+        return 0, 0
+    with ckpt.as_directory() as d:
+        state = torch.load(Path(d) / STATE_FILE, weights_only=False)
+    params = dict(model.named_parameters())
+    with torch.no_grad():
+        for name, value in state["trainable"].items():
+            params[name].copy_(value)
+    if state["optimizer"] is not None and cfg.distributed.strategy == "ddp":
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+    return int(state["epoch"]), int(state["step"])
+
+
+class _MlflowLogger:
+    """Rank-0 metric logging into the run the driver created."""
+
+    def __init__(self, spec: dict | None):
+        self.client = None
+        if spec:
+            from mlflow import MlflowClient
+
+            self.client, self.run_id = MlflowClient(tracking_uri=spec["uri"]), spec["run_id"]
+
+    def log(self, metrics: dict[str, float], step: int) -> None:
+        if self.client is None:
+            return
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        batch = [Metric(k, float(v), now, step) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)]
+        self.client.log_batch(self.run_id, metrics=batch)
