@@ -43,7 +43,9 @@ class BTScorer(nn.Module):
         nn.init.zeros_(self.score_head.bias)
 
     def forward(self, input_ids, attention_mask, **vision: Any) -> torch.Tensor:
-        out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, **vision)
+        # positions count real tokens only, so left padding gives the same scores as right padding
+        position_ids = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
+        out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids, **vision)
         hidden = out.last_hidden_state
         last = last_token_index(attention_mask)
         pooled = hidden[torch.arange(hidden.shape[0], device=hidden.device), last]

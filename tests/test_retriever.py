@@ -1,0 +1,178 @@
+"""The retriever: pooling, prompts, losses, save/load, and Ray Train runs (DDP and DeepSpeed)."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from mart_dist import schemas
+from mart_dist.config import CollectConfig, ScorerModelConfig, TrainRetrieverConfig
+from mart_dist.retrieval.data import DataError, encode, load_groups
+from mart_dist.retrieval.local_model import build_local_model
+from mart_dist.retrieval.scorer import build_scorer, last_token_index, load_scorer, save_scorer
+from mart_dist.rollout.collect import collect_preferences
+from mart_dist.train.job import train_retriever
+from mart_dist.train.loop import _check_finite, NonFiniteLoss, batch_loss, evaluate
+
+
+@pytest.fixture(scope="module")
+def collected(small_memory, tmp_path_factory):
+    out = tmp_path_factory.mktemp("collected") / "collect"
+    collect_preferences(CollectConfig.model_validate({
+        "memory_dir": str(small_memory), "output_dir": str(out), "mlflow": {"enabled": False},
+        "plan": {"references_per_task": 4, "repeats": 2}, "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+    }))  # fmt: skip
+    return out
+
+
+def _train_cfg(small_memory, collected, out, **over) -> TrainRetrieverConfig:
+    base = {
+        "memory_dir": str(small_memory), "collect_dir": str(collected), "output_dir": str(out),
+        "model": {"lora": {"dropout": 0.0}, "local": {"hidden": 32, "intermediate": 64, "layers": 1}},
+        "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.34},
+        "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
+        "mlflow": {"enabled": False}, "similarity_baseline": False,
+    }  # fmt: skip
+    for k, v in over.items():
+        base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
+    return TrainRetrieverConfig.model_validate(base)
+
+
+@pytest.fixture(scope="module")
+def groups(small_memory, collected):
+    cfg = ScorerModelConfig()
+    train, val = load_groups(small_memory, collected, cfg, 0, 0.34)
+    return train, val
+
+
+@pytest.fixture(scope="module")
+def base_dir(groups, tmp_path_factory):
+    train, val = groups
+    cfg = ScorerModelConfig(local={"hidden": 32, "intermediate": 64, "layers": 1})
+    return build_local_model(tmp_path_factory.mktemp("base"), [p.text for g in train + val for p in g.prompts], cfg.local)
+
+
+def test_split_is_by_scene_and_pairs_index_items(groups):
+    train, val = groups
+    assert train and val and not {g.scene_id for g in train} & {g.scene_id for g in val}
+    for g in train + val:
+        assert len(g.prompts) == len(g.ref_ids) == len(g.srs)
+        assert all(g.srs[w] > g.srs[l] for w, l in g.pairs)
+        assert g.prompts[0].text.startswith("task ") and len(g.prompts[0].images) <= 3  # o_1 + 2 milestones
+
+
+def test_last_token_index_left_and_right():
+    mask = torch.tensor([[1, 1, 1, 0, 0], [0, 0, 1, 1, 1], [1, 1, 1, 1, 1]])
+    assert last_token_index(mask).tolist() == [2, 4, 4]
+
+
+def test_scores_identical_with_left_and_right_padding(groups, base_dir):
+    train, _ = groups
+    cfg = ScorerModelConfig(lora={"dropout": 0.0})
+    model, proc = build_scorer(str(base_dir), cfg)
+    model.eval()
+    prompts = train[0].prompts[:3] + [train[1].prompts[0]]
+    lengths = {len(p.text.split()) for p in prompts}
+    assert len(lengths) > 1  # padding really happens
+    right = model(**encode(proc, prompts, 4096))
+    proc.tokenizer.padding_side = "left"
+    left_batch = encode(proc, prompts, 4096)
+    proc.tokenizer.padding_side = "right"
+    assert (left_batch["attention_mask"][:, 0] == 0).any()
+    torch.testing.assert_close(model(**left_batch), right, atol=1e-5, rtol=1e-5)
+
+
+def test_pairwise_and_listwise_give_same_loss_and_gradients(groups, base_dir, small_memory, collected, tmp_path):
+    train, _ = groups
+    results = {}
+    for form in ("pairwise", "listwise"):
+        cfg = _train_cfg(small_memory, collected, tmp_path, optim={"loss": form, "center_rewards_coefficient": 0.01, "margin_scale": 0.5})
+        torch.manual_seed(0)
+        model, proc = build_scorer(str(base_dir), cfg.model)
+        loss, n = batch_loss(model, proc, train[:2], cfg)
+        loss.backward()
+        grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.requires_grad}
+        results[form] = (loss.detach(), grads, n)
+    (lp, gp, n_pair), (ll, gl, n_list) = results["pairwise"], results["listwise"]
+    torch.testing.assert_close(lp, ll, atol=1e-6, rtol=1e-5)
+    assert gp.keys() == gl.keys() and any("lora" in k for k in gp) and any("score_head" in k for k in gp)
+    for k in gp:
+        torch.testing.assert_close(gp[k], gl[k], atol=1e-6, rtol=1e-4)
+    assert n_list == sum(len(g.prompts) for g in train[:2]) < n_pair == 2 * sum(len(g.pairs) for g in train[:2])
+
+
+def test_saved_adapter_and_head_reload_to_identical_scores(groups, base_dir, tmp_path):
+    train, _ = groups
+    cfg = ScorerModelConfig(lora={"dropout": 0.0}, train_projector=True)
+    model, proc = build_scorer(str(base_dir), cfg)
+    with torch.no_grad():  # make the trained parts differ from init
+        for n, p in model.named_parameters():
+            if p.requires_grad:
+                p.add_(torch.randn_like(p) * 0.05)
+    model.eval()
+    batch = encode(proc, train[0].prompts, 4096)
+    before = model(**batch)
+    save_scorer(model, proc, tmp_path / "scorer", str(base_dir), cfg)
+    loaded, proc2, cfg2 = load_scorer(tmp_path / "scorer")
+    assert cfg2 == cfg
+    torch.testing.assert_close(loaded(**encode(proc2, train[0].prompts, 4096)), before, atol=0, rtol=0)
+
+
+def test_evaluate_metrics():
+    from mart_dist.retrieval.data import Group
+
+    g = Group("t", "s", ["a", "b", "c"], [1.0, 0.5, 0.0], [None] * 3, [(0, 1), (0, 2), (1, 2)])
+    m = evaluate([np.array([0.0, 1.0, -1.0])], [g], 0.5)
+    assert m["val_pair_acc"] == pytest.approx(2 / 3) and m["val_decisive_pairs"] == 3
+    assert m["val_top1_regret"] == pytest.approx(0.5)  # picks b (SR 0.5), best is 1.0
+
+
+def test_non_finite_loss_is_an_error():
+    _check_finite(torch.tensor(0.3), 1, 0, 0)
+    with pytest.raises(NonFiniteLoss, match="non-finite loss at epoch 2, step 5"):
+        _check_finite(torch.tensor(float("nan")), 1, 1, 5)
+
+
+def test_degenerate_pairs_fail_before_any_worker(small_memory, collected, tmp_path):
+    bad = tmp_path / "collect"
+    shutil.copytree(collected, bad)
+    schemas.write_table("pairs", [], bad / "pairs.parquet")
+    with pytest.raises(DataError, match="no preference pairs"):
+        train_retriever(_train_cfg(small_memory, bad, tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, collected, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", mlflow={"enabled": True, "tracking_uri": uri, "experiment": "r"},
+                     similarity_baseline=True)  # fmt: skip
+    s1 = train_retriever(cfg)
+    run_id = (tmp_path / "retriever" / "mlflow_run_id.txt").read_text()
+    assert s1["mlflow_run_id"] == run_id == (tmp_path / "retriever" / "scorer" / "mlflow_run_id.txt").read_text()
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    run = client.get_run(run_id)
+    assert run.data.params["optim.loss"] == "listwise" and run.data.params["distributed.num_workers"] == "2"
+    assert [m.step for m in client.get_metric_history(run_id, "val_decisive_acc")] == [0, 1]  # untrained, epoch 1
+    assert "text_sim_val_pair_acc" in run.data.metrics
+    arts = {a.path for a in client.list_artifacts(run_id, "scorer")}
+    assert {"scorer/adapter", "scorer/score_head.safetensors", "scorer/processor", "scorer/scorer.json"} <= arts
+    # rerun with more epochs: Ray Train resumes from the epoch-1 checkpoint, same MLflow run
+    s2 = train_retriever(cfg.model_copy(update={"optim": cfg.optim.model_copy(update={"epochs": 2})}))
+    assert s2["mlflow_run_id"] == run_id
+    assert [m.step for m in client.get_metric_history(run_id, "train_loss")] == [1, 2]  # epoch 1 not redone
+    assert s2["final"]["step"] == 2 * s1["final"]["step"]
+    loaded, _, _ = load_scorer(tmp_path / "retriever" / "scorer")
+    assert loaded is not None
+
+
+def test_deepspeed_zero2_training_on_cpu(ray_local, small_memory, collected, tmp_path):
+    pytest.importorskip("deepspeed")
+    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", distributed={"strategy": "deepspeed", "zero_stage": 2})
+    s = train_retriever(cfg)
+    assert s["final"]["epoch"] == 1 and np.isfinite(s["final"]["train_loss"])
+    assert (tmp_path / "retriever" / "scorer" / "score_head.safetensors").exists()
+    meta = json.loads((tmp_path / "retriever" / "scorer" / "scorer.json").read_text())
+    assert meta["model"]["backbone"] == "llava"
