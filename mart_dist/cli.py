@@ -12,6 +12,7 @@ from .config import (
     TrainRetrieverConfig,
     load_config,
 )
+from .errors import JobFailed
 from .schemas import SchemaError
 
 
@@ -67,10 +68,17 @@ def main(argv: list[str] | None = None) -> int:
     cls, run = JOBS[args.job]
     try:
         cfg = load_config(args.config, cls)
-        run(cfg)
-    except (ConfigError, SchemaError, ValueError) as e:
+    except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    try:
+        run(cfg)
+    except (SchemaError, ValueError) as e:  # bad input data: named file, field, value
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except JobFailed as e:  # a job that started and failed (its message says what was kept)
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

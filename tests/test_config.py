@@ -59,3 +59,17 @@ def test_job_entry_point_exit_code(tmp_path):
     path = _write(tmp_path, "output_dir: x\nunknown_key: 1\n")
     r = subprocess.run([sys.executable, "jobs/build_memory.py", "--config", str(path)], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown_key" in r.stderr
+
+
+def test_every_shipped_config_is_valid():
+    """Each configs/*.yaml validates against its job's config class (the 7B one included)."""
+    from pathlib import Path
+
+    from mart_dist.cli import JOBS
+
+    by_prefix = {name.replace("-", "_"): cls for name, (cls, _) in JOBS.items()}
+    files = sorted(Path("configs").glob("*.yaml"))
+    assert len(files) >= 5
+    for f in files:
+        cls = next(c for prefix, c in by_prefix.items() if f.stem.startswith(prefix))
+        load_config(f, cls)

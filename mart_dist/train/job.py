@@ -18,12 +18,17 @@ from pathlib import Path
 import numpy as np
 
 from ..config import TrainRetrieverConfig
+from ..errors import JobFailed
 from ..retrieval.data import DataError, load_groups
 from ..retrieval.prompting import load_template
 from ..tracking import flatten, tracking_uri
 from .loop import evaluate
 
 RUN_ID_FILE = "mlflow_run_id.txt"
+
+
+class TrainingFailed(JobFailed):
+    """A worker failed (a non-finite loss, a bad batch...); checkpoints so far are kept."""
 
 
 def base_model_path(cfg: TrainRetrieverConfig, texts: list[str]) -> str:
@@ -105,7 +110,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     try:
         result = trainer.fit()
     except Exception as e:  # Ray wraps worker errors; name the cause
-        raise RuntimeError(f"training failed: {_root_cause(e)} (checkpoints kept in {out / 'ray_train'})") from None
+        raise TrainingFailed(f"training failed: {_root_cause(e)} (checkpoints kept in {out / 'ray_train'})") from None
     final = out / "scorer"
     if final.exists():
         shutil.rmtree(final)
