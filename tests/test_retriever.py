@@ -176,3 +176,18 @@ def test_deepspeed_zero2_training_on_cpu(ray_local, small_memory, collected, tmp
     assert (tmp_path / "retriever" / "scorer" / "score_head.safetensors").exists()
     meta = json.loads((tmp_path / "retriever" / "scorer" / "scorer.json").read_text())
     assert meta["model"]["backbone"] == "llava"
+
+
+def test_exploding_training_stops_with_a_clear_error(ray_local, small_memory, collected, tmp_path):
+    from mart_dist.train.job import TrainingFailed
+
+    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", optim={"lr": 1e30, "epochs": 2, "tasks_per_batch": 1},
+                     distributed={"num_workers": 1, "cpus_per_worker": 1})  # fmt: skip
+    with pytest.raises(TrainingFailed, match=r"NonFiniteLoss: non-finite loss at epoch (\d+)") as e:
+        train_retriever(cfg)
+    import re
+
+    failed_epoch = int(re.search(r"epoch (\d+)", str(e.value)).group(1))
+    ckpts = sorted((tmp_path / "retriever" / "ray_train").rglob("train_state.pt"))
+    if failed_epoch > 1:  # the epochs before the blow-up left their checkpoints
+        assert ckpts and torch.load(ckpts[-1], weights_only=False)["epoch"] == failed_epoch - 1
