@@ -191,3 +191,14 @@ def test_exploding_training_stops_with_a_clear_error(ray_local, small_memory, co
     ckpts = sorted((tmp_path / "retriever" / "ray_train").rglob("train_state.pt"))
     if failed_epoch > 1:  # the epochs before the blow-up left their checkpoints
         assert ckpts and torch.load(ckpts[-1], weights_only=False)["epoch"] == failed_epoch - 1
+
+
+def test_trap_pairs_are_same_scene_vs_other_scene_same_instruction():
+    from mart_dist.retrieval.data import Group
+
+    g = Group("t", "s1", ["own", "trap", "other"], [1.0, 0.0, 0.5], [None] * 3, [(0, 1), (0, 2), (2, 1)],
+              instruction="go to the red ball", ref_instructions=["go to the red ball", "go to the red ball", "open the door"],
+              ref_scenes=["s1", "s2", "s1"])  # fmt: skip
+    assert g.trap_pairs() == [True, False, True]
+    m = evaluate([np.array([0.0, 1.0, 0.5])], [g], 0.5)  # ranks the trap first
+    assert m["val_trap_acc"] == 0.0 and m["val_trap_pairs"] == 2 and m["val_pair_acc"] == 0.0

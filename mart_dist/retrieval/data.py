@@ -35,9 +35,21 @@ class Group:
     pairs: list[tuple[int, int]] = field(default_factory=list)  # (chosen, rejected) item indices
     instruction: str = ""
     ref_instructions: list[str] = field(default_factory=list)
+    ref_scenes: list[str] = field(default_factory=list)
 
     def margins(self) -> list[float]:
         return [self.srs[w] - self.srs[l] for w, l in self.pairs]
+
+    def is_trap(self, i: int) -> bool:
+        """Reference i comes from another scene but has this task's instruction (text similarity's trap)."""
+        return self.ref_scenes[i] != self.scene_id and self.ref_instructions[i] == self.instruction
+
+    def trap_pairs(self) -> list[bool]:
+        """Pairs of a same-scene reference against a trap reference."""
+        return [
+            (self.is_trap(w) and self.ref_scenes[l] == self.scene_id) or (self.is_trap(l) and self.ref_scenes[w] == self.scene_id)
+            for w, l in self.pairs
+        ]
 
 
 def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int, val_fraction: float,
@@ -71,6 +83,7 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
                 task_id, task.scene_id, [r["reference_id"] for r in refs], [r["sr"] for r in refs], prompts,
                 [(index[p["chosen_id"]], index[p["rejected_id"]]) for p in pairs_by_task[task_id]],
                 task.instruction, [memory[r["reference_id"]].instruction for r in refs],
+                [memory[r["reference_id"]].scene_id for r in refs],
             )
         )  # fmt: skip
     scenes = sorted({g.scene_id for g in groups})

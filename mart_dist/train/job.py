@@ -156,7 +156,7 @@ def _history(run: dict | None) -> dict[str, list[tuple[int, float]]]:
     from mlflow import MlflowClient
 
     client = MlflowClient(run["uri"])
-    keys = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "items_per_s")
+    keys = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "val_trap_acc", "items_per_s")
     return {k: sorted((m.step, m.value) for m in client.get_metric_history(run["run_id"], k)) for k in keys}
 
 
@@ -194,19 +194,19 @@ def format_summary(summary: dict) -> str:
     lines = [f"train tasks {summary['train_tasks']}, validation tasks {summary['val_tasks']} (unseen scenes)"]
     h = summary.get("history", {})
     if h.get("val_decisive_acc"):
-        lines.append(f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7}")
+        lines.append(f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7} {'trap':>6}")
         rows = {k: dict(v) for k, v in h.items()}
         for ep in sorted(rows["val_decisive_acc"]):
             lines.append(
                 f"{ep:>5} {rows['train_loss'].get(ep, float('nan')):>10.4f} {rows['val_bt_loss'].get(ep, float('nan')):>9.4f} "
                 f"{rows['val_pair_acc'].get(ep, float('nan')):>9.3f} {rows['val_decisive_acc'][ep]:>9.3f} "
-                f"{rows['val_top1_regret'].get(ep, float('nan')):>7.3f}"
+                f"{rows['val_top1_regret'].get(ep, float('nan')):>7.3f} {rows['val_trap_acc'].get(ep, float('nan')):>6.3f}"
             )
     b = summary.get("text_similarity") or {}
     if b:
         lines.append(
             f"text similarity (MiniLM cosine): pair acc {b['val_pair_acc']:.3f}, decisive {b['val_decisive_acc']:.3f}, "
-            f"regret {b['val_top1_regret']:.3f}"
+            f"regret {b['val_top1_regret']:.3f}, trap {b['val_trap_acc']:.3f}"
         )
     if "mlflow_run_id" in summary:
         lines.append(f"MLflow run {summary['mlflow_run_id']}")

@@ -33,11 +33,13 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
     """Validation BT loss, pairwise accuracy (all / decisive pairs) and top-1 regret.
 
     Top-1 regret of a task = max SR over its references - SR of the top-scored reference.
-    A tie in score counts as half right.
+    A tie in score counts as half right. ``val_trap_acc`` is the accuracy on pairs of a
+    same-scene reference against an other-scene reference with the task's own instruction.
     """
-    losses, right, dec_right, dec_n, regrets = [], [], [], 0, []
+    losses, right, dec_right, dec_n, regrets, trap_right = [], [], [], 0, [], []
     for s, g in zip(scores, groups):
-        for (w, l_), m in zip(g.pairs, g.margins()):
+        traps = g.trap_pairs() if g.ref_scenes else [False] * len(g.pairs)
+        for (w, l_), m, trap in zip(g.pairs, g.margins(), traps):
             d = float(s[w] - s[l_])
             losses.append(float(np.logaddexp(0.0, -d)))
             ok = 1.0 if d > 0 else 0.5 if d == 0 else 0.0
@@ -45,6 +47,8 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
             if m >= decisive_margin - 1e-9:
                 dec_right.append(ok)
                 dec_n += 1
+            if trap:
+                trap_right.append(ok)
         regrets.append(max(g.srs) - g.srs[int(np.argmax(s))])
     return {
         "val_bt_loss": float(np.mean(losses)),
@@ -53,6 +57,9 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
         "val_top1_regret": float(np.mean(regrets)),
         "val_pairs": float(len(right)),
         "val_decisive_pairs": float(dec_n),
+        # pairs of a same-scene reference vs another scene's reference with the same instruction
+        "val_trap_acc": float(np.mean(trap_right)) if trap_right else float("nan"),
+        "val_trap_pairs": float(len(trap_right)),
     }
 
 
