@@ -9,6 +9,7 @@ from .config import (
     CollectConfig,
     ConfigError,
     ReferenceEffectConfig,
+    SweepConfig,
     TrainRetrieverConfig,
     load_config,
 )
@@ -52,7 +53,14 @@ def _train_retriever(cfg: TrainRetrieverConfig) -> None:
     print(format_summary(summary))
 
 
+def _sweep_retriever(cfg: SweepConfig) -> None:
+    from .train.sweep import format_table, run_sweep
+
+    print(format_table(run_sweep(cfg)))
+
+
 JOBS = {
+    "sweep-retriever": (SweepConfig, _sweep_retriever),
     "train-retriever": (TrainRetrieverConfig, _train_retriever),
     "collect-preferences": (CollectConfig, _collect_preferences),
     "build-memory": (BuildMemoryConfig, _build_memory),

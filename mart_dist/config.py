@@ -250,6 +250,19 @@ class TrainRetrieverConfig(_Strict):
     similarity_baseline: bool = True  # also score validation with MiniLM text cosine
 
 
+class Experiment(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    overrides: dict = {}
+
+
+class SweepConfig(_Strict):
+    """Job ``sweep-retriever``: one base train-retriever config, a list of named overrides."""
+
+    base: Path
+    output_dir: Path
+    experiments: list[Experiment] = Field(min_length=1)
+
+
 C = TypeVar("C", bound=BaseModel)
 
 

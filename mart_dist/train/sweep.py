@@ -1,0 +1,74 @@
+"""Job ``sweep-retriever``: several trainings from one base config, summarised in one table.
+
+Each experiment is the base ``train-retriever`` config with nested overrides, trained into
+``<output_dir>/<name>`` and tracked as its own MLflow run; the table (``sweep.md``, printed)
+lists configuration, data size, steps, minutes and the final validation metrics.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ..config import SweepConfig, TrainRetrieverConfig, load_config
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def run_sweep(cfg: SweepConfig) -> list[dict[str, Any]]:
+    from .job import train_retriever
+
+    base = load_config(cfg.base, TrainRetrieverConfig).model_dump(mode="json")
+    rows = []
+    for exp in cfg.experiments:
+        raw = _merge(base, exp.overrides)
+        raw["output_dir"] = str(Path(cfg.output_dir) / exp.name)
+        raw["mlflow"] = {**raw.get("mlflow", {}), "run_name": exp.name}
+        tcfg = TrainRetrieverConfig.model_validate(raw)
+        start = time.monotonic()
+        summary = train_retriever(tcfg)
+        final = summary["final"]
+        rows.append(
+            {
+                "name": exp.name,
+                "overrides": json.dumps(exp.overrides, separators=(",", ":")),
+                "train_tasks": summary["train_tasks"],
+                "val_tasks": summary["val_tasks"],
+                "epochs": final["epoch"],
+                "steps": final["step"],
+                "minutes": (time.monotonic() - start) / 60,
+                "decisive_acc": final["val_decisive_acc"],
+                "pair_acc": final["val_pair_acc"],
+                "top1_regret": final["val_top1_regret"],
+                "trap_acc": final.get("val_trap_acc", float("nan")),
+                "text_sim_regret": summary["text_similarity"].get("val_top1_regret", float("nan")),
+                "text_sim_trap_acc": summary["text_similarity"].get("val_trap_acc", float("nan")),
+            }
+        )
+        (Path(cfg.output_dir) / "sweep.md").write_text(format_table(rows))
+    return rows
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = "| experiment | overrides | train/val tasks | epochs | steps | min | decisive acc | pair acc | top-1 regret | trap acc |"
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        lines.append(
+            f"| {r['name']} | `{r['overrides']}` | {r['train_tasks']}/{r['val_tasks']} | {r['epochs']} | {r['steps']} | "
+            f"{r['minutes']:.1f} | {r['decisive_acc']:.3f} | {r['pair_acc']:.3f} | {r['top1_regret']:.3f} | {r['trap_acc']:.3f} |"
+        )
+    if rows:
+        r = rows[0]
+        lines.append(f"\ntext similarity (MiniLM cosine) on the same validation: top-1 regret {r['text_sim_regret']:.3f}, "
+                     f"trap acc {r['text_sim_trap_acc']:.3f}")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
