@@ -2,7 +2,9 @@
 
 A template file holds a header and, after a ``--- milestone ---`` line, the block repeated for
 each milestone. Fields: ``{task}``, ``{ref_task}``, ``{feedback}``, ``{objects}`` (the object IDs
-a feedback names, a compact stand-in for it), ``{image}`` (the image placeholder), and per
+a feedback names, a compact stand-in for it), ``{task_fused}``/``{ref_task_fused}`` (instructions with each
+object name fused into one word, ``red_ball``), ``{objects_plain}`` (the IDs without their
+numbers), ``{image}`` (the image placeholder), and per
 milestone ``{index}``, ``{description}``, ``{kind}``, ``{actions}``. Images come in prompt order:
 the current observation, then one per milestone that has an image slot left
 (``max_milestone_images``); later milestones keep their text without an image.
@@ -46,9 +48,19 @@ def load_template(name_or_path: str) -> Template:
     return Template(path.stem, header.strip(), block.strip())
 
 
-def objects_in(feedback: str) -> str:
-    """The object IDs named in a feedback text, in order, without repeats."""
-    return " ".join(dict.fromkeys(m.replace(" ", "_") for m in _OBJECT_ID.findall(feedback.lower())))
+_NAME = re.compile(r"\b(?:the )?([a-z]+) (ball|box|key|door)\b")
+
+
+def fuse(instruction: str) -> str:
+    """'go to the red ball, then open the grey door' -> 'go to red_ball , then open grey_door'."""
+    return _NAME.sub(r"\1_\2", instruction.lower()).replace(",", " ,")
+
+
+def objects_in(feedback: str, numbered: bool = True) -> str:
+    """The object IDs named in a feedback text, in order, without repeats (``red_ball_1``, or
+    ``red_ball`` when not ``numbered``)."""
+    ids = (m if numbered else m.rsplit(" ", 1)[0] for m in _OBJECT_ID.findall(feedback.lower()))
+    return " ".join(dict.fromkeys(i.replace(" ", "_") for i in ids))
 
 
 @dataclass
@@ -76,11 +88,13 @@ def render(
         blocks.append(
             template.milestone.format(
                 index=i, description=m.description, kind=m.kind.replace("+", " "), feedback=m.feedback,
-                objects=objects_in(m.feedback), actions=m.actions, image=IMAGE_TOKEN if use else "",
+                objects=objects_in(m.feedback), objects_plain=objects_in(m.feedback, numbered=False),
+                actions=m.actions, image=IMAGE_TOKEN if use else "",
             )
         )  # fmt: skip
     text = template.header.format(
-        task=task, ref_task=ref_task, feedback=feedback, objects=objects_in(feedback),
+        task=task, ref_task=ref_task, task_fused=fuse(task), ref_task_fused=fuse(ref_task),
+        feedback=feedback, objects=objects_in(feedback), objects_plain=objects_in(feedback, numbered=False),
         image=IMAGE_TOKEN if image is not None else "", milestones="\n".join(blocks),
     )  # fmt: skip
     return Prompt(re.sub(r"[ \t]+", " ", text), images)
