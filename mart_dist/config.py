@@ -118,7 +118,7 @@ class PlanConfig(_Strict):
 
     references_per_task: int = Field(8, ge=2, le=256)  # K
     repeats: int = Field(4, ge=1, le=1000)  # R
-    strategy: Literal["uniform", "stratified"] = "stratified"
+    strategy: Literal["uniform", "stratified", "stratified_similar"] = "stratified"
     same_scene_fraction: float = Field(0.5, ge=0, le=1)  # stratified: share of same-scene references
     seed: int = 0
     max_tasks: int | None = Field(None, ge=1)

@@ -204,3 +204,17 @@ def test_guarded_env_times_out_a_hang_and_restarts(small_memory, in_thread):
     assert result["mode"] == ("thread" if in_thread else "alarm")
     assert "did not return within 0.5 s" in result["error"] and result["waited"] < 5
     assert result["after"] == [True] * 5
+
+
+def test_stratified_similar_takes_the_most_similar_other_scene_instructions(small_memory):
+    import difflib
+
+    _, tasks, memory = load_inputs(_cfg(small_memory, "x"))
+    cfg = PlanConfig(references_per_task=6, repeats=1, strategy="stratified_similar")
+    by_id = {t.traj_id: t for t in memory}
+    for task in tasks:
+        refs = {e.reference_id for e in make_plan([task], memory, cfg)} - {None}
+        other = [t for t in memory if t.scene_id != task.scene_id]
+        best = max(difflib.SequenceMatcher(None, t.instruction, task.instruction).ratio() for t in other)
+        got = max(difflib.SequenceMatcher(None, by_id[r].instruction, task.instruction).ratio() for r in refs if by_id[r].scene_id != task.scene_id)
+        assert got == best

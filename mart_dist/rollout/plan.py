@@ -7,6 +7,7 @@ between references are then not blurred by different start poses.
 """
 from __future__ import annotations
 
+import difflib
 import hashlib
 from dataclasses import dataclass
 
@@ -36,7 +37,9 @@ def choose_references(task: Task, memory: list[Trajectory], cfg: PlanConfig) -> 
 
     uniform: K drawn uniformly from the memory. stratified: round(K * same_scene_fraction) from the
     task's own scene (as many as exist), the rest from other scenes, so that the success rates of a
-    task's references differ and yield preference pairs.
+    task's references differ and yield preference pairs. stratified_similar: as stratified, but half
+    of the other-scene references are those whose instruction is most similar to the task's (the
+    references text similarity would pick: the pairs that teach scene identity).
     """
     k = min(cfg.references_per_task, len(memory))
     rng = np.random.default_rng(stable_seed(cfg.seed, "references", task.task_id))
@@ -49,7 +52,14 @@ def choose_references(task: Task, memory: list[Trajectory], cfg: PlanConfig) -> 
     n_other = min(len(other), k - n_same)
     n_same = min(len(same), k - n_other)  # top up from the same scene when other scenes run short
     picked = rng.choice(same, size=n_same, replace=False).tolist() if n_same else []
-    picked += rng.choice(other, size=n_other, replace=False).tolist() if n_other else []
+    if cfg.strategy == "stratified_similar" and n_other:
+        by_id = {t.traj_id: t for t in memory}
+        ratio = lambda i: difflib.SequenceMatcher(None, by_id[i].instruction, task.instruction).ratio()  # noqa: E731
+        similar = sorted(other, key=lambda i: (-ratio(i), i))[: n_other // 2]
+        rest = [i for i in other if i not in similar]
+        picked += similar + rng.choice(rest, size=n_other - len(similar), replace=False).tolist()
+    elif n_other:
+        picked += rng.choice(other, size=n_other, replace=False).tolist()
     return sorted(picked)
 
 
