@@ -87,6 +87,10 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():
             p.requires_grad_(cfg.train_projector)
+    if not cfg.use_images:  # text-only prompts never reach the vision side: nothing to train there
+        inner = _inner(scorer.backbone)
+        for p in [*inner.vision_tower.parameters(), *inner.multi_modal_projector.parameters()]:
+            p.requires_grad_(False)
     return scorer, processor
 
 
