@@ -42,12 +42,12 @@ def run_sweep(cfg: SweepConfig) -> list[dict[str, Any]]:
                 "overrides": json.dumps(exp.overrides, separators=(",", ":")),
                 "train_tasks": summary["train_tasks"],
                 "val_tasks": summary["val_tasks"],
-                "epochs": final["epoch"],
-                "steps": final["step"],
+                "epochs": final.get("epoch"),
+                "steps": final.get("step"),
                 "minutes": (time.monotonic() - start) / 60,
-                "decisive_acc": final["val_decisive_acc"],
-                "pair_acc": final["val_pair_acc"],
-                "top1_regret": final["val_top1_regret"],
+                "decisive_acc": final.get("val_decisive_acc"),
+                "pair_acc": final.get("val_pair_acc"),
+                "top1_regret": final.get("val_top1_regret"),
                 "trap_acc": final.get("val_trap_acc", float("nan")),
                 "text_sim_regret": summary["text_similarity"].get("val_top1_regret", float("nan")),
                 "text_sim_trap_acc": summary["text_similarity"].get("val_trap_acc", float("nan")),
@@ -57,18 +57,22 @@ def run_sweep(cfg: SweepConfig) -> list[dict[str, Any]]:
     return rows
 
 
+def _f(v: Any, spec: str = ".3f") -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
 def format_table(rows: list[dict[str, Any]]) -> str:
     head = "| experiment | overrides | train/val tasks | epochs | steps | min | decisive acc | pair acc | top-1 regret | trap acc |"
     lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(
             f"| {r['name']} | `{r['overrides']}` | {r['train_tasks']}/{r['val_tasks']} | {r['epochs']} | {r['steps']} | "
-            f"{r['minutes']:.1f} | {r['decisive_acc']:.3f} | {r['pair_acc']:.3f} | {r['top1_regret']:.3f} | {r['trap_acc']:.3f} |"
+            f"{r['minutes']:.1f} | {_f(r['decisive_acc'])} | {_f(r['pair_acc'])} | {_f(r['top1_regret'])} | {_f(r['trap_acc'])} |"
         )
     if rows:
         r = rows[0]
-        lines.append(f"\ntext similarity (MiniLM cosine) on the same validation: top-1 regret {r['text_sim_regret']:.3f}, "
-                     f"trap acc {r['text_sim_trap_acc']:.3f}")  # fmt: skip
+        lines.append(f"\ntext similarity (MiniLM cosine) on the same validation: top-1 regret {_f(r['text_sim_regret'])}, "
+                     f"trap acc {_f(r['text_sim_trap_acc'])}")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
