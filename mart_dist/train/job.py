@@ -117,12 +117,12 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     with result.checkpoint.as_directory() as ckpt:
         shutil.copytree(Path(ckpt) / "scorer", final)
     history = _history(run)
-    final = dict(result.metrics or {})
+    last = dict(result.metrics or {})
     # a rerun of a finished training reports nothing new: the run's own history has the last epoch
-    final.update({k: pts[-1][1] for k, pts in history.items() if pts})
+    last.update({k: pts[-1][1] for k, pts in history.items() if pts})
     if history.get("val_decisive_acc"):
-        final["epoch"] = history["val_decisive_acc"][-1][0]
-    summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": final, "text_similarity": baseline}
+        last["epoch"] = history["val_decisive_acc"][-1][0]
+    summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": last, "text_similarity": baseline}
     if run:
         (final / RUN_ID_FILE).write_text(run["run_id"])
         summary["mlflow_run_id"] = run["run_id"]
