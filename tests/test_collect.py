@@ -11,7 +11,7 @@ import yaml
 from mart_dist import schemas
 from mart_dist.config import CollectConfig, FaultInjection, PlanConfig
 from mart_dist.preferences import preference_pairs, sr_table
-from mart_dist.records import Task, Trajectory
+from mart_dist.records import Task
 from mart_dist.rollout.collect import PlanMismatch, collect_preferences, load_inputs
 from mart_dist.rollout.plan import make_plan
 

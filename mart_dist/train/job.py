@@ -15,8 +15,6 @@ import math
 import shutil
 from pathlib import Path
 
-import numpy as np
-
 from ..config import TrainRetrieverConfig
 from ..errors import JobFailed
 from ..retrieval.data import DataError, load_groups

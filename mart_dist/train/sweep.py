@@ -11,8 +11,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from ..config import SweepConfig, TrainRetrieverConfig, load_config
 
 
