@@ -56,3 +56,14 @@ def mlflow_run(cfg: MlflowConfig, run_root: Path, params: dict[str, Any], defaul
         for i in range(0, len(items), 100):  # log_params takes batches of at most 100
             mlflow.log_params(dict(items[i : i + 100]))
         yield run
+
+
+def metric_batch(metrics: dict[str, Any], step: int) -> list:
+    """MLflow ``Metric`` entities for the finite numbers in ``metrics`` (for ``log_batch``)."""
+    import math
+    import time
+
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    return [Metric(k, float(v), now, step) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)]

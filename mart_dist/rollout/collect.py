@@ -33,7 +33,7 @@ from ..ray_runtime import actor_count, actor_options, init_ray
 from ..records import Task, Trajectory
 from ..tracking import mlflow_run
 from .plan import PlannedEpisode, make_plan
-from .worker import POLICY_NAME, RolloutWorker
+from .worker import RolloutWorker, episode_row
 
 FLUSH_SECONDS = 30.0
 
@@ -232,12 +232,7 @@ def _run(cfg, manifest, tasks, memory, todo, out, planned, skipped) -> tuple[int
 
 def _infra_row(ep: PlannedEpisode, tasks: list[Task], env: str, error: str) -> dict:
     n_sub = next(len(t.subtasks) for t in tasks if t.task_id == ep.task_id)
-    return {
-        "episode_id": ep.episode_id, "task_id": ep.task_id, "subtask_index": None, "reference_id": ep.reference_id,
-        "repeat": ep.repeat, "seed": ep.seed, "status": INFRA, "success": False, "subtask_successes": [False] * n_sub,
-        "steps": 0, "actions": [], "feedback": [], "start_image": None, "images": None, "policy": POLICY_NAME, "env": env,
-        "attempts": 0, "error": error, "wall_time_s": 0.0, "worker_id": "driver",
-    }  # fmt: skip
+    return episode_row(ep, n_sub, INFRA, None, 0, error, 0.0, "driver", env)
 
 
 def _summarise(rows: list[dict], stats: RunStats) -> CollectSummary:

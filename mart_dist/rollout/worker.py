@@ -80,28 +80,37 @@ class RolloutWorker:
         return self._row(ep, task, "infra_error", None, self.cfg.faults.max_attempts, "; ".join(errors), start, [])
 
     def _row(self, ep, task, status, result, attempts, error, start, frames) -> dict[str, Any]:
-        return {
-            "episode_id": ep.episode_id,
-            "task_id": ep.task_id,
-            "subtask_index": None,
-            "reference_id": ep.reference_id,
-            "repeat": ep.repeat,
-            "seed": ep.seed,
-            "status": status,
-            "success": bool(result and result.success),
-            "subtask_successes": list(result.subtask_successes) if result else [False] * len(task.subtasks),
-            "steps": result.steps if result else 0,
-            "actions": result.actions if result else [],
-            "feedback": result.feedback if result else [],
-            "start_image": encode_png(frames[0]) if frames else None,
-            "images": [encode_png(f) for f in frames] if self.cfg.store_images and result else None,
-            "policy": POLICY_NAME,
-            "env": self.env_name,
-            "attempts": attempts,
-            "error": error,
-            "wall_time_s": time.monotonic() - start,
-            "worker_id": self.worker_id,
-        }
+        return episode_row(
+            ep, len(task.subtasks), status, result, attempts, error, time.monotonic() - start, self.worker_id,
+            self.env_name, frames, self.cfg.store_images,
+        )  # fmt: skip
+
+
+def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attempts: int, error: str | None,
+                wall_time_s: float, worker_id: str, env: str, frames=(), store_images: bool = False) -> dict[str, Any]:  # fmt: skip
+    """One row of the episodes table; ``result`` None is an episode with no outcome (infra_error)."""
+    return {
+        "episode_id": ep.episode_id,
+        "task_id": ep.task_id,
+        "subtask_index": None,
+        "reference_id": ep.reference_id,
+        "repeat": ep.repeat,
+        "seed": ep.seed,
+        "status": status,
+        "success": bool(result and result.success),
+        "subtask_successes": list(result.subtask_successes) if result else [False] * n_subtasks,
+        "steps": result.steps if result else 0,
+        "actions": result.actions if result else [],
+        "feedback": result.feedback if result else [],
+        "start_image": encode_png(frames[0]) if frames else None,
+        "images": [encode_png(f) for f in frames] if store_images and result else None,
+        "policy": POLICY_NAME,
+        "env": env,
+        "attempts": attempts,
+        "error": error,
+        "wall_time_s": wall_time_s,
+        "worker_id": worker_id,
+    }
 
 
 class _Recorder:

@@ -11,7 +11,6 @@ Layout of ``output_dir``::
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from ..config import TrainRetrieverConfig
 from ..errors import JobFailed
 from ..retrieval.data import DataError, load_groups
 from ..retrieval.prompting import load_template
-from ..tracking import flatten, tracking_uri
+from ..tracking import flatten, metric_batch, tracking_uri
 from .loop import evaluate
 
 RUN_ID_FILE = "mlflow_run_id.txt"
@@ -93,7 +92,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     if run and baseline:
         from mlflow import MlflowClient
 
-        MlflowClient(run["uri"]).log_batch(run["run_id"], metrics=_metrics({f"text_sim_{k}": v for k, v in baseline.items()}))
+        MlflowClient(run["uri"]).log_batch(run["run_id"], metrics=metric_batch({f"text_sim_{k}": v for k, v in baseline.items()}, 0))
     from ..ray_runtime import init_ray
 
     init_ray(cfg.ray)
@@ -142,15 +141,6 @@ def _train_loop_entry(config):
     from .loop import train_loop
 
     train_loop(config)
-
-
-def _metrics(d: dict[str, float]):
-    import time
-
-    from mlflow.entities import Metric
-
-    now = int(time.time() * 1000)
-    return [Metric(k, float(v), now, 0) for k, v in d.items() if isinstance(v, (int, float)) and math.isfinite(v)]
 
 
 def _history(run: dict | None) -> dict[str, list[tuple[int, float]]]:
