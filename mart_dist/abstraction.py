@@ -89,6 +89,25 @@ class MilestoneAbstractor:
         return milestones
 
 
+class FullTrajectory:
+    """No abstraction (the paper's "w/o Abstraction" ablation): every step of the reference is a milestone."""
+
+    name = "full"
+
+    def __call__(self, trajectory: Trajectory, current_task: Task) -> list[Milestone]:
+        steps = trajectory.steps
+        return [
+            Milestone(
+                description=f"Step {s.index}", step_index=s.index, feedback=s.feedback, actions=s.action,
+                kind="step", metadata=json.dumps(_pose_and_objects(s.meta), sort_keys=True),
+            )
+            for s in steps
+        ]  # fmt: skip
+
+
+ABSTRACTORS: dict[str, Abstractor] = {"abstraction": MilestoneAbstractor(), "full": FullTrajectory()}
+
+
 def _pose_and_objects(meta: dict) -> dict:
     return {k: meta[k] for k in ("agent", "room", "visible", "carrying") if k in meta}
 

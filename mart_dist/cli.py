@@ -1,13 +1,20 @@
-"""``mart <job> --config configs/<job>.yaml``: every job validates its config before any work."""
+"""``mart <job> --config configs/<job>.yaml``: every job validates its config before any work.
+
+``mart pipeline`` runs every stage (``--preset smoke`` reads configs/pipeline_smoke.yaml,
+``--fresh`` starts over); ``mart ui`` serves the MLflow UI of a run folder on 127.0.0.1.
+"""
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
+from pathlib import Path
 
 from .config import (
     BuildMemoryConfig,
     CollectConfig,
     ConfigError,
+    EvaluateConfig,
     ReferenceEffectConfig,
     SweepConfig,
     TrainRetrieverConfig,
@@ -59,21 +66,77 @@ def _sweep_retriever(cfg: SweepConfig) -> None:
     print(format_table(run_sweep(cfg)))
 
 
+def _evaluate(cfg: EvaluateConfig) -> None:
+    from .evaluation import evaluate
+
+    evaluate(cfg)
+    _print_evaluation(cfg.output_dir)
+
+
+def _print_evaluation(out: Path) -> None:
+    out = Path(out)
+    print(f"\nresults on unseen tasks ({out / 'results.json'}):")
+    print((out / "results.md").read_text())
+    print(f"plots: {out / 'sr_by_method.png'}, {out / 'figure2.png'}")
+
+
+def _pipeline(cfg, fresh: bool = False) -> None:
+    from .pipeline import run_pipeline
+
+    summary = run_pipeline(cfg, fresh=fresh)
+    print("\nstage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in summary["timings"].items()))
+    _print_evaluation(summary["evaluation_dir"])
+    root = Path(cfg.output_dir)
+    print(f"MLflow runs (one per stage) in {root / 'mlflow.db'}; open the UI with: mart ui --root {root}")
+
+
+def ui(root: Path, port: int) -> int:
+    """The MLflow UI on 127.0.0.1 against ``root``'s tracking store (sqlite + artifact folder)."""
+    store = root / "mlflow.db"
+    if not store.exists():
+        print(f"error: {store}: no MLflow store here (run a job with mlflow enabled first)", file=sys.stderr)
+        return 2
+    uri = f"sqlite:///{store.resolve()}"
+    print(f"MLflow UI: http://127.0.0.1:{port}  (store {uri}; Ctrl-C stops it)", flush=True)
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)]
+    try:
+        return subprocess.call(cmd)
+    except KeyboardInterrupt:
+        return 0
+
+
 JOBS = {
     "sweep-retriever": (SweepConfig, _sweep_retriever),
     "train-retriever": (TrainRetrieverConfig, _train_retriever),
     "collect-preferences": (CollectConfig, _collect_preferences),
     "build-memory": (BuildMemoryConfig, _build_memory),
     "reference-effect": (ReferenceEffectConfig, _reference_effect),
+    "evaluate": (EvaluateConfig, _evaluate),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mart", description=__doc__)
-    parser.add_argument("job", choices=sorted(JOBS))
-    parser.add_argument("--config", required=True, help="YAML config of the job")
+    from .pipeline import PipelineConfig
+
+    parser = argparse.ArgumentParser(prog="mart", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("job", choices=sorted([*JOBS, "pipeline", "ui"]))
+    parser.add_argument("--config", help="YAML config of the job (pipeline: default configs/pipeline.yaml)")
+    parser.add_argument("--preset", help="pipeline: configs/pipeline_<preset>.yaml")
+    parser.add_argument("--fresh", action="store_true", help="pipeline: delete its output folder and start over")
+    parser.add_argument("--root", type=Path, default=Path("runs/pipeline"), help="ui: the run folder holding mlflow.db")
+    parser.add_argument("--port", type=int, default=5000, help="ui: port on 127.0.0.1")
     args = parser.parse_args(argv)
-    cls, run = JOBS[args.job]
+    if args.job == "ui":
+        return ui(args.root, args.port)
+    if args.job == "pipeline":
+        cls, run = PipelineConfig, lambda c: _pipeline(c, args.fresh)
+        if args.preset and args.config:
+            parser.error("give --config or --preset, not both")
+        args.config = args.config or (f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
+    else:
+        if not args.config:
+            parser.error(f"{args.job} needs --config")
+        cls, run = JOBS[args.job]
     try:
         cfg = load_config(args.config, cls)
     except ConfigError as e:

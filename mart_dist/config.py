@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 
 class ConfigError(ValueError):
@@ -261,6 +261,59 @@ class SweepConfig(_Strict):
     base: Path
     output_dir: Path
     experiments: list[Experiment] = Field(min_length=1)
+
+
+METHODS = ("PA", "LP", "SL", "RAP", "MART", "Sim+FTM", "MART w/o Abstraction", "Oracle")
+
+
+class RapConfig(_Strict):
+    """RAP's per-modality similarity: text_weight * text cosine + image_weight * image cosine."""
+
+    text_weight: float = Field(0.5, ge=0)
+    image_weight: float = Field(0.5, ge=0)
+    image_encoder: Literal["colour_histogram", "clip"] = "colour_histogram"
+    clip_model: str | None = None  # hub id or dir of a CLIP vision tower, for image_encoder: clip
+
+    @model_validator(mode="after")
+    def _clip_needs_weights(self):
+        if self.image_encoder == "clip" and not self.clip_model:
+            raise ValueError("image_encoder 'clip' needs clip_model (e.g. openai/clip-vit-large-patch14-336)")
+        return self
+
+
+class EvaluateConfig(_Strict):
+    """Job ``evaluate``: every method on the unseen (test) tasks, R repeats, on the rollout actors.
+
+    A probe (K references x a few repeats per test task, like the collection) measures the SR of
+    (task, reference) pairs: it gives the Oracle, figure 2's data and o_1 of every task.
+    """
+
+    memory_dir: Path
+    scorer_dir: Path  # a trained scorer (train-retriever's output_dir/scorer)
+    output_dir: Path
+    split: Literal["train", "test"] = "test"
+    methods: list[str] = Field(default_factory=lambda: list(METHODS), min_length=1)
+    repeats: int = Field(5, ge=1, le=1000)
+    seed: int = 0
+    max_tasks: int | None = Field(None, ge=1)
+    top_k: int = Field(8, ge=1)  # SL and Sim+FTM: candidates kept by similarity
+    rap: RapConfig = RapConfig()
+    probe: PlanConfig = PlanConfig(references_per_task=8, repeats=2, strategy="stratified_similar", seed=1)
+    batch_size: int = Field(32, ge=1)  # candidates per forward pass
+    prefix_cache: bool = True
+    episode: EpisodeConfig = EpisodeConfig()
+    explorer: ExplorerConfig = ExplorerConfig()
+    ray: RayConfig = RayConfig()
+    faults: FaultConfig = FaultConfig()
+    mlflow: MlflowConfig = MlflowConfig()
+
+    @field_validator("methods")
+    @classmethod
+    def _known_methods(cls, v: list[str]) -> list[str]:
+        unknown = [m for m in v if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown method(s) {unknown}; known: {list(METHODS)}")
+        return list(dict.fromkeys(v))
 
 
 C = TypeVar("C", bound=BaseModel)

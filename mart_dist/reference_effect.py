@@ -17,6 +17,7 @@ import numpy as np
 
 from .abstraction import MilestoneAbstractor
 from .config import CollectConfig, ReferenceEffectConfig
+from .metrics import bootstrap_mean
 from .preferences import INFRA
 from .records import Task, Trajectory
 from .rollout.collect import load_inputs, run_plan
@@ -58,12 +59,7 @@ class ConditionResult:
 def contrast(a: ConditionResult, b: ConditionResult, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
     """SR(a) - SR(b) over the tasks both ran, with a 95% task-level paired bootstrap interval."""
     tasks = sorted(a.per_task_sr.keys() & b.per_task_sr.keys())
-    d = np.array([a.per_task_sr[t] - b.per_task_sr[t] for t in tasks])
-    if d.size == 0:
-        return float("nan"), float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, d.size, size=(resamples, d.size))].mean(axis=1)
-    return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+    return bootstrap_mean([a.per_task_sr[t] - b.per_task_sr[t] for t in tasks], resamples, seed)
 
 
 def output_dir(cfg: ReferenceEffectConfig) -> Path:

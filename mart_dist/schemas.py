@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -31,6 +31,8 @@ class TableSpec:
     name: str
     version: int
     schema: pa.Schema
+    # upgrades[v]: turns a table of version v into version v + 1 (older files stay readable)
+    upgrades: dict[int, Callable[[pa.Table], pa.Table]] = field(default_factory=dict)
 
     def with_metadata(self) -> pa.Schema:
         return self.schema.with_metadata(
@@ -96,7 +98,7 @@ TABLES: dict[str, TableSpec] = {
     ),
     "episodes": TableSpec(
         "episodes",
-        1,
+        2,
         pa.schema(
             [
                 pa.field("episode_id", pa.string(), nullable=False),
@@ -109,6 +111,7 @@ TABLES: dict[str, TableSpec] = {
                 pa.field("success", pa.bool_(), nullable=False),
                 pa.field("subtask_successes", pa.list_(pa.bool_()), nullable=False),
                 pa.field("steps", pa.int32(), nullable=False),
+                pa.field("subtask_steps", pa.list_(pa.int32())),  # steps spent on each sub-task reached (v2)
                 pa.field("actions", pa.list_(pa.string()), nullable=False),
                 pa.field("feedback", pa.list_(pa.string()), nullable=False),
                 pa.field("start_image", pa.binary()),  # PNG of the first observation (the retriever's o_1)
@@ -121,6 +124,7 @@ TABLES: dict[str, TableSpec] = {
                 pa.field("worker_id", pa.string(), nullable=False),
             ]
         ),
+        upgrades={1: lambda t: _insert_null(t, "subtask_steps", after="steps", type=pa.list_(pa.int32()))},
     ),
     "sr": TableSpec(
         "sr",
@@ -148,6 +152,28 @@ TABLES: dict[str, TableSpec] = {
                 pa.field("sr_rejected", pa.float64(), nullable=False),
                 pa.field("margin", pa.float64(), nullable=False),
             ]
+        ),
+    ),
+    "retrievals": TableSpec(
+        "retrievals",
+        1,
+        pa.schema(
+            [
+                pa.field("method", pa.string(), nullable=False),
+                pa.field("task_id", pa.string(), nullable=False),
+                pa.field("reference_id", pa.string(), nullable=False),
+                pa.field("rank", pa.int32(), nullable=False),  # 0 = the reference handed to the agent
+                pa.field("score", pa.float64(), nullable=False),
+            ]
+        ),
+    ),
+    "results": TableSpec(
+        "results",
+        1,
+        pa.schema(
+            [pa.field("method", pa.string(), nullable=False)]
+            + [pa.field(f"{m}{s}", pa.float64()) for m in ("sr", "sr_sub", "as", "as_sub") for s in ("", "_lo", "_hi")]
+            + [pa.field(n, pa.int64(), nullable=False) for n in ("n_tasks", "n_episodes", "infra_errors")]
         ),
     ),
 }
@@ -214,8 +240,26 @@ def _read_one(name: str, path: Path) -> pa.Table:
         table = pq.read_table(path)
     except (pa.ArrowInvalid, OSError) as e:
         raise SchemaError(f"{path}: not a readable Parquet file ({e})") from None
+    table = _upgrade(name, table)
     _check_schema(name, table.schema, str(path))
     return table
+
+
+def _upgrade(name: str, table: pa.Table) -> pa.Table:
+    """Bring a file written by an older schema version up to the current one (in memory)."""
+    s = spec(name)
+    meta = table.schema.metadata or {}
+    if meta.get(_META_TABLE, b"").decode() != name or _META_VERSION not in meta:
+        return table
+    version = int(meta[_META_VERSION])
+    while version < s.version and version in s.upgrades:
+        table = s.upgrades[version](table)
+        version += 1
+    return table.replace_schema_metadata({**meta, _META_VERSION: str(version).encode()})
+
+
+def _insert_null(table: pa.Table, column: str, after: str, type: pa.DataType) -> pa.Table:
+    return table.add_column(table.schema.get_field_index(after) + 1, pa.field(column, type), pa.nulls(len(table), type))
 
 
 def _check_schema(name: str, schema: pa.Schema, where: str) -> None:

@@ -61,7 +61,7 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
     srs = schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist()
     tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
     memory = {t.traj_id: t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)}
-    starts = _start_observations(collect_dir)
+    starts = start_observations(collect_dir)
     by_task = defaultdict(list)
     for r in srs:
         if r["reference_id"] is not None and r["sr"] is not None:
@@ -77,7 +77,7 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
         feedback, image = starts[task_id]
         refs = sorted(by_task[task_id], key=lambda r: r["reference_id"])
         index = {r["reference_id"]: i for i, r in enumerate(refs)}
-        prompts = [_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs]
+        prompts = [reference_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs]
         groups.append(
             Group(
                 task_id, task.scene_id, [r["reference_id"] for r in refs], [r["sr"] for r in refs], prompts,
@@ -97,7 +97,7 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
     return train, val
 
 
-def _start_observations(collect_dir: Path) -> dict[str, tuple[str, np.ndarray | None]]:
+def start_observations(collect_dir: Path) -> dict[str, tuple[str, np.ndarray | None]]:
     """o_1 of each task: the first observation of its no-reference episode of repeat 0."""
     table = schemas.read_table("episodes", collect_dir / "episodes").select(
         ["task_id", "reference_id", "repeat", "feedback", "start_image", "status"]
@@ -109,7 +109,8 @@ def _start_observations(collect_dir: Path) -> dict[str, tuple[str, np.ndarray | 
     return out
 
 
-def _prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg) -> Prompt:
+def reference_prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg) -> Prompt:
+    """The scorer's input for (current task, its o_1, one memory trajectory)."""
     milestones = abstractor(traj, task)
     images = [
         decode_png(traj.steps[m.step_index].image) if cfg.use_images and traj.steps[m.step_index].image else None

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable
 
-from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, trainers
 from transformers import (
     CLIPImageProcessor,
     CLIPVisionConfig,
@@ -34,6 +34,7 @@ SPECIALS = ["<pad>", "<unk>", "<s>", "</s>", IMAGE_TOKEN]
 def train_tokenizer(texts: Iterable[str], min_frequency: int = 1) -> PreTrainedTokenizerFast:
     """Word-level tokenizer over the benchmark's vocabulary (words, fused object IDs, punctuation)."""
     tok = Tokenizer(models.WordLevel(unk_token="<unk>"))
+    tok.normalizer = normalizers.Lowercase()  # the vocabulary is lower case: 'MoveAhead' must not become <unk>
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
     tok.train_from_iterator(
         (t.lower() for t in texts), trainers.WordLevelTrainer(special_tokens=SPECIALS, min_frequency=min_frequency)

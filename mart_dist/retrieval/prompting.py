@@ -23,6 +23,8 @@ from ..records import Milestone
 TEMPLATE_DIR = Path(__file__).parent / "templates"
 IMAGE_TOKEN = "<image>"
 _SPLIT = "--- milestone ---"
+# LLaVA-Plain's question after the scorer's input, so a generative model answers with Yes or No
+PLAIN_QUESTION = "Can the reference trajectory assist in executing the current task? Answer: Yes or No. Answer:"
 _OBJECT_ID = re.compile(r"\b([a-z]+ (?:ball|box|key|door) \d+)\b")
 
 

@@ -25,10 +25,13 @@ class PlannedEpisode:
     reference_id: str | None
     repeat: int
     seed: int
+    reference_form: str = "abstraction"  # what the agent is handed: "abstraction" | "full" (the ablation)
 
 
-def episode_id(task_id: str, reference_id: str | None, repeat: int, seed: int) -> str:
+def episode_id(task_id: str, reference_id: str | None, repeat: int, seed: int, reference_form: str = "abstraction") -> str:
     key = f"{task_id}\x1f{reference_id or '<none>'}\x1f{repeat}\x1f{seed}"
+    if reference_form != "abstraction":  # the default form keeps the ids of earlier collections
+        key += f"\x1f{reference_form}"
     return hashlib.blake2b(key.encode(), digest_size=10).hexdigest()
 
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import ray
 
-from ..abstraction import MilestoneAbstractor
+from ..abstraction import ABSTRACTORS
 from ..agents.base import Reference
 from ..agents.explorer import ReferenceFollowingExplorer
 from ..config import CollectConfig
@@ -44,24 +44,23 @@ class RolloutWorker:
 
         self.env = GuardedEnv(factory, cfg.faults.step_timeout_s, cfg.faults.episode_timeout_s)
         self.policy = ReferenceFollowingExplorer(**cfg.explorer.model_dump())
-        self.abstractor = MilestoneAbstractor()
-        self._abstractions: dict[tuple[str, str], Reference] = {}
+        self._abstractions: dict[tuple[str, str, str], Reference] = {}
 
     def ready(self) -> str:
         return self.worker_id
 
-    def _reference(self, traj_id: str | None, task: Task) -> Reference | None:
+    def _reference(self, traj_id: str | None, task: Task, form: str) -> Reference | None:
         if traj_id is None:
             return None
-        key = (traj_id, task.task_id)
+        key = (traj_id, task.task_id, form)
         if key not in self._abstractions:
             traj = self.memory[traj_id]
-            self._abstractions[key] = Reference(traj.traj_id, traj.instruction, self.abstractor(traj, task))
+            self._abstractions[key] = Reference(traj.traj_id, traj.instruction, ABSTRACTORS[form](traj, task))
         return self._abstractions[key]
 
     def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> dict[str, Any]:
         task = self.tasks[ep.task_id]
-        reference = self._reference(ep.reference_id, task)
+        reference = self._reference(ep.reference_id, task, ep.reference_form)
         retrieve = (lambda t, k, obs: reference) if reference is not None else None
         start, errors = time.monotonic(), []
         for attempt in range(1, self.cfg.faults.max_attempts + 1):
@@ -100,6 +99,7 @@ def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attemp
         "success": bool(result and result.success),
         "subtask_successes": list(result.subtask_successes) if result else [False] * n_subtasks,
         "steps": result.steps if result else 0,
+        "subtask_steps": list(result.subtask_steps) if result else [],
         "actions": result.actions if result else [],
         "feedback": result.feedback if result else [],
         "start_image": encode_png(frames[0]) if frames else None,

@@ -17,7 +17,7 @@ from pathlib import Path
 from ..config import TrainRetrieverConfig
 from ..errors import JobFailed
 from ..retrieval.data import DataError, load_groups
-from ..retrieval.prompting import load_template
+from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..tracking import flatten, metric_batch, tracking_uri
 from .loop import evaluate
 
@@ -85,7 +85,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         raise DataError(f"{cfg.collect_dir}: no training pairs after the scene split")
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    texts = [p.text for g in train + val for p in g.prompts] + [load_template(cfg.model.template).header]
+    texts = [p.text for g in train + val for p in g.prompts] + [load_template(cfg.model.template).header, PLAIN_QUESTION]
     base = base_model_path(cfg, texts)
     baseline = similarity_baseline(val, cfg.optim.decisive_margin) if cfg.similarity_baseline else {}
     run = _mlflow_run(cfg)

@@ -1,0 +1,11 @@
+# A larger train split (1800 tasks) for the data-size experiments of issue 5.
+output_dir: runs/xl
+benchmark:
+  seed: 0
+  train_scenes: 450
+  test_scenes: 40
+  tasks_per_scene: 4
+ray:
+  num_cpus: 2
+  num_actors: 2
+store_images: true

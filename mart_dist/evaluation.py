@@ -1,0 +1,248 @@
+"""Stage 4: retrieval methods on unseen tasks, measured by rollouts (paper section 4, tables 1-3).
+
+Three resumable phases, all episodes on the collection's Ray rollout actors (same fault
+handling, infra errors excluded from every metric)::
+
+    probe/        K references x a few repeats per task (the Oracle's choice and figure 2's SR),
+                  plus the plain agent (PA) on the evaluation's own start seeds; PA's repeat-0
+                  episode gives o_1, the observation every retriever is queried with
+    retrievals.parquet   every method's full ranking of the memory for every task
+    rollouts/     R repeats per (task, method's top-1 reference), on the same start seeds as PA
+                  (methods that pick the same reference share those episodes)
+    results.parquet, results.json, results.md, sr_by_method.png, figure2.png
+
+The memory holds whole-task trajectories, so one retrieval per task (from o_1) serves all its
+sub-tasks; the paper's AI2-THOR memory holds sub-task trajectories and retrieves per sub-task.
+The Oracle is chosen on probe seeds and evaluated on the evaluation's seeds, so it is not
+flattered by the noise that selected it.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import schemas
+from .config import METHODS, CollectConfig, EvaluateConfig
+from .metrics import summarise
+from .preferences import sr_table
+from .records import Task, Trajectory
+from .retrieval.data import start_observations
+from .retrieval.retrievers import Query, Ranking
+from .rollout.collect import load_inputs, run_plan
+from .rollout.plan import PlannedEpisode, episode_id, make_plan
+from .seeds import stable_seed
+from .tracking import mlflow_run
+
+FULL_FORM = {"MART w/o Abstraction": "full"}  # methods that hand the agent the raw trajectory
+SAME_RANKING = {"MART w/o Abstraction": "MART"}  # methods that reuse another's retrieval
+
+
+def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
+    out = Path(cfg.output_dir)
+    params = cfg.model_dump(mode="json")
+    with mlflow_run(cfg.mlflow, out.parent, params, default_name=f"evaluate-{out.parent.name}") as run:
+        manifest, tasks, memory = load_inputs(_collect_cfg(cfg, out / "probe"))
+        tasks = tasks[: cfg.max_tasks]
+        probe_rows, _ = run_plan(_collect_cfg(cfg, out / "probe"), manifest, tasks, memory, probe_plan(cfg, tasks, memory))
+        probe_sr = sr_table([r for r in probe_rows if r["reference_id"] is not None])
+        schemas.write_table("sr", probe_sr, out / "probe" / "sr.parquet")
+        rankings = retrieve(cfg, tasks, probe_sr, out)
+        plan, assigned = rollout_plan(cfg, tasks, rankings)
+        rows, _ = run_plan(_collect_cfg(cfg, out / "rollouts"), manifest, tasks, memory, plan) if plan else ([], None)
+        by_id = {r["episode_id"]: r for r in [*probe_rows, *rows]}
+        n_sub = {t.task_id: len(t.subtasks) for t in tasks}
+        results = {
+            m: summarise([by_id[e] for e in assigned[m] if e in by_id], n_sub, cfg.episode.horizon_per_subtask)
+            for m in cfg.methods
+        }
+        corr = figure2(probe_sr, rankings, out / "figure2.png")
+        save_results(results, corr, out)
+        if run is not None:
+            _log_to_mlflow(results, corr, out)
+    return results
+
+
+def _collect_cfg(cfg: EvaluateConfig, output_dir: Path) -> CollectConfig:
+    return CollectConfig(
+        memory_dir=cfg.memory_dir, output_dir=output_dir, split=cfg.split, plan=cfg.probe, episode=cfg.episode,
+        explorer=cfg.explorer, ray=cfg.ray, faults=cfg.faults, mlflow={"enabled": False},
+    )  # fmt: skip
+
+
+def eval_seed(cfg: EvaluateConfig, task_id: str, repeat: int) -> int:
+    return stable_seed(cfg.seed, "evaluate", task_id, repeat)
+
+
+def _episode(cfg: EvaluateConfig, task_id: str, ref: str | None, repeat: int, form: str = "abstraction") -> PlannedEpisode:
+    seed = eval_seed(cfg, task_id, repeat)
+    return PlannedEpisode(episode_id(task_id, ref, repeat, seed, form), task_id, ref, repeat, seed, form)
+
+
+def probe_plan(cfg: EvaluateConfig, tasks: list[Task], memory: list[Trajectory]) -> list[PlannedEpisode]:
+    """K probe references x probe repeats (probe seeds) + PA x R (evaluation seeds)."""
+    measured = [e for e in make_plan(tasks, memory, cfg.probe) if e.reference_id is not None]
+    return measured + [_episode(cfg, t.task_id, None, r) for t in tasks for r in range(cfg.repeats)]
+
+
+def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], out: Path) -> dict[str, dict[str, Ranking]]:
+    """method -> task -> ranking; kept in retrievals.parquet and reused when the inputs are the same."""
+    path, ident_path = out / "retrievals.parquet", out / "retrievals.json"
+    needed = sorted({SAME_RANKING.get(m, m) for m in cfg.methods if m != "PA"})
+    ident = {
+        "scorer": str(Path(cfg.scorer_dir).resolve()), "scorer_mtime": _mtime(cfg.scorer_dir), "methods": needed,
+        "tasks": [t.task_id for t in tasks], "top_k": cfg.top_k, "rap": cfg.rap.model_dump(mode="json"),
+        "probe": cfg.probe.model_dump(mode="json"),
+    }  # fmt: skip
+    if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
+        return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
+    from .retrieval.factory import build_retrievers
+
+    memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
+    starts = start_observations(out / "probe")
+    retrievers = build_retrievers(cfg, needed, probe_sr)
+    rankings: dict[str, dict[str, Ranking]] = {m: {} for m in needed}
+    for task in tqdm(tasks, desc="retrieval", unit="task"):
+        feedback, image = starts[task.task_id]
+        query = Query(task, feedback, image)
+        for m in needed:
+            rankings[m][task.task_id] = retrievers[m].rank(query, memory)
+    rows = [
+        {"method": m, "task_id": t, "reference_id": ref, "rank": i, "score": s}
+        for m, by_task in rankings.items() for t, ranking in by_task.items() for i, (ref, s) in enumerate(ranking)
+    ]  # fmt: skip
+    schemas.write_table("retrievals", rows, path)
+    ident_path.write_text(json.dumps(ident, indent=2))
+    return rankings
+
+
+def _mtime(path: Path) -> float:
+    files = [p for p in Path(path).rglob("*") if p.is_file()]
+    return max((p.stat().st_mtime for p in files), default=0.0)
+
+
+def _rankings_from_rows(rows: list[dict]) -> dict[str, dict[str, Ranking]]:
+    out: dict[str, dict[str, Ranking]] = {}
+    for r in sorted(rows, key=lambda r: (r["method"], r["task_id"], r["rank"])):
+        out.setdefault(r["method"], {}).setdefault(r["task_id"], []).append((r["reference_id"], r["score"]))
+    return out
+
+
+def rollout_plan(cfg: EvaluateConfig, tasks: list[Task], rankings) -> tuple[list[PlannedEpisode], dict[str, list[str]]]:
+    """The unique episodes to run and, per method, the episode ids that measure it."""
+    plan: dict[str, PlannedEpisode] = {}
+    assigned: dict[str, list[str]] = {m: [] for m in cfg.methods}
+    for m in cfg.methods:
+        for task in tasks:
+            ranking = rankings[SAME_RANKING.get(m, m)][task.task_id] if m != "PA" else None
+            if m != "PA" and not ranking:
+                continue  # e.g. the Oracle for a task the probe could not measure
+            ref = ranking[0][0] if ranking else None
+            for r in range(cfg.repeats):
+                ep = _episode(cfg, task.task_id, ref, r, FULL_FORM.get(m, "abstraction"))
+                assigned[m].append(ep.episode_id)
+                if ref is not None:
+                    plan.setdefault(ep.episode_id, ep)
+    return list(plan.values()), assigned
+
+
+def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
+    """SR of probed (task, reference) pairs against similarity and against the MART score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(m, label) for m, label in (("RAP", "embedding similarity (RAP)"), ("MART", "MART score")) if m in rankings]
+    corr: dict[str, float] = {}
+    if not panels:
+        return corr
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    for ax, (m, label) in zip(axes[0], panels):
+        score = {(t, ref): s for t, ranking in rankings[m].items() for ref, s in ranking}
+        pts = [(score[(r["task_id"], r["reference_id"])], r["sr"]) for r in probe_sr if r["sr"] is not None and (r["task_id"], r["reference_id"]) in score]
+        if len(pts) < 3:
+            continue
+        x, y = np.array(pts).T
+        r_xy = float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else float("nan")
+        corr[m] = r_xy
+        ax.scatter(x, y + np.random.default_rng(0).uniform(-0.02, 0.02, y.size), s=6, alpha=0.35)
+        if x.std() > 0:
+            slope, icpt = np.polyfit(x, y, 1)
+            xs = np.linspace(x.min(), x.max(), 50)
+            ax.plot(xs, slope * xs + icpt, color="tab:red")
+        ax.set_xlabel(label)
+        ax.set_ylabel("success rate with this reference")
+        ax.set_title(f"{m}: Pearson r = {r_xy:.3f} (n = {len(pts)})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return corr
+
+
+def save_results(results: dict[str, dict], corr: dict[str, float], out: Path) -> None:
+    rows = [{"method": m, **{k: v for k, v in r.items()}} for m, r in results.items()]
+    schemas.write_table("results", rows, out / "results.parquet")
+    compact = {
+        m: {"sr": r["sr"], "sr_sub": r["sr_sub"], "as": r["as"], "as_sub": r["as_sub"],
+            "n_tasks": r["n_tasks"], "n_episodes": r["n_episodes"], "ci95": {k: [r[f"{k}_lo"], r[f"{k}_hi"]] for k in ("sr", "sr_sub", "as", "as_sub")}}
+        for m, r in results.items()
+    }  # fmt: skip
+    (out / "results.json").write_text(json.dumps(compact, indent=2))
+    (out / "results.md").write_text(format_results(results, corr) + "\n")
+    _plot_sr(results, out / "sr_by_method.png")
+
+
+def format_results(results: dict[str, dict], corr: dict[str, float] | None = None) -> str:
+    """The paper's table layout: metrics as rows, methods as columns, 95% task intervals."""
+    methods = [m for m in METHODS if m in results]
+    lines = ["| metric | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for key, label, fmt in (("sr", "SR ↑", ".3f"), ("sr_sub", "SR-Sub ↑", ".3f"), ("as", "AS ↓", ".1f"), ("as_sub", "AS-Sub ↓", ".1f")):
+        cells = [f"{results[m][key]:{fmt}} [{results[m][f'{key}_lo']:{fmt}}, {results[m][f'{key}_hi']:{fmt}}]" for m in methods]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("| tasks / episodes | " + " | ".join(f"{results[m]['n_tasks']} / {results[m]['n_episodes']}" for m in methods) + " |")
+    if corr:
+        lines.append("")
+        lines.append("figure 2, Pearson r of SR with: " + ", ".join(f"{m} {v:.3f}" for m, v in corr.items()))
+    return "\n".join(lines)
+
+
+def _plot_sr(results: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in METHODS if m in results]
+    sr = np.array([results[m]["sr"] for m in methods])
+    err = np.array([[results[m]["sr"] - results[m]["sr_lo"] for m in methods], [results[m]["sr_hi"] - results[m]["sr"] for m in methods]])
+    fig, ax = plt.subplots(figsize=(1.2 * len(methods) + 2, 3.4))
+    colours = ["tab:green" if m == "MART" else "tab:grey" if m in ("PA", "Oracle") else "tab:blue" for m in methods]
+    ax.bar(methods, sr, yerr=err, capsize=4, color=colours)
+    ax.set_ylabel("SR (95% task bootstrap)")
+    ax.set_ylim(0, 1)
+    ax.tick_params(axis="x", labelsize=8, rotation=20)
+    ax.set_title("Success rate on unseen tasks")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def metric_key(method: str) -> str:
+    """MLflow metric names allow [A-Za-z0-9_ ./-]: 'Sim+FTM' -> 'Sim_FTM'."""
+    return "".join(c if c.isalnum() or c in "_-./" else "_" for c in method)
+
+
+def _log_to_mlflow(results: dict[str, dict], corr: dict[str, float], out: Path) -> None:
+    import mlflow
+    import pandas as pd
+
+    metrics = {f"{metric_key(m)}.{k}": float(v) for m, r in results.items() for k, v in r.items() if np.isfinite(v)}
+    metrics.update({f"figure2_r_{metric_key(m)}": v for m, v in corr.items() if np.isfinite(v)})
+    mlflow.log_metrics(metrics)
+    mlflow.log_table(pd.DataFrame([{"method": m, **r} for m, r in results.items()]), "results_table.json")
+    for name in ("results.json", "results.md", "results.parquet", "sr_by_method.png", "figure2.png", "retrievals.parquet"):
+        if (out / name).exists():
+            mlflow.log_artifact(str(out / name))

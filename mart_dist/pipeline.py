@@ -1,0 +1,159 @@
+"""The main job: build memory -> collect preferences -> train the retriever -> evaluate.
+
+One YAML file holds each stage's settings (the stage job's own config without its paths); the
+paths all derive from ``output_dir``::
+
+    <output_dir>/manifest.json, memory/, tasks/   build-memory
+    <output_dir>/collect/                          collect-preferences
+    <output_dir>/retriever/                        train-retriever (scorer in retriever/scorer)
+    <output_dir>/evaluation/                       evaluate (results.md, plots)
+    <output_dir>/mlflow.db, mlartifacts/           every stage's MLflow run
+    <output_dir>/stages/<stage>.json               the config a finished stage ran with
+
+A stage whose marker matches its config is skipped; otherwise it runs and resumes whatever it
+left on disk (episodes, checkpoints). ``fresh`` deletes ``output_dir`` first (only a folder
+this pipeline made).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from pydantic import BaseModel, Field, ValidationError, model_validator
+
+from .config import (
+    BuildMemoryConfig,
+    CollectConfig,
+    EvaluateConfig,
+    MlflowConfig,
+    RayConfig,
+    TrainRetrieverConfig,
+    _describe,
+    _Strict,
+)
+
+MARKER = "pipeline.json"
+STAGES = ("memory", "collect", "train", "evaluate")
+
+
+class PipelineConfig(_Strict):
+    """Job ``pipeline``. Stage sections take the fields of that stage's job config, minus paths."""
+
+    output_dir: Path = Path("runs/pipeline")
+    ray: RayConfig = RayConfig()  # for every stage that does not set its own
+    mlflow: MlflowConfig = MlflowConfig()
+    build_memory: dict[str, Any] = Field(default_factory=dict)
+    collect: dict[str, Any] = Field(default_factory=dict)
+    train: dict[str, Any] = Field(default_factory=dict)
+    evaluate: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _stages_valid(self):
+        stage_configs(self)  # every stage's config is checked before any stage runs
+        return self
+
+
+def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
+    out = cfg.output_dir
+    shared = {"ray": cfg.ray.model_dump()}
+    tracked = {"mlflow": cfg.mlflow.model_dump()}
+    specs: dict[str, tuple[type[BaseModel], str, dict]] = {
+        "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
+        "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **shared, **tracked}),
+        "train": (TrainRetrieverConfig, "train", {
+            "memory_dir": out, "collect_dir": out / "collect", "output_dir": out / "retriever", **shared, **tracked}),
+        "evaluate": (EvaluateConfig, "evaluate", {
+            "memory_dir": out, "scorer_dir": out / "retriever" / "scorer", "output_dir": out / "evaluation", **shared, **tracked}),
+    }  # fmt: skip
+    built = {}
+    for stage, (cls, section, paths) in specs.items():
+        given = getattr(cfg, section)
+        clash = sorted(set(given) & {k for k in paths if k.endswith("_dir")})
+        if clash:
+            raise ValueError(f"{section}: {clash} derive from output_dir and cannot be set here")
+        try:
+            built[stage] = cls.model_validate({**paths, **given})
+        except ValidationError as e:
+            raise ValueError(f"section '{section}':\n{_describe(e)}") from None
+    return built
+
+
+def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print) -> dict:
+    out = cfg.output_dir
+    if fresh:
+        _remove(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text(json.dumps({"config": cfg.model_dump(mode="json")}, indent=2))
+    stages = stage_configs(cfg)
+    timings: dict[str, float] = {}
+    results = None
+    for stage in STAGES:
+        stage_cfg = stages[stage]
+        if _done(out, stage, stage_cfg):
+            log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
+            timings[stage] = 0.0
+            if stage == "evaluate":
+                results = json.loads((Path(stage_cfg.output_dir) / "results.json").read_text())
+            continue
+        log(f"[{stage}] running")
+        t0 = time.monotonic()
+        value = RUNNERS[stage](stage_cfg)
+        timings[stage] = time.monotonic() - t0
+        _mark(out, stage, stage_cfg, timings[stage])
+        log(f"[{stage}] done in {timings[stage]:.0f} s")
+        if stage == "evaluate":
+            results = value
+    return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].output_dir}
+
+
+def _remove(out: Path) -> None:
+    if not out.exists():
+        return
+    if not (out / MARKER).exists() and any(out.iterdir()):
+        raise ValueError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
+    shutil.rmtree(out)
+
+
+def _marker(out: Path, stage: str) -> Path:
+    return out / "stages" / f"{stage}.json"
+
+
+def _done(out: Path, stage: str, cfg: BaseModel) -> bool:
+    path = _marker(out, stage)
+    return path.exists() and json.loads(path.read_text())["config"] == cfg.model_dump(mode="json")
+
+
+def _mark(out: Path, stage: str, cfg: BaseModel, seconds: float) -> None:
+    path = _marker(out, stage)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
+
+
+def _memory(cfg: BuildMemoryConfig):
+    from .memory import build_memory
+
+    return build_memory(cfg)
+
+
+def _collect(cfg: CollectConfig):
+    from .rollout.collect import collect_preferences
+
+    return collect_preferences(cfg)
+
+
+def _train(cfg: TrainRetrieverConfig):
+    from .train.job import train_retriever
+
+    return train_retriever(cfg)
+
+
+def _evaluate(cfg: EvaluateConfig):
+    from .evaluation import evaluate
+
+    return evaluate(cfg)
+
+
+RUNNERS = {"memory": _memory, "collect": _collect, "train": _train, "evaluate": _evaluate}

@@ -1,0 +1,56 @@
+"""Build the evaluation's retrievers by method name (models loaded once, shared by the methods)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..config import EvaluateConfig, ScorerModelConfig
+from .retrievers import (
+    ClipImageEncoder,
+    ColourHistogram,
+    MartRetriever,
+    OracleRetriever,
+    PlainRetriever,
+    Rerank,
+    Retriever,
+    SimilarityRetriever,
+)
+from .scorer import SCORER_FILE
+
+
+def scorer_meta(scorer_dir: Path) -> tuple[str, ScorerModelConfig]:
+    """(base model, model config) a trained scorer was built from."""
+    path = Path(scorer_dir) / SCORER_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no trained scorer here (run train-retriever; scorer_dir is its output_dir/scorer)")
+    meta = json.loads(path.read_text())
+    return meta["base_model"], ScorerModelConfig.model_validate(meta["model"])
+
+
+def build_retrievers(cfg: EvaluateConfig, methods: list[str], probe_sr: list[dict]) -> dict[str, Retriever]:
+    cache: dict[str, Retriever] = {}
+
+    def get(name: str) -> Retriever:
+        if name not in cache:
+            cache[name] = _make(name, cfg, probe_sr, get)
+        return cache[name]
+
+    return {m: get(m) for m in methods}
+
+
+def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], get) -> Retriever:
+    if name == "MART":
+        return MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache)
+    if name == "LP":
+        base, model_cfg = scorer_meta(cfg.scorer_dir)  # LP sees the same input as MART, from the same base model
+        return PlainRetriever(base, model_cfg, cfg.batch_size, cfg.prefix_cache)
+    if name == "RAP":
+        encoder = ClipImageEncoder(cfg.rap.clip_model) if cfg.rap.image_encoder == "clip" else ColourHistogram()
+        return SimilarityRetriever(cfg.rap.text_weight, cfg.rap.image_weight, encoder)
+    if name == "SL":
+        return Rerank("SL", get("RAP"), get("LP"), cfg.top_k)
+    if name == "Sim+FTM":
+        return Rerank("Sim+FTM", get("RAP"), get("MART"), cfg.top_k)
+    if name == "Oracle":
+        return OracleRetriever(probe_sr)
+    raise ValueError(f"no retriever for method '{name}'")

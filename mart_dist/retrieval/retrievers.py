@@ -1,0 +1,218 @@
+"""Retrievers: rank a memory for a query (current task + its first observation o_1).
+
+* :class:`MartRetriever` — the trained Bradley-Terry scorer q_theta over the whole memory.
+* :class:`PlainRetriever` (LP) — the base LLaVA's own LM head on the same input plus a Yes/No
+  question; score = p(Yes) / (p(Yes) + p(No)) (paper appendix on LLaVA-Plain).
+* :class:`SimilarityRetriever` (RAP) — per-modality similarity: w_text * cos(MiniLM(task),
+  MiniLM(reference task)) + w_image * cos(E(o_1), E(reference's first image)), E an image
+  encoder (a CLIP vision tower from real weights, or :class:`ColourHistogram`).
+* :class:`Rerank` — top-k by one retriever, re-ordered by another (SL = RAP -> LP,
+  Sim.+FTM = RAP -> MART).
+* :class:`OracleRetriever` — the reference with the highest measured SR for the task (an upper
+  bound, from probe rollouts).
+
+A ranking is a list of (traj_id, score), best first; ties break by traj_id so it is deterministic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from ..abstraction import MilestoneAbstractor
+from ..images import decode_png
+from ..records import Task, Trajectory
+from .data import reference_prompt
+from .prompting import PLAIN_QUESTION, Prompt, load_template
+from .scoring import ScoringEngine
+
+Ranking = list[tuple[str, float]]
+
+
+@dataclass(frozen=True)
+class Query:
+    task: Task
+    feedback: str  # the feedback of the first observation o_1
+    image: np.ndarray | None  # o_1's image
+
+
+class Retriever(Protocol):
+    name: str
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking: ...
+
+
+def ranked(ids: list[str], scores) -> Ranking:
+    pairs = [(i, float(s)) for i, s in zip(ids, scores)]
+    return sorted(pairs, key=lambda p: (-p[1], p[0]))
+
+
+class _PromptScorer:
+    """Shared by MART and LP: render each candidate's prompt, score them with the engine."""
+
+    def __init__(self, engine: ScoringEngine, model_cfg, suffix: str = ""):
+        self.engine, self.cfg, self.suffix = engine, model_cfg, suffix
+        self.template = load_template(model_cfg.template)
+        self.abstractor = MilestoneAbstractor()
+
+    def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
+        out = []
+        for traj in memory:
+            p = reference_prompt(self.template, query.task, query.feedback, query.image, traj, self.abstractor, self.cfg)
+            out.append(Prompt(p.text + self.suffix, p.images) if self.suffix else p)
+        return out
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        return ranked([t.traj_id for t in memory], self.engine.scores(self.prompts(query, memory)))
+
+
+class MartRetriever(_PromptScorer):
+    name = "MART"
+
+    def __init__(self, scorer_dir: str | Path, batch_size: int = 32, prefix_cache: bool = True):
+        from .scorer import load_scorer
+
+        scorer, processor, cfg = load_scorer(scorer_dir)
+        self.scorer = scorer
+
+        def head(h: torch.Tensor) -> torch.Tensor:
+            return scorer.score_head(h.to(scorer.score_head.weight.dtype)).squeeze(-1)
+
+        super().__init__(ScoringEngine(scorer.backbone, head, processor, cfg.max_length, batch_size, prefix_cache), cfg)
+
+
+def yes_no_ids(tokenizer) -> tuple[int, int]:
+    """Token ids of 'Yes' and 'No' (the first token of each, as the model would start its answer)."""
+    ids = []
+    for word in ("Yes", "No"):
+        toks = tokenizer(word, add_special_tokens=False)["input_ids"]
+        if not toks or toks[0] == tokenizer.unk_token_id:
+            raise ValueError(f"LLaVA-Plain: the tokenizer has no token for '{word}' (a local base model must be built with it)")
+        ids.append(toks[0])
+    return ids[0], ids[1]
+
+
+class PlainRetriever(_PromptScorer):
+    name = "LP"
+
+    def __init__(self, base_model: str, model_cfg, batch_size: int = 32, prefix_cache: bool = True):
+        from transformers import AutoModelForImageTextToText, AutoProcessor
+
+        from .scorer import _DTYPES
+
+        full = AutoModelForImageTextToText.from_pretrained(base_model, dtype=_DTYPES[model_cfg.dtype]).eval()
+        processor = AutoProcessor.from_pretrained(base_model)
+        yes, no = yes_no_ids(processor.tokenizer)
+        lm_head = full.lm_head
+
+        def head(h: torch.Tensor) -> torch.Tensor:
+            logits = lm_head(h.to(lm_head.weight.dtype))[:, [yes, no]].float()
+            return torch.softmax(logits, dim=-1)[:, 0]
+
+        engine = ScoringEngine(full.model, head, processor, model_cfg.max_length, batch_size, prefix_cache)
+        super().__init__(engine, model_cfg, suffix=" " + PLAIN_QUESTION)
+
+
+class ColourHistogram:
+    """An honest image embedding for the embedded benchmark: an RGB histogram (8 bins per channel),
+    L2-normalised. It is not CLIP; it is what exists offline for the grid-world renders."""
+
+    name = "colour-histogram"
+
+    def __call__(self, images: list[np.ndarray]) -> np.ndarray:
+        out = []
+        for img in images:
+            h = np.concatenate([np.histogram(img[..., c], bins=8, range=(0, 256))[0] for c in range(3)]).astype(np.float64)
+            out.append(h / (np.linalg.norm(h) or 1.0))
+        return np.stack(out)
+
+
+class ClipImageEncoder:
+    """CLIP vision tower image embeddings (e.g. openai/clip-vit-large-patch14-336) from a hub id or dir."""
+
+    name = "clip"
+
+    def __init__(self, path: str):
+        from transformers import CLIPImageProcessor, CLIPVisionModelWithProjection
+
+        self.model = CLIPVisionModelWithProjection.from_pretrained(path).eval()
+        self.processor = CLIPImageProcessor.from_pretrained(path)
+
+    @torch.no_grad()
+    def __call__(self, images: list[np.ndarray]) -> np.ndarray:
+        emb = self.model(**self.processor(images=images, return_tensors="pt")).image_embeds
+        return torch.nn.functional.normalize(emb, dim=-1).double().numpy()
+
+
+class SimilarityRetriever:
+    name = "RAP"
+
+    def __init__(self, text_weight: float = 0.5, image_weight: float = 0.5, image_encoder=None):
+        self.text_weight, self.image_weight = text_weight, image_weight
+        self.image_encoder = image_encoder or ColourHistogram()
+        self._text: dict[str, np.ndarray] = {}
+        self._images: dict[str, np.ndarray] = {}
+
+    def _text_emb(self, texts: list[str]) -> np.ndarray:
+        from .similarity import text_embeddings
+
+        todo = sorted({t for t in texts if t not in self._text})
+        if todo:
+            self._text.update(zip(todo, text_embeddings(todo)))
+        return np.stack([self._text[t] for t in texts])
+
+    def _memory_images(self, memory: list[Trajectory]) -> np.ndarray | None:
+        todo = [t for t in memory if t.traj_id not in self._images]
+        if todo:
+            if any(not t.steps or t.steps[0].image is None for t in todo):
+                return None
+            emb = self.image_encoder([decode_png(t.steps[0].image) for t in todo])
+            self._images.update({t.traj_id: e for t, e in zip(todo, emb)})
+        return np.stack([self._images[t.traj_id] for t in memory])
+
+    def similarities(self, query: Query, memory: list[Trajectory]) -> np.ndarray:
+        text = self._text_emb([t.instruction for t in memory]) @ self._text_emb([query.task.instruction])[0]
+        if self.image_weight == 0:
+            return self.text_weight * text
+        mem = self._memory_images(memory)
+        if query.image is None or mem is None:
+            raise ValueError("RAP with image_weight > 0 needs the query's o_1 image and the memory's first images")
+        return self.text_weight * text + self.image_weight * (mem @ self.image_encoder([query.image])[0])
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        return ranked([t.traj_id for t in memory], self.similarities(query, memory))
+
+
+class Rerank:
+    """Top-k by ``first``, re-ordered by ``second``; the rest keep ``first``'s order below them."""
+
+    def __init__(self, name: str, first: Retriever, second: Retriever, k: int):
+        self.name, self.first, self.second, self.k = name, first, second, k
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        order = self.first.rank(query, memory)
+        by_id = {t.traj_id: t for t in memory}
+        top = self.second.rank(query, [by_id[i] for i, _ in order[: self.k]])
+        floor = min((s for _, s in top), default=0.0)
+        rest = [(i, floor - 1.0 - n) for n, (i, _) in enumerate(order[self.k :])]
+        return top + rest
+
+
+class OracleRetriever:
+    """The best reference by measured SR (probe rollouts on these very tasks): an upper bound."""
+
+    name = "Oracle"
+
+    def __init__(self, sr_rows: list[dict]):
+        self.sr: dict[str, dict[str, float]] = {}
+        for r in sr_rows:
+            if r["reference_id"] is not None and r["sr"] is not None:
+                self.sr.setdefault(r["task_id"], {})[r["reference_id"]] = r["sr"]
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        measured = self.sr.get(query.task.task_id, {})
+        ids = [t.traj_id for t in memory if t.traj_id in measured]
+        return ranked(ids, [measured[i] for i in ids])

@@ -1,0 +1,188 @@
+"""Retrievers, the cached scoring path, the paper's metrics and the evaluation job (Ray local mode)."""
+import json
+
+import numpy as np
+import pytest
+
+from mart_dist import schemas
+from mart_dist.config import EvaluateConfig, LocalModelConfig, ScorerModelConfig
+from mart_dist.evaluation import evaluate, format_results
+from mart_dist.metrics import episode_metrics, summarise
+from mart_dist.records import Step, Task, Trajectory
+from mart_dist.retrieval.local_model import build_local_model
+from mart_dist.retrieval.prompting import PLAIN_QUESTION, Prompt
+from mart_dist.retrieval.retrievers import (
+    ColourHistogram,
+    MartRetriever,
+    OracleRetriever,
+    PlainRetriever,
+    Query,
+    Rerank,
+    SimilarityRetriever,
+    ranked,
+)
+from mart_dist.retrieval.scorer import build_scorer, save_scorer
+from mart_dist.retrieval.scoring import ScoringEngine, naive_scores
+
+TINY = {"hidden": 32, "intermediate": 64, "layers": 1}
+TEXT = "task go to the red ball now <image> red_ball_1 ref go to the blue key m <image> start do MoveAhead x3 score"
+
+
+def _scorer_dir(tmp, backbone="llava", use_images=True):
+    cfg = ScorerModelConfig(backbone=backbone, use_images=use_images, local=TINY, lora={"dropout": 0.0})
+    base = build_local_model(tmp / "base", [TEXT, PLAIN_QUESTION, "go to the grey box , pick up the green key"], cfg.local, backbone)
+    scorer, processor = build_scorer(str(base), cfg)
+    return save_scorer(scorer, processor, tmp / "scorer", str(base), cfg), base, cfg
+
+
+@pytest.mark.parametrize("backbone", ["llava", "llava_next"])
+@pytest.mark.parametrize("prefix_cache", [True, False])
+def test_cached_batched_scores_equal_naive(tmp_path, backbone, prefix_cache):
+    scorer_dir, _, _ = _scorer_dir(tmp_path, backbone)
+    mart = MartRetriever(scorer_dir, batch_size=3, prefix_cache=prefix_cache)
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 255, (40, 40, 3), dtype=np.uint8) for _ in range(4)]
+    prompts = [Prompt(TEXT.replace("blue key", "blue key " * (i % 3 + 1)), [imgs[0], imgs[1 + i % 3]]) for i in range(7)]
+    prompts.append(Prompt("task go to the red ball now <image> red_ball_1 score", [imgs[0]]))  # ends inside the prefix
+    engine = mart.engine
+    fast = engine.scores(prompts)
+    slow = naive_scores(engine.backbone, engine.head, engine.processor, prompts, 1024)
+    np.testing.assert_allclose(fast, slow, atol=1e-4)
+    assert engine.stats["images_embedded"] == 4  # each distinct image once
+    engine.scores(prompts)
+    assert engine.stats["images_embedded"] == 4  # and never again
+    assert (engine.stats["prefix_tokens"] > 0) == prefix_cache
+    assert len(set(np.round(fast, 6))) > 1  # the candidates really differ
+
+
+def _traj(traj_id, scene, instruction, image=None):
+    meta = json.dumps({"agent": {"x": 1, "y": 1, "dir": 0}, "visible": [], "subtasks_done": [False]})
+    steps = [Step(0, "You see a red ball 1.", "MoveAhead", meta, image), Step(1, "You see a red ball 1.", "", meta, None)]
+    return Trajectory(traj_id, traj_id, "test", scene, instruction, "babyai_bot", steps)
+
+
+def _task(task_id="t0", scene="s0", instruction="go to the red ball"):
+    return Task(task_id, "test", "babyai", scene, instruction, [instruction], "goto", ["red ball"], "{}")
+
+
+def test_rap_ranks_same_text_first_and_breaks_ties_by_image():
+    from mart_dist.images import encode_png
+
+    red = np.zeros((8, 8, 3), np.uint8)
+    red[..., 0] = 200
+    blue = np.zeros((8, 8, 3), np.uint8)
+    blue[..., 2] = 200
+    memory = [
+        _traj("a-other-scene", "s1", "go to the red ball", encode_png(blue)),
+        _traj("b-same-scene", "s0", "go to the red ball", encode_png(red)),
+        _traj("c-other-task", "s0", "open the grey door", encode_png(red)),
+    ]
+    query = Query(_task(), "You see a red ball 1.", red)
+    text_only = SimilarityRetriever(1.0, 0.0).rank(query, memory)
+    assert {i for i, _ in text_only[:2]} == {"a-other-scene", "b-same-scene"} and text_only[2][0] == "c-other-task"
+    both = SimilarityRetriever(0.5, 0.5).rank(query, memory)
+    assert both[0][0] == "b-same-scene"  # the image decides the text tie
+    assert dict(both)["a-other-scene"] < dict(both)["b-same-scene"] - 0.2
+    hist = ColourHistogram()([red, blue])
+    assert np.allclose(np.linalg.norm(hist, axis=1), 1.0) and hist[0] @ hist[1] < 0.5
+
+
+def test_mart_lp_rerank_and_oracle_rankings(tmp_path):
+    scorer_dir, base, cfg = _scorer_dir(tmp_path, use_images=False)
+    memory = [_traj(f"m{i}", f"s{i % 2}", ["go to the red ball", "open the grey door", "go to the blue key"][i % 3]) for i in range(6)]
+    query = Query(_task(), "You see a red ball 1.", None)
+    mart = MartRetriever(scorer_dir).rank(query, memory)
+    assert sorted(i for i, _ in mart) == sorted(t.traj_id for t in memory)
+    assert [s for _, s in mart] == sorted((s for _, s in mart), reverse=True)
+    lp = PlainRetriever(str(base), cfg).rank(query, memory)
+    assert all(0.0 < s < 1.0 for _, s in lp)  # p(Yes) / (p(Yes) + p(No))
+    sim = SimilarityRetriever(1.0, 0.0)
+    sl = Rerank("SL", sim, PlainRetriever(str(base), cfg), k=3).rank(query, memory)
+    top3 = {i for i, _ in sim.rank(query, memory)[:3]}
+    assert {i for i, _ in sl[:3]} == top3
+    assert [i for i, _ in sl[3:]] == [i for i, _ in sim.rank(query, memory)[3:]]
+    assert [s for _, s in sl] == sorted((s for _, s in sl), reverse=True)
+    sr = [{"task_id": "t0", "reference_id": r, "sr": v} for r, v in (("m1", 0.5), ("m4", 1.0), ("m2", 1.0), ("m3", None))]
+    assert OracleRetriever(sr).rank(query, memory) == [("m2", 1.0), ("m4", 1.0), ("m1", 0.5)]
+    assert ranked(["b", "a"], [1.0, 1.0]) == [("a", 1.0), ("b", 1.0)]
+
+
+def test_lp_needs_yes_and_no_tokens(tmp_path):
+    cfg = ScorerModelConfig(local=TINY)
+    base = build_local_model(tmp_path / "base", [TEXT], cfg.local)
+    with pytest.raises(ValueError, match="no token for 'Yes'"):
+        PlainRetriever(str(base), cfg)
+
+
+def _row(success, subs, steps, sub_steps, status="success"):
+    return {"task_id": "t", "status": status, "success": success, "subtask_successes": subs, "steps": steps, "subtask_steps": sub_steps}
+
+
+def test_metrics_count_failures_at_the_step_limit():
+    h = 10
+    ok = episode_metrics(_row(True, [True, True], 7, [3, 4]), 2, h)
+    assert ok == {"sr": 1.0, "sr_sub": 1.0, "as": 7.0, "as_sub": 3.5}
+    failed_second = episode_metrics(_row(False, [True, False], 13, [3, 10]), 2, h)
+    assert failed_second == {"sr": 0.0, "sr_sub": 0.5, "as": 20.0, "as_sub": 6.5}
+    failed_first = episode_metrics(_row(False, [False, False], 10, [10]), 2, h)  # sub-task 2 never reached
+    assert failed_first["as"] == 20.0 and failed_first["as_sub"] == 10.0
+    rows = [_row(True, [True, True], 7, [3, 4]), _row(False, [True, False], 13, [3, 10]),
+            _row(False, [False, False], 0, [], status="infra_error")]  # fmt: skip
+    s = summarise(rows, {"t": 2}, h)
+    assert s["sr"] == 0.5 and s["as"] == 13.5 and s["n_episodes"] == 2 and s["infra_errors"] == 1  # infra excluded
+    rows2 = [dict(r, task_id=t) for r, t in zip([_row(True, [True], 5, [5]), _row(False, [False], 10, [10])], "ab")]
+    s2 = summarise(rows2 * 2, {"a": 1, "b": 1}, h)
+    assert s2["sr"] == 0.5 and s2["sr_lo"] <= 0.5 <= s2["sr_hi"] and s2["n_tasks"] == 2
+
+
+def _eval_cfg(memory, scorer_dir, out, **kw):
+    return EvaluateConfig.model_validate({
+        "memory_dir": str(memory), "scorer_dir": str(scorer_dir), "output_dir": str(out), "repeats": 2, "max_tasks": 3,
+        "top_k": 3, "rap": {"image_weight": 0.0}, "probe": {"references_per_task": 3, "repeats": 1, "seed": 1},
+        "ray": {"num_actors": 2, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, **kw,
+    })  # fmt: skip
+
+
+def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_local):
+    from mart_dist.retrieval.local_model import build_local_model as build
+
+    cfg_m = ScorerModelConfig(use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0})
+    texts = [t.instruction for t in schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)]
+    base = build(tmp_path / "base", [*texts, TEXT, PLAIN_QUESTION, "you see a red ball 1 . the door is open"], cfg_m.local)
+    scorer, processor = build_scorer(str(base), cfg_m)
+    scorer_dir = save_scorer(scorer, processor, tmp_path / "scorer", str(base), cfg_m)
+    out = tmp_path / "eval"
+    cfg = _eval_cfg(small_memory, scorer_dir, out)
+    first = evaluate(cfg)
+    assert set(first) == set(cfg.methods)
+    for m, r in first.items():
+        assert r["n_tasks"] == 3 and r["n_episodes"] == 6 and 0.0 <= r["sr"] <= 1.0, m
+        assert r["as"] <= 3 * cfg.episode.horizon_per_subtask
+    top1 = {(r["method"], r["task_id"]): r["reference_id"] for r in schemas.read_table("retrievals", out / "retrievals.parquet").to_pylist() if r["rank"] == 0}
+    probe_sr = schemas.read_table("sr", out / "probe" / "sr.parquet").to_pylist()
+    for t in {t for _, t in top1}:  # the Oracle took a best-measured reference
+        best = max(r["sr"] for r in probe_sr if r["task_id"] == t)
+        assert next(r["sr"] for r in probe_sr if r["task_id"] == t and r["reference_id"] == top1[("Oracle", t)]) == best
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["MART"]["n_episodes"] == 6 and len(saved["MART"]["ci95"]["sr"]) == 2
+    assert (out / "figure2.png").exists() and (out / "sr_by_method.png").exists()
+    assert "| SR ↑ |" in format_results(first)
+    # half-finished: drop half the rollouts, rerun -> only those run again, same results
+    episodes = schemas.read_table("episodes", out / "rollouts" / "episodes").to_pylist()
+    for p in (out / "rollouts" / "episodes").glob("*.parquet"):
+        p.unlink()
+    schemas.write_table("episodes", episodes[: len(episodes) // 2], out / "rollouts" / "episodes" / "part-0.parquet")
+    stamp = (out / "retrievals.parquet").stat().st_mtime_ns
+    again = evaluate(cfg)
+    assert (out / "retrievals.parquet").stat().st_mtime_ns == stamp  # retrieval reused, not redone
+    assert len(schemas.read_table("episodes", out / "rollouts" / "episodes")) == len(episodes)
+    assert again == first  # episodes are a function of (task, reference, repeat, seed)
+
+
+def test_unknown_method_is_a_config_error(tmp_path):
+    from mart_dist.config import ConfigError, load_config
+
+    path = tmp_path / "e.yaml"
+    path.write_text("memory_dir: a\nscorer_dir: b\noutput_dir: c\nmethods: [MART, Best]\n")
+    with pytest.raises(ConfigError, match="unknown method"):
+        load_config(path, EvaluateConfig)
