@@ -341,7 +341,10 @@ def load_config(path: str | Path, cls: type[C]) -> C:
 def _describe(err: ValidationError) -> str:
     lines = []
     for item in err.errors():
-        field = ".".join(str(p) for p in item["loc"]) or "<root>"
+        if not item["loc"]:  # a whole-config check: its message names the field and value itself
+            lines.append(f"  {item['msg'].removeprefix('Value error, ')}")
+            continue
+        field = ".".join(str(p) for p in item["loc"])
         value = item.get("input")
         shown = "<missing>" if item["type"] == "missing" else repr(value)
         lines.append(f"  field '{field}': {item['msg']} (value: {shown})")

@@ -22,7 +22,7 @@ from mart_dist.retrieval.retrievers import (
     ranked,
 )
 from mart_dist.retrieval.scorer import build_scorer, save_scorer
-from mart_dist.retrieval.scoring import ScoringEngine, naive_scores
+from mart_dist.retrieval.scoring import naive_scores
 
 TINY = {"hidden": 32, "intermediate": 64, "layers": 1}
 TEXT = "task go to the red ball now <image> red_ball_1 ref go to the blue key m <image> start do MoveAhead x3 score"

@@ -1,0 +1,18 @@
+# CI / first look: the whole pipeline on a tiny benchmark in about 2 minutes on 2 cores.
+output_dir: runs/pipeline_smoke
+ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 0.5}
+build_memory:
+  benchmark: {seed: 0, train_scenes: 6, test_scenes: 2, tasks_per_scene: 3}
+  store_images: true
+collect:
+  plan: {references_per_task: 4, repeats: 2, strategy: stratified, seed: 0}
+train:
+  model:
+    local: {hidden: 32, intermediate: 64, layers: 1}
+    max_milestone_images: 1
+  optim: {epochs: 2, tasks_per_batch: 2, val_fraction: 0.34}
+  distributed: {num_workers: 2, cpus_per_worker: 0.5}
+evaluate:
+  repeats: 2
+  top_k: 3
+  probe: {references_per_task: 3, repeats: 1, strategy: stratified_similar, seed: 1}

@@ -1,0 +1,68 @@
+"""The main job end to end: `mart pipeline --preset smoke` in a fresh process, then a rerun that skips."""
+import json
+import subprocess
+import sys
+
+import yaml
+
+from mart_dist.config import ConfigError, load_config
+from mart_dist.pipeline import PipelineConfig
+
+
+def _run(args, cwd):
+    return subprocess.run([sys.executable, "-m", "mart_dist", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
+    import pathlib
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    cfg = yaml.safe_load((repo / "configs" / "pipeline_smoke.yaml").read_text())
+    cfg["output_dir"] = str(tmp_path / "run")
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    first = _run(["pipeline", "--config", str(path)], repo)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "| SR ↑ |" in first.stdout and "mart ui --root" in first.stdout
+    results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
+    assert {"PA", "MART", "RAP", "LP", "SL", "Sim+FTM", "Oracle", "MART w/o Abstraction"} == set(results)
+    assert all(r["n_episodes"] > 0 for r in results.values())
+    import mlflow
+
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'run' / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("mart-dist").experiment_id])
+    names = {r.info.run_name for r in runs}
+    assert any(n.startswith("collect") for n in names) and any(n.startswith("train") for n in names)
+    evaluation = next(r for r in runs if r.info.run_name.startswith("evaluate"))
+    assert "MART.sr" in evaluation.data.metrics and "Sim_FTM.sr" in evaluation.data.metrics
+    assert {"results.md", "figure2.png", "sr_by_method.png"} <= {a.path for a in client.list_artifacts(evaluation.info.run_id)}
+    again = _run(["pipeline", "--config", str(path)], repo)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("complete for this config, skipped") == 4
+
+
+def test_pipeline_config_errors_name_the_section_and_field(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text("collect:\n  plan: {repeats: 0}\n")
+    try:
+        load_config(path, PipelineConfig)
+    except ConfigError as e:
+        assert "section 'collect'" in str(e) and "plan.repeats" in str(e) and str(path) in str(e)
+    else:
+        raise AssertionError("no error")
+    path.write_text("train:\n  collect_dir: elsewhere\n")
+    try:
+        load_config(path, PipelineConfig)
+    except ConfigError as e:
+        assert "derive from output_dir" in str(e)
+    else:
+        raise AssertionError("no error")
+
+
+def test_fresh_refuses_a_folder_the_pipeline_did_not_make(tmp_path):
+    (tmp_path / "precious.txt").write_text("keep me")
+    cfg = tmp_path / "p.yaml"
+    cfg.write_text(f"output_dir: {tmp_path}\n")
+    out = _run(["pipeline", "--config", str(cfg), "--fresh"], tmp_path)
+    assert out.returncode == 2 and "refusing to delete" in out.stderr
+    assert (tmp_path / "precious.txt").exists()
