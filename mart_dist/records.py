@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field, fields
+from functools import lru_cache
 from typing import Any
 
 
@@ -37,7 +38,14 @@ class Step:
 
     @property
     def meta(self) -> dict[str, Any]:
-        return json.loads(self.metadata)
+        return parse_metadata(self.metadata)
+
+
+@lru_cache(maxsize=262144)
+def parse_metadata(text: str) -> dict[str, Any]:
+    """Step metadata is parsed once per distinct string (abstractions read it per query); treat
+    the result as read-only."""
+    return json.loads(text)
 
 
 @dataclass

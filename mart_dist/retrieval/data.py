@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -112,14 +113,23 @@ def start_observations(collect_dir: Path) -> dict[str, tuple[str, np.ndarray | N
 def reference_prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg) -> Prompt:
     """The scorer's input for (current task, its o_1, one memory trajectory)."""
     milestones = abstractor(traj, task)
-    images = [
-        decode_png(traj.steps[m.step_index].image) if cfg.use_images and traj.steps[m.step_index].image else None
-        for m in milestones
-    ]
+    images: list = [None] * len(milestones)
+    if cfg.use_images:  # decode only the images the prompt will show (the first max_milestone_images)
+        slots = [i for i, m in enumerate(milestones) if traj.steps[m.step_index].image][: cfg.max_milestone_images]
+        for i in slots:
+            images[i] = _decoded(traj.steps[milestones[i].step_index].image)
     return render(
         template, task.instruction, feedback, image if cfg.use_images else None,
         traj.instruction, milestones, images, cfg.max_milestone_images,
     )  # fmt: skip
+
+
+@lru_cache(maxsize=65536)
+def _decoded(png: bytes) -> np.ndarray:
+    """Memory images are decoded once (read-only arrays: prompts share them)."""
+    arr = decode_png(png)
+    arr.setflags(write=False)
+    return arr
 
 
 def encode(processor, prompts: list[Prompt], max_length: int):

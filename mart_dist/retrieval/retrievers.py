@@ -50,6 +50,9 @@ def ranked(ids: list[str], scores) -> Ranking:
     return sorted(pairs, key=lambda p: (-p[1], p[0]))
 
 
+_PROMPTS: dict[tuple, Prompt] = {}
+
+
 class _PromptScorer:
     """Shared by MART and LP: render each candidate's prompt, score them with the engine."""
 
@@ -60,8 +63,14 @@ class _PromptScorer:
 
     def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
         out = []
+        settings = (self.template.name, self.cfg.use_images, self.cfg.max_milestone_images)
         for traj in memory:
-            p = reference_prompt(self.template, query.task, query.feedback, query.image, traj, self.abstractor, self.cfg)
+            key = (*settings, query.task.task_id, query.feedback, traj.traj_id)
+            if key not in _PROMPTS:  # MART and LP render the same input: once
+                if len(_PROMPTS) > 200_000:
+                    _PROMPTS.clear()
+                _PROMPTS[key] = reference_prompt(self.template, query.task, query.feedback, query.image, traj, self.abstractor, self.cfg)
+            p = _PROMPTS[key]
             out.append(Prompt(p.text + self.suffix, p.images) if self.suffix else p)
         return out
 
