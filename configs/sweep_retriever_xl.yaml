@@ -1,6 +1,12 @@
-# Issue 5, data size: the scorer on 1800 train tasks with trap pairs (3x runs/large).
+# Issue 5, data size: the same scorer (text only, trap-pair data) on 105, 326 and ~1000 train
+# tasks (runs/local, runs/large, runs/xl: 200, 600 and 1800 train tasks collected with
+# stratified_similar references).
 base: configs/train_retriever.yaml
-output_dir: runs/xl/sweep
+output_dir: runs/xl/sweep_scaling
 experiments:
-  - name: text_only
+  - name: tasks_200
+    overrides: {memory_dir: runs/local, collect_dir: runs/local/collect_similar, model: {use_images: false}}
+  - name: tasks_600
+    overrides: {memory_dir: runs/large, collect_dir: runs/large/collect_similar, model: {use_images: false}}
+  - name: tasks_1800
     overrides: {memory_dir: runs/xl, collect_dir: runs/xl/collect_similar, model: {use_images: false}}

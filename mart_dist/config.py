@@ -89,14 +89,44 @@ class EpisodeConfig(_Strict):
     horizon_per_subtask: int = Field(40, ge=1, le=10_000)  # the step limit H of one sub-task
 
 
+class Ai2ThorConfig(_Strict):
+    """The ai2thor backend: a task file and the Controller's settings (see mart_dist/envs/ai2thor.py)."""
+
+    tasks_file: Path
+    width: int = Field(300, ge=64)
+    height: int = Field(300, ge=64)
+    grid_size: float = Field(0.25, gt=0)
+    rotate_step_degrees: int = Field(90, gt=0, le=180)
+    visibility_distance: float = Field(1.5, gt=0)
+    field_of_view: float = Field(90, gt=0, lt=180)
+    snap_to_grid: bool = True
+    platform: Literal["CloudRendering", "Linux64"] = "CloudRendering"  # Linux64 needs an X display
+    x_display: str | None = None
+    commit_id: str | None = None
+    local_executable_path: str | None = None
+    nav_distance: float = Field(1.0, gt=0)  # navigation success: visible within this many metres
+    start_timeout_s: float = Field(300.0, gt=0)
+
+    def env_kwargs(self) -> dict:
+        return self.model_dump(mode="json", exclude={"tasks_file"})
+
+
 class BuildMemoryConfig(_Strict):
     """Job ``build-memory``: the benchmark's task tables and the planner's expert memory per split."""
 
     output_dir: Path
-    benchmark: BenchmarkConfig = BenchmarkConfig()
+    env: Literal["babyai", "ai2thor"] = "babyai"
+    benchmark: BenchmarkConfig = BenchmarkConfig()  # babyai: the generated benchmark
+    ai2thor: Ai2ThorConfig | None = None  # ai2thor: the task file and controller settings
     planner: PlannerConfig = PlannerConfig()
     ray: RayConfig = RayConfig()
     store_images: bool = True
+
+    @model_validator(mode="after")
+    def _backend_settings(self):
+        if self.env == "ai2thor" and self.ai2thor is None:
+            raise ValueError("env 'ai2thor' needs an 'ai2thor' section (tasks_file, controller settings)")
+        return self
 
 
 class ReferenceEffectConfig(_Strict):

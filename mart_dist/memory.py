@@ -20,6 +20,8 @@ from . import schemas
 from .abstraction import MilestoneAbstractor, compression
 from .config import BenchmarkConfig, BuildMemoryConfig
 from .envs import make_env
+from .envs.base import SimulatorUnavailable
+from .errors import JobFailed
 from .envs.babyai_benchmark import generate_benchmark, instruction_overlap
 from .images import encode_png
 from .planners import expert_rollout
@@ -49,6 +51,8 @@ class PlannerWorker:
             observations, actions, success = self.rollout(
                 self.env, task, stable_seed(task.task_id, "expert"), self.max_steps
             )
+        except SimulatorUnavailable:
+            raise  # a setup problem, not this task's: the job stops with its message
         except Exception as e:  # noqa: BLE001 - reported per task, counted as dropped
             return task.task_id, None, f"{type(e).__name__}: {e}"
         if not success:
@@ -91,15 +95,25 @@ class SplitSummary:
         return self.solved / self.tasks if self.tasks else 0.0
 
 
+def backend(cfg: BuildMemoryConfig) -> tuple[str, dict, dict[str, list[Task]]]:
+    """(env name, env kwargs, tasks per split) of the configured backend."""
+    if cfg.env == "ai2thor":
+        from .envs.ai2thor_tasks import load_tasks
+
+        tasks = load_tasks(cfg.ai2thor.tasks_file)
+        return "ai2thor", cfg.ai2thor.env_kwargs(), {s: [t for t in tasks if t.split == s] for s in SPLITS}
+    return "babyai", env_kwargs(cfg.benchmark), generate_benchmark(cfg.benchmark)
+
+
 def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
     out = Path(cfg.output_dir)
-    benchmark = generate_benchmark(cfg.benchmark)
+    env_name, kwargs, benchmark = backend(cfg)
     init_ray(cfg.ray)
     summaries = []
     for split in SPLITS:
         tasks = benchmark[split]
         schemas.write_records("tasks", tasks, out / "tasks" / f"{split}.parquet")
-        trajectories, errors = _collect(cfg, tasks, split)
+        trajectories, errors = _collect(cfg, env_name, kwargs, tasks, split)
         schemas.write_records("memory", trajectories, out / "memory" / f"{split}.parquet")
         by_id = {t.task_id: t for t in tasks}
         steps, milestones = compression(trajectories, MilestoneAbstractor(), by_id)
@@ -109,37 +123,43 @@ def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
         for task_id, err in sorted(errors.items())[:10]:
             print(f"dropped {task_id}: {err}")
     manifest = {
-        "benchmark": cfg.benchmark.model_dump(mode="json"),
-        "env": "babyai",
-        "env_kwargs": env_kwargs(cfg.benchmark),
+        "benchmark": cfg.benchmark.model_dump(mode="json") if env_name == "babyai" else None,
+        "env": env_name,
+        "env_kwargs": kwargs,
         "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries],
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return summaries
 
 
-def _collect(cfg: BuildMemoryConfig, tasks: list[Task], split: str) -> tuple[list[Trajectory], dict[str, str]]:
+def _collect(cfg: BuildMemoryConfig, env_name: str, kwargs: dict, tasks: list[Task], split: str) -> tuple[list[Trajectory], dict[str, str]]:
+    if not tasks:
+        return [], {}
     n = actor_count(cfg.ray, len(tasks))
     workers = [
-        PlannerWorker.options(**actor_options(cfg.ray)).remote(
-            "babyai", env_kwargs(cfg.benchmark), cfg.planner.max_steps, cfg.store_images
-        )
+        PlannerWorker.options(**actor_options(cfg.ray)).remote(env_name, kwargs, cfg.planner.max_steps, cfg.store_images)
         for _ in range(n)
     ]
     pool = ActorPool(workers)
     results: dict[str, Trajectory] = {}
     errors: dict[str, str] = {}
     bar = tqdm(total=len(tasks), desc=f"expert memory ({split})", unit="task")
-    for task_id, traj, err in pool.map_unordered(lambda w, t: w.collect.remote(t), tasks):
-        if traj is None:
-            errors[task_id] = err
-        else:
-            results[task_id] = traj
-        bar.update(1)
-        bar.set_postfix(solved=len(results), dropped=len(errors), refresh=False)
-    bar.close()
-    for w in workers:
-        ray.kill(w)
+    try:
+        for task_id, traj, err in pool.map_unordered(lambda w, t: w.collect.remote(t), tasks):
+            if traj is None:
+                errors[task_id] = err
+            else:
+                results[task_id] = traj
+            bar.update(1)
+            bar.set_postfix(solved=len(results), dropped=len(errors), refresh=False)
+    except ray.exceptions.RayTaskError as e:
+        if isinstance(e.cause, SimulatorUnavailable):
+            raise JobFailed(f"{env_name}: {e.cause}") from None
+        raise
+    finally:
+        bar.close()
+        for w in workers:
+            ray.kill(w)
     order = [t.task_id for t in tasks if t.task_id in results]
     return [results[i] for i in order], errors
 

@@ -23,6 +23,11 @@ from ..records import Task
 FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
 
 
+class SimulatorUnavailable(RuntimeError):
+    """The simulator cannot start on this machine at all (no build, no display): a setup problem
+    that retries cannot fix, so jobs stop with this message instead of recording infra errors."""
+
+
 @dataclass
 class Observation:
     image: np.ndarray  # HxWx3 uint8, egocentric
@@ -59,6 +64,7 @@ class Environment(Protocol):
 # Backends register lazily so that importing this module never imports a simulator.
 _BACKENDS = {
     "babyai": "mart_dist.envs.babyai:BabyAIEnv",
+    "ai2thor": "mart_dist.envs.ai2thor:ThorEnv",
 }
 
 

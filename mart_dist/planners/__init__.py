@@ -8,7 +8,10 @@ from __future__ import annotations
 import importlib
 from typing import Callable
 
-_PLANNERS = {"babyai": ("mart_dist.planners.babyai_bot", "run_bot", "SOURCE")}
+_PLANNERS = {
+    "babyai": ("mart_dist.planners.babyai_bot", "run_bot", "SOURCE"),
+    "ai2thor": ("mart_dist.planners.thor_planner", "run_planner", "SOURCE"),
+}
 
 
 def expert_rollout(env_name: str) -> tuple[Callable, str]:

@@ -28,6 +28,8 @@ from tqdm import tqdm
 
 from .. import schemas
 from ..config import CollectConfig
+from ..envs.base import SimulatorUnavailable
+from ..errors import JobFailed
 from ..preferences import INFRA, preference_pairs, sr_spread, sr_table
 from ..ray_runtime import actor_count, actor_options, init_ray
 from ..records import Task, Trajectory
@@ -209,6 +211,8 @@ def _run(cfg, manifest, tasks, memory, todo, out, planned, skipped) -> tuple[int
                         continue
                     row = _infra_row(ep, tasks, manifest["env"], f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}")
                 except RayTaskError as e:  # a bug in the worker, not the agent's failure
+                    if isinstance(e.cause, SimulatorUnavailable):
+                        raise JobFailed(f"{manifest['env']}: {e.cause} (episodes so far are kept in {out})") from None
                     row = _infra_row(ep, tasks, manifest["env"], f"worker error: {e}")
                 writer.add(row)
                 ran += 1

@@ -19,6 +19,7 @@ from ..agents.base import Reference
 from ..agents.explorer import ReferenceFollowingExplorer
 from ..config import CollectConfig
 from ..envs import make_env
+from ..envs.base import SimulatorUnavailable
 from ..envs.faults import FaultInjectingEnv
 from ..episode import run_episode
 from ..images import encode_png
@@ -70,6 +71,8 @@ class RolloutWorker:
                 frames: list = []
                 env = _Recorder(self.env, frames, first_only=not self.cfg.store_images)
                 result = run_episode(env, self.policy, task, ep.seed, self.cfg.episode.horizon_per_subtask, retrieve)
+            except SimulatorUnavailable:
+                raise  # no simulator on this machine at all: the job stops (retrying cannot help)
             except Exception as e:  # noqa: BLE001 - any failure here is infrastructure, not the agent
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 self.env.restart()
