@@ -1,9 +1,11 @@
 """cluster.yaml against Ray's own schema, and a job submitted to a real local Ray cluster."""
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -45,9 +47,13 @@ def test_ray_job_submit_runs_a_job_on_a_local_cluster(tmp_path):
     env = {**os.environ, "PATH": bin_dir + os.pathsep + os.environ["PATH"], "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     gcs, dash = _free_port(), _free_port()
+    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
     head = subprocess.Popen(
         [f"{bin_dir}/ray", "start", "--head", "--block", "--num-cpus=2", f"--port={gcs}", f"--dashboard-port={dash}",
-         "--include-dashboard=true", "--dashboard-host=127.0.0.1", f"--ray-client-server-port={_free_port()}"],
+         "--include-dashboard=true", "--dashboard-host=127.0.0.1", f"--ray-client-server-port={_free_port()}",
+         f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
+         f"--metrics-export-port={_free_port()}", f"--runtime-env-agent-port={_free_port()}",
+         f"--temp-dir={temp_dir}"],  # its own session dir: other Ray instances never see it
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     address = f"http://127.0.0.1:{dash}"
@@ -68,11 +74,15 @@ def test_ray_job_submit_runs_a_job_on_a_local_cluster(tmp_path):
             "output_dir": str(out), "benchmark": {"train_scenes": 2, "test_scenes": 1, "tasks_per_scene": 2},
             "ray": {"num_cpus": 2, "num_actors": 2, "actor_num_cpus": 0.5}, "store_images": False,
         }))  # fmt: skip
-        job = subprocess.run(
-            [f"{bin_dir}/ray", "job", "submit", "--address", address, "--working-dir", ".", "--",
-             "python", "jobs/build_memory.py", "--config", str(cfg)],
-            cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
-        )  # fmt: skip
+        for _ in range(20):  # the dashboard answers before its job agent is up
+            job = subprocess.run(
+                [f"{bin_dir}/ray", "job", "submit", "--address", address, "--working-dir", ".", "--",
+                 "python", "jobs/build_memory.py", "--config", str(cfg)],
+                cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
+            )  # fmt: skip
+            if "No available agent" not in job.stdout + job.stderr:
+                break
+            time.sleep(3)
         assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
         assert "succeeded" in job.stdout
         manifest = json.loads((out / "manifest.json").read_text())
@@ -80,3 +90,4 @@ def test_ray_job_submit_runs_a_job_on_a_local_cluster(tmp_path):
     finally:
         head.terminate()
         head.wait(timeout=60)
+        shutil.rmtree(temp_dir, ignore_errors=True)
