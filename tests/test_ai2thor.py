@@ -314,3 +314,16 @@ def test_build_memory_without_a_build_stops_with_the_message(tmp_path):
     assert out.returncode == 1, out.stderr[-2000:]
     assert "no AI2-THOR Unity build" in out.stderr and "local_executable_path" in out.stderr
     assert "dropped" not in out.stdout
+
+
+def test_controller_settings_come_from_config(monkeypatch):
+    from mart_dist.config import Ai2ThorConfig
+
+    cfg = Ai2ThorConfig(tasks_file="configs/ai2thor_tasks.yaml", width=224, grid_size=0.5, local_executable_path="/opt/thor/thor")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,5")  # what Ray sets for an actor given GPU 3
+    kw = ThorEnv(**cfg.env_kwargs()).controller_kwargs
+    assert kw["width"] == 224 and kw["gridSize"] == 0.5 and kw["rotateStepDegrees"] == 90 and kw["snapToGrid"] is True
+    assert kw["local_executable_path"] == "/opt/thor/thor" and kw["platform"] == "CloudRendering" and kw["gpu_device"] == 3
+    assert kw["server_start_timeout"] == 300.0
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES")
+    assert "gpu_device" not in ThorEnv(platform="Linux64", x_display=":0").controller_kwargs

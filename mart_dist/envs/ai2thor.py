@@ -228,7 +228,7 @@ class ThorEnv:
         self.controller_kwargs: dict[str, Any] = {
             "width": width, "height": height, "gridSize": grid_size, "rotateStepDegrees": rotate_step_degrees,
             "visibilityDistance": visibility_distance, "fieldOfView": field_of_view, "snapToGrid": snap_to_grid,
-            "server_timeout": start_timeout_s,
+            "server_start_timeout": start_timeout_s,
         }  # fmt: skip
         if commit_id:
             self.controller_kwargs["commit_id"] = commit_id

@@ -1,0 +1,9 @@
+# Issue 6 with the best scorer issue 5 found: text only, trained on the 1800-task trap-pair
+# collection (runs/xl). runs/xl's test split is the default benchmark's (same seed and scenes).
+memory_dir: runs/xl
+scorer_dir: runs/xl/sweep_scaling/tasks_1800/scorer
+output_dir: runs/xl/evaluation
+repeats: 5
+top_k: 8
+probe: {references_per_task: 8, repeats: 2, strategy: stratified_similar, seed: 1}
+ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
