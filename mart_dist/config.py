@@ -278,6 +278,7 @@ class TrainRetrieverConfig(_Strict):
     ray: RayConfig = RayConfig()
     mlflow: MlflowConfig = MlflowConfig()
     similarity_baseline: bool = True  # also score validation with MiniLM text cosine
+    checkpoint_storage: str | None = None  # Ray Train storage_path (a dir or s3:// / gs:// URI); default <output_dir>/ray_train
 
 
 class Experiment(_Strict):

@@ -24,6 +24,7 @@ from typing import Any, Callable
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
+from . import storage
 from .config import (
     BuildMemoryConfig,
     CollectConfig,
@@ -43,6 +44,9 @@ class PipelineConfig(_Strict):
     """Job ``pipeline``. Stage sections take the fields of that stage's job config, minus paths."""
 
     output_dir: Path = Path("runs/pipeline")
+    # mirror of output_dir on durable storage (s3://bucket/prefix, gs://..., file:///...): synced after
+    # every stage, restored from when output_dir is empty; Ray Train checkpoints go there directly
+    storage_uri: str | None = None
     ray: RayConfig = RayConfig()  # for every stage that does not set its own
     mlflow: MlflowConfig = MlflowConfig()
     build_memory: dict[str, Any] = Field(default_factory=dict)
@@ -64,7 +68,8 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
         "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **shared, **tracked}),
         "train": (TrainRetrieverConfig, "train", {
-            "memory_dir": out, "collect_dir": out / "collect", "output_dir": out / "retriever", **shared, **tracked}),
+            "memory_dir": out, "collect_dir": out / "collect", "output_dir": out / "retriever", **shared, **tracked,
+            **({"checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever/ray_train"} if cfg.storage_uri else {})}),
         "evaluate": (EvaluateConfig, "evaluate", {
             "memory_dir": out, "scorer_dir": out / "retriever" / "scorer", "output_dir": out / "evaluation", **shared, **tracked}),
     }  # fmt: skip
@@ -85,6 +90,9 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     out = cfg.output_dir
     if fresh:
         _remove(out)
+    if cfg.storage_uri and not (out / MARKER).exists() and storage.exists(cfg.storage_uri, MARKER):
+        log(f"restoring {out} from {cfg.storage_uri}")
+        storage.download(cfg.storage_uri, out)
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text(json.dumps({"config": cfg.model_dump(mode="json")}, indent=2))
     stages = stage_configs(cfg)
@@ -104,6 +112,9 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
         timings[stage] = time.monotonic() - t0
         _mark(out, stage, stage_cfg, timings[stage])
         log(f"[{stage}] done in {timings[stage]:.0f} s")
+        if cfg.storage_uri:
+            storage.upload(out, cfg.storage_uri)
+            log(f"[{stage}] synced to {cfg.storage_uri}")
         if stage == "evaluate":
             results = value
     return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].output_dir}

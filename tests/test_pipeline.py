@@ -19,6 +19,7 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     repo = pathlib.Path(__file__).resolve().parents[1]
     cfg = yaml.safe_load((repo / "configs" / "pipeline_smoke.yaml").read_text())
     cfg["output_dir"] = str(tmp_path / "run")
+    cfg["storage_uri"] = (tmp_path / "store").as_uri()  # durable storage through pyarrow's filesystem layer
     path = tmp_path / "pipeline.yaml"
     path.write_text(yaml.safe_dump(cfg))
     first = _run(["pipeline", "--config", str(path)], repo)
@@ -36,9 +37,16 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     evaluation = next(r for r in runs if r.info.run_name.startswith("evaluate"))
     assert "MART.sr" in evaluation.data.metrics and "Sim_FTM.sr" in evaluation.data.metrics
     assert {"results.md", "figure2.png", "sr_by_method.png"} <= {a.path for a in client.list_artifacts(evaluation.info.run_id)}
+    store = tmp_path / "store"
+    assert json.loads((store / "evaluation" / "results.json").read_text()) == results
+    assert list((store / "retriever" / "ray_train").rglob("checkpoint_*")), "Ray Train checkpoints go to the storage URI"
+    import shutil
+
+    shutil.rmtree(tmp_path / "run")  # a new head node: nothing local
     again = _run(["pipeline", "--config", str(path)], repo)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("complete for this config, skipped") == 4
+    assert "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 4
+    assert json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text()) == results
 
 
 def test_pipeline_config_errors_name_the_section_and_field(tmp_path):

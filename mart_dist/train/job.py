@@ -101,13 +101,13 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         _train_loop_entry,
         train_loop_config={"cfg": cfg.model_dump(mode="json"), "base_model": base, "mlflow": run},
         scaling_config=ScalingConfig(num_workers=d.num_workers, use_gpu=d.use_gpu, resources_per_worker={"CPU": d.cpus_per_worker}),
-        run_config=RunConfig(name="train", storage_path=str((out / "ray_train").resolve()), checkpoint_config=CheckpointConfig(num_to_keep=2)),
+        run_config=RunConfig(name="train", storage_path=_checkpoint_storage(cfg), checkpoint_config=CheckpointConfig(num_to_keep=2)),
         torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
     )
     try:
         result = trainer.fit()
     except Exception as e:  # Ray wraps worker errors; name the cause
-        raise TrainingFailed(f"training failed: {_root_cause(e)} (checkpoints kept in {out / 'ray_train'})") from None
+        raise TrainingFailed(f"training failed: {_root_cause(e)} (checkpoints kept in {_checkpoint_storage(cfg)})") from None
     final = out / "scorer"
     if final.exists():
         shutil.rmtree(final)
@@ -135,6 +135,10 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         client.set_terminated(run["run_id"])
     summary["history"] = history
     return summary
+
+
+def _checkpoint_storage(cfg: TrainRetrieverConfig) -> str:
+    return cfg.checkpoint_storage or str((Path(cfg.output_dir) / "ray_train").resolve())
 
 
 def _train_loop_entry(config):

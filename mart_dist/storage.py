@@ -1,0 +1,38 @@
+"""Durable storage for a run folder through pyarrow's filesystem layer (s3://, gs://, file://, ...).
+
+Jobs write to a local ``output_dir`` (atomic Parquet shards, sqlite MLflow store); the pipeline
+mirrors that folder to ``storage_uri`` after every stage and restores it from there when a new
+machine (a fresh head node) starts the same pipeline, so nothing depends on one node's disk.
+Ray Train checkpoints go to the URI directly (Ray Train speaks pyarrow filesystems itself).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.fs as pafs
+
+
+def _resolve(uri: str) -> tuple[pafs.FileSystem, str]:
+    try:
+        return pafs.FileSystem.from_uri(uri)
+    except (pa.ArrowInvalid, ValueError, OSError) as e:
+        raise ValueError(f"storage_uri {uri!r}: not a filesystem URI pyarrow can open ({e})") from None
+
+
+def exists(uri: str, relative: str = "") -> bool:
+    fs, root = _resolve(uri)
+    return fs.get_file_info(f"{root}/{relative}".rstrip("/")).type != pafs.FileType.NotFound
+
+
+def upload(local_dir: Path, uri: str) -> None:
+    """Copy ``local_dir`` (recursively) to ``uri``; files already there are overwritten."""
+    fs, root = _resolve(uri)
+    fs.create_dir(root, recursive=True)
+    pafs.copy_files(str(Path(local_dir).resolve()), root, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=fs)
+
+
+def download(uri: str, local_dir: Path) -> None:
+    fs, root = _resolve(uri)
+    Path(local_dir).mkdir(parents=True, exist_ok=True)
+    pafs.copy_files(root, str(Path(local_dir).resolve()), source_filesystem=fs, destination_filesystem=pafs.LocalFileSystem())
