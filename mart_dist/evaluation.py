@@ -27,7 +27,7 @@ from tqdm import tqdm
 from . import schemas
 from .config import METHODS, CollectConfig, EvaluateConfig
 from .metrics import summarise
-from .preferences import sr_table
+from .preferences import INFRA, sr_table
 from .records import Task, Trajectory
 from .retrieval.data import start_observations
 from .retrieval.retrievers import Query, Ranking
@@ -47,9 +47,10 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
         manifest, tasks, memory = load_inputs(_collect_cfg(cfg, out / "probe"))
         tasks = tasks[: cfg.max_tasks]
         probe_rows, _ = run_plan(_collect_cfg(cfg, out / "probe"), manifest, tasks, memory, probe_plan(cfg, tasks, memory))
-        probe_sr = sr_table([r for r in probe_rows if r["reference_id"] is not None])
+        measured = [r for r in probe_rows if r["reference_id"] is not None]
+        probe_sr = sr_table(measured)
         schemas.write_table("sr", probe_sr, out / "probe" / "sr.parquet")
-        rankings = retrieve(cfg, tasks, probe_sr, out)
+        rankings = retrieve(cfg, tasks, probe_sr, mean_steps(measured, cfg.episode.horizon_per_subtask), out)
         plan, assigned = rollout_plan(cfg, tasks, rankings)
         rows, _ = run_plan(_collect_cfg(cfg, out / "rollouts"), manifest, tasks, memory, plan) if plan else ([], None)
         by_id = {r["episode_id"]: r for r in [*probe_rows, *rows]}
@@ -87,7 +88,17 @@ def probe_plan(cfg: EvaluateConfig, tasks: list[Task], memory: list[Trajectory])
     return measured + [_episode(cfg, t.task_id, None, r) for t in tasks for r in range(cfg.repeats)]
 
 
-def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], out: Path) -> dict[str, dict[str, Ranking]]:
+def mean_steps(rows: list[dict], horizon: int) -> dict[tuple[str, str], float]:
+    """(task, reference) -> mean AS of its valid probe episodes (failures at the limit)."""
+    acc: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        if r["status"] != INFRA:
+            limit = horizon * len(r["subtask_successes"])
+            acc.setdefault((r["task_id"], r["reference_id"]), []).append(r["steps"] if r["success"] else limit)
+    return {k: float(np.mean(v)) for k, v in acc.items()}
+
+
+def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe_steps: dict, out: Path) -> dict[str, dict[str, Ranking]]:
     """method -> task -> ranking; kept in retrievals.parquet and reused when the inputs are the same."""
     path, ident_path = out / "retrievals.parquet", out / "retrievals.json"
     needed = sorted({SAME_RANKING.get(m, m) for m in cfg.methods if m != "PA"})
@@ -102,7 +113,7 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], out: 
 
     memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
     starts = start_observations(out / "probe")
-    retrievers = build_retrievers(cfg, needed, probe_sr)
+    retrievers = build_retrievers(cfg, needed, probe_sr, probe_steps)
     rankings: dict[str, dict[str, Ranking]] = {m: {} for m in needed}
     for task in tqdm(tasks, desc="retrieval", unit="task"):
         feedback, image = starts[task.task_id]

@@ -104,6 +104,8 @@ def test_mart_lp_rerank_and_oracle_rankings(tmp_path):
     assert [s for _, s in sl] == sorted((s for _, s in sl), reverse=True)
     sr = [{"task_id": "t0", "reference_id": r, "sr": v} for r, v in (("m1", 0.5), ("m4", 1.0), ("m2", 1.0), ("m3", None))]
     assert OracleRetriever(sr).rank(query, memory) == [("m2", 1.0), ("m4", 1.0), ("m1", 0.5)]
+    fewer_steps = OracleRetriever(sr, {("t0", "m4"): 12.0, ("t0", "m2"): 30.0}).rank(query, memory)
+    assert [i for i, _ in fewer_steps] == ["m4", "m2", "m1"]  # an SR tie goes to the faster reference
     assert ranked(["b", "a"], [1.0, 1.0]) == [("a", 1.0), ("b", 1.0)]
 
 

@@ -27,18 +27,18 @@ def scorer_meta(scorer_dir: Path) -> tuple[str, ScorerModelConfig]:
     return meta["base_model"], ScorerModelConfig.model_validate(meta["model"])
 
 
-def build_retrievers(cfg: EvaluateConfig, methods: list[str], probe_sr: list[dict]) -> dict[str, Retriever]:
+def build_retrievers(cfg: EvaluateConfig, methods: list[str], probe_sr: list[dict], probe_steps: dict | None = None) -> dict[str, Retriever]:
     cache: dict[str, Retriever] = {}
 
     def get(name: str) -> Retriever:
         if name not in cache:
-            cache[name] = _make(name, cfg, probe_sr, get)
+            cache[name] = _make(name, cfg, probe_sr, probe_steps, get)
         return cache[name]
 
     return {m: get(m) for m in methods}
 
 
-def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], get) -> Retriever:
+def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get) -> Retriever:
     if name == "MART":
         return MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache)
     if name == "LP":
@@ -52,5 +52,5 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], get) -> Retrieve
     if name == "Sim+FTM":
         return Rerank("Sim+FTM", get("RAP"), get("MART"), cfg.top_k)
     if name == "Oracle":
-        return OracleRetriever(probe_sr)
+        return OracleRetriever(probe_sr, probe_steps)
     raise ValueError(f"no retriever for method '{name}'")

@@ -211,17 +211,21 @@ class Rerank:
 
 
 class OracleRetriever:
-    """The best reference by measured SR (probe rollouts on these very tasks): an upper bound."""
+    """The best reference by measured SR (probe rollouts on these very tasks): an upper bound.
+    Ties in SR (frequent with a few repeats) go to the reference with fewer mean steps."""
 
     name = "Oracle"
 
-    def __init__(self, sr_rows: list[dict]):
+    def __init__(self, sr_rows: list[dict], mean_steps: dict[tuple[str, str], float] | None = None):
         self.sr: dict[str, dict[str, float]] = {}
         for r in sr_rows:
             if r["reference_id"] is not None and r["sr"] is not None:
                 self.sr.setdefault(r["task_id"], {})[r["reference_id"]] = r["sr"]
+        self.steps = mean_steps or {}
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
-        measured = self.sr.get(query.task.task_id, {})
+        task = query.task.task_id
+        measured = self.sr.get(task, {})
         ids = [t.traj_id for t in memory if t.traj_id in measured]
-        return ranked(ids, [measured[i] for i in ids])
+        key = lambda i: (-measured[i], self.steps.get((task, i), 0.0), i)  # noqa: E731
+        return [(i, measured[i]) for i in sorted(ids, key=key)]
