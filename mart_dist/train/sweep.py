@@ -60,17 +60,15 @@ def _f(v: Any, spec: str = ".3f") -> str:
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    head = "| experiment | overrides | train/val tasks | epochs | steps | min | decisive acc | pair acc | top-1 regret | trap acc |"
-    lines = [head, "|" + "---|" * 10]
+    """One row per experiment; the text-similarity columns are measured on that experiment's own
+    validation split (experiments over different data have different validation tasks)."""
+    head = ("| experiment | overrides | train/val tasks | epochs | steps | min | decisive acc | pair acc | top-1 regret | "
+            "trap acc | text-sim regret | text-sim trap acc |")  # fmt: skip
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(
             f"| {r['name']} | `{r['overrides']}` | {r['train_tasks']}/{r['val_tasks']} | {r['epochs']} | {r['steps']} | "
-            f"{r['minutes']:.1f} | {_f(r['decisive_acc'])} | {_f(r['pair_acc'])} | {_f(r['top1_regret'])} | {_f(r['trap_acc'])} |"
+            f"{r['minutes']:.1f} | {_f(r['decisive_acc'])} | {_f(r['pair_acc'])} | {_f(r['top1_regret'])} | {_f(r['trap_acc'])} | "
+            f"{_f(r['text_sim_regret'])} | {_f(r['text_sim_trap_acc'])} |"
         )
-    if rows:
-        r = rows[0]
-        lines.append(f"\ntext similarity (MiniLM cosine) on the same validation: top-1 regret {_f(r['text_sim_regret'])}, "
-                     f"trap acc {_f(r['text_sim_trap_acc'])}")  # fmt: skip
     return "\n".join(lines) + "\n"
-
-
