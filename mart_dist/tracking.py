@@ -43,7 +43,18 @@ def mlflow_run(cfg: MlflowConfig, run_root: Path, params: dict[str, Any], defaul
     import mlflow
 
     Path(run_root).mkdir(parents=True, exist_ok=True)
+    exported = os.environ.get("MLFLOW_TRACKING_URI")  # set_tracking_uri exports it: undo that after the run
     mlflow.set_tracking_uri(tracking_uri(cfg, run_root))
+    try:
+        yield from _run(mlflow, cfg, run_root, params, default_name)
+    finally:
+        if exported is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = exported
+
+
+def _run(mlflow, cfg: MlflowConfig, run_root: Path, params: dict[str, Any], default_name: str) -> Iterator[Any]:
     exp = mlflow.get_experiment_by_name(cfg.experiment)
     if exp is None:
         artifacts = (Path(run_root) / "mlartifacts").resolve().as_uri()

@@ -67,9 +67,15 @@ def test_every_shipped_config_is_valid():
 
     from mart_dist.cli import JOBS
 
-    by_prefix = {name.replace("-", "_"): cls for name, (cls, _) in JOBS.items()}
+    from mart_dist.envs.ai2thor_tasks import load_tasks
+    from mart_dist.pipeline import PipelineConfig
+
+    by_prefix = {name.replace("-", "_"): cls for name, (cls, _) in JOBS.items()} | {"pipeline": PipelineConfig}
     files = sorted(Path("configs").glob("*.yaml"))
     assert len(files) >= 5
     for f in files:
+        if f.stem == "ai2thor_tasks":  # a task file, not a job config
+            assert load_tasks(f)
+            continue
         cls = next(c for prefix, c in by_prefix.items() if f.stem.startswith(prefix))
         load_config(f, cls)

@@ -1,5 +1,6 @@
 """The main job end to end: `mart pipeline --preset smoke` in a fresh process, then a rerun that skips."""
 import json
+import os
 import subprocess
 import sys
 
@@ -10,7 +11,9 @@ from mart_dist.pipeline import PipelineConfig
 
 
 def _run(args, cwd):
-    return subprocess.run([sys.executable, "-m", "mart_dist", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    # mlflow.set_tracking_uri() in earlier tests exports MLFLOW_TRACKING_URI; the job must use its own store
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    return subprocess.run([sys.executable, "-m", "mart_dist", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
 def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
