@@ -194,7 +194,7 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
 
 
 def save_results(results: dict[str, dict], corr: dict[str, float], out: Path) -> None:
-    rows = [{"method": m, **{k: v for k, v in r.items()}} for m, r in results.items()]
+    rows = [{"method": m, **r} for m, r in results.items()]
     schemas.write_table("results", rows, out / "results.parquet")
     compact = {
         m: {"sr": r["sr"], "sr_sub": r["sr_sub"], "as": r["as"], "as_sub": r["as_sub"],

@@ -41,7 +41,7 @@ class Step:
         return parse_metadata(self.metadata)
 
 
-@lru_cache(maxsize=262144)
+@lru_cache(maxsize=16384)  # bounded: a parsed step (with its map cells) can be tens of KB
 def parse_metadata(text: str) -> dict[str, Any]:
     """Step metadata is parsed once per distinct string (abstractions read it per query); treat
     the result as read-only."""

@@ -124,7 +124,7 @@ def reference_prompt(template, task: Task, feedback: str, image, traj: Trajector
     )  # fmt: skip
 
 
-@lru_cache(maxsize=65536)
+@lru_cache(maxsize=4096)
 def _decoded(png: bytes) -> np.ndarray:
     """Memory images are decoded once (read-only arrays: prompts share them)."""
     arr = decode_png(png)

@@ -27,7 +27,7 @@ from ..images import decode_png
 from ..records import Task, Trajectory
 from .data import reference_prompt
 from .prompting import PLAIN_QUESTION, Prompt, load_template
-from .scoring import ScoringEngine
+from .scoring import ScoringEngine, image_key
 
 Ranking = list[tuple[str, float]]
 
@@ -63,9 +63,10 @@ class _PromptScorer:
 
     def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
         out = []
-        settings = (self.template.name, self.cfg.use_images, self.cfg.max_milestone_images)
+        o1 = image_key(query.image) if query.image is not None else None
+        settings = (self.template.name, self.cfg.use_images, self.cfg.max_milestone_images, query.task.task_id, query.feedback, o1)
         for traj in memory:
-            key = (*settings, query.task.task_id, query.feedback, traj.traj_id)
+            key = (*settings, traj.traj_id)
             if key not in _PROMPTS:  # MART and LP render the same input: once
                 if len(_PROMPTS) > 200_000:
                     _PROMPTS.clear()
