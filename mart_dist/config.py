@@ -129,6 +129,21 @@ class BuildMemoryConfig(_Strict):
         return self
 
 
+class MllmConfig(_Strict):
+    """An OpenAI-compatible chat endpoint (api.openai.com, or a vLLM server's /v1)."""
+
+    base_url: str = "https://api.openai.com/v1"
+    model: str = "gpt-4o-2024-05-13"
+    api_key_env: str | None = "OPENAI_API_KEY"  # the variable holding the key; null for a keyless vLLM server
+    timeout_s: float = Field(60.0, gt=0)
+    max_retries: int = Field(5, ge=0, le=100)
+    backoff_base_s: float = Field(1.0, ge=0)
+    backoff_max_s: float = Field(30.0, ge=0)
+    max_requests: int | None = Field(None, ge=1)  # per client (per actor): stops runaway spending
+    temperature: float = Field(0.0, ge=0, le=2)
+    max_tokens: int = Field(512, ge=1)
+
+
 class ReferenceEffectConfig(_Strict):
     """Job ``reference-effect``: explorer SR/steps with no, a same-scene and a misleading reference."""
 
