@@ -205,6 +205,8 @@ class CollectConfig(_Strict):
     plan: PlanConfig = PlanConfig()
     episode: EpisodeConfig = EpisodeConfig()
     explorer: ExplorerConfig = ExplorerConfig()
+    policy: Literal["explorer", "mllm"] = "explorer"  # mllm: the paper's MLLM agent over the `mllm` endpoint
+    mllm: MllmConfig = MllmConfig()
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()
     fault_injection: FaultInjection | None = None

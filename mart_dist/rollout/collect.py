@@ -156,6 +156,8 @@ def _check_plan(out: Path, plan: list[PlannedEpisode], cfg: CollectConfig) -> No
         "episode": cfg.episode.model_dump(mode="json"),
         "explorer": cfg.explorer.model_dump(mode="json"),
     }
+    if cfg.policy != "explorer":  # explorer plans keep the identity they always had
+        ident["policy"] = {"name": cfg.policy, "mllm": cfg.mllm.model_dump(mode="json")}
     path = out / "plan.json"
     if path.exists():
         old = json.loads(path.read_text())
@@ -209,11 +211,11 @@ def _run(cfg, manifest, tasks, memory, todo, out, planned, skipped) -> tuple[int
                     if deaths[ep.episode_id] < cfg.faults.max_actor_deaths:
                         queue.appendleft(ep)
                         continue
-                    row = _infra_row(ep, tasks, manifest["env"], f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}")
+                    row = _infra_row(ep, tasks, manifest["env"], f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}", cfg.policy)  # the policy names are the config values
                 except RayTaskError as e:  # a bug in the worker, not the agent's failure
                     if isinstance(e.cause, SimulatorUnavailable):
                         raise JobFailed(f"{manifest['env']}: {e.cause} (episodes so far are kept in {out})") from None
-                    row = _infra_row(ep, tasks, manifest["env"], f"worker error: {e}")
+                    row = _infra_row(ep, tasks, manifest["env"], f"worker error: {e}", cfg.policy)  # the policy names are the config values
                 writer.add(row)
                 ran += 1
                 steps += row["steps"]
@@ -234,9 +236,9 @@ def _run(cfg, manifest, tasks, memory, todo, out, planned, skipped) -> tuple[int
     return ran, replacements, steps, time.monotonic() - t0
 
 
-def _infra_row(ep: PlannedEpisode, tasks: list[Task], env: str, error: str) -> dict:
+def _infra_row(ep: PlannedEpisode, tasks: list[Task], env: str, error: str, policy: str) -> dict:
     n_sub = next(len(t.subtasks) for t in tasks if t.task_id == ep.task_id)
-    return episode_row(ep, n_sub, INFRA, None, 0, error, 0.0, "driver", env)
+    return episode_row(ep, n_sub, INFRA, None, 0, error, 0.0, "driver", env, policy=policy)
 
 
 def _summarise(rows: list[dict], stats: RunStats) -> CollectSummary:

@@ -30,6 +30,15 @@ from .plan import PlannedEpisode
 POLICY_NAME = ReferenceFollowingExplorer.name
 
 
+def make_policy(cfg: CollectConfig, action_templates: list[str]):
+    if cfg.policy == "mllm":
+        from ..agents.mllm_client import MllmClient
+        from ..agents.mllm_policy import MllmPolicy
+
+        return MllmPolicy(MllmClient(cfg.mllm), action_templates)
+    return ReferenceFollowingExplorer(**cfg.explorer.model_dump())
+
+
 @ray.remote
 class RolloutWorker:
     def __init__(self, cfg: CollectConfig, env_name: str, env_kwargs: dict, tasks: list[Task], memory: list[Trajectory], index: int):
@@ -44,7 +53,7 @@ class RolloutWorker:
             return FaultInjectingEnv(env, cfg.fault_injection) if cfg.fault_injection else env
 
         self.env = GuardedEnv(factory, cfg.faults.step_timeout_s, cfg.faults.episode_timeout_s)
-        self.policy = ReferenceFollowingExplorer(**cfg.explorer.model_dump())
+        self.policy = make_policy(cfg, self.env.action_templates())
         self._abstractions: dict[tuple[str, str, str], Reference] = {}
 
     def ready(self) -> str:
@@ -84,12 +93,13 @@ class RolloutWorker:
     def _row(self, ep, task, status, result, attempts, error, start, frames) -> dict[str, Any]:
         return episode_row(
             ep, len(task.subtasks), status, result, attempts, error, time.monotonic() - start, self.worker_id,
-            self.env_name, frames, self.cfg.store_images,
+            self.env_name, frames, self.cfg.store_images, self.policy.name,
         )  # fmt: skip
 
 
 def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attempts: int, error: str | None,
-                wall_time_s: float, worker_id: str, env: str, frames=(), store_images: bool = False) -> dict[str, Any]:  # fmt: skip
+                wall_time_s: float, worker_id: str, env: str, frames=(), store_images: bool = False,
+                policy: str = POLICY_NAME) -> dict[str, Any]:  # fmt: skip
     """One row of the episodes table; ``result`` None is an episode with no outcome (infra_error)."""
     return {
         "episode_id": ep.episode_id,
@@ -107,7 +117,7 @@ def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attemp
         "feedback": result.feedback if result else [],
         "start_image": encode_png(frames[0]) if frames else None,
         "images": [encode_png(f) for f in frames] if store_images and result else None,
-        "policy": POLICY_NAME,
+        "policy": policy,
         "env": env,
         "attempts": attempts,
         "error": error,

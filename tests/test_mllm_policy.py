@@ -1,0 +1,95 @@
+"""The MLLM policy end to end on the embedded benchmark, against a FAKE endpoint (tests/fake_openai.py:
+a local HTTP server, no LLM) whose answers replay BabyAIBot's plan for the episode's start seed."""
+import pytest
+from fake_openai import FakeEndpoint
+
+from mart_dist import schemas
+from mart_dist.agents.mllm_client import MllmClient
+from mart_dist.agents.mllm_policy import NO_ACTION, MllmPolicy
+from mart_dist.config import BenchmarkConfig, CollectConfig, MllmConfig
+from mart_dist.envs import make_env
+from mart_dist.episode import run_episode
+from mart_dist.memory import env_kwargs
+from mart_dist.planners.babyai_bot import run_bot
+from mart_dist.records import Task
+from mart_dist.rollout.collect import load_inputs, run_plan
+from mart_dist.rollout.plan import PlannedEpisode, episode_id
+
+SEED = 11
+
+
+def _expert_actions(task):
+    env = make_env("babyai", **env_kwargs(BenchmarkConfig()))
+    _, actions, success = run_bot(env, task, SEED, 200)
+    assert success
+    return actions
+
+
+class Replay:
+    """Planning prompts get the next expert action; reflection prompts a short remark."""
+
+    def __init__(self, actions, garbage_first=False):
+        self.actions, self.planning, self.reflection, self.garbage = list(actions), 0, 0, garbage_first
+
+    def __call__(self, body):
+        text = body["messages"][0]["content"][0]["text"]
+        if text.startswith("[reflection]"):
+            self.reflection += 1
+            return 200, "The action did what was intended."
+        self.planning += 1
+        if self.garbage:
+            self.garbage = False
+            return 200, "I am not sure what to do."  # no Action line: an invalid step, not a crash
+        return 200, f"Reasoning: following the plan.\nAction: {self.actions.pop(0)}"
+
+
+def _task(small_memory) -> Task:
+    tasks = schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)
+    return max(tasks, key=lambda t: len(t.subtasks))
+
+
+def test_mllm_policy_episode_reaches_success_through_the_real_env(small_memory, monkeypatch):
+    task = _task(small_memory)
+    replay = Replay(_expert_actions(task), garbage_first=True)
+    ep = FakeEndpoint(responder=replay)
+    try:
+        cfg = MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None)
+        env = make_env("babyai", **env_kwargs(BenchmarkConfig()))
+        policy = MllmPolicy(MllmClient(cfg), env.action_templates())
+        result = run_episode(env, policy, task, SEED, 200)
+    finally:
+        ep.close()
+    assert result.success and result.invalid_actions == 1 and result.actions[0] == NO_ACTION
+    first = ep.requests[0]["body"]["messages"][0]["content"]
+    assert "Put <object id> next to <object id>" in first[0]["text"]  # the environment's own action list
+    assert first[1]["image_url"]["url"].startswith("data:image/png;base64,")
+    assert replay.reflection == len(result.actions) - len(task.subtasks)  # from step 2 of each sub-task on
+
+
+def _collect_cfg(small_memory, out, url):
+    return CollectConfig.model_validate({
+        "memory_dir": str(small_memory), "output_dir": str(out), "split": "test", "policy": "mllm",
+        "mllm": {"base_url": url, "model": "fake-vlm", "api_key_env": None, "max_retries": 1, "backoff_base_s": 0.0},
+        "ray": {"num_actors": 1, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, "max_in_flight_per_actor": 1,
+        "episode": {"horizon_per_subtask": 200},
+    })  # fmt: skip
+
+
+def test_mllm_episode_on_rollout_actors_and_endpoint_outage_is_infra(small_memory, tmp_path, ray_local):
+    task = _task(small_memory)
+    plan = [PlannedEpisode(episode_id(task.task_id, None, 0, SEED), task.task_id, None, 0, SEED)]
+    ep = FakeEndpoint(responder=Replay(_expert_actions(task)))
+    try:
+        cfg = _collect_cfg(small_memory, tmp_path / "ok", ep.url)
+        manifest, tasks, memory = load_inputs(cfg)
+        rows, _ = run_plan(cfg, manifest, tasks, memory, plan)
+    finally:
+        ep.close()
+    assert [(r["status"], r["policy"]) for r in rows] == [("success", "mllm")]
+    down = FakeEndpoint(responder=lambda body: (503, "overloaded"))
+    try:
+        cfg = _collect_cfg(small_memory, tmp_path / "down", down.url)
+        rows, _ = run_plan(cfg, manifest, tasks, memory, plan)
+    finally:
+        down.close()
+    assert rows[0]["status"] == "infra_error" and "MllmUnavailable" in rows[0]["error"]  # never a task failure
