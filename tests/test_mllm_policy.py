@@ -1,6 +1,5 @@
 """The MLLM policy end to end on the embedded benchmark, against a FAKE endpoint (tests/fake_openai.py:
 a local HTTP server, no LLM) whose answers replay BabyAIBot's plan for the episode's start seed."""
-import pytest
 from fake_openai import FakeEndpoint
 
 from mart_dist import schemas
