@@ -44,9 +44,12 @@ def _reference_effect(cfg: ReferenceEffectConfig) -> None:
     print(f"plot and figures: {plot.parent}")
 
 
-def _collect_preferences(cfg: CollectConfig) -> None:
-    from .rollout.collect import collect_preferences, format_summary
+def _collect_preferences(cfg: CollectConfig, dry: bool = False) -> None:
+    from .rollout.collect import collect_preferences, dry_run, format_summary
 
+    if dry:
+        print(dry_run(cfg))
+        return
     summary = collect_preferences(cfg)
     print(f"\npreference collection in {cfg.output_dir}")
     print(format_summary(summary))
@@ -123,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="YAML config of the job (pipeline: default configs/pipeline.yaml)")
     parser.add_argument("--preset", help="pipeline: configs/pipeline_<preset>.yaml")
     parser.add_argument("--fresh", action="store_true", help="pipeline: delete its output folder and start over")
+    parser.add_argument("--dry-run", action="store_true", help="collect-preferences with policy mllm: print the requests, images and tokens it would need")
     parser.add_argument("--root", type=Path, default=Path("runs/pipeline"), help="ui: the run folder holding mlflow.db")
     parser.add_argument("--port", type=int, default=5000, help="ui: port on 127.0.0.1")
     args = parser.parse_args(argv)
@@ -137,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
         if not args.config:
             parser.error(f"{args.job} needs --config")
         cls, run = JOBS[args.job]
+        if args.dry_run:
+            if args.job != "collect-preferences":
+                parser.error("--dry-run applies to collect-preferences")
+            run = lambda c: _collect_preferences(c, dry=True)  # noqa: E731
     try:
         cfg = load_config(args.config, cls)
     except ConfigError as e:

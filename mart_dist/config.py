@@ -142,6 +142,7 @@ class MllmConfig(_Strict):
     max_requests: int | None = Field(None, ge=1)  # per client (per actor): stops runaway spending
     temperature: float = Field(0.0, ge=0, le=2)
     max_tokens: int = Field(512, ge=1)
+    tokens_per_image: int = Field(255, ge=0)  # for the dry-run estimate (GPT-4o: 85 + 170 per 512-px tile)
 
 
 class ReferenceEffectConfig(_Strict):

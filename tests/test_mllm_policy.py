@@ -1,5 +1,6 @@
 """The MLLM policy end to end on the embedded benchmark, against a FAKE endpoint (tests/fake_openai.py:
 a local HTTP server, no LLM) whose answers replay BabyAIBot's plan for the episode's start seed."""
+import pytest
 from fake_openai import FakeEndpoint
 
 from mart_dist import schemas
@@ -92,3 +93,22 @@ def test_mllm_episode_on_rollout_actors_and_endpoint_outage_is_infra(small_memor
     finally:
         down.close()
     assert rows[0]["status"] == "infra_error" and "MllmUnavailable" in rows[0]["error"]  # never a task failure
+
+
+def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
+    from mart_dist.rollout.collect import dry_run
+    from mart_dist.rollout.plan import make_plan
+
+    cfg = CollectConfig.model_validate({
+        "memory_dir": str(small_memory), "output_dir": str(tmp_path / "out"), "policy": "mllm",
+        "mllm": {"base_url": "http://127.0.0.1:9/v1", "api_key_env": None}, "plan": {"references_per_task": 2, "repeats": 1},
+    })  # fmt: skip
+    text = dry_run(cfg)
+    assert "nothing was sent" in text and not (tmp_path / "out").exists()
+    _, tasks, memory = load_inputs(cfg)
+    plan = make_plan(tasks, memory, cfg.plan)
+    n_sub = {t.task_id: len(t.subtasks) for t in tasks}
+    most = sum(2 * cfg.episode.horizon_per_subtask * n_sub[e.task_id] - n_sub[e.task_id] for e in plan)
+    assert f"episodes            {len(plan):,}" in text and f".. {most:,}" in text.splitlines()[2]
+    with pytest.raises(ValueError, match="policy is 'explorer'"):
+        dry_run(cfg.model_copy(update={"policy": "explorer"}))

@@ -44,21 +44,26 @@ class MllmPolicy:
     def act(self, instruction: str, observation, history: list[Turn], reference: Reference | None) -> Decision:
         prev = history[-1] if history else None
         if prev is not None:
-            self._reflection = self.client.chat([user_message(prompt("reflection").format(**self._fields(instruction, observation, prev)))])
-        fields = self._fields(instruction, observation, prev)
-        text = prompt("planning").format(
-            **fields, reference=reference_text(reference), reflection=self._reflection,
-            actions="\n".join(self.actions),
-        )  # fmt: skip
+            self._reflection = self.client.chat([user_message(prompt("reflection").format(**_fields(instruction, observation.feedback, prev)))])
+        text = planning_prompt(instruction, observation.feedback, prev, reference, self._reflection, self.actions)
         images = ([prev.observation.image] if prev is not None else []) + [observation.image]
         answer = self.client.chat([user_message(text, images)])
         return Decision(action_from_answer(answer) or NO_ACTION, answer)
 
-    def _fields(self, instruction, observation, prev: Turn | None) -> dict[str, str]:
-        return {
-            "instruction": instruction,
-            "feedback": observation.feedback,
-            "previous_action": prev.decision.action if prev else "-",
-            "previous_reasoning": prev.decision.reasoning if prev else "-",
-            "previous_feedback": prev.observation.feedback if prev else "-",
-        }
+
+
+def _fields(instruction: str, feedback: str, prev: Turn | None) -> dict[str, str]:
+    return {
+        "instruction": instruction,
+        "feedback": feedback,
+        "previous_action": prev.decision.action if prev else "-",
+        "previous_reasoning": prev.decision.reasoning if prev else "-",
+        "previous_feedback": prev.observation.feedback if prev else "-",
+    }
+
+
+def planning_prompt(instruction: str, feedback: str, prev: Turn | None, reference: Reference | None, reflection: str,
+                    actions: list[str]) -> str:  # fmt: skip
+    return prompt("planning").format(
+        **_fields(instruction, feedback, prev), reference=reference_text(reference), reflection=reflection, actions="\n".join(actions)
+    )

@@ -132,6 +132,22 @@ def run_plan(cfg: CollectConfig, manifest: dict, tasks: list[Task], memory: list
     return existing_episodes(out / "episodes"), stats
 
 
+def dry_run(cfg: CollectConfig) -> str:
+    """What an MLLM collection would cost (requests, images, tokens); runs nothing."""
+    from ..agents.cost import estimate
+    from ..envs import make_env
+
+    if cfg.policy != "mllm":
+        raise ValueError(f"--dry-run estimates MLLM requests; this config's policy is '{cfg.policy}' (set policy: mllm)")
+    manifest, tasks, memory = load_inputs(cfg)
+    env = make_env(manifest["env"], **manifest["env_kwargs"])  # only for its action list; never reset
+    templates = env.action_templates()
+    env.close()
+    plan = make_plan(tasks, memory, cfg.plan)
+    est = estimate(plan, tasks, memory, cfg.episode.horizon_per_subtask, templates, cfg.mllm.tokens_per_image, cfg.mllm.max_tokens)
+    return est.format(cfg.mllm.model)
+
+
 def collect_preferences(cfg: CollectConfig) -> CollectSummary:
     manifest, tasks, memory = load_inputs(cfg)
     plan = make_plan(tasks, memory, cfg.plan)
