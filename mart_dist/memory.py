@@ -20,9 +20,9 @@ from . import schemas
 from .abstraction import MilestoneAbstractor, compression
 from .config import BenchmarkConfig, BuildMemoryConfig
 from .envs import make_env
+from .envs.babyai_benchmark import generate_benchmark, instruction_overlap
 from .envs.base import SimulatorUnavailable
 from .errors import JobFailed
-from .envs.babyai_benchmark import generate_benchmark, instruction_overlap
 from .images import encode_png
 from .planners import expert_rollout
 from .ray_runtime import actor_count, actor_options, init_ray

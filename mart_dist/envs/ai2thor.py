@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..records import Task
-from .base import Observation, SimulatorUnavailable, StepInfo
+from .base import Observation, SimulatorUnavailable, StepInfo, match_action
 
 ACTION_TEMPLATES = [
     "MoveAhead",
@@ -64,14 +64,7 @@ class ThorBuildMissing(SimulatorUnavailable):
 
 
 def parse_action(text: str) -> tuple[str, tuple[str, ...]] | None:
-    """Normalise case, spacing and trailing punctuation; ``None`` when nothing matches."""
-    t = re.sub(r"\s+", " ", str(text).strip().strip(".!;,'\"`").lower())
-    t = re.sub(r"^(rotate|look) ?(left|right|up|down)", r"\1\2", t).replace("move ahead", "moveahead")
-    for pattern, verb in _PATTERNS:
-        m = pattern.match(t)
-        if m:
-            return verb, tuple(g for g in m.groups() if g is not None)
-    return None
+    return match_action(text, _PATTERNS)
 
 
 def assign_ids(objects: list[dict]) -> dict[str, str]:

@@ -21,7 +21,7 @@ from minigrid.envs.babyai.core.verifier import (
 )
 
 from ..records import Task
-from .base import DOOR_CLOSED, DOOR_OPEN, FLOOR, OBJECT, WALL, Observation, StepInfo
+from .base import DOOR_CLOSED, DOOR_OPEN, FLOOR, OBJECT, WALL, Observation, StepInfo, match_action
 
 _OBJ_CLASSES = {"ball": Ball, "box": Box, "key": Key}
 DIR_NAMES = ("east", "south", "west", "north")
@@ -49,14 +49,7 @@ _PATTERNS = [
 
 
 def parse_action(text: str) -> tuple[str, tuple[str, ...]] | None:
-    """Normalise case, spacing and trailing punctuation; ``None`` when nothing matches."""
-    t = re.sub(r"\s+", " ", str(text).strip().strip(".!;,'\"`").lower())
-    t = re.sub(r"^(rotate) ?(left|right)", r"\1\2", t).replace("move ahead", "moveahead")
-    for pattern, verb in _PATTERNS:
-        m = pattern.match(t)
-        if m:
-            return verb, tuple(g for g in m.groups() if g is not None)
-    return None
+    return match_action(text, _PATTERNS)
 
 
 def instr_for(sub: dict):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import re
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -21,6 +22,18 @@ from ..records import Task
 # Cell codes of ``metadata['cells']`` for grid-world backends: what a map-building policy
 # needs, without simulator types.
 FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
+
+
+def match_action(text: str, patterns: list[tuple[re.Pattern, str]]) -> tuple[str, tuple[str, ...]] | None:
+    """(verb, arguments) of the first pattern a text action matches, after normalising case,
+    spacing and trailing punctuation ('Rotate Left_90.' -> 'rotateleft_90'); ``None`` if none does."""
+    t = re.sub(r"\s+", " ", str(text).strip().strip(".!;,'\"`").lower())
+    t = re.sub(r"^(rotate|look) ?(left|right|up|down)", r"\1\2", t).replace("move ahead", "moveahead")
+    for pattern, verb in patterns:
+        m = pattern.match(t)
+        if m:
+            return verb, tuple(g for g in m.groups() if g is not None)
+    return None
 
 
 class SimulatorUnavailable(RuntimeError):

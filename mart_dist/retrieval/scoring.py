@@ -85,6 +85,8 @@ class ScoringEngine:
 
     def _prefix_length(self, seqs: list[list[int]]) -> int:
         """Longest common prefix, leaving each candidate >= 1 token and not cutting an image run."""
+        if not self.prefix_cache:
+            return 0
         n = min(len(s) for s in seqs) - 1
         first = seqs[0]
         p = 0
@@ -92,7 +94,7 @@ class ScoringEngine:
             p += 1
         while p > 0 and first[p - 1] == self.image_token_id and first[p] == self.image_token_id:
             p -= 1  # an image split between prefix and suffix: move its whole run to the suffix
-        return p if self.prefix_cache else 0
+        return p
 
     # -- scoring --------------------------------------------------------------------------
     @torch.no_grad()

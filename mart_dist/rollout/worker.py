@@ -27,9 +27,6 @@ from ..records import Task, Trajectory
 from .guarded_env import GuardedEnv
 from .plan import PlannedEpisode
 
-POLICY_NAME = ReferenceFollowingExplorer.name
-
-
 def make_policy(cfg: CollectConfig, action_templates: list[str]):
     if cfg.policy == "mllm":
         from ..agents.mllm_client import MllmClient
@@ -99,7 +96,7 @@ class RolloutWorker:
 
 def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attempts: int, error: str | None,
                 wall_time_s: float, worker_id: str, env: str, frames=(), store_images: bool = False,
-                policy: str = POLICY_NAME) -> dict[str, Any]:  # fmt: skip
+                policy: str = ReferenceFollowingExplorer.name) -> dict[str, Any]:  # fmt: skip
     """One row of the episodes table; ``result`` None is an episode with no outcome (infra_error)."""
     return {
         "episode_id": ep.episode_id,
