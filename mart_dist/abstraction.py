@@ -3,8 +3,9 @@
 The deterministic abstraction keeps the start, every interaction (take/put/open/close), every
 sub-task completion, the first step whose feedback mentions one of the *current* task's targets,
 and the last step. Each milestone carries its image index, feedback and the overarching actions
-until the next milestone, compressed as ``MoveAhead x3, RotateLeft_90``. An MLLM abstraction
-(the paper's prompt) implements the same :class:`Abstractor` protocol.
+until the next milestone, compressed as ``MoveAhead x3, RotateLeft_90``. The MLLM abstraction
+(the paper's prompt, :mod:`mart_dist.agents.mllm_abstraction`) implements the same
+:class:`Abstractor` protocol.
 """
 from __future__ import annotations
 
@@ -76,16 +77,8 @@ class MilestoneAbstractor:
         for n, i in enumerate(order):
             nxt = order[n + 1] if n + 1 < len(order) else i
             kinds = [k for k, _ in marks[i]]
-            milestones.append(
-                Milestone(
-                    description="; ".join(t for _, t in marks[i]),
-                    step_index=i,
-                    feedback=steps[i].feedback,
-                    actions=compress_actions([s.action for s in steps[i:nxt]]),
-                    kind="+".join(dict.fromkeys(kinds)),
-                    metadata=json.dumps(_pose_and_objects(steps[i].meta), sort_keys=True),
-                )
-            )
+            actions = compress_actions([s.action for s in steps[i:nxt]])
+            milestones.append(milestone_at(steps, i, "; ".join(t for _, t in marks[i]), actions, "+".join(dict.fromkeys(kinds))))
         return milestones
 
 
@@ -96,20 +89,17 @@ class FullTrajectory:
 
     def __call__(self, trajectory: Trajectory, current_task: Task) -> list[Milestone]:
         steps = trajectory.steps
-        return [
-            Milestone(
-                description=f"Step {s.index}", step_index=s.index, feedback=s.feedback, actions=s.action,
-                kind="step", metadata=json.dumps(_pose_and_objects(s.meta), sort_keys=True),
-            )
-            for s in steps
-        ]  # fmt: skip
+        return [milestone_at(steps, s.index, f"Step {s.index}", s.action, "step") for s in steps]
 
 
 ABSTRACTORS: dict[str, Abstractor] = {"abstraction": MilestoneAbstractor(), "full": FullTrajectory()}
 
 
-def _pose_and_objects(meta: dict) -> dict:
-    return {k: meta[k] for k in ("agent", "room", "visible", "carrying") if k in meta}
+def milestone_at(steps, index: int, description: str, actions: str, kind: str) -> Milestone:
+    """Milestone at step ``index``: its recorded feedback, and the pose and objects of its metadata."""
+    meta = steps[index].meta
+    kept = {k: meta[k] for k in ("agent", "room", "visible", "carrying", "held") if k in meta}
+    return Milestone(description, index, steps[index].feedback, actions, kind, json.dumps(kept, sort_keys=True))
 
 
 def compression(trajectories: list[Trajectory], abstractor: Abstractor, tasks: dict[str, Task]) -> tuple[float, float]:

@@ -143,6 +143,28 @@ class MllmConfig(_Strict):
     temperature: float = Field(0.0, ge=0, le=2)
     max_tokens: int = Field(512, ge=1)
     tokens_per_image: int = Field(255, ge=0)  # for the dry-run estimate (GPT-4o: 85 + 170 per 512-px tile)
+    # verifier: the environment tells the agent when a sub-task is done; mllm: the agent's own
+    # judgement after each step decides (the paper's loop). Recorded success is the verifier's either way.
+    success_detection: Literal["verifier", "mllm"] = "verifier"
+
+
+class AgentSettings(_Strict):
+    """Who acts in the rollouts, and what the agent is handed of a reference."""
+
+    explorer: ExplorerConfig = ExplorerConfig()
+    policy: Literal["explorer", "mllm"] = "explorer"  # mllm: the paper's MLLM agent over the `mllm` endpoint
+    mllm: MllmConfig = MllmConfig()
+    # milestones: the deterministic abstraction; mllm: the paper's MLLM abstraction over the `mllm` endpoint
+    abstraction: Literal["milestones", "mllm"] = "milestones"
+
+    @model_validator(mode="after")
+    def _judge_needs_the_mllm_agent(self):
+        if self.mllm.success_detection == "mllm" and self.policy != "mllm":
+            raise ValueError(f"mllm.success_detection 'mllm' steers the MLLM agent; policy is {self.policy!r} (set policy: mllm)")
+        return self
+
+    def uses_mllm(self) -> bool:
+        return self.policy == "mllm" or self.abstraction == "mllm"
 
 
 class ReferenceEffectConfig(_Strict):
@@ -197,7 +219,7 @@ class MlflowConfig(_Strict):
     run_name: str | None = None
 
 
-class CollectConfig(_Strict):
+class CollectConfig(AgentSettings):
     """Job ``collect-preferences``: K-reference rollouts -> episodes, SR table, preference pairs."""
 
     memory_dir: Path
@@ -205,9 +227,6 @@ class CollectConfig(_Strict):
     split: Literal["train", "test"] = "train"
     plan: PlanConfig = PlanConfig()
     episode: EpisodeConfig = EpisodeConfig()
-    explorer: ExplorerConfig = ExplorerConfig()
-    policy: Literal["explorer", "mllm"] = "explorer"  # mllm: the paper's MLLM agent over the `mllm` endpoint
-    mllm: MllmConfig = MllmConfig()
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()
     fault_injection: FaultInjection | None = None
@@ -330,7 +349,7 @@ class RapConfig(_Strict):
         return self
 
 
-class EvaluateConfig(_Strict):
+class EvaluateConfig(AgentSettings):
     """Job ``evaluate``: every method on the unseen (test) tasks, R repeats, on the rollout actors.
 
     A probe (K references x a few repeats per test task, like the collection) measures the SR of
@@ -351,7 +370,6 @@ class EvaluateConfig(_Strict):
     batch_size: int = Field(32, ge=1)  # candidates per forward pass
     prefix_cache: bool = True
     episode: EpisodeConfig = EpisodeConfig()
-    explorer: ExplorerConfig = ExplorerConfig()
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()
     mlflow: MlflowConfig = MlflowConfig()

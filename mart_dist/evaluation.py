@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import schemas
-from .config import METHODS, CollectConfig, EvaluateConfig
+from .config import METHODS, AgentSettings, CollectConfig, EvaluateConfig
 from .metrics import summarise
 from .preferences import INFRA, sr_table
 from .records import Task, Trajectory
@@ -67,9 +67,10 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
 
 
 def _collect_cfg(cfg: EvaluateConfig, output_dir: Path) -> CollectConfig:
+    agent = {name: getattr(cfg, name) for name in AgentSettings.model_fields}
     return CollectConfig(
         memory_dir=cfg.memory_dir, output_dir=output_dir, split=cfg.split, plan=cfg.probe, episode=cfg.episode,
-        explorer=cfg.explorer, ray=cfg.ray, faults=cfg.faults, mlflow={"enabled": False},
+        ray=cfg.ray, faults=cfg.faults, mlflow={"enabled": False}, **agent,
     )  # fmt: skip
 
 

@@ -7,8 +7,6 @@ corrupt one and say which. Writers go through a temp file in the target director
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -17,6 +15,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .records import from_row, to_row
+from .storage import atomic_path
+
+# Per episode: requests sent (retries included), tokens, and the success judge's calls and its
+# disagreements with the verifier (said done / not done against the verifier's account).
+_MLLM_USAGE = pa.struct(
+    [pa.field(n, pa.int64(), nullable=False) for n in ("requests", "retries", "prompt_tokens", "completion_tokens",
+                                                          "judge_calls", "judge_false_positives", "judge_false_negatives")]
+)  # fmt: skip
 
 _META_TABLE = b"mart_dist.table"
 _META_VERSION = b"mart_dist.version"
@@ -98,7 +104,7 @@ TABLES: dict[str, TableSpec] = {
     ),
     "episodes": TableSpec(
         "episodes",
-        2,
+        3,
         pa.schema(
             [
                 pa.field("episode_id", pa.string(), nullable=False),
@@ -122,9 +128,13 @@ TABLES: dict[str, TableSpec] = {
                 pa.field("error", pa.string()),
                 pa.field("wall_time_s", pa.float64(), nullable=False),
                 pa.field("worker_id", pa.string(), nullable=False),
+                pa.field("mllm", _MLLM_USAGE),  # v3; null for a policy that asks no model
             ]
         ),
-        upgrades={1: lambda t: _insert_null(t, "subtask_steps", after="steps", type=pa.list_(pa.int32()))},
+        upgrades={
+            1: lambda t: _insert_null(t, "subtask_steps", after="steps", type=pa.list_(pa.int32())),
+            2: lambda t: _insert_null(t, "mllm", after="worker_id", type=_MLLM_USAGE),
+        },
     ),
     "sr": TableSpec(
         "sr",
@@ -202,15 +212,8 @@ def write_table(name: str, rows: Iterable[dict[str, Any]] | pa.Table, path: str 
     table = rows if isinstance(rows, pa.Table) else to_arrow(name, rows)
     _check_schema(name, table.schema, str(path))
     table = table.replace_schema_metadata(spec(name).with_metadata().metadata)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -7,7 +7,11 @@ Ray Train checkpoints go to the URI directly (Ray Train speaks pyarrow filesyste
 """
 from __future__ import annotations
 
+import os
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import pyarrow as pa
 import pyarrow.fs as pafs
@@ -36,3 +40,19 @@ def download(uri: str, local_dir: Path) -> None:
     fs, root = _resolve(uri)
     Path(local_dir).mkdir(parents=True, exist_ok=True)
     pafs.copy_files(root, str(Path(local_dir).resolve()), source_filesystem=fs, destination_filesystem=pafs.LocalFileSystem())
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[str]:
+    """A temporary name next to ``path`` to write to; renamed onto ``path`` when the block ends
+    without error (so a reader or a crash never sees half a file), removed otherwise."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

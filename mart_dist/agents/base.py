@@ -5,16 +5,24 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from ..envs.base import Observation, StepInfo
-from ..records import Milestone
+from ..records import Milestone, Trajectory
 
 
 @dataclass(frozen=True)
 class Reference:
-    """A retrieved trajectory as the agent sees it: its task and its abstraction."""
+    """A retrieved trajectory as the agent sees it: its task, its abstraction and the PNG of each
+    milestone's observation (``None`` where the memory stored no image)."""
 
     traj_id: str
     instruction: str
     milestones: list[Milestone] = field(default_factory=list)
+    images: tuple[bytes | None, ...] = ()
+
+    @classmethod
+    def of(cls, trajectory: Trajectory, milestones: list[Milestone]) -> Reference:
+        steps = trajectory.steps
+        images = tuple(steps[m.step_index].image if 0 <= m.step_index < len(steps) else None for m in milestones)
+        return cls(trajectory.traj_id, trajectory.instruction, milestones, images)
 
 
 @dataclass(frozen=True)
@@ -43,3 +51,13 @@ class Policy(Protocol):
         history: list[Turn],
         reference: Reference | None,
     ) -> Decision: ...
+
+
+class SuccessDetector(Protocol):
+    """The agent's own judgement that ``instruction`` is done (paper appendix: success detection).
+
+    It steers only the agent's control flow (when to move on to the next sub-task); recorded
+    success always comes from the environment's verifier.
+    """
+
+    def __call__(self, instruction: str, observation: Observation) -> bool: ...

@@ -51,7 +51,7 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
         task = by_task[ep.task_id]
         n = len(task.subtasks)
         ref = by_traj.get(ep.reference_id)
-        reference = Reference(ref.traj_id, ref.instruction, abstractor(ref, task)) if ref else None
+        reference = Reference.of(ref, abstractor(ref, task)) if ref else None
         feedback = ref.steps[0].feedback if ref else ""
         plan_tokens = len(planning_prompt(task.subtasks[0], feedback, None, reference, "-", action_templates)) // CHARS_PER_TOKEN
         for i, steps in enumerate((max(expert.get(task.task_id, n), n), horizon * n)):

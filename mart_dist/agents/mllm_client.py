@@ -40,12 +40,14 @@ class Usage:
     errors: list[str] = field(default_factory=list)
 
 
-def image_part(image: np.ndarray) -> dict[str, Any]:
-    url = "data:image/png;base64," + base64.b64encode(encode_png(image)).decode("ascii")
+def image_part(image: np.ndarray | bytes) -> dict[str, Any]:
+    """An image content part; ``image`` is an HxWx3 array or PNG bytes (as the memory stores them)."""
+    png = image if isinstance(image, bytes) else encode_png(image)
+    url = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
     return {"type": "image_url", "image_url": {"url": url}}
 
 
-def user_message(text: str, images: list[np.ndarray] = ()) -> dict[str, Any]:
+def user_message(text: str, images: list[np.ndarray | bytes] = ()) -> dict[str, Any]:
     return {"role": "user", "content": [{"type": "text", "text": text}, *(image_part(i) for i in images)]}
 
 

@@ -2,7 +2,7 @@
 and self-reflection on the previous action from step 2 on.
 
 Prompts are files in ``agents/prompts/`` (planning, reflection, reference), filled with the
-environment's own action list. (The paper's success detection is not wired in yet.) An
+environment's own action list; the paper's success detection is :mod:`mart_dist.agents.success`. An
 answer without a parsable ``Action:`` line becomes the action text ``<no action>``, which every
 backend rejects as an invalid step with feedback — never a crash. An endpoint failure that
 survives the client's retries raises, and the rollout worker records the episode as an
@@ -28,8 +28,16 @@ def prompt(name: str) -> str:
 def reference_text(reference: Reference | None) -> str:
     if reference is None:
         return "No reference trajectory is available."
-    lines = [f"{i + 1}. {m.description}; feedback: {m.feedback}; actions: {m.actions or '-'}" for i, m in enumerate(reference.milestones)]
+    lines = [f"{i + 1}. {m.description}{' (image)' if i < len(reference.images) and reference.images[i] else ''}; "
+             f"feedback: {m.feedback}; actions: {m.actions or '-'}" for i, m in enumerate(reference.milestones)]  # fmt: skip
     return prompt("reference").format(ref_task=reference.instruction, milestones="\n".join(lines))
+
+
+def planning_images(observation, prev: Turn | None, reference: Reference | None) -> list:
+    """As in the paper: the current observation first, then the previous one (from step 2 on),
+    then the reference's milestone images in milestone order."""
+    images = [observation.image] + ([prev.observation.image] if prev is not None else [])
+    return images + [png for png in (reference.images if reference else ()) if png]
 
 
 class MllmPolicy:
@@ -46,8 +54,7 @@ class MllmPolicy:
         if prev is not None:
             self._reflection = self.client.chat([user_message(prompt("reflection").format(**_fields(instruction, observation.feedback, prev)))])
         text = planning_prompt(instruction, observation.feedback, prev, reference, self._reflection, self.actions)
-        images = ([prev.observation.image] if prev is not None else []) + [observation.image]
-        answer = self.client.chat([user_message(text, images)])
+        answer = self.client.chat([user_message(text, planning_images(observation, prev, reference))])
         return Decision(action_from_answer(answer) or NO_ACTION, answer)
 
 

@@ -307,8 +307,9 @@ class ThorEnv:
         visible = [{"id": _display_of(self.ids).get(o["objectId"], o["objectId"]), "type": o["objectType"],
                     "position": o.get("position"), "distance": o.get("distance")}
                    for o in meta.get("objects", []) if o.get("visible")]  # fmt: skip
+        held = [_display_of(self.ids).get(h["objectId"], h["objectId"]) for h in meta.get("inventoryObjects") or []]
         metadata = {"agent": {"position": agent.get("position"), "rotation": agent.get("rotation"), "horizon": agent.get("cameraHorizon")},
-                    "visible": visible, "subtasks_done": list(self.done), "scene": meta.get("sceneName")}  # fmt: skip
+                    "visible": visible, "held": held, "subtasks_done": list(self.done), "scene": meta.get("sceneName")}  # fmt: skip
         return Observation(np.asarray(event.frame, dtype=np.uint8), feedback_text(meta, self.ids, action, self.types), metadata)
 
     def action_templates(self) -> list[str]:

@@ -60,6 +60,18 @@ class CollectSummary:
     env_steps_per_s: float
     actor_replacements: int
     extra: dict = field(default_factory=dict)
+    # MLLM totals over the episodes on disk (zero for the explorer): spend, and the success judge
+    # against the verifier, per judge call.
+    mllm_requests: int = 0
+    mllm_prompt_tokens: int = 0
+    mllm_completion_tokens: int = 0
+    judge_calls: int = 0
+    judge_false_positives: int = 0
+    judge_false_negatives: int = 0
+
+    @property
+    def judge_disagreement_rate(self) -> float:
+        return (self.judge_false_positives + self.judge_false_negatives) / self.judge_calls if self.judge_calls else float("nan")
 
 
 def load_inputs(cfg: CollectConfig) -> tuple[dict, list[Task], list[Trajectory]]:
@@ -137,8 +149,9 @@ def dry_run(cfg: CollectConfig) -> str:
     from ..agents.cost import estimate
     from ..envs import make_env
 
-    if cfg.policy != "mllm":
-        raise ValueError(f"--dry-run estimates MLLM requests; this config's policy is '{cfg.policy}' (set policy: mllm)")
+    if not cfg.uses_mllm():
+        raise ValueError(f"--dry-run estimates MLLM requests; this config's policy is '{cfg.policy}' and its abstraction "
+                         f"'{cfg.abstraction}' (set policy: mllm or abstraction: mllm)")  # fmt: skip
     manifest, tasks, memory = load_inputs(cfg)
     env = make_env(manifest["env"], **manifest["env_kwargs"])  # only for its action list; never reset
     templates = env.action_templates()
@@ -172,8 +185,9 @@ def _check_plan(out: Path, plan: list[PlannedEpisode], cfg: CollectConfig) -> No
         "episode": cfg.episode.model_dump(mode="json"),
         "explorer": cfg.explorer.model_dump(mode="json"),
     }
-    if cfg.policy != "explorer":  # explorer plans keep the identity they always had
-        ident["policy"] = {"name": cfg.policy, "mllm": cfg.mllm.model_dump(mode="json")}
+    if cfg.uses_mllm():  # explorer plans keep the identity they always had; budgets and retries may change
+        shaping = cfg.mllm.model_dump(mode="json", include={"base_url", "model", "temperature", "max_tokens", "success_detection"})
+        ident["policy"] = {"name": cfg.policy, "abstraction": cfg.abstraction, "mllm": shaping}
     path = out / "plan.json"
     if path.exists():
         old = json.loads(path.read_text())
@@ -277,7 +291,18 @@ def _summarise(rows: list[dict], stats: RunStats) -> CollectSummary:
         episodes_per_s=stats.ran / stats.seconds if stats.seconds else 0.0,
         env_steps_per_s=stats.env_steps / stats.seconds if stats.seconds else 0.0,
         actor_replacements=stats.replacements,
+        **mllm_totals(rows),
     )
+
+
+def mllm_totals(rows: list[dict]) -> dict[str, int]:
+    used = [r["mllm"] for r in rows if r.get("mllm")]
+    total = lambda k: int(sum(u[k] for u in used))  # noqa: E731
+    return {
+        "mllm_requests": total("requests"), "mllm_prompt_tokens": total("prompt_tokens"),
+        "mllm_completion_tokens": total("completion_tokens"), "judge_calls": total("judge_calls"),
+        "judge_false_positives": total("judge_false_positives"), "judge_false_negatives": total("judge_false_negatives"),
+    }  # fmt: skip
 
 
 def _write_tables(rows: list[dict], out: Path) -> None:
@@ -306,13 +331,20 @@ def _plot_spread(spread: dict[str, float], path: Path) -> None:
 def _log_to_mlflow(summary: CollectSummary, out: Path) -> None:
     import mlflow
 
-    metrics = {k: v for k, v in summary.__dict__.items() if isinstance(v, (int, float)) and np.isfinite(v)}
+    values = {**summary.__dict__, "judge_disagreement_rate": summary.judge_disagreement_rate}
+    metrics = {k: v for k, v in values.items() if isinstance(v, (int, float)) and np.isfinite(v)}
     mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
     for name in ("sr.parquet", "pairs.parquet", "sr_spread.png", "plan.json"):
         mlflow.log_artifact(str(out / name))
 
 
 def format_summary(s: CollectSummary) -> str:
+    mllm = []
+    if s.mllm_requests:
+        mllm.append(f"MLLM requests          {s.mllm_requests:,} ({s.mllm_prompt_tokens:,} input, {s.mllm_completion_tokens:,} output tokens)")
+    if s.judge_calls:
+        mllm.append(f"judge vs verifier      {s.judge_disagreement_rate:.3f} of {s.judge_calls:,} judgements disagree "
+                    f"({s.judge_false_positives:,} said done too early, {s.judge_false_negatives:,} missed a done sub-task)")  # fmt: skip
     return "\n".join(
         [
             f"episodes on disk       {s.episodes} / {s.planned} planned ({s.skipped} skipped as done, {s.ran} run now)",
@@ -323,5 +355,6 @@ def format_summary(s: CollectSummary) -> str:
             f"tasks with SR spread   {s.tasks_with_spread:.3f} (references' SR differ)",
             f"throughput             {s.episodes_per_s:.1f} episodes/s, {s.env_steps_per_s:.0f} env steps/s",
             f"actor replacements     {s.actor_replacements}",
+            *mllm,
         ]
     )

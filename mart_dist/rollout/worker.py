@@ -7,9 +7,12 @@ store), and abstractions are cached per (reference, task).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import socket
 import time
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import ray
@@ -17,6 +20,7 @@ import ray
 from ..abstraction import ABSTRACTORS
 from ..agents.base import Reference
 from ..agents.explorer import ReferenceFollowingExplorer
+from ..agents.mllm_client import MllmUnavailable
 from ..config import CollectConfig
 from ..envs import make_env
 from ..envs.base import SimulatorUnavailable
@@ -27,13 +31,34 @@ from ..records import Task, Trajectory
 from .guarded_env import GuardedEnv
 from .plan import PlannedEpisode
 
-def make_policy(cfg: CollectConfig, action_templates: list[str]):
-    if cfg.policy == "mllm":
-        from ..agents.mllm_client import MllmClient
-        from ..agents.mllm_policy import MllmPolicy
 
-        return MllmPolicy(MllmClient(cfg.mllm), action_templates)
-    return ReferenceFollowingExplorer(**cfg.explorer.model_dump())
+@dataclass
+class Agent:
+    """What a rollout actor acts with: the policy, its optional success detector, the abstractor
+    of each reference form, and the MLLM client they share (one request budget per actor)."""
+
+    policy: Any
+    detector: Any = None
+    abstractors: dict = field(default_factory=lambda: dict(ABSTRACTORS))
+    client: Any = None
+
+
+def make_agent(cfg: CollectConfig, action_templates: list[str], cache_dir: Path | None = None) -> Agent:
+    if not cfg.uses_mllm():
+        return Agent(ReferenceFollowingExplorer(**cfg.explorer.model_dump()))
+    from ..agents.mllm_abstraction import MllmAbstractor
+    from ..agents.mllm_client import MllmClient
+    from ..agents.mllm_policy import MllmPolicy
+    from ..agents.success import MllmSuccessDetector
+
+    client = MllmClient(cfg.mllm)
+    agent = Agent(MllmPolicy(client, action_templates) if cfg.policy == "mllm" else ReferenceFollowingExplorer(**cfg.explorer.model_dump()),
+                  client=client)  # fmt: skip
+    if cfg.mllm.success_detection == "mllm":
+        agent.detector = MllmSuccessDetector(client)
+    if cfg.abstraction == "mllm":
+        agent.abstractors["abstraction"] = MllmAbstractor(client, cfg.mllm.model, cache_dir)
+    return agent
 
 
 @ray.remote
@@ -50,7 +75,8 @@ class RolloutWorker:
             return FaultInjectingEnv(env, cfg.fault_injection) if cfg.fault_injection else env
 
         self.env = GuardedEnv(factory, cfg.faults.step_timeout_s, cfg.faults.episode_timeout_s)
-        self.policy = make_policy(cfg, self.env.action_templates())
+        self.agent = make_agent(cfg, self.env.action_templates(), Path(cfg.output_dir) / "abstractions")
+        self.policy = self.agent.policy
         self._abstractions: dict[tuple[str, str, str], Reference] = {}
 
     def ready(self) -> str:
@@ -62,36 +88,63 @@ class RolloutWorker:
         key = (traj_id, task.task_id, form)
         if key not in self._abstractions:
             traj = self.memory[traj_id]
-            self._abstractions[key] = Reference(traj.traj_id, traj.instruction, ABSTRACTORS[form](traj, task))
+            self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task))
         return self._abstractions[key]
 
     def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> dict[str, Any]:
         task = self.tasks[ep.task_id]
-        reference = self._reference(ep.reference_id, task, ep.reference_form)
-        retrieve = (lambda t, k, obs: reference) if reference is not None else None
-        start, errors = time.monotonic(), []
+        start, errors, usage = time.monotonic(), [], _UsageMeter(self.agent.client)
         for attempt in range(1, self.cfg.faults.max_attempts + 1):
             if hasattr(self.env.env, "arm"):
                 self.env.env.arm(ep.episode_id, attempt, actor_deaths)
             try:
+                reference = self._reference(ep.reference_id, task, ep.reference_form)  # may ask the MLLM: inside the guard
+                retrieve = (lambda t, k, obs: reference) if reference is not None else None
                 frames: list = []
                 env = _Recorder(self.env, frames, first_only=not self.cfg.store_images)
-                result = run_episode(env, self.policy, task, ep.seed, self.cfg.episode.horizon_per_subtask, retrieve)
+                result = run_episode(env, self.policy, task, ep.seed, self.cfg.episode.horizon_per_subtask, retrieve, self.agent.detector)
             except SimulatorUnavailable:
                 raise  # no simulator on this machine at all: the job stops (retrying cannot help)
+            except MllmUnavailable as e:  # the endpoint failed past its own retries: no simulator restart needed
+                errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
+                break
             except Exception as e:  # noqa: BLE001 - any failure here is infrastructure, not the agent
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 self.env.restart()
                 continue
             status = "success" if result.success else "failure"
-            return self._row(ep, task, status, result, attempt, "; ".join(errors) or None, start, frames)
-        return self._row(ep, task, "infra_error", None, self.cfg.faults.max_attempts, "; ".join(errors), start, [])
+            return self._row(ep, task, status, result, attempt, "; ".join(errors) or None, start, frames, usage.row(result))
+        return self._row(ep, task, "infra_error", None, len(errors), "; ".join(errors), start, [], usage.row(None))
 
-    def _row(self, ep, task, status, result, attempts, error, start, frames) -> dict[str, Any]:
-        return episode_row(
+    def _row(self, ep, task, status, result, attempts, error, start, frames, mllm) -> dict[str, Any]:
+        row = episode_row(
             ep, len(task.subtasks), status, result, attempts, error, time.monotonic() - start, self.worker_id,
             self.env_name, frames, self.cfg.store_images, self.policy.name,
         )  # fmt: skip
+        return {**row, "mllm": mllm}
+
+
+class _UsageMeter:
+    """An episode's share of the actor's MLLM usage (all attempts), plus the judge's counts."""
+
+    def __init__(self, client):
+        self.client = client
+        self.start = dataclasses.replace(client.usage) if client is not None else None
+
+    def row(self, result) -> dict[str, int] | None:
+        if self.client is None:
+            return None
+        now, then = self.client.usage, self.start
+        judge = result.judge if result is not None and result.judge is not None else None
+        return {
+            "requests": now.requests - then.requests,
+            "retries": now.retries - then.retries,
+            "prompt_tokens": now.prompt_tokens - then.prompt_tokens,
+            "completion_tokens": now.completion_tokens - then.completion_tokens,
+            "judge_calls": judge.calls if judge else 0,
+            "judge_false_positives": judge.false_positives if judge else 0,
+            "judge_false_negatives": judge.false_negatives if judge else 0,
+        }
 
 
 def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attempts: int, error: str | None,
@@ -120,6 +173,7 @@ def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attemp
         "error": error,
         "wall_time_s": wall_time_s,
         "worker_id": worker_id,
+        "mllm": None,
     }
 
 
