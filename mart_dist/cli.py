@@ -44,12 +44,9 @@ def _reference_effect(cfg: ReferenceEffectConfig) -> None:
     print(f"plot and figures: {plot.parent}")
 
 
-def _collect_preferences(cfg: CollectConfig, dry: bool = False) -> None:
-    from .rollout.collect import collect_preferences, dry_run, format_summary
+def _collect_preferences(cfg: CollectConfig) -> None:
+    from .rollout.collect import collect_preferences, format_summary
 
-    if dry:
-        print(dry_run(cfg))
-        return
     summary = collect_preferences(cfg)
     print(f"\npreference collection in {cfg.output_dir}")
     print(format_summary(summary))
@@ -108,6 +105,13 @@ def ui(root: Path, port: int) -> int:
         return 0
 
 
+def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
+    from .evaluation import dry_run as evaluation_dry_run
+    from .rollout.collect import dry_run as collection_dry_run
+
+    print((evaluation_dry_run if isinstance(cfg, EvaluateConfig) else collection_dry_run)(cfg))
+
+
 JOBS = {
     "sweep-retriever": (SweepConfig, _sweep_retriever),
     "train-retriever": (TrainRetrieverConfig, _train_retriever),
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="YAML config of the job (pipeline: default configs/pipeline.yaml)")
     parser.add_argument("--preset", help="pipeline: configs/pipeline_<preset>.yaml")
     parser.add_argument("--fresh", action="store_true", help="pipeline: delete its output folder and start over")
-    parser.add_argument("--dry-run", action="store_true", help="collect-preferences with policy mllm: print the requests, images and tokens it would need")
+    parser.add_argument("--dry-run", action="store_true", help="collect-preferences, evaluate with an MLLM agent: print the requests, images and tokens they would need, send nothing")
     parser.add_argument("--root", type=Path, default=Path("runs/pipeline"), help="ui: the run folder holding mlflow.db")
     parser.add_argument("--port", type=int, default=5000, help="ui: port on 127.0.0.1")
     args = parser.parse_args(argv)
@@ -142,9 +146,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{args.job} needs --config")
         cls, run = JOBS[args.job]
         if args.dry_run:
-            if args.job != "collect-preferences":
-                parser.error("--dry-run applies to collect-preferences")
-            run = lambda c: _collect_preferences(c, dry=True)  # noqa: E731
+            if args.job not in ("collect-preferences", "evaluate"):
+                parser.error("--dry-run applies to collect-preferences and evaluate")
+            run = _dry_run
     try:
         cfg = load_config(args.config, cls)
     except ConfigError as e:

@@ -31,7 +31,7 @@ from .preferences import INFRA, sr_table
 from .records import Task, Trajectory
 from .retrieval.data import start_observations
 from .retrieval.retrievers import Query, Ranking
-from .rollout.collect import load_inputs, run_plan
+from .rollout.collect import estimate_plan, load_inputs, run_plan
 from .rollout.plan import PlannedEpisode, episode_id, make_plan
 from .seeds import stable_seed
 from .tracking import mlflow_run
@@ -64,6 +64,19 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
         if run is not None:
             _log_to_mlflow(results, corr, out)
     return results
+
+
+def dry_run(cfg: EvaluateConfig) -> str:
+    """What an MLLM evaluation would cost; runs and sends nothing. Retrieval has not run, so each
+    method's rollouts are costed with the task's own memory trajectory as the retrieved reference."""
+    collect_cfg = _collect_cfg(cfg, Path(cfg.output_dir) / "probe")
+    manifest, tasks, memory = load_inputs(collect_cfg)
+    tasks = tasks[: cfg.max_tasks]
+    own = {t.task_id: t.traj_id for t in memory}
+    proxy = [_episode(cfg, t.task_id, own.get(t.task_id), r, FULL_FORM.get(m, "abstraction"))
+             for m in cfg.methods if m != "PA" for t in tasks for r in range(cfg.repeats)]  # fmt: skip
+    plan = probe_plan(cfg, tasks, memory) + proxy
+    return estimate_plan(collect_cfg, manifest, tasks, memory, plan).format(cfg.mllm.model)
 
 
 def _collect_cfg(cfg: EvaluateConfig, output_dir: Path) -> CollectConfig:

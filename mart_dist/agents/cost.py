@@ -1,22 +1,29 @@
-"""Dry run of an MLLM collection: how many requests, images and tokens it would need, before any.
+"""Dry run of MLLM rollouts: how many requests, images and tokens they would need, before any.
 
-Per episode of a task with n sub-tasks and per-sub-task limit H, the agent makes one planning
-request per step and one reflection request per step after a sub-task's first. Steps lie between
-the task's expert length (the memory trajectory; n when none) and n * H. Input tokens: the rendered
-first planning prompt (with its reference) and a reflection prompt at ~4 characters per token, plus
-``tokens_per_image`` per image (2 per planning request, 1 on a sub-task's first step); output tokens
-are bounded by ``max_tokens`` per request.
+Per episode of a task with n sub-tasks and per-sub-task limit H, steps lie between the task's
+expert length (its memory trajectory; n when none) and n * H. The MLLM agent sends one planning
+request per step (images: the current observation, the previous one after a sub-task's first
+step, and the reference's m milestone images) and one reflection request per step after a
+sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
+``abstraction: mllm``, each distinct (reference, task) pair is abstracted once (twice at most, when
+the first answer is unusable), with every stored image of the reference. Input tokens: rendered
+prompts at ~4 characters per token plus ``tokens_per_image`` per image; output tokens are
+bounded by ``max_tokens`` per request. Milestone counts come from the deterministic abstraction.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from ..abstraction import MilestoneAbstractor
+from ..config import AgentSettings
 from ..records import Task, Trajectory
 from .base import Reference
+from .mllm_abstraction import abstraction_prompt
 from .mllm_policy import planning_prompt, prompt
 
 CHARS_PER_TOKEN = 4
+FEEDBACK_TOKENS = 200  # two feedback texts in a reflection, or feedback + metadata for the judge
+ABSTRACTION_ATTEMPTS = 2
 
 
 @dataclass
@@ -39,25 +46,47 @@ class Estimate:
         ])  # fmt: skip
 
 
+class _Tally:
+    def __init__(self):
+        self.req, self.img, self.tok = [0, 0], [0, 0], [0, 0]
+
+    def add(self, bound: int, requests: int, images: int, text_tokens: int, tokens_per_image: int) -> None:
+        self.req[bound] += requests
+        self.img[bound] += images
+        self.tok[bound] += text_tokens + images * tokens_per_image
+
+
+def _tokens(text: str) -> int:
+    return len(text) // CHARS_PER_TOKEN
+
+
 def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, action_templates: list[str],
-             tokens_per_image: int, max_tokens: int) -> Estimate:  # fmt: skip
+             agent: AgentSettings) -> Estimate:  # fmt: skip
     by_task = {t.task_id: t for t in tasks}
     by_traj = {t.traj_id: t for t in memory}
     expert = {t.task_id: t.n_steps for t in memory}
-    abstractor = MilestoneAbstractor()
-    reflection_tokens = len(prompt("reflection")) // CHARS_PER_TOKEN + 200  # + the two feedbacks
-    req, img, tok = [0, 0], [0, 0], [0, 0]
+    tpi, abstractor, tally = agent.mllm.tokens_per_image, MilestoneAbstractor(), _Tally()
+    reflection_tokens = _tokens(prompt("reflection")) + FEEDBACK_TOKENS
+    judge_tokens = _tokens(prompt("success")) + FEEDBACK_TOKENS
+    abstracted: set[tuple[str, str]] = set()
     for ep in plan:
         task = by_task[ep.task_id]
         n = len(task.subtasks)
         ref = by_traj.get(ep.reference_id)
         reference = Reference.of(ref, abstractor(ref, task)) if ref else None
+        milestone_images = sum(1 for png in reference.images if png) if reference else 0
+        if agent.abstraction == "mllm" and ref and ep.reference_form == "abstraction" and (ref.traj_id, task.task_id) not in abstracted:
+            abstracted.add((ref.traj_id, task.task_id))
+            images = sum(1 for s in ref.steps if s.image)
+            for bound, attempts in enumerate((1, ABSTRACTION_ATTEMPTS)):
+                tally.add(bound, attempts, attempts * images, attempts * _tokens(abstraction_prompt(ref, task)), tpi)
+        if agent.policy != "mllm":
+            continue
         feedback = ref.steps[0].feedback if ref else ""
-        plan_tokens = len(planning_prompt(task.subtasks[0], feedback, None, reference, "-", action_templates)) // CHARS_PER_TOKEN
-        for i, steps in enumerate((max(expert.get(task.task_id, n), n), horizon * n)):
-            planning, reflections = steps, steps - n
-            images = 2 * steps - n
-            req[i] += planning + reflections
-            img[i] += images
-            tok[i] += planning * plan_tokens + reflections * reflection_tokens + images * tokens_per_image
-    return Estimate(len(plan), tuple(req), tuple(img), tuple(tok), req[1] * max_tokens)
+        plan_tokens = _tokens(planning_prompt(task.subtasks[0], feedback, None, reference, "-", action_templates))
+        for bound, steps in enumerate((max(expert.get(task.task_id, n), n), horizon * n)):
+            tally.add(bound, steps, steps * (1 + milestone_images) + steps - n, steps * plan_tokens, tpi)
+            tally.add(bound, steps - n, 0, (steps - n) * reflection_tokens, tpi)
+            if agent.mllm.success_detection == "mllm":
+                tally.add(bound, steps, steps, steps * judge_tokens, tpi)
+    return Estimate(len(plan), tuple(tally.req), tuple(tally.img), tuple(tally.tok), tally.req[1] * agent.mllm.max_tokens)

@@ -146,19 +146,22 @@ def run_plan(cfg: CollectConfig, manifest: dict, tasks: list[Task], memory: list
 
 def dry_run(cfg: CollectConfig) -> str:
     """What an MLLM collection would cost (requests, images, tokens); runs nothing."""
+    manifest, tasks, memory = load_inputs(cfg)
+    return estimate_plan(cfg, manifest, tasks, memory, make_plan(tasks, memory, cfg.plan)).format(cfg.mllm.model)
+
+
+def estimate_plan(cfg: CollectConfig, manifest: dict, tasks: list[Task], memory: list[Trajectory], plan: list[PlannedEpisode]):
+    """The :class:`~mart_dist.agents.cost.Estimate` of ``plan`` with this config's agent; sends nothing."""
     from ..agents.cost import estimate
     from ..envs import make_env
 
     if not cfg.uses_mllm():
         raise ValueError(f"--dry-run estimates MLLM requests; this config's policy is '{cfg.policy}' and its abstraction "
                          f"'{cfg.abstraction}' (set policy: mllm or abstraction: mllm)")  # fmt: skip
-    manifest, tasks, memory = load_inputs(cfg)
     env = make_env(manifest["env"], **manifest["env_kwargs"])  # only for its action list; never reset
     templates = env.action_templates()
     env.close()
-    plan = make_plan(tasks, memory, cfg.plan)
-    est = estimate(plan, tasks, memory, cfg.episode.horizon_per_subtask, templates, cfg.mllm.tokens_per_image, cfg.mllm.max_tokens)
-    return est.format(cfg.mllm.model)
+    return estimate(plan, tasks, memory, cfg.episode.horizon_per_subtask, templates, cfg)
 
 
 def collect_preferences(cfg: CollectConfig) -> CollectSummary:
