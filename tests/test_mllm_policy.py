@@ -112,3 +112,22 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
     assert f"episodes            {len(plan):,}" in text and f".. {most:,}" in text.splitlines()[2]
     with pytest.raises(ValueError, match="policy is 'explorer'"):
         dry_run(cfg.model_copy(update={"policy": "explorer"}))
+
+    judged = cfg.model_copy(update={"abstraction": "mllm", "mllm": cfg.mllm.model_copy(update={"success_detection": "mllm"})})
+    pairs = {(e.reference_id, e.task_id) for e in plan if e.reference_id}
+    judge = sum(cfg.episode.horizon_per_subtask * n_sub[e.task_id] for e in plan)
+    assert f".. {most + judge + 2 * len(pairs):,}" in dry_run(judged).splitlines()[2]  # + judge per step, abstraction <= 2 per pair
+
+
+def test_evaluation_dry_run_counts_probe_and_method_rollouts(small_memory, tmp_path):
+    from mart_dist.config import EvaluateConfig
+    from mart_dist.evaluation import dry_run, probe_plan
+
+    cfg = EvaluateConfig.model_validate({
+        "memory_dir": str(small_memory), "scorer_dir": str(tmp_path / "no-scorer"), "output_dir": str(tmp_path / "eval"),
+        "policy": "mllm", "mllm": {"api_key_env": None}, "repeats": 2, "methods": ["PA", "RAP", "MART"],
+    })  # fmt: skip
+    text = dry_run(cfg)
+    _, tasks, memory = load_inputs(CollectConfig(memory_dir=small_memory, output_dir=tmp_path / "x", split="test"))
+    episodes = len(probe_plan(cfg, tasks, memory)) + 2 * len(tasks) * 2  # probe (with PA) + RAP and MART x R
+    assert f"episodes            {episodes:,}" in text and not (tmp_path / "eval").exists()
