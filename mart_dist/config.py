@@ -130,8 +130,13 @@ class BuildMemoryConfig(_Strict):
 
 
 class MllmConfig(_Strict):
-    """An OpenAI-compatible chat endpoint (api.openai.com, or a vLLM server's /v1)."""
+    """The agent's MLLM: an OpenAI-compatible chat endpoint (``backend: api``: api.openai.com, or a
+    vLLM server's /v1), or a LLaVA-family checkpoint run in the actor (``backend: local``)."""
 
+    backend: Literal["api", "local"] = "api"
+    model_path: Path | None = None  # backend local: an HF model directory (weights, processor with a chat template)
+    device: str | None = None  # backend local: default cuda when Ray gave the actor a GPU, else cpu
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"  # auto: bfloat16 on GPU, float32 on CPU
     base_url: str = "https://api.openai.com/v1"
     model: str = "gpt-4o-2024-05-13"
     api_key_env: str | None = "OPENAI_API_KEY"  # the variable holding the key; null for a keyless vLLM server
@@ -146,6 +151,12 @@ class MllmConfig(_Strict):
     # verifier: the environment tells the agent when a sub-task is done; mllm: the agent's own
     # judgement after each step decides (the paper's loop). Recorded success is the verifier's either way.
     success_detection: Literal["verifier", "mllm"] = "verifier"
+
+    @model_validator(mode="after")
+    def _local_needs_a_path(self):
+        if self.backend == "local" and self.model_path is None:
+            raise ValueError("mllm.backend 'local' needs mllm.model_path (a local LLaVA-family model directory)")
+        return self
 
 
 class AgentSettings(_Strict):

@@ -40,6 +40,22 @@ class Usage:
     errors: list[str] = field(default_factory=list)
 
 
+def charge(usage: Usage, cfg) -> None:
+    """Count one request against the budget (``mllm.max_requests``), or refuse it."""
+    if cfg.max_requests is not None and usage.requests >= cfg.max_requests:
+        raise BudgetExhausted(f"request budget of {cfg.max_requests} spent (mllm.max_requests)")
+    usage.requests += 1
+
+
+def make_client(cfg):
+    """The client ``cfg.backend`` names; both speak ``chat(messages) -> str`` with OpenAI-format messages."""
+    if cfg.backend == "local":
+        from .local_vlm import LocalVlmClient
+
+        return LocalVlmClient(cfg)
+    return MllmClient(cfg)
+
+
 def image_part(image: np.ndarray | bytes) -> dict[str, Any]:
     """An image content part; ``image`` is an HxWx3 array or PNG bytes (as the memory stores them)."""
     png = image if isinstance(image, bytes) else encode_png(image)
@@ -68,9 +84,7 @@ class MllmClient:
         o = self._openai
         retryable = (o.RateLimitError, o.InternalServerError, o.APIConnectionError, o.APITimeoutError)
         for attempt in range(self.cfg.max_retries + 1):
-            if self.cfg.max_requests is not None and self.usage.requests >= self.cfg.max_requests:
-                raise BudgetExhausted(f"request budget of {self.cfg.max_requests} spent (mllm.max_requests)")
-            self.usage.requests += 1
+            charge(self.usage, self.cfg)
             start = time.monotonic()
             try:
                 reply = self.client.chat.completions.create(

@@ -29,6 +29,11 @@ from ..config import LocalModelConfig
 from .prompting import IMAGE_TOKEN
 
 SPECIALS = ["<pad>", "<unk>", "<s>", "</s>", IMAGE_TOKEN]
+# A plain chat template, so the tiny model also serves as the agent's local VLM (mllm.backend: local).
+CHAT_TEMPLATE = (
+    "{% for m in messages %}{{ m['role'] }} :{% for c in m['content'] %}{% if c['type'] == 'image' %} " + IMAGE_TOKEN
+    + "{% else %} {{ c['text'] }}{% endif %}{% endfor %}\n{% endfor %}{% if add_generation_prompt %}assistant :{% endif %}"
+)
 
 
 def train_tokenizer(texts: Iterable[str], min_frequency: int = 1) -> PreTrainedTokenizerFast:
@@ -89,6 +94,7 @@ def build_local_model(out_dir: str | Path, texts: Iterable[str], cfg: LocalModel
         )  # fmt: skip
     else:
         raise ValueError(f"unknown local backbone '{backbone}' (llava | llava_next)")
+    processor.chat_template = CHAT_TEMPLATE
     model.save_pretrained(out)
     processor.save_pretrained(out)
     return out

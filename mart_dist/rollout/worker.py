@@ -47,11 +47,11 @@ def make_agent(cfg: CollectConfig, action_templates: list[str], cache_dir: Path 
     if not cfg.uses_mllm():
         return Agent(ReferenceFollowingExplorer(**cfg.explorer.model_dump()))
     from ..agents.mllm_abstraction import MllmAbstractor
-    from ..agents.mllm_client import MllmClient
+    from ..agents.mllm_client import make_client
     from ..agents.mllm_policy import MllmPolicy
     from ..agents.success import MllmSuccessDetector
 
-    client = MllmClient(cfg.mllm)
+    client = make_client(cfg.mllm)
     agent = Agent(MllmPolicy(client, action_templates) if cfg.policy == "mllm" else ReferenceFollowingExplorer(**cfg.explorer.model_dump()),
                   client=client)  # fmt: skip
     if cfg.mllm.success_detection == "mllm":
