@@ -31,7 +31,7 @@ from .preferences import INFRA, sr_table
 from .records import Task, Trajectory
 from .retrieval.data import start_observations
 from .retrieval.retrievers import Query, Ranking
-from .rollout.collect import estimate_plan, load_inputs, run_plan
+from .rollout.collect import estimate_plan, load_inputs, mllm_totals, run_plan
 from .rollout.plan import PlannedEpisode, episode_id, make_plan
 from .seeds import stable_seed
 from .tracking import mlflow_run
@@ -61,8 +61,11 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
         }
         corr = figure2(probe_sr, rankings, out / "figure2.png")
         save_results(results, corr, out)
+        usage = mllm_totals([*probe_rows, *rows])
+        if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
+            (out / "mllm_usage.json").write_text(json.dumps(usage, indent=2))
         if run is not None:
-            _log_to_mlflow(results, corr, out)
+            _log_to_mlflow(results, corr, out, usage)
     return results
 
 
@@ -260,14 +263,16 @@ def metric_key(method: str) -> str:
     return "".join(c if c.isalnum() or c in "_-./" else "_" for c in method)
 
 
-def _log_to_mlflow(results: dict[str, dict], corr: dict[str, float], out: Path) -> None:
+def _log_to_mlflow(results: dict[str, dict], corr: dict[str, float], out: Path, usage: dict[str, int]) -> None:
     import mlflow
     import pandas as pd
 
     metrics = {f"{metric_key(m)}.{k}": float(v) for m, r in results.items() for k, v in r.items() if np.isfinite(v)}
     metrics.update({f"figure2_r_{metric_key(m)}": v for m, v in corr.items() if np.isfinite(v)})
+    if usage["mllm_requests"]:
+        metrics.update({f"mllm.{k}": float(v) for k, v in usage.items()})
     mlflow.log_metrics(metrics)
     mlflow.log_table(pd.DataFrame([{"method": m, **r} for m, r in results.items()]), "results_table.json")
-    for name in ("results.json", "results.md", "results.parquet", "sr_by_method.png", "figure2.png", "retrievals.parquet"):
+    for name in ("results.json", "results.md", "results.parquet", "sr_by_method.png", "figure2.png", "retrievals.parquet", "mllm_usage.json"):
         if (out / name).exists():
             mlflow.log_artifact(str(out / name))

@@ -145,14 +145,18 @@ def _eval_cfg(memory, scorer_dir, out, **kw):
     })  # fmt: skip
 
 
-def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_local):
+def _untrained_scorer(small_memory, tmp_path):
     from mart_dist.retrieval.local_model import build_local_model as build
 
     cfg_m = ScorerModelConfig(use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0})
     texts = [t.instruction for t in schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)]
     base = build(tmp_path / "base", [*texts, TEXT, PLAIN_QUESTION, "you see a red ball 1 . the door is open"], cfg_m.local)
     scorer, processor = build_scorer(str(base), cfg_m)
-    scorer_dir = save_scorer(scorer, processor, tmp_path / "scorer", str(base), cfg_m)
+    return save_scorer(scorer, processor, tmp_path / "scorer", str(base), cfg_m)
+
+
+def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_local):
+    scorer_dir = _untrained_scorer(small_memory, tmp_path)
     out = tmp_path / "eval"
     cfg = _eval_cfg(small_memory, scorer_dir, out)
     first = evaluate(cfg)
@@ -188,3 +192,32 @@ def test_unknown_method_is_a_config_error(tmp_path):
     path.write_text("memory_dir: a\nscorer_dir: b\noutput_dir: c\nmethods: [MART, Best]\n")
     with pytest.raises(ConfigError, match="unknown method"):
         load_config(path, EvaluateConfig)
+
+
+def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memory, tmp_path, ray_local):
+    """The MLLM agent (FAKE endpoint, tests/fake_openai.py: no LLM) with its judge and the MLLM
+    abstraction: MART hands over the model's milestones, MART w/o Abstraction every step."""
+    from fake_openai import FakeEndpoint
+
+    def answer(body):
+        text = body["messages"][0]["content"][0]["text"]
+        if text.startswith("[abstraction]"):
+            return 200, "1. Start: <Image 0>. <Feedback 0>. Actions: MoveAhead"
+        return 200, "Answer: False" if text.startswith("[success]") else "Reasoning: explore.\nAction: MoveAhead"
+
+    ep = FakeEndpoint(responder=answer)
+    try:
+        cfg = _eval_cfg(small_memory, _untrained_scorer(small_memory, tmp_path), tmp_path / "eval", repeats=1, max_tasks=2,
+                        methods=["PA", "MART", "MART w/o Abstraction"], policy="mllm", abstraction="mllm",
+                        mllm={"base_url": ep.url, "model": "fake-vlm", "api_key_env": None, "success_detection": "mllm"},
+                        episode={"horizon_per_subtask": 2})  # fmt: skip
+        results = evaluate(cfg)
+    finally:
+        ep.close()
+    assert all(r["n_episodes"] == 2 for r in results.values())  # no infra errors dropped any episode
+    usage = json.loads((tmp_path / "eval" / "mllm_usage.json").read_text())
+    assert usage["mllm_requests"] == len(ep.requests) and usage["judge_calls"] > 0
+    planning = [r["body"]["messages"][0]["content"][0]["text"] for r in ep.requests]
+    planning = [t for t in planning if t.startswith("[planning]") and "No reference trajectory" not in t]
+    assert any("1. Start; feedback:" in t and "2. Step" not in t for t in planning)  # MART: the MLLM's one milestone
+    assert any("2. Step 1; feedback:" in t for t in planning)  # the ablation: every step of the reference
