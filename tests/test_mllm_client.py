@@ -42,6 +42,14 @@ def test_request_shape_images_roles_and_usage(endpoint, monkeypatch):
     assert parts[0] == {"type": "text", "text": "task: go"}
     assert [p["image_url"]["url"][:22] for p in parts[1:]] == ["data:image/png;base64,"] * 2
     assert client.usage.requests == 1 and client.usage.prompt_tokens == 11 and client.usage.completion_tokens == 3
+    assert "detail" not in parts[1]["image_url"]
+
+
+def test_image_detail_is_sent_when_configured(endpoint, monkeypatch):
+    client, _ = _client(endpoint, monkeypatch, image_detail="low")
+    client.chat([{"role": "system", "content": "x"}, user_message("go", [np.zeros((4, 4, 3), np.uint8)])])
+    parts = endpoint.requests[0]["body"]["messages"][1]["content"]
+    assert parts[0] == {"type": "text", "text": "go"} and parts[1]["image_url"]["detail"] == "low"
 
 
 @pytest.mark.parametrize("endpoint", [[(429, "slow down"), (500, "oops"), (200, "Action: MoveAhead")]], indirect=True)

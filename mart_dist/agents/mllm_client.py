@@ -63,6 +63,13 @@ def image_part(image: np.ndarray | bytes) -> dict[str, Any]:
     return {"type": "image_url", "image_url": {"url": url}}
 
 
+def with_detail(messages: list[dict[str, Any]], detail: str) -> list[dict[str, Any]]:
+    def part(p):
+        return {**p, "image_url": {**p["image_url"], "detail": detail}} if p.get("type") == "image_url" else p
+
+    return [{**m, "content": [part(p) for p in m["content"]]} if isinstance(m["content"], list) else m for m in messages]
+
+
 def user_message(text: str, images: list[np.ndarray | bytes] = ()) -> dict[str, Any]:
     return {"role": "user", "content": [{"type": "text", "text": text}, *(image_part(i) for i in images)]}
 
@@ -81,6 +88,8 @@ class MllmClient:
 
     def chat(self, messages: list[dict[str, Any]]) -> str:
         """The assistant's text for ``messages``; raises :class:`MllmUnavailable` after the retries."""
+        if self.cfg.image_detail != "auto":
+            messages = with_detail(messages, self.cfg.image_detail)
         o = self._openai
         retryable = (o.RateLimitError, o.InternalServerError, o.APIConnectionError, o.APITimeoutError)
         for attempt in range(self.cfg.max_retries + 1):

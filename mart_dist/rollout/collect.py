@@ -82,9 +82,10 @@ def load_inputs(cfg: CollectConfig) -> tuple[dict, list[Task], list[Trajectory]]
     manifest = json.loads(manifest_path.read_text())
     tasks = schemas.read_records("tasks", root / "tasks" / f"{cfg.split}.parquet", Task)
     memory = schemas.read_records("memory", root / "memory" / f"{cfg.split}.parquet", Trajectory)
-    for traj in memory:  # actors need poses and feedback, not pixels
-        for s in traj.steps:
-            s.image = None
+    if not cfg.uses_mllm():  # the explorer needs poses and feedback, not pixels; the MLLM sees milestone images
+        for traj in memory:
+            for s in traj.steps:
+                s.image = None
     solved = {t.task_id for t in memory}
     return manifest, [t for t in tasks if t.task_id in solved], memory
 
