@@ -32,11 +32,11 @@ def _task(small_memory) -> Task:
     return max(tasks, key=lambda t: len(t.subtasks))
 
 
-def _expert(task):
+def _expert(task, with_observations=False):
     env = make_env("babyai", **env_kwargs(BenchmarkConfig()))
-    _, actions, success = run_bot(env, task, SEED, 200)
+    observations, actions, success = run_bot(env, task, SEED, 200)
     assert success
-    return env, actions
+    return (env, actions, observations) if with_observations else (env, actions)
 
 
 class Replay:
@@ -98,6 +98,10 @@ def test_judge_steers_the_agent_and_the_verifier_keeps_the_record(small_memory):
     assert n >= 2
     truthful = run_episode(env, Replay(actions), task, SEED, 200, detector=ScriptedJudge(task))
     assert truthful.success and truthful.steps == len(actions)
+    assert sum("complete." in f for f in truthful.feedback) == n  # the default environment announces sub-tasks
+    quiet = make_env("babyai", **env_kwargs(BenchmarkConfig()), announce_subtasks=False)
+    silent = run_episode(quiet, Replay(actions), task, SEED, 200, detector=ScriptedJudge(task))
+    assert silent.success and not any("complete." in f for f in silent.feedback)
     assert (truthful.judge.calls, truthful.judge.false_positives, truthful.judge.false_negatives) == (len(actions), 0, 0)
 
     late = run_episode(env, Replay(actions), task, SEED, 200, detector=ScriptedJudge(task, delay=1))
@@ -187,21 +191,22 @@ def test_mllm_abstraction_that_stays_unusable_is_an_infra_error(tmp_path):
 # -- the whole MLLM agent on the rollout actors --------------------------------------------------
 
 class Agent:
-    """Fake model answers by prompt kind: planning replays the expert, the judge says True when the
-    feedback reports a completed sub-task, the abstraction names steps 0 and 2."""
+    """Fake model answers by prompt kind: planning replays the expert, the judge says True right
+    after the expert's actions that completed a sub-task, the abstraction names steps 0 and 2."""
 
-    def __init__(self, actions):
-        self.actions, self.kinds = list(actions), []
+    def __init__(self, actions, completing: set[int]):
+        self.plan, self.completing, self.step, self.kinds, self.judged = list(actions), completing, -1, [], []
 
     def __call__(self, body):
         text = body["messages"][0]["content"][0]["text"]
         kind = text[1:text.index("]")]
         self.kinds.append(kind)
         if kind == "planning":
-            return 200, f"Reasoning: as planned.\nAction: {self.actions.pop(0)}"
+            self.step += 1
+            return 200, f"Reasoning: as planned.\nAction: {self.plan[self.step % len(self.plan)]}"
         if kind == "success":
-            feedback = text.split("Environment feedback: ", 1)[1].split("\n", 1)[0]
-            return 200, f"Answer: {'complete.' in feedback}"
+            self.judged.append(text)
+            return 200, f"Answer: {self.step % len(self.plan) in self.completing}"
         if kind == "abstraction":
             return 200, "1. Start: <Image 0>. <Feedback 0>. Actions: MoveAhead\n2. Turn: <Image 2>. <Feedback 2>. Actions: Take"
         return 200, "It worked."
@@ -209,11 +214,14 @@ class Agent:
 
 def test_mllm_agent_with_judge_and_abstraction_on_actors(small_memory, tmp_path, ray_local):
     task = _task(small_memory)
-    _, actions = _expert(task)
+    _, actions, observations = _expert(task, with_observations=True)
+    progress = [sum(o.metadata["subtasks_done"]) for o in observations]
+    completing = {i for i in range(len(actions)) if progress[i + 1] > progress[i]}
+    assert len(completing) == len(task.subtasks)
     memory = schemas.read_records("memory", small_memory / "memory" / "train.parquet", Trajectory)
     ref = next(t.traj_id for t in memory if t.task_id == task.task_id)
     plan = [PlannedEpisode(episode_id(task.task_id, ref, r, SEED), task.task_id, ref, r, SEED) for r in range(2)]
-    agent = Agent(actions * 2)
+    agent = Agent(actions, completing)
     ep = FakeEndpoint(responder=agent)
     try:
         cfg = CollectConfig.model_validate({
@@ -235,6 +243,7 @@ def test_mllm_agent_with_judge_and_abstraction_on_actors(small_memory, tmp_path,
     assert totals["mllm_requests"] == len(ep.requests) and totals["mllm_prompt_tokens"] == 11 * len(ep.requests)
     assert totals["judge_calls"] == agent.kinds.count("success") == sum(r["steps"] for r in rows)
     assert totals["judge_false_positives"] == totals["judge_false_negatives"] == 0
+    assert not any("complete." in t for t in agent.judged)  # the environment did not announce sub-tasks to the judge
     table = pq.read_table(next((tmp_path / "out" / "episodes").glob("*.parquet")))
     assert table.schema.field("mllm").type.num_fields == 7
 

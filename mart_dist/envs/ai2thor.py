@@ -215,8 +215,10 @@ class ThorEnv:
     def __init__(self, width: int = 300, height: int = 300, grid_size: float = 0.25, rotate_step_degrees: int = 90,
                  visibility_distance: float = 1.5, field_of_view: float = 90, snap_to_grid: bool = True,
                  platform: str = "CloudRendering", x_display: str | None = None, commit_id: str | None = None,
-                 local_executable_path: str | None = None, nav_distance: float = 1.0, start_timeout_s: float = 300.0):  # fmt: skip
+                 local_executable_path: str | None = None, nav_distance: float = 1.0, start_timeout_s: float = 300.0,
+                 announce_subtasks: bool = True):  # fmt: skip
         self.rotate_step = rotate_step_degrees
+        self.announce_subtasks = announce_subtasks
         self.nav_distance = nav_distance
         self.controller_kwargs: dict[str, Any] = {
             "width": width, "height": height, "gridSize": grid_size, "rotateStepDegrees": rotate_step_degrees,
@@ -293,7 +295,10 @@ class ThorEnv:
             self.current = min(index + 1, len(self.done) - 1)
         ok = bool(event.metadata.get("lastActionSuccess", True))
         info = StepInfo(ok, None if ok else event.metadata.get("errorMessage"), index, done_now, list(self.done), all(self.done))
-        return self._observe(event, action), info
+        obs = self._observe(event, action)
+        if done_now and self.announce_subtasks:
+            obs.feedback += f" Sub-task {index + 1} complete."
+        return obs, info
 
     def _invalid(self, index: int, action: str, why: str) -> tuple[Observation, StepInfo]:
         event = self.controller.last_event

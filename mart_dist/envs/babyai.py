@@ -105,8 +105,9 @@ class BabyAIEnv:
 
     name = "babyai"
 
-    def __init__(self, tile_size: int = 8, first_observation: str = "panorama", view_size: int = 7):
+    def __init__(self, tile_size: int = 8, first_observation: str = "panorama", view_size: int = 7, announce_subtasks: bool = True):
         self.tile_size = tile_size
+        self.announce_subtasks = announce_subtasks
         self.view_size = view_size
         self.first_observation = first_observation
         self.level: SceneLevel | None = None
@@ -346,7 +347,7 @@ class BabyAIEnv:
     def _result(self, index: int, valid: bool, done_now: bool, error: str | None, action: str = ""):
         if valid:
             head = f"Last action '{action}' succeeded."
-            if done_now:
+            if done_now and self.announce_subtasks:
                 head += f" Sub-task {index + 1} complete."
         else:
             head = f"Last action failed: {error}."

@@ -2,6 +2,9 @@
 
 An environment runs one task at a time. Sub-tasks are presented in order: the environment
 verifies the current one with its own verifier and moves on to the next when it succeeds.
+Every backend takes ``announce_subtasks`` (default true): whether the feedback says "Sub-task k
+complete." when the verifier counts one. An agent that judges success itself runs without it,
+or its judge would only be reading the verifier.
 Actions are text in the paper's style (``MoveAhead``, ``Take red ball 1``); an unparsable or
 impossible action is a failed step with a feedback message, never an exception. Exceptions
 from ``reset``/``step`` therefore mean the simulator itself broke (an infrastructure error).

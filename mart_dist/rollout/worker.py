@@ -70,6 +70,9 @@ class RolloutWorker:
         self.memory = {t.traj_id: t for t in memory}
         self.worker_id = f"w{index}@{socket.gethostname()}:{os.getpid()}"
 
+        if cfg.mllm.success_detection == "mllm":  # the agent's judge must not be told by the verifier
+            env_kwargs = {**env_kwargs, "announce_subtasks": False}
+
         def factory():
             env = make_env(env_name, **env_kwargs)
             return FaultInjectingEnv(env, cfg.fault_injection) if cfg.fault_injection else env
