@@ -258,3 +258,15 @@ def test_episodes_v2_files_read_as_v3_with_null_usage(tmp_path):
     pq.write_table(table.replace_schema_metadata(meta), tmp_path / "old.parquet")
     read = schemas.read_table("episodes", tmp_path / "old.parquet").to_pylist()
     assert read[0]["mllm"] is None and read[0]["steps"] == 3
+
+
+def test_summary_reports_spend_and_judge_disagreement():
+    from mart_dist.rollout.collect import CollectSummary, format_summary
+
+    s = CollectSummary(10, 0, 10, 10, 0.5, 0.5, 0.0, 3, 2, 1.0, 1.0, 10.0, 0, mllm_requests=40, mllm_prompt_tokens=9000,
+                       mllm_completion_tokens=800, judge_calls=20, judge_false_positives=1, judge_false_negatives=3)  # fmt: skip
+    text = format_summary(s)
+    assert s.judge_disagreement_rate == pytest.approx(0.2)
+    assert "MLLM requests          40 (9,000 input, 800 output tokens)" in text
+    assert "0.200 of 20 judgements disagree (1 said done too early, 3 missed a done sub-task)" in text
+    assert "judge" not in format_summary(CollectSummary(1, 0, 1, 1, 0.5, 0.5, 0.0, 0, 1, 0.0, 1.0, 1.0, 0))
