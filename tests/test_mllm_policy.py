@@ -64,6 +64,10 @@ def test_mllm_policy_episode_reaches_success_through_the_real_env(small_memory, 
     assert "Put <object id> next to <object id>" in first[0]["text"]  # the environment's own action list
     assert first[1]["image_url"]["url"].startswith("data:image/png;base64,")
     assert replay.reflection == len(result.actions) - len(task.subtasks)  # from step 2 of each sub-task on
+    images = lambda r: sum(p["type"] == "image_url" for p in r["body"]["messages"][0]["content"])  # noqa: E731
+    kinds = [r["body"]["messages"][0]["content"][0]["text"][:12] for r in ep.requests]
+    assert images(ep.requests[0]) == 1 and images(ep.requests[kinds.index("[reflection]")]) == 2  # before and after
+    assert images(ep.requests[kinds.index("[reflection]") + 1]) == 2  # planning from step 2: current and previous
 
 
 def _collect_cfg(small_memory, out, url):

@@ -3,8 +3,8 @@
 Per episode of a task with n sub-tasks and per-sub-task limit H, steps lie between the task's
 expert length (its memory trajectory; n when none) and n * H. The MLLM agent sends one planning
 request per step (images: the current observation, the previous one after a sub-task's first
-step, and the reference's m milestone images) and one reflection request per step after a
-sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
+step, and the reference's m milestone images) and one reflection request (the observations
+before and after the previous action) per step after a sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
 ``abstraction: mllm``, each distinct (reference, task) pair is abstracted once (twice at most, when
 the first answer is unusable), with every stored image of the reference. Input tokens: rendered
 prompts at ~4 characters per token plus ``tokens_per_image`` per image; output tokens are
@@ -86,7 +86,7 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
         plan_tokens = _tokens(planning_prompt(task.subtasks[0], feedback, None, reference, "-", action_templates))
         for bound, steps in enumerate((max(expert.get(task.task_id, n), n), horizon * n)):
             tally.add(bound, steps, steps * (1 + milestone_images) + steps - n, steps * plan_tokens, tpi)
-            tally.add(bound, steps - n, 0, (steps - n) * reflection_tokens, tpi)
+            tally.add(bound, steps - n, 2 * (steps - n), (steps - n) * reflection_tokens, tpi)
             if agent.mllm.success_detection == "mllm":
                 tally.add(bound, steps, steps, steps * judge_tokens, tpi)
     return Estimate(len(plan), tuple(tally.req), tuple(tally.img), tuple(tally.tok), tally.req[1] * agent.mllm.max_tokens)

@@ -52,7 +52,8 @@ class MllmPolicy:
     def act(self, instruction: str, observation, history: list[Turn], reference: Reference | None) -> Decision:
         prev = history[-1] if history else None
         if prev is not None:
-            self._reflection = self.client.chat([user_message(prompt("reflection").format(**_fields(instruction, observation.feedback, prev)))])
+            text = prompt("reflection").format(**_fields(instruction, observation.feedback, prev))
+            self._reflection = self.client.chat([user_message(text, [prev.observation.image, observation.image])])
         text = planning_prompt(instruction, observation.feedback, prev, reference, self._reflection, self.actions)
         answer = self.client.chat([user_message(text, planning_images(observation, prev, reference))])
         return Decision(action_from_answer(answer) or NO_ACTION, answer)
