@@ -148,6 +148,9 @@ class MllmConfig(_Strict):
     temperature: float = Field(0.0, ge=0, le=2)
     max_tokens: int = Field(512, ge=1)
     tokens_per_image: int = Field(255, ge=0)  # for the dry-run estimate (GPT-4o: 85 + 170 per 512-px tile)
+    # most images in one request (a vLLM server's --limit-mm-per-prompt): beyond it, references and
+    # trajectories to abstract send an evenly spaced subset of their images
+    max_images: int = Field(16, ge=3)
     # OpenAI's image detail: low is a flat 85 tokens an image (GPT-4o), enough for BabyAI's small views
     image_detail: Literal["auto", "low", "high"] = "auto"
     # verifier: the environment tells the agent when a sub-task is done; mllm: the agent's own

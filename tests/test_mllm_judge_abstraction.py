@@ -270,3 +270,17 @@ def test_summary_reports_spend_and_judge_disagreement():
     assert "MLLM requests          40 (9,000 input, 800 output tokens)" in text
     assert "0.200 of 20 judgements disagree (1 said done too early, 3 missed a done sub-task)" in text
     assert "judge" not in format_summary(CollectSummary(1, 0, 1, 1, 0.5, 0.5, 0.0, 0, 1, 0.0, 1.0, 1.0, 0))
+
+
+def test_image_limits_keep_an_evenly_spaced_subset():
+    from mart_dist.agents.base import Reference, evenly
+    from mart_dist.agents.mllm_abstraction import shown_steps
+
+    assert evenly(list(range(10)), 4) == [0, 3, 6, 9] and evenly([1, 2], 5) == [1, 2] and evenly([1, 2, 3], None) == [1, 2, 3]
+    traj = _trajectory(n=6)
+    milestones, _ = parse_milestones("\n".join(f"{i + 1}. m{i}: <Image {i}>." for i in range(6)), traj)
+    ref = Reference.of(traj, milestones, max_images=3)
+    assert [png is not None for png in ref.images] == [True, False, True, False, False, True]
+    assert shown_steps(traj, 3) == [0, 2, 5]
+    text = abstraction_prompt(traj, _current(), max_images=3)
+    assert text.count("(not shown)") == 3 and "<Image 2>, <Feedback 2>" in text and "<Image 1> (not shown)" in text

@@ -19,10 +19,22 @@ class Reference:
     images: tuple[bytes | None, ...] = ()
 
     @classmethod
-    def of(cls, trajectory: Trajectory, milestones: list[Milestone]) -> Reference:
+    def of(cls, trajectory: Trajectory, milestones: list[Milestone], max_images: int | None = None) -> Reference:
+        """The reference with its milestones' images; beyond ``max_images``, an evenly spaced
+        subset keeps theirs (first and last included) and the others go without."""
         steps = trajectory.steps
-        images = tuple(steps[m.step_index].image if 0 <= m.step_index < len(steps) else None for m in milestones)
-        return cls(trajectory.traj_id, trajectory.instruction, milestones, images)
+        images = [steps[m.step_index].image if 0 <= m.step_index < len(steps) else None for m in milestones]
+        keep = set(evenly([i for i, png in enumerate(images) if png], max_images))
+        return cls(trajectory.traj_id, trajectory.instruction, milestones, tuple(png if i in keep else None for i, png in enumerate(images)))
+
+
+def evenly(items: list, k: int | None) -> list:
+    """At most ``k`` of ``items``, evenly spaced, first and last kept; all of them when k is None."""
+    if k is None or len(items) <= k:
+        return list(items)
+    if k <= 1:
+        return list(items[:k])
+    return [items[round(j * (len(items) - 1) / (k - 1))] for j in range(k)]
 
 
 @dataclass(frozen=True)

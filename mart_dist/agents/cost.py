@@ -3,10 +3,10 @@
 Per episode of a task with n sub-tasks and per-sub-task limit H, steps lie between the task's
 expert length (its memory trajectory; n when none) and n * H. The MLLM agent sends one planning
 request per step (images: the current observation, the previous one after a sub-task's first
-step, and the reference's m milestone images) and one reflection request (the observations
+step, and up to ``max_images - 2`` of the reference's milestone images) and one reflection request (the observations
 before and after the previous action) per step after a sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
 ``abstraction: mllm``, each distinct (reference, task) pair is abstracted once (twice at most, when
-the first answer is unusable), with every stored image of the reference. Input tokens: rendered
+the first answer is unusable), with up to ``max_images`` of the reference's stored images. Input tokens: rendered
 prompts at ~4 characters per token plus ``tokens_per_image`` per image; output tokens are
 bounded by ``max_tokens`` per request. Milestone counts come from the deterministic abstraction.
 """
@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..abstraction import MilestoneAbstractor
+from ..abstraction import FullTrajectory, MilestoneAbstractor
 from ..config import AgentSettings
 from ..records import Task, Trajectory
 from .base import Reference
-from .mllm_abstraction import abstraction_prompt
+from .mllm_abstraction import abstraction_prompt, shown_steps
 from .mllm_policy import planning_prompt, prompt
 
 CHARS_PER_TOKEN = 4
@@ -73,13 +73,14 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
         task = by_task[ep.task_id]
         n = len(task.subtasks)
         ref = by_traj.get(ep.reference_id)
-        reference = Reference.of(ref, abstractor(ref, task)) if ref else None
+        milestones = (abstractor if ep.reference_form == "abstraction" else FullTrajectory())(ref, task) if ref else []
+        reference = Reference.of(ref, milestones, agent.mllm.max_images - 2) if ref else None
         milestone_images = sum(1 for png in reference.images if png) if reference else 0
         if agent.abstraction == "mllm" and ref and ep.reference_form == "abstraction" and (ref.traj_id, task.task_id) not in abstracted:
             abstracted.add((ref.traj_id, task.task_id))
-            images = sum(1 for s in ref.steps if s.image)
+            images, text = len(shown_steps(ref, agent.mllm.max_images)), abstraction_prompt(ref, task, agent.mllm.max_images)
             for bound, attempts in enumerate((1, ABSTRACTION_ATTEMPTS)):
-                tally.add(bound, attempts, attempts * images, attempts * _tokens(abstraction_prompt(ref, task)), tpi)
+                tally.add(bound, attempts, attempts * images, attempts * _tokens(text), tpi)
         if agent.policy != "mllm":
             continue
         feedback = ref.steps[0].feedback if ref else ""

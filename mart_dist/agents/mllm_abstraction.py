@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..abstraction import milestone_at
 from ..records import Milestone, Task, Trajectory
+from .base import evenly
 from ..storage import atomic_path
 from .mllm_client import MllmClient, MllmUnavailable, user_message
 from .mllm_policy import prompt
@@ -33,10 +34,15 @@ class AbstractionUnparsable(MllmUnavailable):
     """The model's answers named no milestone of the trajectory: the reference cannot be given."""
 
 
-def abstraction_prompt(trajectory: Trajectory, current_task: Task) -> str:
-    lines = []
+def shown_steps(trajectory: Trajectory, max_images: int | None) -> list[int]:
+    """The steps whose images the abstraction request attaches (evenly spaced beyond the limit)."""
+    return evenly([s.index for s in trajectory.steps if s.image], max_images)
+
+
+def abstraction_prompt(trajectory: Trajectory, current_task: Task, max_images: int | None = None) -> str:
+    shown, lines = set(shown_steps(trajectory, max_images)), []
     for s in trajectory.steps:
-        image = f"<Image {s.index}>" if s.image else f"<Image {s.index}> (not stored)"
+        image = f"<Image {s.index}>" if s.index in shown else f"<Image {s.index}> (not shown)"
         lines.append(f"{image}, <Feedback {s.index}>: {s.feedback}, <Action {s.index}>: {s.action or '(end)'};")
     return prompt("abstraction").format(
         trajectory_task=trajectory.instruction, current_task=current_task.instruction,
@@ -65,21 +71,21 @@ class MllmAbstractor:
 
     name = "mllm"
 
-    def __init__(self, client: MllmClient, model: str, cache_dir: Path | None = None, attempts: int = 2):
-        self.client, self.model, self.attempts = client, model, attempts
+    def __init__(self, client: MllmClient, model: str, cache_dir: Path | None = None, attempts: int = 2, max_images: int | None = None):
+        self.client, self.model, self.attempts, self.max_images = client, model, attempts, max_images
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._memo: dict[str, list[Milestone]] = {}
         self.requests = self.dropped = 0
 
     def __call__(self, trajectory: Trajectory, current_task: Task) -> list[Milestone]:
-        text = abstraction_prompt(trajectory, current_task)
+        text = abstraction_prompt(trajectory, current_task, self.max_images)
         key = hashlib.blake2b(f"{self.model}\x1f{text}".encode(), digest_size=12).hexdigest()
         if key not in self._memo:
             self._memo[key] = self._read(key) or self._ask(key, text, trajectory, current_task)
         return self._memo[key]
 
     def _ask(self, key: str, text: str, trajectory: Trajectory, task: Task) -> list[Milestone]:
-        images = [s.image for s in trajectory.steps if s.image]
+        images = [trajectory.steps[i].image for i in shown_steps(trajectory, self.max_images)]
         answer = ""
         for _ in range(self.attempts):
             self.requests += 1

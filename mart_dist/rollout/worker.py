@@ -57,7 +57,7 @@ def make_agent(cfg: CollectConfig, action_templates: list[str], cache_dir: Path 
     if cfg.mllm.success_detection == "mllm":
         agent.detector = MllmSuccessDetector(client)
     if cfg.abstraction == "mllm":
-        agent.abstractors["abstraction"] = MllmAbstractor(client, cfg.mllm.model, cache_dir)
+        agent.abstractors["abstraction"] = MllmAbstractor(client, cfg.mllm.model, cache_dir, max_images=cfg.mllm.max_images)
     return agent
 
 
@@ -91,7 +91,7 @@ class RolloutWorker:
         key = (traj_id, task.task_id, form)
         if key not in self._abstractions:
             traj = self.memory[traj_id]
-            self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task))
+            self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.cfg.mllm.max_images - 2)
         return self._abstractions[key]
 
     def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> dict[str, Any]:
