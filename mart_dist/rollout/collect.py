@@ -190,7 +190,8 @@ def _check_plan(out: Path, plan: list[PlannedEpisode], cfg: CollectConfig) -> No
         "explorer": cfg.explorer.model_dump(mode="json"),
     }
     if cfg.uses_mllm():  # explorer plans keep the identity they always had; budgets and retries may change
-        shaping = cfg.mllm.model_dump(mode="json", include={"base_url", "model", "temperature", "max_tokens", "success_detection"})
+        shaping = cfg.mllm.model_dump(mode="json", include={"backend", "model_path", "base_url", "model", "temperature", "max_tokens",
+                                                            "success_detection", "max_images", "image_detail"})  # fmt: skip
         ident["policy"] = {"name": cfg.policy, "abstraction": cfg.abstraction, "mllm": shaping}
     path = out / "plan.json"
     if path.exists():
