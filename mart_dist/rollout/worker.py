@@ -2,8 +2,11 @@
 
 A simulator that raises or hangs is restarted inside the actor and the episode retried, up to
 ``faults.max_attempts``; an episode that still fails is returned as ``infra_error`` with the
-errors, never as a task failure. The memory and tasks are shipped once per actor (object
-store), and abstractions are cached per (reference, task).
+errors, never as a task failure. An MLLM that fails past its client's retries (or a spent
+budget) ends the episode as ``infra_error`` at once: restarting the simulator cannot help. The
+memory and tasks are shipped once per actor (object store), and abstractions are cached per
+(reference, task). With an MLLM agent each row's ``mllm`` column holds that episode's share of
+the actor's requests and tokens, and its judge's disagreements with the verifier.
 """
 from __future__ import annotations
 
