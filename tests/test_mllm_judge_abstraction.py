@@ -272,6 +272,17 @@ def test_summary_reports_spend_and_judge_disagreement():
     assert "judge" not in format_summary(CollectSummary(1, 0, 1, 1, 0.5, 0.5, 0.0, 0, 1, 0.0, 1.0, 1.0, 0))
 
 
+def test_infra_errors_are_counted_by_cause():
+    from mart_dist.rollout.collect import infra_causes
+
+    rows = [{"status": "infra_error", "error": "attempt 1: AbstractionUnparsable: abstraction of t ..."},
+            {"status": "infra_error", "error": "attempt 1: TimeoutError: step; attempt 2: MllmUnavailable: 503"},
+            {"status": "infra_error", "error": "attempt 1: AbstractionUnparsable: again"},
+            {"status": "infra_error", "error": "actor died 3 times: RayActorError"},
+            {"status": "failure", "error": None}]  # fmt: skip
+    assert infra_causes(rows) == {"AbstractionUnparsable": 2, "MllmUnavailable": 1, "actor died 3 times": 1}
+
+
 def test_image_limits_keep_an_evenly_spaced_subset():
     from mart_dist.agents.base import Reference, evenly
     from mart_dist.agents.mllm_abstraction import shown_steps

@@ -121,6 +121,10 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
     pairs = {(e.reference_id, e.task_id) for e in plan if e.reference_id}
     judge = sum(cfg.episode.horizon_per_subtask * n_sub[e.task_id] for e in plan)
     assert f".. {most + judge + 2 * len(pairs):,}" in dry_run(judged).splitlines()[2]  # + judge per step, abstraction <= 2 per pair
+    short = judged.model_copy(update={"episode": cfg.episode.model_copy(update={"horizon_per_subtask": 1})})
+    for line in dry_run(short).splitlines()[2:5]:  # experts longer than the limit: the lower bound is the limit
+        lo, hi = (int(x.replace(",", "")) for x in line.split()[-3::2])
+        assert lo <= hi, line
 
 
 def test_evaluation_dry_run_counts_probe_and_method_rollouts(small_memory, tmp_path):

@@ -1,7 +1,7 @@
 """Dry run of MLLM rollouts: how many requests, images and tokens they would need, before any.
 
 Per episode of a task with n sub-tasks and per-sub-task limit H, steps lie between the task's
-expert length (its memory trajectory; n when none) and n * H. The MLLM agent sends one planning
+expert length (its memory trajectory; n when none; at most n * H) and n * H. The MLLM agent sends one planning
 request per step (images: the current observation, the previous one after a sub-task's first
 step, and up to ``max_images - 2`` of the reference's milestone images) and one reflection request (the observations
 before and after the previous action) per step after a sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
@@ -85,7 +85,7 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
             continue
         feedback = ref.steps[0].feedback if ref else ""
         plan_tokens = _tokens(planning_prompt(task.subtasks[0], feedback, None, reference, "-", action_templates))
-        for bound, steps in enumerate((max(expert.get(task.task_id, n), n), horizon * n)):
+        for bound, steps in enumerate((min(max(expert.get(task.task_id, n), n), horizon * n), horizon * n)):
             tally.add(bound, steps, steps * (1 + milestone_images) + steps - n, steps * plan_tokens, tpi)
             tally.add(bound, steps - n, 2 * (steps - n), (steps - n) * reflection_tokens, tpi)
             if agent.mllm.success_detection == "mllm":

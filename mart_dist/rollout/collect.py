@@ -16,6 +16,7 @@ its in-flight episodes are rescheduled; an episode that keeps killing actors end
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -296,8 +297,19 @@ def _summarise(rows: list[dict], stats: RunStats) -> CollectSummary:
         episodes_per_s=stats.ran / stats.seconds if stats.seconds else 0.0,
         env_steps_per_s=stats.env_steps / stats.seconds if stats.seconds else 0.0,
         actor_replacements=stats.replacements,
+        extra={"infra_causes": infra_causes(rows)},
         **mllm_totals(rows),
     )
+
+
+def infra_causes(rows: list[dict]) -> dict[str, int]:
+    """Infra-error episodes by the exception (or driver event) of their last attempt, most common first."""
+    causes = Counter()
+    for r in rows:
+        if r["status"] == INFRA:
+            found = re.findall(r"attempt \d+: (\w+)", r["error"] or "")
+            causes[found[-1] if found else (r["error"] or "unknown").split(":")[0][:60]] += 1
+    return dict(causes.most_common())
 
 
 def mllm_totals(rows: list[dict]) -> dict[str, int]:
@@ -338,17 +350,20 @@ def _log_to_mlflow(summary: CollectSummary, out: Path) -> None:
 
     values = {**summary.__dict__, "judge_disagreement_rate": summary.judge_disagreement_rate}
     metrics = {k: v for k, v in values.items() if isinstance(v, (int, float)) and np.isfinite(v)}
+    metrics.update({f"infra_errors.{cause}": n for cause, n in summary.extra.get("infra_causes", {}).items()})
     mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
     for name in ("sr.parquet", "pairs.parquet", "sr_spread.png", "plan.json"):
         mlflow.log_artifact(str(out / name))
 
 
 def format_summary(s: CollectSummary) -> str:
-    mllm = []
+    more = []
+    if s.extra.get("infra_causes"):
+        more.append("infra error causes     " + ", ".join(f"{k} x{v}" for k, v in s.extra["infra_causes"].items()))
     if s.mllm_requests:
-        mllm.append(f"MLLM requests          {s.mllm_requests:,} ({s.mllm_prompt_tokens:,} input, {s.mllm_completion_tokens:,} output tokens)")
+        more.append(f"MLLM requests          {s.mllm_requests:,} ({s.mllm_prompt_tokens:,} input, {s.mllm_completion_tokens:,} output tokens)")
     if s.judge_calls:
-        mllm.append(f"judge vs verifier      {s.judge_disagreement_rate:.3f} of {s.judge_calls:,} judgements disagree "
+        more.append(f"judge vs verifier      {s.judge_disagreement_rate:.3f} of {s.judge_calls:,} judgements disagree "
                     f"({s.judge_false_positives:,} said done too early, {s.judge_false_negatives:,} missed a done sub-task)")  # fmt: skip
     return "\n".join(
         [
@@ -360,6 +375,6 @@ def format_summary(s: CollectSummary) -> str:
             f"tasks with SR spread   {s.tasks_with_spread:.3f} (references' SR differ)",
             f"throughput             {s.episodes_per_s:.1f} episodes/s, {s.env_steps_per_s:.0f} env steps/s",
             f"actor replacements     {s.actor_replacements}",
-            *mllm,
+            *more,
         ]
     )
