@@ -181,10 +181,13 @@ def test_mllm_abstraction_that_stays_unusable_is_an_infra_error(tmp_path):
     ep = FakeEndpoint(script=[(200, "1. Somewhere: <Image 7>."), (200, "nothing useful")])
     try:
         client = MllmClient(MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None))
-        with pytest.raises(AbstractionUnparsable, match=r"traj-a for task task-b: 2 answers .* 0\.\.3"):
-            MllmAbstractor(client, "fake-vlm", tmp_path / "cache")(_trajectory(), _current())
+        abstractor = MllmAbstractor(client, "fake-vlm", tmp_path / "cache")
+        for _ in range(2):  # the second episode with this pair fails alike, without asking again
+            with pytest.raises(AbstractionUnparsable, match=r"traj-a for task task-b: 2 answers .* 0\.\.3"):
+                abstractor(_trajectory(), _current())
     finally:
         ep.close()
+    assert len(ep.requests) == 2 and abstractor.dropped == 1
     assert not (tmp_path / "cache").exists()  # nothing cached
 
 

@@ -6,7 +6,8 @@ the memory schema's :class:`~mart_dist.records.Milestone`; a milestone whose ima
 step of the trajectory is dropped (and counted), and each milestone's feedback and metadata are the
 recorded ones of its step, never the model's paraphrase. An answer with no valid milestone is asked
 again; if it stays unusable the reference cannot be delivered, which is an infrastructure error for
-the episode (:class:`AbstractionUnparsable`), never the agent's failure. Results are cached per
+the episode (:class:`AbstractionUnparsable`), never the agent's failure, and later episodes of
+the same actor with that (trajectory, task) fail the same way without asking again. Results are cached per
 (model, prompt, trajectory, current task): in memory, and as one JSON file per key under
 ``cache_dir`` (written atomically), so repeated episodes and other actors do not ask again.
 """
@@ -75,13 +76,20 @@ class MllmAbstractor:
         self.client, self.model, self.attempts, self.max_images = client, model, attempts, max_images
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._memo: dict[str, list[Milestone]] = {}
+        self._failed: dict[str, str] = {}  # unusable in this process; a rerun of the job asks again
         self.requests = self.dropped = 0
 
     def __call__(self, trajectory: Trajectory, current_task: Task) -> list[Milestone]:
         text = abstraction_prompt(trajectory, current_task, self.max_images)
         key = hashlib.blake2b(f"{self.model}\x1f{text}".encode(), digest_size=12).hexdigest()
+        if key in self._failed:  # same prompt, same model: asking again in this run would repeat the spend
+            raise AbstractionUnparsable(self._failed[key])
         if key not in self._memo:
-            self._memo[key] = self._read(key) or self._ask(key, text, trajectory, current_task)
+            try:
+                self._memo[key] = self._read(key) or self._ask(key, text, trajectory, current_task)
+            except AbstractionUnparsable as e:
+                self._failed[key] = str(e)
+                raise
         return self._memo[key]
 
     def _ask(self, key: str, text: str, trajectory: Trajectory, task: Task) -> list[Milestone]:
