@@ -81,7 +81,7 @@ class MllmAbstractor:
 
     def __call__(self, trajectory: Trajectory, current_task: Task) -> list[Milestone]:
         text = abstraction_prompt(trajectory, current_task, self.max_images)
-        key = hashlib.blake2b(f"{self.model}\x1f{text}".encode(), digest_size=12).hexdigest()
+        key = hashlib.blake2b(f"{self.model}\x1f{trajectory.traj_id}\x1f{text}".encode(), digest_size=12).hexdigest()
         if key in self._failed:  # same prompt, same model: asking again in this run would repeat the spend
             raise AbstractionUnparsable(self._failed[key])
         if key not in self._memo:
