@@ -19,7 +19,7 @@ from ..config import AgentSettings
 from ..records import Task, Trajectory
 from .base import Reference
 from .mllm_abstraction import abstraction_prompt, shown_steps
-from .mllm_policy import planning_prompt, prompt
+from .mllm_policy import planning_prompt, prompt, reference_image_limit
 
 CHARS_PER_TOKEN = 4
 FEEDBACK_TOKENS = 200  # two feedback texts in a reflection, or feedback + metadata for the judge
@@ -74,7 +74,7 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
         n = len(task.subtasks)
         ref = by_traj.get(ep.reference_id)
         milestones = (abstractor if ep.reference_form == "abstraction" else FullTrajectory())(ref, task) if ref else []
-        reference = Reference.of(ref, milestones, agent.mllm.max_images - 2) if ref else None
+        reference = Reference.of(ref, milestones, reference_image_limit(agent.mllm.max_images)) if ref else None
         milestone_images = sum(1 for png in reference.images if png) if reference else 0
         if agent.abstraction == "mllm" and ref and ep.reference_form == "abstraction" and (ref.traj_id, task.task_id) not in abstracted:
             abstracted.add((ref.traj_id, task.task_id))

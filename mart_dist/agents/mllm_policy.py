@@ -33,6 +33,11 @@ def reference_text(reference: Reference | None) -> str:
     return prompt("reference").format(ref_task=reference.instruction, milestones="\n".join(lines))
 
 
+def reference_image_limit(max_images: int) -> int:
+    """Milestone images a planning request can carry: the current and previous observation come first."""
+    return max_images - 2
+
+
 def planning_images(observation, prev: Turn | None, reference: Reference | None) -> list:
     """As in the paper: the current observation first, then the previous one (from step 2 on),
     then the reference's milestone images in milestone order."""

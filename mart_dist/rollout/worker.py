@@ -44,6 +44,7 @@ class Agent:
     detector: Any = None
     abstractors: dict = field(default_factory=lambda: dict(ABSTRACTORS))
     client: Any = None
+    reference_images: int | None = None  # milestone images handed over with a reference (None: all)
 
 
 def make_agent(cfg: CollectConfig, action_templates: list[str], cache_dir: Path | None = None) -> Agent:
@@ -51,12 +52,12 @@ def make_agent(cfg: CollectConfig, action_templates: list[str], cache_dir: Path 
         return Agent(ReferenceFollowingExplorer(**cfg.explorer.model_dump()))
     from ..agents.mllm_abstraction import MllmAbstractor
     from ..agents.mllm_client import make_client
-    from ..agents.mllm_policy import MllmPolicy
+    from ..agents.mllm_policy import MllmPolicy, reference_image_limit
     from ..agents.success import MllmSuccessDetector
 
     client = make_client(cfg.mllm)
     agent = Agent(MllmPolicy(client, action_templates) if cfg.policy == "mllm" else ReferenceFollowingExplorer(**cfg.explorer.model_dump()),
-                  client=client)  # fmt: skip
+                  client=client, reference_images=reference_image_limit(cfg.mllm.max_images))  # fmt: skip
     if cfg.mllm.success_detection == "mllm":
         agent.detector = MllmSuccessDetector(client)
     if cfg.abstraction == "mllm":
@@ -94,7 +95,7 @@ class RolloutWorker:
         key = (traj_id, task.task_id, form)
         if key not in self._abstractions:
             traj = self.memory[traj_id]
-            self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.cfg.mllm.max_images - 2)
+            self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.agent.reference_images)
         return self._abstractions[key]
 
     def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> dict[str, Any]:
