@@ -1,14 +1,16 @@
 """Dry run of MLLM rollouts: how many requests, images and tokens they would need, before any.
 
 Per episode of a task with n sub-tasks and per-sub-task limit H, steps lie between the task's
-expert length (its memory trajectory; n when none; at most n * H) and n * H. The MLLM agent sends one planning
-request per step (images: the current observation, the previous one after a sub-task's first
-step, and up to ``max_images - 2`` of the reference's milestone images) and one reflection request (the observations
-before and after the previous action) per step after a sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
-``abstraction: mllm``, each distinct (reference, task) pair is abstracted once (twice at most, when
-the first answer is unusable), with up to ``max_images`` of the reference's stored images. Input tokens: rendered
-prompts at ~4 characters per token plus ``tokens_per_image`` per image; output tokens are
-bounded by ``max_tokens`` per request. Milestone counts come from the deterministic abstraction.
+expert length (its memory trajectory; n when none; at most n * H) and n * H. The MLLM agent
+sends one planning request per step (images: the current observation, the previous one after a
+sub-task's first step, and up to ``max_images - 2`` of the reference's milestone images) and one
+reflection request (the observations before and after the previous action) per step after a
+sub-task's first; with ``success_detection: mllm`` one judge request per step (one image). With
+``abstraction: mllm``, each distinct (reference, task) pair is abstracted once (at most
+``ATTEMPTS`` times, when answers are unusable), with up to ``max_images`` of the reference's
+stored images. Input tokens: rendered prompts at ~4 characters per token plus
+``tokens_per_image`` per image; output tokens are bounded by ``max_tokens`` per request.
+Milestone counts come from the deterministic abstraction.
 """
 from __future__ import annotations
 
@@ -18,12 +20,11 @@ from ..abstraction import FullTrajectory, MilestoneAbstractor
 from ..config import AgentSettings
 from ..records import Task, Trajectory
 from .base import Reference
-from .mllm_abstraction import abstraction_prompt, shown_steps
+from .mllm_abstraction import ATTEMPTS, abstraction_prompt, shown_steps
 from .mllm_policy import planning_prompt, prompt, reference_image_limit
 
 CHARS_PER_TOKEN = 4
 FEEDBACK_TOKENS = 200  # two feedback texts in a reflection, or feedback + metadata for the judge
-ABSTRACTION_ATTEMPTS = 2
 
 
 @dataclass
@@ -79,7 +80,7 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
         if agent.abstraction == "mllm" and ref and ep.reference_form == "abstraction" and (ref.traj_id, task.task_id) not in abstracted:
             abstracted.add((ref.traj_id, task.task_id))
             images, text = len(shown_steps(ref, agent.mllm.max_images)), abstraction_prompt(ref, task, agent.mllm.max_images)
-            for bound, attempts in enumerate((1, ABSTRACTION_ATTEMPTS)):
+            for bound, attempts in enumerate((1, ATTEMPTS)):
                 tally.add(bound, attempts, attempts * images, attempts * _tokens(text), tpi)
         if agent.policy != "mllm":
             continue

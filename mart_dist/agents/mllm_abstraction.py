@@ -31,6 +31,9 @@ _IMAGE = re.compile(r"<\s*image\s*(\d+)\s*>", re.IGNORECASE)
 _ACTIONS = re.compile(r"\bactions?\s*:\s*(.*)$", re.IGNORECASE)
 
 
+ATTEMPTS = 2  # an answer with no usable milestone is asked once more
+
+
 class AbstractionUnparsable(MllmUnavailable):
     """The model's answers named no milestone of the trajectory: the reference cannot be given."""
 
@@ -72,7 +75,7 @@ class MllmAbstractor:
 
     name = "mllm"
 
-    def __init__(self, client: MllmClient, model: str, cache_dir: Path | None = None, attempts: int = 2, max_images: int | None = None):
+    def __init__(self, client: MllmClient, model: str, cache_dir: Path | None = None, attempts: int = ATTEMPTS, max_images: int | None = None):
         self.client, self.model, self.attempts, self.max_images = client, model, attempts, max_images
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._memo: dict[str, list[Milestone]] = {}
