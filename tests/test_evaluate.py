@@ -55,6 +55,23 @@ def test_cached_batched_scores_equal_naive(tmp_path, backbone, prefix_cache):
     assert len(set(np.round(fast, 6))) > 1  # the candidates really differ
 
 
+@pytest.mark.parametrize("backbone", ["llava", "llava_next"])
+def test_prefix_cache_stops_at_the_first_image_that_differs(tmp_path, backbone):
+    """Candidates with identical text that differ only in a milestone image: every image
+    placeholder has the same token id, so a token-level prefix would run through the image
+    and give all of them candidate 0's features."""
+    scorer_dir, _, _ = _scorer_dir(tmp_path, backbone)
+    engine = MartRetriever(scorer_dir, batch_size=2, prefix_cache=True).engine
+    rng = np.random.default_rng(1)
+    o1, *milestone = [rng.integers(0, 255, (40, 40, 3), dtype=np.uint8) for _ in range(4)]
+    prompts = [Prompt(TEXT, [o1, m]) for m in milestone]  # the same text three times
+    fast = engine.scores(prompts)
+    slow = naive_scores(engine.backbone, engine.head, engine.processor, prompts, 1024)
+    np.testing.assert_allclose(fast, slow, atol=1e-4)
+    assert len(set(np.round(slow, 6))) == 3  # the images do change the score
+    assert engine.stats["prefix_tokens"] > 0  # the shared o_1 part is still cached
+
+
 def _traj(traj_id, scene, instruction, image=None):
     meta = json.dumps({"agent": {"x": 1, "y": 1, "dir": 0}, "visible": [], "subtasks_done": [False]})
     steps = [Step(0, "You see a red ball 1.", "MoveAhead", meta, image), Step(1, "You see a red ball 1.", "", meta, None)]

@@ -83,8 +83,24 @@ class ScoringEngine:
             raise ValueError(f"a prompt is {len(ids)} tokens, over model.max_length={self.max_length}")
         return ids, feats
 
-    def _prefix_length(self, seqs: list[list[int]]) -> int:
-        """Longest common prefix, leaving each candidate >= 1 token and not cutting an image run."""
+    def _signature(self, ids: list[int], keys: list[str]) -> list:
+        """``ids`` with each image token tagged by its image: every image shares one token id, so
+        two prompts with the same text but different images must not look like a common prefix."""
+        out, k, left = [], -1, 0
+        for i in ids:
+            if i == self.image_token_id:
+                if left == 0:
+                    k += 1
+                    left = self._features[keys[k]].shape[0]
+                left -= 1
+                out.append((i, keys[k]))
+            else:
+                out.append(i)
+        return out
+
+    def _prefix_length(self, seqs: list[list]) -> int:
+        """Longest common prefix (images compared by content), leaving each candidate >= 1 token
+        and not cutting an image run."""
         if not self.prefix_cache:
             return 0
         n = min(len(s) for s in seqs) - 1
@@ -92,7 +108,7 @@ class ScoringEngine:
         p = 0
         while p < n and all(s[p] == first[p] for s in seqs):
             p += 1
-        while p > 0 and first[p - 1] == self.image_token_id and first[p] == self.image_token_id:
+        while p > 0 and first[p - 1] == first[p] and isinstance(first[p], tuple):
             p -= 1  # an image split between prefix and suffix: move its whole run to the suffix
         return p
 
@@ -102,9 +118,12 @@ class ScoringEngine:
         """Scores of one query's candidates (prompts that share their query part)."""
         if not prompts:
             return np.zeros(0)
-        encoded = [self._ids(p) for p in prompts]
+        encoded, signatures = [], []
+        for prompt in prompts:
+            encoded.append(self._ids(prompt))
+            signatures.append(self._signature(encoded[-1][0], [image_key(i) for i in prompt.images]))
         seqs = [ids for ids, _ in encoded]
-        p = self._prefix_length(seqs)
+        p = self._prefix_length(signatures)
         prefix_cache = self._run_prefix(seqs[0][:p], encoded[0][1]) if p else None
         out = []
         for start in range(0, len(prompts), self.batch_size):
