@@ -10,12 +10,16 @@ paths all derive from ``output_dir``::
     <output_dir>/mlflow.db, mlartifacts/           every stage's MLflow run
     <output_dir>/stages/<stage>.json               the config a finished stage ran with
 
-A stage whose marker matches its config is skipped; otherwise it runs and resumes whatever it
-left on disk (episodes, checkpoints). ``fresh`` deletes ``output_dir`` first (only a folder
+A stage's identity is its config plus the identity of the stage before it, so a change upstream
+(e.g. the benchmark seed) reruns every stage below it. A stage whose marker matches its identity
+is skipped; otherwise it runs and resumes what an interrupted run with the same identity left on
+disk (episodes, checkpoints). Outputs left by a run with another identity are stale (old pairs
+would attach to new trajectories) and are deleted before the stage runs. ``fresh`` deletes ``output_dir`` first (only a folder
 this pipeline made).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import time
@@ -38,6 +42,9 @@ from .config import (
 
 MARKER = "pipeline.json"
 STAGES = ("memory", "collect", "train", "evaluate")
+# what each stage writes under output_dir: deleted when a run with another identity left it
+OUTPUTS = {"memory": ("manifest.json", "memory", "tasks"), "collect": ("collect",), "train": ("retriever",),
+           "evaluate": ("evaluation",)}  # fmt: skip
 
 
 class PipelineConfig(_Strict):
@@ -98,19 +105,23 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     stages = stage_configs(cfg)
     timings: dict[str, float] = {}
     results = None
+    upstream = ""
     for stage in STAGES:
         stage_cfg = stages[stage]
-        if _done(out, stage, stage_cfg):
+        ident = identity(stage_cfg, upstream)
+        upstream = ident
+        if _done(out, stage, ident):
             log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
             timings[stage] = 0.0
             if stage == "evaluate":
                 results = json.loads((Path(stage_cfg.output_dir) / "results.json").read_text())
             continue
+        _start(out, stage, ident, log)
         log(f"[{stage}] running")
         t0 = time.monotonic()
         value = RUNNERS[stage](stage_cfg)
         timings[stage] = time.monotonic() - t0
-        _mark(out, stage, stage_cfg, timings[stage])
+        _mark(out, stage, stage_cfg, ident, timings[stage])
         log(f"[{stage}] done in {timings[stage]:.0f} s")
         if cfg.storage_uri:
             storage.upload(out, cfg.storage_uri)
@@ -128,19 +139,39 @@ def _remove(out: Path) -> None:
     shutil.rmtree(out)
 
 
-def _marker(out: Path, stage: str) -> Path:
-    return out / "stages" / f"{stage}.json"
+def identity(cfg: BaseModel, upstream: str) -> str:
+    """A stage's config and everything it was fed, as one hash."""
+    blob = json.dumps({"config": cfg.model_dump(mode="json"), "upstream": upstream}, sort_keys=True)
+    return hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
 
 
-def _done(out: Path, stage: str, cfg: BaseModel) -> bool:
+def _marker(out: Path, stage: str, suffix: str = "") -> Path:
+    return out / "stages" / f"{stage}{suffix}.json"
+
+
+def _done(out: Path, stage: str, ident: str) -> bool:
     path = _marker(out, stage)
-    return path.exists() and json.loads(path.read_text())["config"] == cfg.model_dump(mode="json")
+    return path.exists() and json.loads(path.read_text()).get("identity") == ident
 
 
-def _mark(out: Path, stage: str, cfg: BaseModel, seconds: float) -> None:
+def _start(out: Path, stage: str, ident: str, log: Callable[[str], None]) -> None:
+    """Record what this stage is about to run; delete what a run with another identity left."""
+    started, done = _marker(out, stage, ".started"), _marker(out, stage)
+    previous = json.loads(started.read_text()).get("identity") if started.exists() else None
+    if previous != ident and (previous is not None or done.exists()):
+        stale = [out / name for name in OUTPUTS[stage] if (out / name).exists()]
+        for path in stale:
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        done.unlink(missing_ok=True)
+        if stale:
+            log(f"[{stage}] inputs or config changed: removed the stale {', '.join(p.name for p in stale)}")
+    started.parent.mkdir(parents=True, exist_ok=True)
+    started.write_text(json.dumps({"identity": ident}))
+
+
+def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> None:
     path = _marker(out, stage)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
+    path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
 
 
 def _memory(cfg: BuildMemoryConfig):

@@ -77,3 +77,46 @@ def test_fresh_refuses_a_folder_the_pipeline_did_not_make(tmp_path):
     out = _run(["pipeline", "--config", str(cfg), "--fresh"], tmp_path)
     assert out.returncode == 2 and "refusing to delete" in out.stderr
     assert (tmp_path / "precious.txt").exists()
+
+
+def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
+    """The stage runners are replaced by recorders (the orchestration is under test, not the stages):
+    a new benchmark seed must rerun collect, train and evaluate and remove their stale outputs."""
+    from mart_dist import pipeline
+
+    calls = []
+
+    def recorder(stage):
+        def run(cfg):
+            calls.append(stage)
+            name = pipeline.OUTPUTS[stage][-1]
+            target = tmp_path / "run" / name
+            target.mkdir(parents=True, exist_ok=True)
+            (target / "written_by.json").write_text(json.dumps(cfg.model_dump(mode="json"), default=str))
+            if stage == "evaluate":
+                (target / "results.json").write_text("{}")
+            return {}
+
+        return run
+
+    monkeypatch.setattr(pipeline, "RUNNERS", {s: recorder(s) for s in pipeline.STAGES})
+
+    def cfg(seed, repeats=2):
+        return PipelineConfig.model_validate({
+            "output_dir": str(tmp_path / "run"), "build_memory": {"benchmark": {"seed": seed}},
+            "evaluate": {"repeats": repeats},
+        })  # fmt: skip
+
+    quiet = lambda _msg: None  # noqa: E731
+    pipeline.run_pipeline(cfg(0), log=quiet)
+    assert calls == list(pipeline.STAGES)
+    (tmp_path / "run" / "collect" / "old_pairs.parquet").write_text("stale")
+    calls.clear()
+    pipeline.run_pipeline(cfg(0), log=quiet)
+    assert calls == []  # nothing changed: every stage skipped
+    pipeline.run_pipeline(cfg(1), log=quiet)
+    assert calls == list(pipeline.STAGES)  # the seed feeds every stage below the memory
+    assert not (tmp_path / "run" / "collect" / "old_pairs.parquet").exists()
+    calls.clear()
+    pipeline.run_pipeline(cfg(1, repeats=3), log=quiet)
+    assert calls == ["evaluate"]  # a change at the bottom reruns only the bottom
