@@ -168,6 +168,29 @@ def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, coll
     assert loaded is not None
 
 
+def test_two_worker_ddp_full_fine_tuning(ray_local, small_memory, collected, tmp_path):
+    """Full fine-tuning on 2 DDP workers: parameters that never reach the score (the vision
+    tower's post-layernorm) are frozen up front, so DDP's reduction does not wait for them."""
+    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", model={"lora": {"enabled": False}})
+    s = train_retriever(cfg)
+    assert s["final"]["epoch"] == 1 and np.isfinite(s["final"]["train_loss"])
+    loaded, _, loaded_cfg = load_scorer(tmp_path / "retriever" / "scorer")
+    assert not loaded_cfg.lora.enabled and (tmp_path / "retriever" / "scorer" / "backbone.safetensors").exists()
+
+
+def test_freeze_unused_finds_exactly_what_gets_no_gradient(groups, base_dir):
+    from mart_dist.retrieval.scorer import freeze_unused
+
+    train, _ = groups
+    cfg = ScorerModelConfig(lora={"enabled": False}, local={"hidden": 32, "intermediate": 64, "layers": 1})
+    model, processor = build_scorer(str(base_dir), cfg)
+    batch = encode(processor, train[0].prompts, cfg.max_length)
+    frozen = freeze_unused(model, batch)
+    assert frozen and all("vision_tower" in n for n in frozen)
+    model(**batch).sum().backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+
+
 def test_deepspeed_zero2_training_on_cpu(ray_local, small_memory, collected, tmp_path):
     pytest.importorskip("deepspeed")
     cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", distributed={"strategy": "deepspeed", "zero_stage": 2})

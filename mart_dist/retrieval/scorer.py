@@ -94,6 +94,21 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     return scorer, processor
 
 
+def freeze_unused(scorer: BTScorer, batch: dict) -> list[str]:
+    """Freeze the trainable parameters that do not reach the score (e.g. the vision tower's
+    post-layernorm when LLaVA reads features from before it). DDP would otherwise wait for their
+    gradients forever; freezing them is cheaper than ``find_unused_parameters``. ``batch`` is one
+    encoded training batch with images, so every path the score uses is exercised."""
+    scorer.zero_grad(set_to_none=True)
+    scorer(**batch).sum().backward()
+    unused = [n for n, p in scorer.named_parameters() if p.requires_grad and p.grad is None]
+    for n, p in scorer.named_parameters():
+        if n in unused:
+            p.requires_grad_(False)
+    scorer.zero_grad(set_to_none=True)
+    return unused
+
+
 def save_scorer(scorer: BTScorer, processor: Any, out_dir: str | Path, base_model: str, cfg: ScorerModelConfig) -> Path:
     from safetensors.torch import save_file
 

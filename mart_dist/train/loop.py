@@ -19,7 +19,7 @@ import torch
 
 from ..config import TrainRetrieverConfig
 from ..retrieval.data import Group, encode, load_groups
-from ..retrieval.scorer import BTScorer, build_scorer, save_scorer
+from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_scorer
 from .losses import bt_loss, gather_pairs
 
 STATE_FILE = "train_state.pt"
@@ -135,6 +135,7 @@ def train_loop(config: dict[str, Any]) -> None:
     torch.manual_seed(cfg.optim.seed)
     train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, cfg.optim.seed, cfg.optim.val_fraction, cfg.optim.max_train_tasks)
     model, processor = build_scorer(config["base_model"], cfg.model)
+    freeze_unused(model, encode(processor, train[0].prompts, cfg.model.max_length))  # identical on every rank
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
     per_rank = math.ceil(len(train) / world)
     steps_per_epoch = math.ceil(per_rank / cfg.optim.tasks_per_batch)
