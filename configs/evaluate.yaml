@@ -5,7 +5,7 @@ scorer_dir: runs/local/retriever/scorer
 output_dir: runs/local/evaluation
 repeats: 5
 top_k: 8
-probe: {references_per_task: 8, repeats: 2, strategy: stratified_similar, seed: 1}
+probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
 ray:
   num_cpus: 2
   num_actors: 2

@@ -6,7 +6,7 @@ scorer_dir: runs/pipeline/retriever/scorer
 output_dir: runs/pipeline/evaluation_vllm
 repeats: 5
 max_tasks: 40
-probe: {references_per_task: 8, repeats: 2, strategy: stratified_similar, seed: 1}
+probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
 policy: mllm
 abstraction: mllm
 mllm:

@@ -5,5 +5,5 @@ scorer_dir: runs/xl/sweep_scaling/tasks_1800/scorer
 output_dir: runs/xl/evaluation
 repeats: 5
 top_k: 8
-probe: {references_per_task: 8, repeats: 2, strategy: stratified_similar, seed: 1}
+probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
 ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}

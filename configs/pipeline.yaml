@@ -6,7 +6,7 @@ ray: {num_cpus: 2, num_actors: 2}
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4}
 collect:
-  plan: {references_per_task: 8, repeats: 4, strategy: stratified, seed: 0}
+  plan: {references_per_task: 8, repeats: 4, strategy: retrieval, seed: 0}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
 train:
   model: {backbone: llava, template: compact, max_milestone_images: 2, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}}
@@ -15,5 +15,5 @@ train:
 evaluate:
   repeats: 5
   top_k: 8
-  probe: {references_per_task: 8, repeats: 2, strategy: stratified_similar, seed: 1}
+  probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}

@@ -5,7 +5,7 @@ build_memory:
   benchmark: {seed: 0, train_scenes: 6, test_scenes: 2, tasks_per_scene: 3}
   store_images: true
 collect:
-  plan: {references_per_task: 4, repeats: 2, strategy: stratified, seed: 0}
+  plan: {references_per_task: 4, repeats: 2, strategy: retrieval, seed: 0}
 train:
   model:
     local: {hidden: 32, intermediate: 64, layers: 1}
@@ -15,4 +15,4 @@ train:
 evaluate:
   repeats: 2
   top_k: 3
-  probe: {references_per_task: 3, repeats: 1, strategy: stratified_similar, seed: 1}
+  probe: {references_per_task: 3, repeats: 1, strategy: coverage, seed: 1}

@@ -202,7 +202,7 @@ class PlanConfig(_Strict):
 
     references_per_task: int = Field(8, ge=2, le=256)  # K
     repeats: int = Field(4, ge=1, le=1000)  # R
-    strategy: Literal["uniform", "stratified", "stratified_similar"] = "stratified"
+    strategy: Literal["uniform", "stratified", "stratified_similar", "retrieval", "coverage"] = "stratified"
     same_scene_fraction: float = Field(0.5, ge=0, le=1)  # stratified: share of same-scene references
     seed: int = 0
     max_tasks: int | None = Field(None, ge=1)
@@ -286,6 +286,9 @@ class ScorerModelConfig(_Strict):
     template: str = "compact"  # a built-in name (compact | paper) or a path to a template file
     max_milestone_images: int = Field(2, ge=0, le=64)
     use_images: bool = True
+    # also score a "no reference" item, trained on the no-reference episodes' SR (abstention):
+    # MART+Abstain hands the agent no reference when that item outscores every candidate
+    no_reference_item: bool = True
     max_length: int = Field(1024, ge=16)
     lora: LoraSettings = LoraSettings()
     train_projector: bool = False
@@ -347,7 +350,10 @@ class SweepConfig(_Strict):
     experiments: list[Experiment] = Field(min_length=1)
 
 
-METHODS = ("PA", "LP", "SL", "RAP", "MART", "Sim+FTM", "MART w/o Abstraction", "Oracle")
+METHODS = ("PA", "LP", "SL", "RAP", "MART", "MART+Abstain", "Sim+FTM", "MART w/o Abstraction", "Oracle")
+# with_own: the paper's protocol, the test memory holds each test task's own expert trajectory;
+# novel_task: it does not (the scene's other tasks and other scenes' tasks remain)
+PROTOCOLS = ("with_own", "novel_task")
 
 
 class RapConfig(_Strict):
@@ -382,7 +388,10 @@ class EvaluateConfig(AgentSettings):
     max_tasks: int | None = Field(None, ge=1)
     top_k: int = Field(8, ge=1)  # SL and Sim+FTM: candidates kept by similarity
     rap: RapConfig = RapConfig()
-    probe: PlanConfig = PlanConfig(references_per_task=8, repeats=2, strategy="stratified_similar", seed=1)
+    protocols: list[Literal["with_own", "novel_task"]] = Field(default_factory=lambda: list(PROTOCOLS), min_length=1)
+    # coverage: every same-scene trajectory (the own one included), the other scenes' trajectories with
+    # the task's instruction, random others: the candidates either protocol's Oracle must see
+    probe: PlanConfig = PlanConfig(references_per_task=8, repeats=2, strategy="coverage", seed=1)
     batch_size: int = Field(32, ge=1)  # candidates per forward pass
     prefix_cache: bool = True
     episode: EpisodeConfig = EpisodeConfig()

@@ -4,17 +4,25 @@ Three resumable phases, all episodes on the collection's Ray rollout actors (sam
 handling, infra errors excluded from every metric)::
 
     probe/        K references x a few repeats per task (the Oracle's choice and figure 2's SR),
-                  plus the plain agent (PA) on the evaluation's own start seeds; PA's repeat-0
-                  episode gives o_1, the observation every retriever is queried with
-    retrievals.parquet   every method's full ranking of the memory for every task
-    rollouts/     R repeats per (task, method's top-1 reference), on the same start seeds as PA
-                  (methods that pick the same reference share those episodes)
+                  plus the plain agent (PA) on the evaluation's own start seeds; PA's repeat-r
+                  episode gives that repeat's o_1, the observation every retriever is queried with
+    retrievals.parquet   per memory protocol, every method's full ranking of the candidates for
+                  every (task, repeat)
+    rollouts/     per (task, repeat, method's top-1 reference) one episode, on the same start
+                  seeds as PA (methods and protocols that pick the same reference share it)
     results.parquet, results.json, results.md, sr_by_method.png, figure2.png
 
-The memory holds whole-task trajectories, so one retrieval per task (from o_1) serves all its
-sub-tasks; the paper's AI2-THOR memory holds sub-task trajectories and retrieves per sub-task.
-The Oracle is chosen on probe seeds and evaluated on the evaluation's seeds, so it is not
-flattered by the noise that selected it.
+Memory protocols (``protocols``): ``with_own`` is the paper's (the test memory holds each test
+task's own expert trajectory); ``novel_task`` removes the task's own trajectory from its
+candidates (the task has not been done in this home before). Retrieval runs once per query over
+the whole memory and each protocol ranks its candidates from the same scores.
+
+Each repeat starts elsewhere, so each repeat retrieves from its own o_1. The memory holds
+whole-task trajectories, so one retrieval per episode serves all its sub-tasks; the paper's
+AI2-THOR memory holds sub-task trajectories and retrieves per sub-task. The Oracle is chosen on
+probe seeds (the ``coverage`` probe holds every candidate that matters under either protocol)
+and evaluated on the evaluation's seeds, so it is not flattered by the noise that selected it.
+``differences`` compare MART with RAP, PA and the Oracle by a paired task bootstrap.
 """
 from __future__ import annotations
 
@@ -26,7 +34,7 @@ from tqdm import tqdm
 
 from . import schemas
 from .config import METHODS, AgentSettings, CollectConfig, EvaluateConfig
-from .metrics import summarise
+from .metrics import paired_difference, per_task, summarise
 from .preferences import INFRA, sr_table
 from .records import Task, Trajectory
 from .retrieval.data import start_observations
@@ -38,9 +46,11 @@ from .tracking import mlflow_run
 
 FULL_FORM = {"MART w/o Abstraction": "full"}  # methods that hand the agent the raw trajectory
 SAME_RANKING = {"MART w/o Abstraction": "MART"}  # methods that reuse another's retrieval
+COMPARED = ("RAP", "PA", "Oracle")  # MART - X, paired over tasks, in results.json's differences
 
 
-def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
+def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
+    """{protocol: {method: metrics}}; also writes results.json with the paired differences."""
     out = Path(cfg.output_dir)
     params = cfg.model_dump(mode="json")
     with mlflow_run(cfg.mlflow, out.parent, params, default_name=f"evaluate-{out.parent.name}") as run:
@@ -55,18 +65,44 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict]:
         rows, _ = run_plan(_collect_cfg(cfg, out / "rollouts"), manifest, tasks, memory, plan) if plan else ([], None)
         by_id = {r["episode_id"]: r for r in [*probe_rows, *rows]}
         n_sub = {t.task_id: len(t.subtasks) for t in tasks}
-        results = {
-            m: summarise([by_id[e] for e in assigned[m] if e in by_id], n_sub, cfg.episode.horizon_per_subtask)
-            for m in cfg.methods
-        }
-        corr = figure2(probe_sr, rankings, out / "figure2.png")
-        save_results(results, corr, out)
+        horizon = cfg.episode.horizon_per_subtask
+        episodes = {p: {m: [by_id[e] for e in ids if e in by_id] for m, ids in by_m.items()} for p, by_m in assigned.items()}
+        results = {p: {m: summarise(eps, n_sub, horizon) for m, eps in by_m.items()} for p, by_m in episodes.items()}
+        differences = {p: mart_differences(by_m, n_sub, horizon) for p, by_m in episodes.items()}
+        corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
+        save_results(results, differences, corr, out, untrained_base(cfg))
         usage = mllm_totals([*probe_rows, *rows])
         if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
             (out / "mllm_usage.json").write_text(json.dumps(usage, indent=2))
         if run is not None:
-            _log_to_mlflow(results, corr, out, usage)
+            _log_to_mlflow(results, differences, corr, out, usage)
     return results
+
+
+def mart_differences(episodes: dict[str, list[dict]], n_sub: dict[str, int], horizon: int) -> dict[str, dict]:
+    """MART - X in SR per compared method X: mean difference and 95% paired task-bootstrap interval."""
+    if "MART" not in episodes:
+        return {}
+    mart = per_task(episodes["MART"], n_sub, horizon)
+    out = {}
+    for other in COMPARED:
+        if other in episodes:
+            theirs = per_task(episodes[other], n_sub, horizon)
+            common = sorted(set(mart) & set(theirs))
+            diff, lo, hi = paired_difference([mart[t]["sr"] for t in common], [theirs[t]["sr"] for t in common])
+            out[f"MART-{other}"] = {"diff": diff, "lo": lo, "hi": hi, "n_tasks": len(common)}
+    return out
+
+
+def untrained_base(cfg: EvaluateConfig) -> bool:
+    """LP and SL score with the base model's own LM head: locally that base is random."""
+    from .retrieval.factory import scorer_meta
+
+    try:
+        base, model_cfg = scorer_meta(cfg.scorer_dir)
+    except FileNotFoundError:
+        return False
+    return model_cfg.model_name_or_path is None
 
 
 def dry_run(cfg: EvaluateConfig) -> str:
@@ -115,35 +151,47 @@ def mean_steps(rows: list[dict], horizon: int) -> dict[tuple[str, str], float]:
     return {k: float(np.mean(v)) for k, v in acc.items()}
 
 
-def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe_steps: dict, out: Path) -> dict[str, dict[str, Ranking]]:
-    """method -> task -> ranking; kept in retrievals.parquet and reused when the inputs are the same."""
+def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe_steps: dict, out: Path) -> dict:
+    """protocol -> method -> (task, repeat) -> ranking; kept in retrievals.parquet and reused when
+    the inputs are the same. Every query is scored once over the whole memory; each protocol
+    ranks its own candidates from those scores."""
     path, ident_path = out / "retrievals.parquet", out / "retrievals.json"
     needed = sorted({SAME_RANKING.get(m, m) for m in cfg.methods if m != "PA"})
     ident = {
-        "scorer": str(Path(cfg.scorer_dir).resolve()), "scorer_mtime": _mtime(cfg.scorer_dir), "methods": needed,
-        "tasks": [t.task_id for t in tasks], "top_k": cfg.top_k, "rap": cfg.rap.model_dump(mode="json"),
-        "probe": cfg.probe.model_dump(mode="json"),
+        "version": 2, "scorer": str(Path(cfg.scorer_dir).resolve()), "scorer_mtime": _mtime(cfg.scorer_dir),
+        "methods": needed, "protocols": cfg.protocols, "tasks": [t.task_id for t in tasks], "repeats": cfg.repeats,
+        "top_k": cfg.top_k, "rap": cfg.rap.model_dump(mode="json"), "probe": cfg.probe.model_dump(mode="json"),
     }  # fmt: skip
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
         return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
     from .retrieval.factory import build_retrievers
 
     memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
-    starts = start_observations(out / "probe")
+    starts = start_observations(out / "probe", per_repeat=True)
     retrievers = build_retrievers(cfg, needed, probe_sr, probe_steps)
-    rankings: dict[str, dict[str, Ranking]] = {m: {} for m in needed}
-    for task in tqdm(tasks, desc="retrieval", unit="task"):
-        feedback, image = starts[task.task_id]
-        query = Query(task, feedback, image)
-        for m in needed:
-            rankings[m][task.task_id] = retrievers[m].rank(query, memory)
+    rankings: dict = {p: {m: {} for m in needed} for p in cfg.protocols}
+    queries = [(t, r) for t in tasks for r in range(cfg.repeats)]
+    for task, repeat in tqdm(queries, desc="retrieval", unit="query"):
+        start = starts.get((task.task_id, repeat))  # None: PA's episode was an infra error, no o_1
+        query = Query(task, *start) if start else None
+        for protocol in cfg.protocols:
+            candidates = protocol_candidates(protocol, task, memory)
+            for m in needed:
+                rankings[protocol][m][(task.task_id, repeat)] = retrievers[m].rank(query, candidates) if query else []
     rows = [
-        {"method": m, "task_id": t, "reference_id": ref, "rank": i, "score": s}
-        for m, by_task in rankings.items() for t, ranking in by_task.items() for i, (ref, s) in enumerate(ranking)
+        {"protocol": p, "method": m, "task_id": t, "repeat": rep, "reference_id": ref, "rank": i, "score": s}
+        for p, by_m in rankings.items() for m, by_q in by_m.items() for (t, rep), ranking in by_q.items()
+        for i, (ref, s) in enumerate(ranking)
     ]  # fmt: skip
     schemas.write_table("retrievals", rows, path)
     ident_path.write_text(json.dumps(ident, indent=2))
     return rankings
+
+
+def protocol_candidates(protocol: str, task: Task, memory: list[Trajectory]) -> list[Trajectory]:
+    if protocol == "novel_task":
+        return [t for t in memory if t.task_id != task.task_id]
+    return memory
 
 
 def _mtime(path: Path) -> float:
@@ -151,28 +199,32 @@ def _mtime(path: Path) -> float:
     return max((p.stat().st_mtime for p in files), default=0.0)
 
 
-def _rankings_from_rows(rows: list[dict]) -> dict[str, dict[str, Ranking]]:
-    out: dict[str, dict[str, Ranking]] = {}
-    for r in sorted(rows, key=lambda r: (r["method"], r["task_id"], r["rank"])):
-        out.setdefault(r["method"], {}).setdefault(r["task_id"], []).append((r["reference_id"], r["score"]))
+def _rankings_from_rows(rows: list[dict]) -> dict:
+    out: dict = {}
+    for r in sorted(rows, key=lambda r: (r["protocol"], r["method"], r["task_id"], r["repeat"], r["rank"])):
+        by_q = out.setdefault(r["protocol"], {}).setdefault(r["method"], {})
+        by_q.setdefault((r["task_id"], r["repeat"]), []).append((r["reference_id"], r["score"]))
     return out
 
 
-def rollout_plan(cfg: EvaluateConfig, tasks: list[Task], rankings) -> tuple[list[PlannedEpisode], dict[str, list[str]]]:
-    """The unique episodes to run and, per method, the episode ids that measure it."""
+def rollout_plan(cfg: EvaluateConfig, tasks: list[Task], rankings) -> tuple[list[PlannedEpisode], dict[str, dict[str, list[str]]]]:
+    """The unique episodes to run and, per protocol and method, the episode ids that measure it.
+    A reference of None (PA, or MART abstaining) is PA's own episode of that repeat."""
     plan: dict[str, PlannedEpisode] = {}
-    assigned: dict[str, list[str]] = {m: [] for m in cfg.methods}
-    for m in cfg.methods:
-        for task in tasks:
-            ranking = rankings[SAME_RANKING.get(m, m)][task.task_id] if m != "PA" else None
-            if m != "PA" and not ranking:
-                continue  # e.g. the Oracle for a task the probe could not measure
-            ref = ranking[0][0] if ranking else None
-            for r in range(cfg.repeats):
-                ep = _episode(cfg, task.task_id, ref, r, FULL_FORM.get(m, "abstraction"))
-                assigned[m].append(ep.episode_id)
-                if ref is not None:
-                    plan.setdefault(ep.episode_id, ep)
+    assigned: dict[str, dict[str, list[str]]] = {p: {m: [] for m in cfg.methods} for p in cfg.protocols}
+    for protocol in cfg.protocols:  # config order, not the order rankings were read back in: the plan must not change
+        by_method = rankings[protocol]
+        for m in cfg.methods:
+            for task in tasks:
+                for r in range(cfg.repeats):
+                    ranking = by_method[SAME_RANKING.get(m, m)][(task.task_id, r)] if m != "PA" else [(None, 0.0)]
+                    if not ranking:
+                        continue  # e.g. the Oracle for a task the probe could not measure
+                    ref = ranking[0][0]
+                    ep = _episode(cfg, task.task_id, ref, r, FULL_FORM.get(m, "abstraction") if ref else "abstraction")
+                    assigned[protocol][m].append(ep.episode_id)
+                    if ref is not None:
+                        plan.setdefault(ep.episode_id, ep)
     return list(plan.values()), assigned
 
 
@@ -189,7 +241,7 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
         return corr
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
     for ax, (m, label) in zip(axes[0], panels):
-        score = {(t, ref): s for t, ranking in rankings[m].items() for ref, s in ranking}
+        score = {(t, ref): s for (t, rep), ranking in rankings[m].items() if rep == 0 for ref, s in ranking if ref}
         pts = [(score[(r["task_id"], r["reference_id"])], r["sr"]) for r in probe_sr if r["sr"] is not None and (r["task_id"], r["reference_id"]) in score]
         if len(pts) < 3:
             continue
@@ -210,49 +262,64 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
     return corr
 
 
-def save_results(results: dict[str, dict], corr: dict[str, float], out: Path) -> None:
-    rows = [{"method": m, **r} for m, r in results.items()]
+def save_results(results: dict[str, dict[str, dict]], differences: dict, corr: dict[str, float], out: Path,
+                 untrained: bool = False) -> None:  # fmt: skip
+    rows = [{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]
     schemas.write_table("results", rows, out / "results.parquet")
+    keys = ("sr", "sr_sub", "as", "as_sub")
     compact = {
-        m: {"sr": r["sr"], "sr_sub": r["sr_sub"], "as": r["as"], "as_sub": r["as_sub"],
-            "n_tasks": r["n_tasks"], "n_episodes": r["n_episodes"], "ci95": {k: [r[f"{k}_lo"], r[f"{k}_hi"]] for k in ("sr", "sr_sub", "as", "as_sub")}}
-        for m, r in results.items()
+        p: {m: {**{k: r[k] for k in keys}, **{f"{k}_{b}": r[f"{k}_{b}"] for k in keys for b in ("lo", "hi")},
+                "n_tasks": r["n_tasks"], "n_episodes": r["n_episodes"]} for m, r in by_m.items()}
+        for p, by_m in results.items()
     }  # fmt: skip
+    compact["differences"] = differences
     (out / "results.json").write_text(json.dumps(compact, indent=2))
-    (out / "results.md").write_text(format_results(results, corr) + "\n")
+    tables = [f"### memory protocol: {p}\n\n" + format_results(by_m, differences.get(p), untrained) for p, by_m in results.items()]
+    (out / "results.md").write_text("\n\n".join(tables) + (f"\n\nfigure 2, Pearson r of SR with: " + ", ".join(
+        f"{m} {v:.3f}" for m, v in corr.items()) if corr else "") + "\n")  # fmt: skip
     _plot_sr(results, out / "sr_by_method.png")
 
 
-def format_results(results: dict[str, dict], corr: dict[str, float] | None = None) -> str:
-    """The paper's table layout: metrics as rows, methods as columns, 95% task intervals."""
+def method_label(method: str, untrained: bool) -> str:
+    """LP and SL read the base model's LM head: say so where that base is the random local one."""
+    return f"{method} (untrained base)" if untrained and method in ("LP", "SL") else method
+
+
+def format_results(results: dict[str, dict], differences: dict | None = None, untrained: bool = False) -> str:
+    """The paper's table layout: metrics as rows, methods as columns, 95% task intervals; then
+    MART's paired differences."""
     methods = [m for m in METHODS if m in results]
-    lines = ["| metric | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    lines = ["| metric | " + " | ".join(method_label(m, untrained) for m in methods) + " |", "|---|" + "---|" * len(methods)]
     for key, label, fmt in (("sr", "SR ↑", ".3f"), ("sr_sub", "SR-Sub ↑", ".3f"), ("as", "AS ↓", ".1f"), ("as_sub", "AS-Sub ↓", ".1f")):
         cells = [f"{results[m][key]:{fmt}} [{results[m][f'{key}_lo']:{fmt}}, {results[m][f'{key}_hi']:{fmt}}]" for m in methods]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("| tasks / episodes | " + " | ".join(f"{results[m]['n_tasks']} / {results[m]['n_episodes']}" for m in methods) + " |")
-    if corr:
+    if differences:
         lines.append("")
-        lines.append("figure 2, Pearson r of SR with: " + ", ".join(f"{m} {v:.3f}" for m, v in corr.items()))
+        lines.append("SR differences (paired task bootstrap, 95%): " + ", ".join(
+            f"{k} {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" for k, d in differences.items()))  # fmt: skip
     return "\n".join(lines)
 
 
-def _plot_sr(results: dict[str, dict], path: Path) -> None:
+def _plot_sr(results: dict[str, dict[str, dict]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    methods = [m for m in METHODS if m in results]
-    sr = np.array([results[m]["sr"] for m in methods])
-    err = np.array([[results[m]["sr"] - results[m]["sr_lo"] for m in methods], [results[m]["sr_hi"] - results[m]["sr"] for m in methods]])
-    fig, ax = plt.subplots(figsize=(1.2 * len(methods) + 2, 3.4))
-    colours = ["tab:green" if m == "MART" else "tab:grey" if m in ("PA", "Oracle") else "tab:blue" for m in methods]
-    ax.bar(methods, sr, yerr=err, capsize=4, color=colours)
-    ax.set_ylabel("SR (95% task bootstrap)")
-    ax.set_ylim(0, 1)
-    ax.tick_params(axis="x", labelsize=8, rotation=20)
-    ax.set_title("Success rate on unseen tasks")
+    protocols = list(results)
+    fig, axes = plt.subplots(1, len(protocols), figsize=(6.5 * len(protocols), 3.6), squeeze=False)
+    for ax, protocol in zip(axes[0], protocols):
+        by_m = results[protocol]
+        methods = [m for m in METHODS if m in by_m]
+        sr = np.array([by_m[m]["sr"] for m in methods])
+        err = np.array([[by_m[m]["sr"] - by_m[m]["sr_lo"] for m in methods], [by_m[m]["sr_hi"] - by_m[m]["sr"] for m in methods]])
+        colours = ["tab:green" if m.startswith("MART") else "tab:grey" if m in ("PA", "Oracle") else "tab:blue" for m in methods]
+        ax.bar(methods, np.nan_to_num(sr), yerr=np.nan_to_num(err), capsize=4, color=colours)
+        ax.set_ylabel("SR (95% task bootstrap)")
+        ax.set_ylim(0, 1)
+        ax.tick_params(axis="x", labelsize=8, rotation=25)
+        ax.set_title(f"Success rate on unseen tasks: {protocol}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -263,16 +330,20 @@ def metric_key(method: str) -> str:
     return "".join(c if c.isalnum() or c in "_-./" else "_" for c in method)
 
 
-def _log_to_mlflow(results: dict[str, dict], corr: dict[str, float], out: Path, usage: dict[str, int]) -> None:
+def _log_to_mlflow(results: dict, differences: dict, corr: dict[str, float], out: Path, usage: dict[str, int]) -> None:
     import mlflow
     import pandas as pd
 
-    metrics = {f"{metric_key(m)}.{k}": float(v) for m, r in results.items() for k, v in r.items() if np.isfinite(v)}
+    metrics = {f"{p}.{metric_key(m)}.{k}": float(v) for p, by_m in results.items() for m, r in by_m.items()
+               for k, v in r.items() if np.isfinite(v)}  # fmt: skip
+    metrics.update({f"{p}.{metric_key(k)}.{b}": float(d[b]) for p, by_k in differences.items() for k, d in by_k.items()
+                    for b in ("diff", "lo", "hi") if np.isfinite(d[b])})  # fmt: skip
     metrics.update({f"figure2_r_{metric_key(m)}": v for m, v in corr.items() if np.isfinite(v)})
     if usage["mllm_requests"]:
         metrics.update({f"mllm.{k}": float(v) for k, v in usage.items()})
     mlflow.log_metrics(metrics)
-    mlflow.log_table(pd.DataFrame([{"method": m, **r} for m, r in results.items()]), "results_table.json")
+    mlflow.log_table(pd.DataFrame([{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]),
+                     "results_table.json")  # fmt: skip
     for name in ("results.json", "results.md", "results.parquet", "sr_by_method.png", "figure2.png", "retrievals.parquet", "mllm_usage.json"):
         if (out / name).exists():
             mlflow.log_artifact(str(out / name))

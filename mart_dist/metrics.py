@@ -68,3 +68,10 @@ def summarise(rows: list[dict], n_subtasks: dict[str, int], horizon: int) -> dic
     out["n_episodes"] = sum(r["status"] != INFRA for r in rows)
     out["infra_errors"] = sum(r["status"] == INFRA for r in rows)
     return out
+
+
+def paired_difference(a, b, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of a - b over tasks (a[i], b[i]: two methods on task i, same start seeds) and its 95%
+    interval from resampling tasks, both methods together."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    return bootstrap_mean(d, resamples, seed)

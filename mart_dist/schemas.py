@@ -166,12 +166,14 @@ TABLES: dict[str, TableSpec] = {
     ),
     "retrievals": TableSpec(
         "retrievals",
-        1,
+        2,  # v2: per memory protocol and repeat (each repeat's own o_1); null reference = abstain
         pa.schema(
             [
+                pa.field("protocol", pa.string(), nullable=False),
                 pa.field("method", pa.string(), nullable=False),
                 pa.field("task_id", pa.string(), nullable=False),
-                pa.field("reference_id", pa.string(), nullable=False),
+                pa.field("repeat", pa.int32(), nullable=False),
+                pa.field("reference_id", pa.string()),
                 pa.field("rank", pa.int32(), nullable=False),  # 0 = the reference handed to the agent
                 pa.field("score", pa.float64(), nullable=False),
             ]
@@ -179,9 +181,9 @@ TABLES: dict[str, TableSpec] = {
     ),
     "results": TableSpec(
         "results",
-        1,
+        2,  # v2: one row per (memory protocol, method)
         pa.schema(
-            [pa.field("method", pa.string(), nullable=False)]
+            [pa.field("protocol", pa.string(), nullable=False), pa.field("method", pa.string(), nullable=False)]
             + [pa.field(f"{m}{s}", pa.float64()) for m in ("sr", "sr_sub", "as", "as_sub") for s in ("", "_lo", "_hi")]
             + [pa.field(n, pa.int64(), nullable=False) for n in ("n_tasks", "n_episodes", "infra_errors")]
         ),

@@ -157,15 +157,16 @@ def test_metrics_count_failures_at_the_step_limit():
 def _eval_cfg(memory, scorer_dir, out, **kw):
     return EvaluateConfig.model_validate({
         "memory_dir": str(memory), "scorer_dir": str(scorer_dir), "output_dir": str(out), "repeats": 2, "max_tasks": 3,
-        "top_k": 3, "rap": {"image_weight": 0.0}, "probe": {"references_per_task": 3, "repeats": 1, "seed": 1},
+        "top_k": 3, "rap": {"image_weight": 0.0}, "probe": {"references_per_task": 3, "repeats": 1, "seed": 1, "strategy": "coverage"},
         "ray": {"num_actors": 2, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, **kw,
     })  # fmt: skip
 
 
-def _untrained_scorer(small_memory, tmp_path):
+def _untrained_scorer(small_memory, tmp_path, template="compact"):
     from mart_dist.retrieval.local_model import build_local_model as build
 
-    cfg_m = ScorerModelConfig(use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0})
+    cfg_m = ScorerModelConfig(use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0}, template=template,
+                              max_length=4096)  # fmt: skip
     texts = [t.instruction for t in schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)]
     base = build(tmp_path / "base", [*texts, TEXT, PLAIN_QUESTION, "you see a red ball 1 . the door is open"], cfg_m.local)
     scorer, processor = build_scorer(str(base), cfg_m)
@@ -177,19 +178,33 @@ def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_lo
     out = tmp_path / "eval"
     cfg = _eval_cfg(small_memory, scorer_dir, out)
     first = evaluate(cfg)
-    assert set(first) == set(cfg.methods)
-    for m, r in first.items():
-        assert r["n_tasks"] == 3 and r["n_episodes"] == 6 and 0.0 <= r["sr"] <= 1.0, m
-        assert r["as"] <= 3 * cfg.episode.horizon_per_subtask
-    top1 = {(r["method"], r["task_id"]): r["reference_id"] for r in schemas.read_table("retrievals", out / "retrievals.parquet").to_pylist() if r["rank"] == 0}
+    assert set(first) == {"with_own", "novel_task"}
+    for protocol, by_method in first.items():
+        assert set(by_method) == set(cfg.methods)
+        for m, r in by_method.items():
+            assert r["n_tasks"] == 3 and r["n_episodes"] == 6 and 0.0 <= r["sr"] <= 1.0, (protocol, m)
+            assert r["as"] <= 3 * cfg.episode.horizon_per_subtask
+    rows = schemas.read_table("retrievals", out / "retrievals.parquet").to_pylist()
+    top1 = {(r["protocol"], r["method"], r["task_id"], r["repeat"]): r["reference_id"] for r in rows if r["rank"] == 0}
+    memory = schemas.read_records("memory", small_memory / "memory" / "test.parquet", Trajectory)
+    own = {t.task_id: t.traj_id for t in memory}
+    novel = [r for r in rows if r["protocol"] == "novel_task"]
+    assert novel and all(r["reference_id"] != own[r["task_id"]] for r in novel)  # the own trajectory is no candidate
+    assert any(r["reference_id"] == own[r["task_id"]] for r in rows if r["protocol"] == "with_own")
     probe_sr = schemas.read_table("sr", out / "probe" / "sr.parquet").to_pylist()
-    for t in {t for _, t in top1}:  # the Oracle took a best-measured reference
-        best = max(r["sr"] for r in probe_sr if r["task_id"] == t)
-        assert next(r["sr"] for r in probe_sr if r["task_id"] == t and r["reference_id"] == top1[("Oracle", t)]) == best
+    probed = {(r["task_id"], r["reference_id"]): r["sr"] for r in probe_sr if r["reference_id"]}
+    for (protocol, method, t, rep), ref in top1.items():  # each protocol's Oracle took its best-measured candidate
+        if method == "Oracle":
+            allowed = [s for (tt, i), s in probed.items() if tt == t and (protocol == "with_own" or i != own[t])]
+            assert probed[(t, ref)] == max(allowed)
+    assert all((t, own[t]) in probed for t in own if t in {k[2] for k in top1})  # the coverage probe has the own one
     saved = json.loads((out / "results.json").read_text())
-    assert saved["MART"]["n_episodes"] == 6 and len(saved["MART"]["ci95"]["sr"]) == 2
+    assert saved["novel_task"]["MART"]["n_episodes"] == 6 and saved["with_own"]["MART"]["sr_lo"] <= saved["with_own"]["MART"]["sr"]
+    diff = saved["differences"]["novel_task"]["MART-PA"]
+    assert diff["lo"] <= diff["diff"] <= diff["hi"] and set(saved["differences"]["with_own"]) == {"MART-RAP", "MART-PA", "MART-Oracle"}
     assert (out / "figure2.png").exists() and (out / "sr_by_method.png").exists()
-    assert "| SR ↑ |" in format_results(first)
+    md = (out / "results.md").read_text()
+    assert md.count("| SR ↑ |") == 2 and "memory protocol: novel_task" in md and "LP (untrained base)" in md
     # half-finished: drop half the rollouts, rerun -> only those run again, same results
     episodes = schemas.read_table("episodes", out / "rollouts" / "episodes").to_pylist()
     for p in (out / "rollouts" / "episodes").glob("*.parquet"):
@@ -200,6 +215,32 @@ def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_lo
     assert (out / "retrievals.parquet").stat().st_mtime_ns == stamp  # retrieval reused, not redone
     assert len(schemas.read_table("episodes", out / "rollouts" / "episodes")) == len(episodes)
     assert again == first  # episodes are a function of (task, reference, repeat, seed)
+
+
+def test_each_repeat_retrieves_from_its_own_first_observation(small_memory, tmp_path, ray_local):
+    """Repeats start elsewhere: repeat r's query is PA's repeat-r o_1, and repeat r's episode
+    follows repeat r's top-1."""
+    from mart_dist.evaluation import eval_seed
+    from mart_dist.retrieval.data import start_observations
+
+    out = tmp_path / "eval"
+    scorer = _untrained_scorer(small_memory, tmp_path, template="paper")  # its prompt holds o_1's whole feedback
+    cfg = _eval_cfg(small_memory, scorer, out, methods=["PA", "MART"], protocols=["with_own"])
+    evaluate(cfg)
+    starts = start_observations(out / "probe", per_repeat=True)
+    tasks = sorted({t for t, _ in starts})
+    assert {r for _, r in starts} == {0, 1}
+    assert any(starts[(t, 0)][0] != starts[(t, 1)][0] for t in tasks)  # the repeats really start elsewhere
+    rows = schemas.read_table("retrievals", out / "retrievals.parquet").to_pylist()
+    scores = {}
+    for r in rows:
+        scores.setdefault((r["task_id"], r["repeat"]), {})[r["reference_id"]] = r["score"]
+    differ = [t for t in tasks if starts[(t, 0)][0] != starts[(t, 1)][0]]
+    assert any(scores[(t, 0)] != scores[(t, 1)] for t in differ)  # scored from each repeat's own o_1
+    top1 = {(r["task_id"], r["repeat"]): r["reference_id"] for r in rows if r["rank"] == 0}
+    ran = {(e["task_id"], e["seed"]): e["reference_id"] for e in schemas.read_table("episodes", out / "rollouts" / "episodes").to_pylist()}
+    for (t, rep), ref in top1.items():
+        assert ran[(t, eval_seed(cfg, t, rep))] == ref
 
 
 def test_unknown_method_is_a_config_error(tmp_path):

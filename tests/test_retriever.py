@@ -219,7 +219,7 @@ def test_exploding_training_stops_with_a_clear_error(ray_local, small_memory, co
 def test_trap_pairs_are_same_scene_vs_other_scene_same_instruction():
     from mart_dist.retrieval.data import Group
 
-    g = Group("t", "s1", ["own", "trap", "other"], [1.0, 0.0, 0.5], [None] * 3, [(0, 1), (0, 2), (2, 1)],
+    g = Group("t", "s1", ["own", "trap", "other"], [1.0, 0.0, 0.5], [None] * 3, [(0, 1), (0, 2), (2, 1)], targets=["red ball"],
               instruction="go to the red ball", ref_instructions=["go to the red ball", "go to the red ball", "open the door"],
               ref_scenes=["s1", "s2", "s1"])  # fmt: skip
     assert g.trap_pairs() == [True, False, True]

@@ -37,13 +37,19 @@ class Group:
     instruction: str = ""
     ref_instructions: list[str] = field(default_factory=list)
     ref_scenes: list[str] = field(default_factory=list)
+    seen_target: list[bool] = field(default_factory=list)  # per item: same scene and saw a target
+    targets: list[str] = field(default_factory=list)  # the task's target descriptions ("red ball")
+    own: list[bool] = field(default_factory=list)  # per item: the task's own trajectory
 
     def margins(self) -> list[float]:
         return [self.srs[w] - self.srs[l] for w, l in self.pairs]
 
     def is_trap(self, i: int) -> bool:
-        """Reference i comes from another scene but has this task's instruction (text similarity's trap)."""
-        return self.ref_scenes[i] != self.scene_id and self.ref_instructions[i] == self.instruction
+        """Reference i comes from another scene but names the current target (text similarity's
+        trap: its instruction mentions the same object description)."""
+        if self.ref_scenes[i] in (self.scene_id, ""):
+            return False
+        return any(t.lower() in self.ref_instructions[i].lower() for t in self.targets)
 
     def trap_pairs(self) -> list[bool]:
         """Pairs of a same-scene reference against a trap reference."""
@@ -53,8 +59,14 @@ class Group:
         ]
 
 
+NONE_ID = "<none>"  # the item id of "no reference" in a group
+
+
 def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int, val_fraction: float,
                 max_train_tasks: int | None = None) -> tuple[list[Group], list[Group]]:  # fmt: skip
+    """Train and validation groups. With ``model_cfg.no_reference_item`` each group also holds the
+    "no reference" item (its SR: the no-reference episodes'), paired with every reference whose SR
+    differs (preference_pairs' rule)."""
     memory_dir, collect_dir = Path(memory_dir), Path(collect_dir)
     pairs = schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist()
     if not pairs:
@@ -63,9 +75,13 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
     tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
     memory = {t.traj_id: t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)}
     starts = start_observations(collect_dir)
-    by_task = defaultdict(list)
+    by_task, none_sr = defaultdict(list), {}
     for r in srs:
-        if r["reference_id"] is not None and r["sr"] is not None:
+        if r["sr"] is None:
+            continue
+        if r["reference_id"] is None:
+            none_sr[r["task_id"]] = r["sr"]
+        else:
             by_task[r["task_id"]].append(r)
     pairs_by_task = defaultdict(list)
     for p in pairs:
@@ -79,14 +95,17 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
         refs = sorted(by_task[task_id], key=lambda r: r["reference_id"])
         index = {r["reference_id"]: i for i, r in enumerate(refs)}
         prompts = [reference_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs]
-        groups.append(
-            Group(
-                task_id, task.scene_id, [r["reference_id"] for r in refs], [r["sr"] for r in refs], prompts,
-                [(index[p["chosen_id"]], index[p["rejected_id"]]) for p in pairs_by_task[task_id]],
-                task.instruction, [memory[r["reference_id"]].instruction for r in refs],
-                [memory[r["reference_id"]].scene_id for r in refs],
-            )
+        group = Group(
+            task_id, task.scene_id, [r["reference_id"] for r in refs], [r["sr"] for r in refs], prompts,
+            [(index[p["chosen_id"]], index[p["rejected_id"]]) for p in pairs_by_task[task_id]],
+            task.instruction, [memory[r["reference_id"]].instruction for r in refs],
+            [memory[r["reference_id"]].scene_id for r in refs],
         )  # fmt: skip
+        group.seen_target = [saw_target(task, memory[r["reference_id"]]) for r in refs]
+        group.targets = list(task.targets)
+        if model_cfg.no_reference_item and task_id in none_sr:
+            add_no_reference(group, none_sr[task_id], no_reference_prompt(template, task, feedback, image, model_cfg))
+        groups.append(group)
     scenes = sorted({g.scene_id for g in groups})
     if len(scenes) < 2:
         raise DataError(f"{collect_dir}: pairs come from {len(scenes)} scene(s); a scene-level validation split needs 2")
@@ -98,15 +117,64 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
     return train, val
 
 
-def start_observations(collect_dir: Path) -> dict[str, tuple[str, np.ndarray | None]]:
-    """o_1 of each task: the first observation of its no-reference episode of repeat 0."""
+def deployment_groups(memory_dir: Path, collect_dir: Path, val: list[Group], model_cfg) -> list[Group]:
+    """Validation as retrieval sees it: per validation task, every trajectory of the validation
+    scenes' memory as a candidate (its own one included), with the collected SR where one was
+    measured (NaN otherwise) and no pairs."""
+    memory_dir, collect_dir = Path(memory_dir), Path(collect_dir)
+    scenes = {g.scene_id for g in val}
+    pool = sorted((t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)
+                   if t.scene_id in scenes), key=lambda t: t.traj_id)  # fmt: skip
+    tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
+    starts = start_observations(collect_dir)
+    template, abstractor = load_template(model_cfg.template), MilestoneAbstractor()
+    out = []
+    for g in val:
+        task = tasks[g.task_id]
+        feedback, image = starts[g.task_id]
+        measured = dict(zip(g.ref_ids, g.srs))
+        d = Group(
+            g.task_id, g.scene_id, [t.traj_id for t in pool], [measured.get(t.traj_id, math.nan) for t in pool],
+            [reference_prompt(template, task, feedback, image, t, abstractor, model_cfg) for t in pool], [],
+            g.instruction, [t.instruction for t in pool], [t.scene_id for t in pool],
+            [saw_target(task, t) for t in pool], list(task.targets),
+        )  # fmt: skip
+        d.own = [t.task_id == g.task_id for t in pool]
+        out.append(d)
+    return out
+
+
+def add_no_reference(group: Group, sr: float, prompt: Prompt) -> None:
+    i = len(group.prompts)
+    group.pairs += [(i, j) if sr > s else (j, i) for j, s in enumerate(group.srs) if s != sr]
+    group.ref_ids.append(NONE_ID)
+    group.srs.append(sr)
+    group.prompts.append(prompt)
+    group.ref_instructions.append(NO_REFERENCE)
+    group.ref_scenes.append("")
+    group.seen_target.append(False)
+
+
+def saw_target(task: Task, traj: Trajectory) -> bool:
+    """The reference is from the task's scene and one of its steps saw one of the task's targets
+    (object IDs are per scene, so another scene's 'red ball 1' is another ball)."""
+    if traj.scene_id != task.scene_id:
+        return False
+    names = [t.lower() for t in task.targets]
+    return any(n in step.feedback.lower() for step in traj.steps for n in names)
+
+
+def start_observations(collect_dir: Path, per_repeat: bool = False) -> dict:
+    """o_1 of each no-reference episode: ``{task: (feedback, image)}`` from repeat 0, or with
+    ``per_repeat`` ``{(task, repeat): ...}`` (each repeat starts elsewhere)."""
     table = schemas.read_table("episodes", collect_dir / "episodes").select(
         ["task_id", "reference_id", "repeat", "feedback", "start_image", "status"]
     )
     out = {}
     for r in table.to_pylist():
-        if r["reference_id"] is None and r["repeat"] == 0 and r["feedback"]:
-            out[r["task_id"]] = (r["feedback"][0], decode_png(r["start_image"]) if r["start_image"] else None)
+        if r["reference_id"] is None and (per_repeat or r["repeat"] == 0) and r["feedback"]:
+            key = (r["task_id"], r["repeat"]) if per_repeat else r["task_id"]
+            out[key] = (r["feedback"][0], decode_png(r["start_image"]) if r["start_image"] else None)
     return out
 
 
@@ -122,6 +190,14 @@ def reference_prompt(template, task: Task, feedback: str, image, traj: Trajector
         template, task.instruction, feedback, image if cfg.use_images else None,
         traj.instruction, milestones, images, cfg.max_milestone_images,
     )  # fmt: skip
+
+
+NO_REFERENCE = "none"  # the reference task of the "no reference" item
+
+
+def no_reference_prompt(template, task: Task, feedback: str, image, cfg) -> Prompt:
+    """The scorer's input for handing the agent no reference (abstention): no milestones."""
+    return render(template, task.instruction, feedback, image if cfg.use_images else None, NO_REFERENCE, [], [], 0)
 
 
 @lru_cache(maxsize=4096)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..config import EvaluateConfig, ScorerModelConfig
 from .retrievers import (
+    Abstaining,
     ClipImageEncoder,
     ColourHistogram,
     MartRetriever,
@@ -13,6 +14,7 @@ from .retrievers import (
     PlainRetriever,
     Rerank,
     Retriever,
+    ScoreMemo,
     SimilarityRetriever,
 )
 from .scorer import SCORER_FILE
@@ -39,14 +41,20 @@ def build_retrievers(cfg: EvaluateConfig, methods: list[str], probe_sr: list[dic
 
 
 def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get) -> Retriever:
+    # MART, LP and RAP score each candidate on its own: memoised per query (protocols, re-rankers)
     if name == "MART":
-        return MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache)
+        return ScoreMemo(MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache))
+    if name == "MART+Abstain":
+        _, model_cfg = scorer_meta(cfg.scorer_dir)
+        if not model_cfg.no_reference_item:
+            raise ValueError(f"{cfg.scorer_dir}: MART+Abstain needs a scorer trained with model.no_reference_item: true")
+        return Abstaining(get("MART"), get("MART").inner)
     if name == "LP":
         base, model_cfg = scorer_meta(cfg.scorer_dir)  # LP sees the same input as MART, from the same base model
-        return PlainRetriever(base, model_cfg, cfg.batch_size, cfg.prefix_cache)
+        return ScoreMemo(PlainRetriever(base, model_cfg, cfg.batch_size, cfg.prefix_cache))
     if name == "RAP":
         encoder = ClipImageEncoder(cfg.rap.clip_model) if cfg.rap.image_encoder == "clip" else ColourHistogram()
-        return SimilarityRetriever(cfg.rap.text_weight, cfg.rap.image_weight, encoder)
+        return ScoreMemo(SimilarityRetriever(cfg.rap.text_weight, cfg.rap.image_weight, encoder))
     if name == "SL":
         return Rerank("SL", get("RAP"), get("LP"), cfg.top_k)
     if name == "Sim+FTM":

@@ -25,7 +25,7 @@ import torch
 from ..abstraction import MilestoneAbstractor
 from ..images import decode_png
 from ..records import Task, Trajectory
-from .data import reference_prompt
+from .data import no_reference_prompt, reference_prompt
 from .prompting import PLAIN_QUESTION, Prompt, load_template
 from .scoring import ScoringEngine, image_key
 
@@ -81,6 +81,10 @@ class _PromptScorer:
 
 class MartRetriever(_PromptScorer):
     name = "MART"
+
+    def no_reference_score(self, query: Query) -> float:
+        prompt = no_reference_prompt(self.template, query.task, query.feedback, query.image, self.cfg)
+        return float(self.engine.scores([prompt])[0])
 
     def __init__(self, scorer_dir: str | Path, batch_size: int = 32, prefix_cache: bool = True):
         from .scorer import load_scorer
@@ -194,6 +198,44 @@ class SimilarityRetriever:
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
         return ranked([t.traj_id for t in memory], self.similarities(query, memory))
+
+
+class ScoreMemo:
+    """Scores of one query, kept so that another candidate set of the same query (the other
+    memory protocol, a re-ranker's top-k) costs nothing. The wrapped retriever must score each
+    candidate on its own (MART, LP and RAP do); :meth:`forget` drops the memo."""
+
+    def __init__(self, inner: Retriever):
+        self.inner, self.name = inner, inner.name
+        self._key, self._scores = None, {}
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        key = (query.task.task_id, query.feedback, image_key(query.image) if query.image is not None else None)
+        if key != self._key:
+            self._key, self._scores = key, {}
+        todo = [t for t in memory if t.traj_id not in self._scores]
+        if todo:
+            self._scores.update(self.inner.rank(query, todo))
+        return ranked([t.traj_id for t in memory], [self._scores[t.traj_id] for t in memory])
+
+    def forget(self) -> None:
+        self._key, self._scores = None, {}
+
+
+class Abstaining:
+    """MART with abstention (beyond the paper): the "no reference" item is scored like a
+    candidate, and when it outscores every candidate the agent is handed no reference
+    (a ``None`` at rank 0, i.e. the plain agent's episode)."""
+
+    name = "MART+Abstain"
+
+    def __init__(self, mart: Retriever, scorer: MartRetriever):
+        self.mart, self.scorer = mart, scorer
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        ranking = self.mart.rank(query, memory)
+        none = self.scorer.no_reference_score(query)
+        return [(None, none), *ranking] if not ranking or none > ranking[0][1] else ranking
 
 
 class Rerank:

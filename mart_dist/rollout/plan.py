@@ -43,12 +43,22 @@ def choose_references(task: Task, memory: list[Trajectory], cfg: PlanConfig) -> 
     task's references differ and yield preference pairs. stratified_similar: as stratified, but half
     of the other-scene references are those whose instruction is most similar to the task's (the
     references text similarity would pick: the pairs that teach scene identity).
+
+    retrieval (training data shaped like retrieval's candidates): the same-scene siblings, the
+    own trajectory only in every other task (retrieval may or may not have it), the other scenes'
+    trajectories with the identical and then the most similar instructions (the traps) for a
+    quarter of K, and the rest uniform over the whole memory. coverage (the evaluation's probe):
+    every same-scene trajectory (own included), up to half of K of the other scenes'
+    trajectories with the identical or most similar instruction, random others up to K; it
+    covers the candidates that matter under either memory protocol.
     """
     k = min(cfg.references_per_task, len(memory))
     rng = np.random.default_rng(stable_seed(cfg.seed, "references", task.task_id))
     ids = sorted(t.traj_id for t in memory)
     if cfg.strategy == "uniform":
         return sorted(rng.choice(ids, size=k, replace=False).tolist())
+    if cfg.strategy in ("retrieval", "coverage"):
+        return _retrieval_shaped(task, memory, k, rng, cfg.strategy)
     same = sorted(t.traj_id for t in memory if t.scene_id == task.scene_id)
     other = sorted(t.traj_id for t in memory if t.scene_id != task.scene_id)
     n_same = min(len(same), round(k * cfg.same_scene_fraction))
@@ -63,6 +73,26 @@ def choose_references(task: Task, memory: list[Trajectory], cfg: PlanConfig) -> 
         picked += similar + rng.choice(rest, size=n_other - len(similar), replace=False).tolist()
     elif n_other:
         picked += rng.choice(other, size=n_other, replace=False).tolist()
+    return sorted(picked)
+
+
+def _similar_first(task: Task, trajs: list[Trajectory]) -> list[str]:
+    ratio = lambda t: difflib.SequenceMatcher(None, t.instruction, task.instruction).ratio()  # noqa: E731
+    return [t.traj_id for t in sorted(trajs, key=lambda t: (-ratio(t), t.traj_id))]
+
+
+def _retrieval_shaped(task: Task, memory: list[Trajectory], k: int, rng, strategy: str) -> list[str]:
+    same = sorted((t for t in memory if t.scene_id == task.scene_id), key=lambda t: t.traj_id)
+    own = [t.traj_id for t in same if t.task_id == task.task_id]
+    siblings = [t.traj_id for t in same if t.task_id != task.task_id]
+    keep_own = strategy == "coverage" or rng.random() < 0.5
+    picked = siblings + (own if keep_own else [])
+    traps = _similar_first(task, [t for t in memory if t.scene_id != task.scene_id])
+    n_traps = max(1, k // 2) if strategy == "coverage" else max(1, k // 4)
+    picked += traps[:n_traps]
+    rest = sorted(set(t.traj_id for t in memory) - set(picked) - set(own))
+    n_rest = max(0, k - len(picked))
+    picked += rng.choice(rest, size=min(n_rest, len(rest)), replace=False).tolist() if n_rest and rest else []
     return sorted(picked)
 
 

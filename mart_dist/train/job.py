@@ -16,12 +16,13 @@ from pathlib import Path
 
 from ..config import TrainRetrieverConfig
 from ..errors import JobFailed
-from ..retrieval.data import DataError, load_groups
+from ..retrieval.data import DataError, deployment_groups, load_groups
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..tracking import flatten, metric_batch, tracking_uri
 from .loop import evaluate
 
 RUN_ID_FILE = "mlflow_run_id.txt"
+DEPLOYMENT_KEYS = tuple(f"val_{p}_top1_{k}" for p in ("with_own", "novel_task") for k in ("same_scene", "saw_target", "probed_sr"))
 
 
 class TrainingFailed(JobFailed):
@@ -66,11 +67,15 @@ def _mlflow_run(cfg: TrainRetrieverConfig) -> dict | None:
     return {"uri": uri, "run_id": run.info.run_id}
 
 
-def similarity_baseline(val, decisive_margin: float) -> dict[str, float]:
+def similarity_baseline(val, deploy, decisive_margin: float) -> dict[str, float]:
     from ..retrieval.similarity import text_cosine
+    from .loop import deployment_metrics
 
     scores = text_cosine([g.instruction for g in val], [g.ref_instructions for g in val])
-    return evaluate(scores, val, decisive_margin)
+    out = evaluate(scores, val, decisive_margin)
+    if deploy:
+        out.update(deployment_metrics(text_cosine([g.instruction for g in deploy], [g.ref_instructions for g in deploy]), deploy))
+    return out
 
 
 def train_retriever(cfg: TrainRetrieverConfig) -> dict:
@@ -87,7 +92,10 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     texts = [p.text for g in train + val for p in g.prompts] + [load_template(cfg.model.template).header, PLAIN_QUESTION]
     base = base_model_path(cfg, texts)
-    baseline = similarity_baseline(val, cfg.optim.decisive_margin) if cfg.similarity_baseline else {}
+    if cfg.similarity_baseline:
+        baseline = similarity_baseline(val, deployment_groups(cfg.memory_dir, cfg.collect_dir, val, cfg.model), cfg.optim.decisive_margin)
+    else:
+        baseline = {}
     run = _mlflow_run(cfg)
     if run and baseline:
         from mlflow import MlflowClient
@@ -153,7 +161,8 @@ def _history(run: dict | None) -> dict[str, list[tuple[int, float]]]:
     from mlflow import MlflowClient
 
     client = MlflowClient(run["uri"])
-    keys = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "val_trap_acc", "items_per_s")
+    keys = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "val_trap_acc", "items_per_s",
+            *DEPLOYMENT_KEYS)  # fmt: skip
     return {k: sorted((m.step, m.value) for m in client.get_metric_history(run["run_id"], k)) for k in keys}
 
 
@@ -163,15 +172,18 @@ def _plot(history, baseline, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
-    for ax, key, title in zip(axes, ("val_decisive_acc", "val_top1_regret", "train_loss"), ("decisive-pair accuracy", "top-1 regret", "train BT loss")):
+    fig, axes = plt.subplots(1, 5, figsize=(21, 3.6))
+    panels = [("val_decisive_acc", "decisive-pair accuracy"), ("val_top1_regret", "top-1 regret"), ("train_loss", "train BT loss"),
+              ("val_novel_task_top1_same_scene", "top-1 same scene, whole val memory\n(novel_task)"),
+              ("val_with_own_top1_same_scene", "top-1 same scene, whole val memory\n(with_own)")]  # fmt: skip
+    for ax, (key, title) in zip(axes, panels):
         pts = history.get(key, [])
         if pts:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label="MART scorer")
         if key in baseline:
             ax.axhline(baseline[key], color="tab:red", linestyle="--", label="text similarity (MiniLM)")
         ax.set_xlabel("epoch (0 = untrained)")
-        ax.set_title(title)
+        ax.set_title(title, fontsize=9)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -191,19 +203,22 @@ def format_summary(summary: dict) -> str:
     lines = [f"train tasks {summary['train_tasks']}, validation tasks {summary['val_tasks']} (unseen scenes)"]
     h = summary.get("history", {})
     if h.get("val_decisive_acc"):
-        lines.append(f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7} {'trap':>6}")
+        lines.append(f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7} {'trap':>6} "
+                     f"{'top1 same scene (novel_task)':>28}")  # fmt: skip
         rows = {k: dict(v) for k, v in h.items()}
         for ep in sorted(rows["val_decisive_acc"]):
             lines.append(
                 f"{ep:>5} {rows['train_loss'].get(ep, float('nan')):>10.4f} {rows['val_bt_loss'].get(ep, float('nan')):>9.4f} "
                 f"{rows['val_pair_acc'].get(ep, float('nan')):>9.3f} {rows['val_decisive_acc'][ep]:>9.3f} "
-                f"{rows['val_top1_regret'].get(ep, float('nan')):>7.3f} {rows['val_trap_acc'].get(ep, float('nan')):>6.3f}"
+                f"{rows['val_top1_regret'].get(ep, float('nan')):>7.3f} {rows['val_trap_acc'].get(ep, float('nan')):>6.3f} "
+                f"{rows.get('val_novel_task_top1_same_scene', {}).get(ep, float('nan')):>28.3f}"
             )
     b = summary.get("text_similarity") or {}
     if b:
         lines.append(
             f"text similarity (MiniLM cosine): pair acc {b['val_pair_acc']:.3f}, decisive {b['val_decisive_acc']:.3f}, "
-            f"regret {b['val_top1_regret']:.3f}, trap {b['val_trap_acc']:.3f}"
+            f"regret {b['val_top1_regret']:.3f}, trap {b['val_trap_acc']:.3f}, "
+            f"top-1 same scene (novel_task) {b.get('val_novel_task_top1_same_scene', float('nan')):.3f}"
         )
     if "mlflow_run_id" in summary:
         lines.append(f"MLflow run {summary['mlflow_run_id']}")

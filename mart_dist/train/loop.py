@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..config import TrainRetrieverConfig
-from ..retrieval.data import Group, encode, load_groups
+from ..retrieval.data import Group, deployment_groups, encode, load_groups
 from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_scorer
 from .losses import bt_loss, gather_pairs
 
@@ -63,6 +63,30 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
     }
 
 
+def deployment_metrics(scores: list[np.ndarray], groups: list[Group]) -> dict[str, float]:
+    """Each validation task ranks the whole validation memory, as retrieval does, under both memory
+    protocols (with_own; novel_task: its own trajectory removed). Per protocol: the share of tasks
+    whose top-1 is from the task's scene, whose top-1 saw a target (same scene), the probed SR of
+    the top-1 where it was measured; and the own trajectory's mean rank (0 = top) under with_own."""
+    out: dict[str, float] = {}
+    for protocol in ("with_own", "novel_task"):
+        same, seen, sr = [], [], []
+        for s, g in zip(scores, groups):
+            keep = [i for i in range(len(s)) if protocol == "with_own" or not g.own[i]]
+            top = max(keep, key=lambda i: (s[i], -i))
+            same.append(g.ref_scenes[top] == g.scene_id)
+            seen.append(g.seen_target[top])
+            if not math.isnan(g.srs[top]):
+                sr.append(g.srs[top])
+        out[f"val_{protocol}_top1_same_scene"] = float(np.mean(same)) if same else math.nan
+        out[f"val_{protocol}_top1_saw_target"] = float(np.mean(seen)) if seen else math.nan
+        out[f"val_{protocol}_top1_probed_sr"] = float(np.mean(sr)) if sr else math.nan
+        out[f"val_{protocol}_top1_probed_share"] = len(sr) / max(len(groups), 1)
+    ranks = [int((s > s[g.own.index(True)]).sum()) for s, g in zip(scores, groups) if True in g.own]
+    out["val_own_rank"] = float(np.mean(ranks)) if ranks else math.nan
+    return out
+
+
 @torch.no_grad()
 def score_groups(model: BTScorer, processor, groups: list[Group], max_length: int, batch: int = 32) -> list[np.ndarray]:
     model.eval()
@@ -78,8 +102,8 @@ def score_groups(model: BTScorer, processor, groups: list[Group], max_length: in
     return scores
 
 
-def batch_loss(model, processor, groups: list[Group], cfg: TrainRetrieverConfig) -> tuple[torch.Tensor, int]:
-    """Loss of one batch of tasks and the number of sequences the model ran."""
+def batch_loss(model, processor, groups: list[Group], cfg: TrainRetrieverConfig, reduction: str = "mean") -> tuple[torch.Tensor, int]:
+    """Loss of one batch of tasks (mean or sum over its pairs) and the number of sequences the model ran."""
     o, max_len = cfg.optim, cfg.model.max_length
     if o.loss == "listwise":
         enc = encode(processor, [p for g in groups for p in g.prompts], max_len)
@@ -98,7 +122,7 @@ def batch_loss(model, processor, groups: list[Group], cfg: TrainRetrieverConfig)
         s_w, s_l = both[: len(chosen)], both[len(chosen) :]
         n = 2 * len(chosen)
     margins = torch.tensor([m for g in groups for m in g.margins()], dtype=s_w.dtype) * o.margin_scale
-    return bt_loss(s_w, s_l, margins if o.margin_scale else None, o.center_rewards_coefficient), n
+    return bt_loss(s_w, s_l, margins if o.margin_scale else None, o.center_rewards_coefficient, reduction), n
 
 
 def _trainable(model: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -156,16 +180,22 @@ def train_loop(config: dict[str, Any]) -> None:
     else:
         runner = ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False}) if world > 1 else model
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
+    deploy = deployment_groups(cfg.memory_dir, cfg.collect_dir, val, cfg.model) if rank == 0 else []
     if start_epoch == 0:
-        _end_of_epoch(model, processor, val, cfg, 0, step, {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}, rank, logger, None)
+        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}, rank, logger, None)
     for epoch in range(start_epoch, cfg.optim.epochs):
         model.train()
         order = np.random.default_rng([cfg.optim.seed, epoch]).permutation(len(train))
         mine = [train[order[(rank + world * i) % len(train)]] for i in range(per_rank)]
-        losses, items, t0 = [], 0, time.monotonic()
-        for b in range(steps_per_epoch):
-            batch = mine[b * cfg.optim.tasks_per_batch : (b + 1) * cfg.optim.tasks_per_batch] or mine[: cfg.optim.tasks_per_batch]
-            loss, n = batch_loss(runner, processor, batch, cfg)
+        batches = [mine[b * cfg.optim.tasks_per_batch : (b + 1) * cfg.optim.tasks_per_batch] or mine[: cfg.optim.tasks_per_batch]
+                   for b in range(steps_per_epoch)]  # fmt: skip
+        n_pairs = _global_sum(sum(len(g.pairs) for batch in batches for g in batch), world)
+        scale = steps_per_epoch * world / n_pairs  # the epoch optimises the mean over all its pairs (losses.py)
+        pair_loss_sum, items, t0 = 0.0, 0, time.monotonic()
+        for b, batch in enumerate(batches):
+            loss_sum, n = batch_loss(runner, processor, batch, cfg, reduction="sum")
+            pair_loss_sum += float(loss_sum.detach())
+            loss = loss_sum * scale
             _check_finite(loss, world, epoch, b)
             if engine is not None:
                 engine.backward(loss)
@@ -176,15 +206,21 @@ def train_loop(config: dict[str, Any]) -> None:
                 torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.optim.max_grad_norm)
                 optimizer.step()
                 scheduler.step()
-            losses.append(float(loss.detach()))
             items += n
             step += 1
         train_metrics = {
-            "train_loss": float(np.mean(losses)),
+            "train_loss": _global_sum(pair_loss_sum, world) / n_pairs,  # mean over every pair of the epoch
             "lr": float(scheduler.get_last_lr()[0]),
             "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
         }
-        _end_of_epoch(model, processor, val, cfg, epoch + 1, step, train_metrics, rank, logger, (optimizer, scheduler, engine, config))
+        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, (optimizer, scheduler, engine, config))
+
+
+def _global_sum(value: float, world: int) -> float:
+    t = torch.tensor([float(value)], dtype=torch.float64)
+    if world > 1:
+        torch.distributed.all_reduce(t)
+    return float(t.item())
 
 
 def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None:
@@ -195,12 +231,15 @@ def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None
         raise NonFiniteLoss(f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept")
 
 
-def _end_of_epoch(model, processor, val, cfg, epoch, step, train_metrics, rank, logger, state) -> None:
+def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state) -> None:
     import ray.train
 
     metrics = {"epoch": epoch, "step": step, **train_metrics}
     if rank == 0:
+        val, deploy = val_sets
         metrics.update(evaluate(score_groups(model, processor, val, cfg.model.max_length), val, cfg.optim.decisive_margin))
+        if deploy:
+            metrics.update(deployment_metrics(score_groups(model, processor, deploy, cfg.model.max_length), deploy))
         if logger:
             logger.log(metrics, epoch)
     if state is None:
