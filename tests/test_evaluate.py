@@ -279,3 +279,22 @@ def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memo
     planning = [t for t in planning if t.startswith("[planning]") and "No reference trajectory" not in t]
     assert any("1. Start; feedback:" in t and "2. Step" not in t for t in planning)  # MART: the MLLM's one milestone
     assert any("2. Step 1; feedback:" in t for t in planning)  # the ablation: every step of the reference
+
+
+def test_abstaining_hands_no_reference_when_the_none_item_wins():
+    from mart_dist.retrieval.retrievers import Abstaining
+
+    class Scores:  # stands in for MART's scorer: a fixed no-reference score
+        def __init__(self, none):
+            self.none = none
+
+        def no_reference_score(self, query):
+            return self.none
+
+    memory = [_traj("a", "s0", "go to the red ball"), _traj("b", "s1", "open the door")]
+    rap = SimilarityRetriever(image_weight=0.0)
+    query = Query(_task(), "You see a red ball 1.", None)
+    best = rap.rank(query, memory)[0]
+    assert Abstaining(rap, Scores(best[1] + 1.0)).rank(query, memory)[0] == (None, best[1] + 1.0)
+    kept = Abstaining(rap, Scores(best[1] - 1.0)).rank(query, memory)
+    assert kept[0] == best and None not in [i for i, _ in kept]

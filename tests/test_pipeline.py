@@ -27,10 +27,12 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     path.write_text(yaml.safe_dump(cfg))
     first = _run(["pipeline", "--config", str(path)], repo)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert "| SR ↑ |" in first.stdout and "mart ui --root" in first.stdout
+    assert first.stdout.count("| SR ↑ |") == 2 and "mart ui --root" in first.stdout and "stage times:" in first.stdout
     results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
-    assert {"PA", "MART", "RAP", "LP", "SL", "Sim+FTM", "Oracle", "MART w/o Abstraction"} == set(results)
-    assert all(r["n_episodes"] > 0 for r in results.values())
+    assert set(results) == {"with_own", "novel_task", "differences"}
+    for protocol in ("with_own", "novel_task"):
+        assert {"PA", "MART", "MART+Abstain", "RAP", "LP", "SL", "Sim+FTM", "Oracle", "MART w/o Abstraction"} == set(results[protocol])
+        assert all(r["n_episodes"] > 0 for r in results[protocol].values())
     import mlflow
 
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'run' / 'mlflow.db'}")
@@ -38,7 +40,8 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     names = {r.info.run_name for r in runs}
     assert any(n.startswith("collect") for n in names) and any(n.startswith("train") for n in names)
     evaluation = next(r for r in runs if r.info.run_name.startswith("evaluate"))
-    assert "MART.sr" in evaluation.data.metrics and "Sim_FTM.sr" in evaluation.data.metrics
+    assert "novel_task.MART.sr" in evaluation.data.metrics and "with_own.Sim_FTM.sr" in evaluation.data.metrics
+    assert "novel_task.MART-RAP.diff" in evaluation.data.metrics
     assert {"results.md", "figure2.png", "sr_by_method.png"} <= {a.path for a in client.list_artifacts(evaluation.info.run_id)}
     store = tmp_path / "store"
     assert json.loads((store / "evaluation" / "results.json").read_text()) == results

@@ -225,3 +225,28 @@ def test_trap_pairs_are_same_scene_vs_other_scene_same_instruction():
     assert g.trap_pairs() == [True, False, True]
     m = evaluate([np.array([0.0, 1.0, 0.5])], [g], 0.5)  # ranks the trap first
     assert m["val_trap_acc"] == 0.0 and m["val_trap_pairs"] == 2 and m["val_pair_acc"] == 0.0
+
+
+def test_groups_hold_a_no_reference_item_paired_by_sr(groups):
+    from mart_dist.retrieval.data import NONE_ID
+
+    train, val = groups
+    for g in train + val:
+        assert g.ref_ids.count(NONE_ID) == 1 and g.ref_ids[-1] == NONE_ID
+        none = len(g.ref_ids) - 1
+        with_none = [(w, l_) for w, l_ in g.pairs if none in (w, l_)]
+        assert len(with_none) == sum(s != g.srs[none] for s in g.srs[:-1])
+        assert all(g.srs[w] > g.srs[l_] for w, l_ in g.pairs)
+        assert "ref none" in g.prompts[none].text and " m " not in g.prompts[none].text  # no milestones
+
+
+def test_deployment_metrics_rank_the_whole_memory_under_both_protocols():
+    from mart_dist.retrieval.data import Group
+    from mart_dist.train.loop import deployment_metrics
+
+    g = Group("t", "s1", ["own", "sib", "trap"], [1.0, float("nan"), 0.0], [None] * 3, [],
+              ref_scenes=["s1", "s1", "s2"], seen_target=[True, False, False], own=[True, False, False])  # fmt: skip
+    m = deployment_metrics([np.array([2.0, 0.5, 1.0])], [g])  # own first, then the trap
+    assert m["val_with_own_top1_same_scene"] == 1.0 and m["val_with_own_top1_saw_target"] == 1.0
+    assert m["val_with_own_top1_probed_sr"] == 1.0 and m["val_own_rank"] == 0.0
+    assert m["val_novel_task_top1_same_scene"] == 0.0 and m["val_novel_task_top1_probed_sr"] == 0.0  # the trap wins
