@@ -272,7 +272,7 @@ def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memo
         results = evaluate(cfg)
     finally:
         ep.close()
-    assert all(r["n_episodes"] == 2 for r in results.values())  # no infra errors dropped any episode
+    assert all(r["n_episodes"] == 2 for by_m in results.values() for r in by_m.values())  # no infra errors dropped any episode
     usage = json.loads((tmp_path / "eval" / "mllm_usage.json").read_text())
     assert usage["mllm_requests"] == len(ep.requests) and usage["judge_calls"] > 0
     planning = [r["body"]["messages"][0]["content"][0]["text"] for r in ep.requests]
