@@ -15,6 +15,7 @@ from .config import (
     CollectConfig,
     ConfigError,
     EvaluateConfig,
+    PretrainConfig,
     ReferenceEffectConfig,
     SweepConfig,
     TrainRetrieverConfig,
@@ -49,6 +50,15 @@ def _collect_preferences(cfg: CollectConfig) -> None:
 
     summary = collect_preferences(cfg)
     print(f"\npreference collection in {cfg.output_dir}")
+    print(format_summary(summary))
+
+
+def _pretrain_retriever(cfg: PretrainConfig) -> None:
+    from .pretrain import pretrain_retriever, pretrained_scorer
+    from .train.job import format_summary
+
+    summary = pretrain_retriever(cfg)
+    print(f"\nscorer pretrained on generated scenes; fine-tune from it with model.init_from: {pretrained_scorer(cfg.output_dir)}")
     print(format_summary(summary))
 
 
@@ -114,6 +124,7 @@ def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
 
 JOBS = {
     "sweep-retriever": (SweepConfig, _sweep_retriever),
+    "pretrain-retriever": (PretrainConfig, _pretrain_retriever),
     "train-retriever": (TrainRetrieverConfig, _train_retriever),
     "collect-preferences": (CollectConfig, _collect_preferences),
     "build-memory": (BuildMemoryConfig, _build_memory),

@@ -289,6 +289,9 @@ class ScorerModelConfig(_Strict):
     # also score a "no reference" item, trained on the no-reference episodes' SR (abstention):
     # MART+Abstain hands the agent no reference when that item outscores every candidate
     no_reference_item: bool = True
+    # a pretrained scorer to start from (pretrain-retriever's output_dir/retriever/scorer, full
+    # fine-tuning): its backbone weights and score head, and its base model (the same tokenizer)
+    init_from: Path | None = None
     max_length: int = Field(1024, ge=16)
     lora: LoraSettings = LoraSettings()
     train_projector: bool = False
@@ -334,7 +337,35 @@ class TrainRetrieverConfig(_Strict):
     ray: RayConfig = RayConfig()
     mlflow: MlflowConfig = MlflowConfig()
     similarity_baseline: bool = True  # also score validation with MiniLM text cosine
+    # collection: the measured SR pairs of collect_dir; generated: labels from the generator's facts
+    # on memory_dir's train split (same scene and saw a target), for pretraining only
+    data: Literal["collection", "generated"] = "collection"
+    generated_references: int = Field(8, ge=2, le=256)  # data generated: candidates per task
     checkpoint_storage: str | None = None  # Ray Train storage_path (a dir or s3:// / gs:// URI); default <output_dir>/ray_train
+
+
+class PretrainConfig(_Strict):
+    """Job ``pretrain-retriever``: the local scorer's pretraining on generated scenes (disjoint from
+    the benchmark's: another seed), labelled by the generator. It plays the role LLaVA's own
+    pretraining plays in the paper; BT fine-tuning then starts from it (``model.init_from``)."""
+
+    output_dir: Path
+    benchmark: BenchmarkConfig = BenchmarkConfig(seed=1_000_003, train_scenes=400, test_scenes=1)
+    planner: PlannerConfig = PlannerConfig()
+    references_per_task: int = Field(8, ge=2, le=256)
+    model: ScorerModelConfig = ScorerModelConfig(lora=LoraSettings(enabled=False), no_reference_item=False)
+    optim: OptimConfig = OptimConfig(epochs=4, lr=1e-3, val_fraction=0.05)
+    distributed: DistributedConfig = DistributedConfig()
+    ray: RayConfig = RayConfig()
+    mlflow: MlflowConfig = MlflowConfig()
+
+    @model_validator(mode="after")
+    def _full_fine_tuning(self):
+        if self.model.lora.enabled:
+            raise ValueError("pretraining trains the whole local model: set model.lora.enabled: false")
+        if self.model.model_name_or_path:
+            raise ValueError("pretraining is for the local tiny model: model.model_name_or_path must be null")
+        return self
 
 
 class Experiment(_Strict):

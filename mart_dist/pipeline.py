@@ -4,14 +4,15 @@ One YAML file holds each stage's settings (the stage job's own config without it
 paths all derive from ``output_dir``::
 
     <output_dir>/manifest.json, memory/, tasks/   build-memory
+    <output_dir>/pretrain_memory/, pretrain_retriever/   pretrain-retriever (with a pretrain section)
     <output_dir>/collect/                          collect-preferences
     <output_dir>/retriever/                        train-retriever (scorer in retriever/scorer)
     <output_dir>/evaluation/                       evaluate (results.md, plots)
     <output_dir>/mlflow.db, mlartifacts/           every stage's MLflow run
     <output_dir>/stages/<stage>.json               the config a finished stage ran with
 
-A stage's identity is its config plus the identity of the stage before it, so a change upstream
-(e.g. the benchmark seed) reruns every stage below it. A stage whose marker matches its identity
+A stage's identity is its config plus the identities of the stages it reads (``DEPENDS``), so a
+change upstream (e.g. the benchmark seed) reruns every stage below it. A stage whose marker matches its identity
 is skipped; otherwise it runs and resumes what an interrupted run with the same identity left on
 disk (episodes, checkpoints). Outputs left by a run with another identity are stale (old pairs
 would attach to new trajectories) and are deleted before the stage runs. ``fresh`` deletes ``output_dir`` first (only a folder
@@ -34,6 +35,7 @@ from .config import (
     CollectConfig,
     EvaluateConfig,
     MlflowConfig,
+    PretrainConfig,
     RayConfig,
     TrainRetrieverConfig,
     _describe,
@@ -41,10 +43,11 @@ from .config import (
 )
 
 MARKER = "pipeline.json"
-STAGES = ("memory", "collect", "train", "evaluate")
+STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
+DEPENDS = {"memory": (), "pretrain": (), "collect": ("memory",), "train": ("memory", "collect", "pretrain"), "evaluate": ("train",)}
 # what each stage writes under output_dir: deleted when a run with another identity left it
-OUTPUTS = {"memory": ("manifest.json", "memory", "tasks"), "collect": ("collect",), "train": ("retriever",),
-           "evaluate": ("evaluation",)}  # fmt: skip
+OUTPUTS = {"memory": ("manifest.json", "memory", "tasks"), "pretrain": ("pretrain_memory", "pretrain_retriever"),
+           "collect": ("collect",), "train": ("retriever",), "evaluate": ("evaluation",)}  # fmt: skip
 
 
 class PipelineConfig(_Strict):
@@ -57,6 +60,8 @@ class PipelineConfig(_Strict):
     ray: RayConfig = RayConfig()  # for every stage that does not set its own
     mlflow: MlflowConfig = MlflowConfig()
     build_memory: dict[str, Any] = Field(default_factory=dict)
+    # pretrain-retriever's fields minus output_dir; null: no pretraining (train starts from the random local model)
+    pretrain: dict[str, Any] | None = None
     collect: dict[str, Any] = Field(default_factory=dict)
     train: dict[str, Any] = Field(default_factory=dict)
     evaluate: dict[str, Any] = Field(default_factory=dict)
@@ -71,8 +76,14 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
     out = cfg.output_dir
     shared = {"ray": cfg.ray.model_dump()}
     tracked = {"mlflow": cfg.mlflow.model_dump()}
+    pretrained = {}
+    if cfg.pretrain is not None:  # fine-tuning starts from the pretrained scorer
+        from .pretrain import pretrained_scorer
+
+        pretrained = {"model": {**cfg.train.get("model", {}), "init_from": str(pretrained_scorer(out))}}
     specs: dict[str, tuple[type[BaseModel], str, dict]] = {
         "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
+        "pretrain": (PretrainConfig, "pretrain", {"output_dir": out, **shared, **tracked}),
         "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **shared, **tracked}),
         "train": (TrainRetrieverConfig, "train", {
             "memory_dir": out, "collect_dir": out / "collect", "output_dir": out / "retriever", **shared, **tracked,
@@ -83,6 +94,10 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
     built = {}
     for stage, (cls, section, paths) in specs.items():
         given = getattr(cfg, section)
+        if given is None:
+            continue  # an optional stage that is off
+        if stage == "train":
+            given = {**given, **pretrained}
         clash = sorted(set(given) & {k for k in paths if k.endswith("_dir")})
         if clash:
             raise ValueError(f"{section}: {clash} derive from output_dir and cannot be set here")
@@ -105,11 +120,10 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     stages = stage_configs(cfg)
     timings: dict[str, float] = {}
     results = None
-    upstream = ""
-    for stage in STAGES:
+    idents: dict[str, str] = {}
+    for stage in [s for s in STAGES if s in stages]:
         stage_cfg = stages[stage]
-        ident = identity(stage_cfg, upstream)
-        upstream = ident
+        ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in DEPENDS[stage]])
         if _done(out, stage, ident):
             log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
             timings[stage] = 0.0
@@ -139,7 +153,7 @@ def _remove(out: Path) -> None:
     shutil.rmtree(out)
 
 
-def identity(cfg: BaseModel, upstream: str) -> str:
+def identity(cfg: BaseModel, upstream: list[str]) -> str:
     """A stage's config and everything it was fed, as one hash."""
     blob = json.dumps({"config": cfg.model_dump(mode="json"), "upstream": upstream}, sort_keys=True)
     return hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
@@ -174,6 +188,12 @@ def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> 
     path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
 
 
+def _pretrain(cfg: PretrainConfig):
+    from .pretrain import pretrain_retriever
+
+    return pretrain_retriever(cfg)
+
+
 def _memory(cfg: BuildMemoryConfig):
     from .memory import build_memory
 
@@ -198,4 +218,4 @@ def _evaluate(cfg: EvaluateConfig):
     return evaluate(cfg)
 
 
-RUNNERS = {"memory": _memory, "collect": _collect, "train": _train, "evaluate": _evaluate}
+RUNNERS = {"memory": _memory, "pretrain": _pretrain, "collect": _collect, "train": _train, "evaluate": _evaluate}

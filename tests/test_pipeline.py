@@ -111,15 +111,28 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
         })  # fmt: skip
 
     quiet = lambda _msg: None  # noqa: E731
+    every = ["memory", "collect", "train", "evaluate"]  # no pretrain section: that stage is off
     pipeline.run_pipeline(cfg(0), log=quiet)
-    assert calls == list(pipeline.STAGES)
+    assert calls == every
     (tmp_path / "run" / "collect" / "old_pairs.parquet").write_text("stale")
     calls.clear()
     pipeline.run_pipeline(cfg(0), log=quiet)
     assert calls == []  # nothing changed: every stage skipped
     pipeline.run_pipeline(cfg(1), log=quiet)
-    assert calls == list(pipeline.STAGES)  # the seed feeds every stage below the memory
+    assert calls == every  # the seed feeds every stage below the memory
     assert not (tmp_path / "run" / "collect" / "old_pairs.parquet").exists()
     calls.clear()
     pipeline.run_pipeline(cfg(1, repeats=3), log=quiet)
     assert calls == ["evaluate"]  # a change at the bottom reruns only the bottom
+
+
+def test_a_pretrain_section_adds_the_stage_and_fine_tunes_from_it(tmp_path):
+    from mart_dist import pipeline
+
+    cfg = PipelineConfig.model_validate({"output_dir": str(tmp_path / "run"), "pretrain": {"optim": {"epochs": 1}},
+                                         "train": {"model": {"template": "fused"}}})  # fmt: skip
+    stages = pipeline.stage_configs(cfg)
+    assert stages["pretrain"].output_dir == tmp_path / "run" and stages["pretrain"].optim.epochs == 1
+    assert stages["train"].model.init_from == tmp_path / "run" / "pretrain_retriever" / "scorer"
+    assert stages["train"].model.template == "fused"  # the section's own model settings are kept
+    assert "pretrain" not in pipeline.stage_configs(PipelineConfig(output_dir=tmp_path / "run"))

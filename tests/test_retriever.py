@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from mart_dist import schemas
+from mart_dist.records import Task
 from mart_dist.config import CollectConfig, ScorerModelConfig, TrainRetrieverConfig
 from mart_dist.retrieval.data import DataError, encode, load_groups
 from mart_dist.retrieval.local_model import build_local_model
@@ -250,3 +251,42 @@ def test_deployment_metrics_rank_the_whole_memory_under_both_protocols():
     assert m["val_with_own_top1_same_scene"] == 1.0 and m["val_with_own_top1_saw_target"] == 1.0
     assert m["val_with_own_top1_probed_sr"] == 1.0 and m["val_own_rank"] == 0.0
     assert m["val_novel_task_top1_same_scene"] == 0.0 and m["val_novel_task_top1_probed_sr"] == 0.0  # the trap wins
+
+
+def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, small_memory, collected, tmp_path):
+    """pretrain-retriever builds its own memory of other scenes, trains the whole scorer on the
+    generator's labels, and train-retriever with model.init_from starts from those weights."""
+    from mart_dist.config import PretrainConfig
+    from mart_dist.pretrain import pretrain_retriever, pretrained_scorer
+    from mart_dist.retrieval.data import generated_groups
+
+    tiny = {"hidden": 32, "intermediate": 64, "layers": 1}
+    cfg = PretrainConfig.model_validate({
+        "output_dir": str(tmp_path / "pre"), "benchmark": {"seed": 1000003, "train_scenes": 4, "test_scenes": 1, "tasks_per_scene": 3},
+        "references_per_task": 4, "model": {"lora": {"enabled": False}, "no_reference_item": False, "local": tiny},
+        "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.25}, "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
+        "ray": {"num_actors": 2, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False},
+    })  # fmt: skip
+    summary = pretrain_retriever(cfg)
+    assert summary["final"]["epoch"] == 1 and "val_novel_task_top1_same_scene" in summary["final"]
+    groups, _ = generated_groups(tmp_path / "pre" / "pretrain_memory", cfg.model, 4, 0)
+    for g in groups:  # labels are the generator's: useful = same scene and saw a target
+        assert all((s == 1.0) == (g.ref_scenes[i] == g.scene_id and g.seen_target[i]) for i, s in enumerate(g.srs))
+    def layouts(path):
+        return {json.dumps([json.loads(t.spec)[k] for k in ("doors", "objects")]) for t in schemas.read_records("tasks", path, Task)}
+
+    bench = layouts(small_memory / "tasks" / "train.parquet") | layouts(small_memory / "tasks" / "test.parquet")
+    assert not layouts(tmp_path / "pre" / "pretrain_memory" / "tasks" / "train.parquet") & bench  # disjoint scenes
+    # fine-tune from it: epoch 0 (untrained by BT) already has the pretrained weights
+    init = pretrained_scorer(tmp_path / "pre")
+    fine = _train_cfg(small_memory, collected, tmp_path / "ft", model={"init_from": str(init), "local": tiny})
+    s = train_retriever(fine)
+    meta = json.loads((tmp_path / "ft" / "scorer" / "scorer.json").read_text())
+    assert meta["base_model"] == json.loads((init / "scorer.json").read_text())["base_model"]  # the pretrained tokenizer
+    pre_model, _, _ = load_scorer(init)
+    ft_model, _, _ = load_scorer(tmp_path / "ft" / "scorer")
+    pre_w = dict(pre_model.backbone.named_parameters())
+    moved = [n for n, p in ft_model.backbone.get_base_model().named_parameters() if "lora" not in n and n in pre_w
+             and not torch.equal(p, pre_w[n])]  # fmt: skip
+    assert not moved  # LoRA adapts the pretrained backbone, which stays as pretrained
+    assert s["final"]["epoch"] == 1 and bench

@@ -106,27 +106,79 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
         if model_cfg.no_reference_item and task_id in none_sr:
             add_no_reference(group, none_sr[task_id], no_reference_prompt(template, task, feedback, image, model_cfg))
         groups.append(group)
+    train, val = split_by_scene(groups, split_seed, val_fraction, collect_dir)
+    return train[:max_train_tasks], val
+
+
+def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
+    """(train groups, validation groups, o_1 per task) for a TrainRetrieverConfig: from the
+    collection's measured SR (``data: collection``), or labelled by the generator
+    (``data: generated``, pretraining only)."""
+    o = cfg.optim
+    if cfg.data == "generated":
+        groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)
+        train, val = split_by_scene(groups, o.seed, o.val_fraction, cfg.memory_dir)
+        return train[: o.max_train_tasks], val, starts
+    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks)
+    return train, val, start_observations(cfg.collect_dir)
+
+
+def generated_groups(memory_dir: Path, model_cfg, k: int, seed: int) -> tuple[list[Group], dict]:
+    """Pretraining groups from a generated memory (scenes disjoint from the benchmark's): per task,
+    K candidates drawn as retrieval sees the memory (plan strategy ``retrieval``), labelled by the
+    generator's facts: 1 if the candidate is from the task's scene and saw one of its targets, else
+    0 (the usefulness the reference-effect measurements found); o_1 is the first step of the
+    task's own expert trajectory. The scorer's input is the same as in fine-tuning."""
+    from ..config import PlanConfig
+    from ..rollout.plan import choose_references
+
+    memory_dir = Path(memory_dir)
+    tasks = schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)
+    memory = schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)
+    by_id, own = {t.traj_id: t for t in memory}, {t.task_id: t for t in memory}
+    plan = PlanConfig(references_per_task=k, strategy="retrieval", seed=seed)
+    template, abstractor = load_template(model_cfg.template), MilestoneAbstractor()
+    groups, starts = [], {}
+    for task in tasks:
+        if task.task_id not in own:
+            continue
+        first = own[task.task_id].steps[0]
+        starts[task.task_id] = (first.feedback, _decoded(first.image) if first.image else None)
+        refs = [by_id[i] for i in choose_references(task, memory, plan)]
+        labels = [float(saw_target(task, r)) for r in refs]
+        pairs = [(i, j) for i, a in enumerate(labels) for j, b in enumerate(labels) if a > b]
+        if not pairs:
+            continue
+        feedback, image = starts[task.task_id]
+        g = Group(task.task_id, task.scene_id, [r.traj_id for r in refs], labels,
+                  [reference_prompt(template, task, feedback, image, r, abstractor, model_cfg) for r in refs], pairs,
+                  task.instruction, [r.instruction for r in refs], [r.scene_id for r in refs],
+                  [saw_target(task, r) for r in refs], list(task.targets))  # fmt: skip
+        groups.append(g)
+    if not groups:
+        raise DataError(f"{memory_dir}: the generated memory gives no task a useful and a useless candidate")
+    return groups, starts
+
+
+def split_by_scene(groups: list[Group], seed: int, val_fraction: float, where) -> tuple[list[Group], list[Group]]:
     scenes = sorted({g.scene_id for g in groups})
     if len(scenes) < 2:
-        raise DataError(f"{collect_dir}: pairs come from {len(scenes)} scene(s); a scene-level validation split needs 2")
-    rng = np.random.default_rng(split_seed)
+        raise DataError(f"{where}: pairs come from {len(scenes)} scene(s); a scene-level validation split needs 2")
+    rng = np.random.default_rng(seed)
     n_val = min(len(scenes) - 1, max(1, math.ceil(val_fraction * len(scenes))))
     val_scenes = set(rng.permutation(scenes)[:n_val].tolist())
-    train = [g for g in groups if g.scene_id not in val_scenes][:max_train_tasks]
-    val = [g for g in groups if g.scene_id in val_scenes]
-    return train, val
+    return [g for g in groups if g.scene_id not in val_scenes], [g for g in groups if g.scene_id in val_scenes]
 
 
-def deployment_groups(memory_dir: Path, collect_dir: Path, val: list[Group], model_cfg) -> list[Group]:
+def deployment_groups(memory_dir: Path, starts: dict, val: list[Group], model_cfg) -> list[Group]:
     """Validation as retrieval sees it: per validation task, every trajectory of the validation
     scenes' memory as a candidate (its own one included), with the collected SR where one was
-    measured (NaN otherwise) and no pairs."""
-    memory_dir, collect_dir = Path(memory_dir), Path(collect_dir)
+    measured (NaN otherwise) and no pairs. ``starts``: o_1 per task."""
+    memory_dir = Path(memory_dir)
     scenes = {g.scene_id for g in val}
     pool = sorted((t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)
                    if t.scene_id in scenes), key=lambda t: t.traj_id)  # fmt: skip
     tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
-    starts = start_observations(collect_dir)
     template, abstractor = load_template(model_cfg.template), MilestoneAbstractor()
     out = []
     for g in val:

@@ -70,8 +70,31 @@ def load_backbone(path: str, cfg: ScorerModelConfig) -> tuple[nn.Module, Any, in
     return full.model, processor, full.config.text_config.hidden_size
 
 
+def init_base(cfg: ScorerModelConfig) -> str | None:
+    """The base model of the pretrained scorer ``cfg.init_from`` (None without one)."""
+    if cfg.init_from is None:
+        return None
+    path = Path(cfg.init_from) / SCORER_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"model.init_from: {path} not found (a pretrained scorer: pretrain-retriever's output_dir/retriever/scorer)")
+    meta = json.loads(path.read_text())
+    if meta["model"]["lora"]["enabled"]:
+        raise ValueError(f"model.init_from: {cfg.init_from} was trained with LoRA; a pretrained scorer is a full fine-tuning")
+    return meta["base_model"]
+
+
+def _load_pretrained(backbone: nn.Module, head: nn.Linear, cfg: ScorerModelConfig) -> None:
+    from safetensors.torch import load_file
+
+    if cfg.init_from is not None:
+        backbone.load_state_dict(load_file(Path(cfg.init_from) / BACKBONE_FILE))
+        head.load_state_dict(load_file(Path(cfg.init_from) / HEAD_FILE))
+
+
 def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     backbone, processor, hidden = load_backbone(path, cfg)
+    head = nn.Linear(hidden, 1)
+    _load_pretrained(backbone, head, cfg)
     if cfg.gradient_checkpointing:
         backbone.gradient_checkpointing_enable()
         backbone.enable_input_require_grads()
@@ -84,6 +107,8 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
         for p in backbone.parameters():
             p.requires_grad_(True)
     scorer = BTScorer(backbone, hidden)
+    if cfg.init_from is not None:
+        scorer.score_head.load_state_dict(head.state_dict())
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():
             p.requires_grad_(cfg.train_projector)
@@ -134,6 +159,7 @@ def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
     meta = json.loads((path / SCORER_FILE).read_text())
     cfg = ScorerModelConfig.model_validate(meta["model"])
     backbone, _, hidden = load_backbone(meta["base_model"], cfg)
+    _load_pretrained(backbone, nn.Linear(hidden, 1), cfg)  # LoRA adapts the pretrained weights
     if cfg.lora.enabled:
         from peft import PeftModel
 

@@ -16,8 +16,9 @@ from pathlib import Path
 
 from ..config import TrainRetrieverConfig
 from ..errors import JobFailed
-from ..retrieval.data import DataError, deployment_groups, load_groups
+from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
+from ..retrieval.scorer import init_base
 from ..tracking import flatten, metric_batch, tracking_uri
 from .loop import evaluate
 
@@ -32,6 +33,9 @@ class TrainingFailed(JobFailed):
 def base_model_path(cfg: TrainRetrieverConfig, texts: list[str]) -> str:
     if cfg.model.model_name_or_path:
         return cfg.model.model_name_or_path
+    pretrained = init_base(cfg.model)
+    if pretrained:  # the pretrained scorer's base: the same tokenizer and architecture
+        return pretrained
     out = (Path(cfg.output_dir) / "base_model").resolve()
     if not (out / "config.json").exists():
         from ..retrieval.local_model import build_local_model
@@ -85,7 +89,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     # workers run elsewhere (another cwd, another node): give them absolute paths
     cfg = cfg.model_copy(update={k: Path(getattr(cfg, k)).resolve() for k in ("memory_dir", "collect_dir", "output_dir")})
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker
-    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, cfg.optim.seed, cfg.optim.val_fraction, cfg.optim.max_train_tasks)
+    train, val, starts = training_data(cfg)
     if not train or not any(g.pairs for g in train):
         raise DataError(f"{cfg.collect_dir}: no training pairs after the scene split")
     out = Path(cfg.output_dir)
@@ -93,7 +97,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     texts = [p.text for g in train + val for p in g.prompts] + [load_template(cfg.model.template).header, PLAIN_QUESTION]
     base = base_model_path(cfg, texts)
     if cfg.similarity_baseline:
-        baseline = similarity_baseline(val, deployment_groups(cfg.memory_dir, cfg.collect_dir, val, cfg.model), cfg.optim.decisive_margin)
+        baseline = similarity_baseline(val, deployment_groups(cfg.memory_dir, starts, val, cfg.model), cfg.optim.decisive_margin)
     else:
         baseline = {}
     run = _mlflow_run(cfg)

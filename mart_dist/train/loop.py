@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..config import TrainRetrieverConfig
-from ..retrieval.data import Group, deployment_groups, encode, load_groups
+from ..retrieval.data import Group, deployment_groups, encode, training_data
 from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_scorer
 from .losses import bt_loss, gather_pairs
 
@@ -157,7 +157,7 @@ def train_loop(config: dict[str, Any]) -> None:
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     torch.manual_seed(cfg.optim.seed)
-    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, cfg.optim.seed, cfg.optim.val_fraction, cfg.optim.max_train_tasks)
+    train, val, starts = training_data(cfg)
     model, processor = build_scorer(config["base_model"], cfg.model)
     freeze_unused(model, encode(processor, train[0].prompts, cfg.model.max_length))  # identical on every rank
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
@@ -180,7 +180,7 @@ def train_loop(config: dict[str, Any]) -> None:
     else:
         runner = ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False}) if world > 1 else model
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
-    deploy = deployment_groups(cfg.memory_dir, cfg.collect_dir, val, cfg.model) if rank == 0 else []
+    deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model) if rank == 0 else []
     if start_epoch == 0:
         _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}, rank, logger, None)
     for epoch in range(start_epoch, cfg.optim.epochs):
