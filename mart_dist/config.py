@@ -59,6 +59,10 @@ class BenchmarkConfig(_Strict):
             raise ValueError(f"view_size must be odd (minigrid's egocentric view), got {self.view_size}")
         return self
     first_observation: Literal["panorama", "egocentric"] = "panorama"
+    # a benchmark change for realism, not a method change: each room's floor has a colour fixed by
+    # the scene seed, as AI2-THOR homes differ in their floors and walls (grey BabyAI rooms look
+    # alike across scenes); every method, RAP included, sees the same renders
+    room_colours: bool = False
 
 
 class RayConfig(_Strict):

@@ -134,3 +134,33 @@ def test_ids_are_stable_within_a_scene(env, smoke_benchmark):
     first = {o.cur_pos: i for o, i in env._ids.items()}
     env.reset(task, 2)
     assert {o.cur_pos: i for o, i in env._ids.items()} == first
+
+
+def test_room_colours_tint_the_floor_and_leave_the_layout_alone():
+    """The realism variant of the benchmark: each room's floor colour is fixed by the scene seed."""
+    import json
+
+    import numpy as np
+
+    from mart_dist.config import BenchmarkConfig
+    from mart_dist.envs.babyai import BabyAIEnv
+    from mart_dist.envs.babyai_benchmark import generate_benchmark
+
+    coloured = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=True))["train"]
+    grey = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1))["train"]
+    for a, b in zip(coloured, grey):
+        spec_a, spec_b = json.loads(a.spec), json.loads(b.spec)
+        assert {k: v for k, v in spec_a.items() if k != "floors"} == spec_b and "floors" not in spec_b
+    floors = {t.scene_id: json.dumps(json.loads(t.spec)["floors"]) for t in coloured}
+    assert len(set(floors.values())) == 3  # one palette per scene, shared by its tasks
+    env = BabyAIEnv()
+    task = coloured[0]
+    spec = json.loads(task.spec)
+    i, j = spec["start_room"]
+    start_colour = spec["floors"][j][i]
+    tinted = env.reset(task, 5).image
+    assert (tinted.reshape(-1, 3) == start_colour).all(axis=1).sum() > 50  # the start room's floor shows its colour
+    plain = BabyAIEnv().reset(grey[0], 5).image
+    assert not (plain.reshape(-1, 3) == start_colour).all(axis=1).any()
+    changed = (tinted != plain).any(axis=-1)
+    assert changed.any() and (plain[changed] == 76).all()  # only lit floor pixels change; objects, walls, lines stay

@@ -314,9 +314,33 @@ class BabyAIEnv:
         c = self.level.carrying
         return f"You are holding {self._describe(c)}." if c is not None else "You are holding nothing."
 
+    def _pov(self) -> np.ndarray:
+        """The egocentric render; with the spec's ``floors`` (benchmark ``room_colours``) every
+        visible empty floor tile takes its room's colour."""
+        image = self.level.get_pov_render(self.tile_size)
+        floors = self.level.spec.get("floors")
+        if not floors:
+            return image
+        lv, ts = self.level, self.tile_size
+        grid, visible = lv.gen_obs_grid()
+        (dx, dy), (rx, ry) = lv.dir_vec, lv.right_vec
+        size, half = lv.agent_view_size, lv.agent_view_size // 2
+        ax, ay = lv.agent_pos
+        tx, ty = ax + dx * (size - 1) - rx * half, ay + dy * (size - 1) - ry * half  # view (0, 0) in the world
+        step = lv.spec["room_size"] - 1
+        image = image.copy()
+        for vx in range(size):
+            for vy in range(size):
+                x, y = tx + vx * rx - vy * dx, ty + vx * ry - vy * dy  # view (vx, vy) -> world (x, y)
+                if not visible[vx, vy] or grid.get(vx, vy) is not None or (vx, vy) == (half, size - 1):
+                    continue
+                i, j = min(x // step, lv.num_cols - 1), min(y // step, lv.num_rows - 1)
+                image[vy * ts + 1 : (vy + 1) * ts, vx * ts + 1 : (vx + 1) * ts] = floors[j][i]
+        return image
+
     def _observe(self, first_line: str) -> Observation:
         objects, cells = self._visible()
-        image = self.level.get_pov_render(self.tile_size)
+        image = self._pov()
         facing = DIR_NAMES[self.level.agent_dir]
         feedback = f"{first_line} You face {facing}. {self._objects_text(objects)} {self._holding_text()}"
         return Observation(np.ascontiguousarray(image, dtype=np.uint8), feedback, self._metadata(objects, cells))
@@ -329,7 +353,7 @@ class BabyAIEnv:
         images, objects, cells = [], {}, {}
         for k in range(4):
             lv.agent_dir = (start_dir + k) % 4
-            images.append(lv.get_pov_render(self.tile_size))
+            images.append(self._pov())
             objs, cs = self._visible()
             objects.update({(o["x"], o["y"]): o for o in objs})
             cells.update({(c[0], c[1]): c for c in cs})

@@ -45,6 +45,9 @@ def generate_scene(scene_id: str, seed: int, cfg: BenchmarkConfig) -> Scene:
     for _ in range(100):
         layout = _try_layout(rng, cfg)
         if _all_reachable(layout):
+            if cfg.room_colours:  # its own stream: the layout is the same with and without colours
+                colours = np.random.default_rng([seed, 0xF100]).integers(30, 150, size=(cfg.num_rows, cfg.num_cols, 3))
+                layout["floors"] = colours.tolist()
             return Scene(scene_id, layout)
     raise RuntimeError(f"scene {scene_id}: no connected layout after 100 tries (room_size too small?)")
 
