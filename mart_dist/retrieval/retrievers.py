@@ -53,13 +53,27 @@ def ranked(ids: list[str], scores) -> Ranking:
 _PROMPTS: dict[tuple, Prompt] = {}
 
 
+class _MemoAbstractor:
+    """A trajectory's milestones for a task do not depend on the query's o_1: one abstraction per
+    (trajectory, task) serves every repeat's query."""
+
+    def __init__(self, inner):
+        self.inner, self._cache = inner, {}
+
+    def __call__(self, traj: Trajectory, task: Task):
+        key = (traj.traj_id, task.task_id)
+        if key not in self._cache:
+            self._cache[key] = self.inner(traj, task)
+        return self._cache[key]
+
+
 class _PromptScorer:
     """Shared by MART and LP: render each candidate's prompt, score them with the engine."""
 
     def __init__(self, engine: ScoringEngine, model_cfg, suffix: str = ""):
         self.engine, self.cfg, self.suffix = engine, model_cfg, suffix
         self.template = load_template(model_cfg.template)
-        self.abstractor = MilestoneAbstractor()
+        self.abstractor = _MemoAbstractor(MilestoneAbstractor())
 
     def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
         out = []
