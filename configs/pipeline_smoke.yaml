@@ -1,6 +1,7 @@
 # CI / first look: the whole pipeline on a tiny benchmark in about 2 minutes on 2 cores.
 output_dir: runs/pipeline_smoke
 ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 0.5}
+rounds: 1  # one round of the interactive loop (the scorer's top-2 rolled out, training continued warm)
 build_memory:
   benchmark: {seed: 0, train_scenes: 6, test_scenes: 2, tasks_per_scene: 3}
   store_images: true

@@ -251,6 +251,9 @@ class CollectConfig(AgentSettings):
     faults: FaultConfig = FaultConfig()
     fault_injection: FaultInjection | None = None
     mlflow: MlflowConfig = MlflowConfig()
+    # JSON {task_id: [reference ids]}: exactly these references instead of plan.strategy (a round of
+    # the interactive loop rolls out the current scorer's top-k); no no-reference episodes
+    references_file: Path | None = None
     shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
     max_in_flight_per_actor: int = Field(2, ge=1, le=64)
     store_images: bool = False
@@ -296,6 +299,8 @@ class ScorerModelConfig(_Strict):
     # a pretrained scorer to start from (pretrain-retriever's output_dir/retriever/scorer, full
     # fine-tuning): its backbone weights and score head, and its base model (the same tokenizer)
     init_from: Path | None = None
+    # a LoRA scorer of an earlier round to continue from (its adapter, score head and base model)
+    warm_start: Path | None = None
     max_length: int = Field(1024, ge=16)
     lora: LoraSettings = LoraSettings()
     train_projector: bool = False
@@ -344,6 +349,9 @@ class TrainRetrieverConfig(_Strict):
     # collection: the measured SR pairs of collect_dir; generated: labels from the generator's facts
     # on memory_dir's train split (same scene and saw a target), for pretraining only
     data: Literal["collection", "generated"] = "collection"
+    # further collections (rounds of the interactive loop): their episodes join collect_dir's, and
+    # SR and pairs are computed over the union (episode ids are shared, so none counts twice)
+    extra_collect_dirs: list[Path] = []
     generated_references: int = Field(8, ge=2, le=256)  # data generated: candidates per task
     checkpoint_storage: str | None = None  # Ray Train storage_path (a dir or s3:// / gs:// URI); default <output_dir>/ray_train
 

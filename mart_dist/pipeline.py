@@ -44,7 +44,8 @@ from .config import (
 
 MARKER = "pipeline.json"
 STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
-DEPENDS = {"memory": (), "pretrain": (), "collect": ("memory",), "train": ("memory", "collect", "pretrain"), "evaluate": ("train",)}
+DEPENDS = {"memory": (), "pretrain": (), "collect": ("memory",), "train": ("memory", "collect", "pretrain"), "evaluate": ("memory", "train")}
+# evaluate also reads the last round when there are rounds: see depends()
 # what each stage writes under output_dir: deleted when a run with another identity left it
 OUTPUTS = {"memory": ("manifest.json", "memory", "tasks"), "pretrain": ("pretrain_memory", "pretrain_retriever"),
            "collect": ("collect",), "train": ("retriever",), "evaluate": ("evaluation",)}  # fmt: skip
@@ -62,6 +63,11 @@ class PipelineConfig(_Strict):
     build_memory: dict[str, Any] = Field(default_factory=dict)
     # pretrain-retriever's fields minus output_dir; null: no pretraining (train starts from the random local model)
     pretrain: dict[str, Any] | None = None
+    # rounds of the interactive loop after the first training: the scorer's top-k over the whole
+    # train memory are rolled out, and training continues warm on all collections (rounds.py)
+    rounds: int = Field(0, ge=0, le=20)
+    round_top_k: int = Field(2, ge=1, le=64)
+    round_epochs: int | None = Field(None, ge=1)  # default: the train section's epochs
     collect: dict[str, Any] = Field(default_factory=dict)
     train: dict[str, Any] = Field(default_factory=dict)
     evaluate: dict[str, Any] = Field(default_factory=dict)
@@ -91,7 +97,7 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         "evaluate": (EvaluateConfig, "evaluate", {
             "memory_dir": out, "scorer_dir": out / "retriever" / "scorer", "output_dir": out / "evaluation", **shared, **tracked}),
     }  # fmt: skip
-    built = {}
+    built: dict[str, BaseModel] = {}
     for stage, (cls, section, paths) in specs.items():
         given = getattr(cfg, section)
         if given is None:
@@ -105,7 +111,30 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
             built[stage] = cls.model_validate({**paths, **given})
         except ValidationError as e:
             raise ValueError(f"section '{section}':\n{_describe(e)}") from None
-    return built
+    return _with_rounds(cfg, built)
+
+
+def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, BaseModel]:
+    """Insert ``round1..N`` between train and evaluate; evaluate then uses the last round's scorer."""
+    from .rounds import RoundConfig
+
+    out, train, collect = cfg.output_dir, built["train"], built["collect"]
+    scorer = Path(train.output_dir) / "scorer"
+    rounds: dict[str, BaseModel] = {}
+    for r in range(1, cfg.rounds + 1):
+        collect_dir = out / f"collect_round{r}"
+        round_collect = collect.model_copy(update={
+            "output_dir": collect_dir, "references_file": collect_dir / "references.json",
+            "mlflow": collect.mlflow.model_copy(update={"run_name": f"collect-round{r}"})})  # fmt: skip
+        round_train = train.model_copy(update={
+            "output_dir": out / f"retriever_round{r}", "extra_collect_dirs": [out / f"collect_round{k}" for k in range(1, r + 1)],
+            "model": train.model.model_copy(update={"warm_start": scorer}),
+            "optim": train.optim.model_copy(update={"epochs": cfg.round_epochs or train.optim.epochs}),
+            "mlflow": train.mlflow.model_copy(update={"run_name": f"train-round{r}"})})  # fmt: skip
+        rounds[f"round{r}"] = RoundConfig(scorer_dir=scorer, top_k=cfg.round_top_k, collect=round_collect, train=round_train)
+        scorer = Path(round_train.output_dir) / "scorer"
+    evaluate = built.pop("evaluate")
+    return {**built, **rounds, "evaluate": evaluate.model_copy(update={"scorer_dir": scorer}) if rounds else evaluate}
 
 
 def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print) -> dict:
@@ -121,9 +150,8 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     timings: dict[str, float] = {}
     results = None
     idents: dict[str, str] = {}
-    for stage in [s for s in STAGES if s in stages]:
-        stage_cfg = stages[stage]
-        ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in DEPENDS[stage]])
+    for stage, stage_cfg in stages.items():
+        ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in depends(stage, stages)])
         if _done(out, stage, ident):
             log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
             timings[stage] = 0.0
@@ -133,7 +161,7 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
         _start(out, stage, ident, log)
         log(f"[{stage}] running")
         t0 = time.monotonic()
-        value = RUNNERS[stage](stage_cfg)
+        value = RUNNERS[kind(stage)](stage_cfg)
         timings[stage] = time.monotonic() - t0
         _mark(out, stage, stage_cfg, ident, timings[stage])
         log(f"[{stage}] done in {timings[stage]:.0f} s")
@@ -151,6 +179,28 @@ def _remove(out: Path) -> None:
     if not (out / MARKER).exists() and any(out.iterdir()):
         raise ValueError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
     shutil.rmtree(out)
+
+
+def kind(stage: str) -> str:
+    return "round" if stage.startswith("round") else stage
+
+
+def depends(stage: str, stages) -> tuple[str, ...]:
+    """The stages ``stage`` reads: a round reads the training (or round) before it; evaluate the
+    last round when there are rounds."""
+    if kind(stage) == "round":
+        r = int(stage[5:])
+        return ("memory", "collect", "train" if r == 1 else f"round{r - 1}")
+    rounds = [s for s in stages if kind(s) == "round"]
+    if stage == "evaluate" and rounds:
+        return ("memory", rounds[-1])
+    return DEPENDS[stage]
+
+
+def outputs(stage: str) -> tuple[str, ...]:
+    if kind(stage) == "round":
+        return (f"collect_round{stage[5:]}", f"retriever_round{stage[5:]}")
+    return OUTPUTS[stage]
 
 
 def identity(cfg: BaseModel, upstream: list[str]) -> str:
@@ -173,7 +223,7 @@ def _start(out: Path, stage: str, ident: str, log: Callable[[str], None]) -> Non
     started, done = _marker(out, stage, ".started"), _marker(out, stage)
     previous = json.loads(started.read_text()).get("identity") if started.exists() else None
     if previous != ident and (previous is not None or done.exists()):
-        stale = [out / name for name in OUTPUTS[stage] if (out / name).exists()]
+        stale = [out / name for name in outputs(stage) if (out / name).exists()]
         for path in stale:
             shutil.rmtree(path) if path.is_dir() else path.unlink()
         done.unlink(missing_ok=True)
@@ -186,6 +236,12 @@ def _start(out: Path, stage: str, ident: str, log: Callable[[str], None]) -> Non
 def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> None:
     path = _marker(out, stage)
     path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
+
+
+def _round(cfg):
+    from .rounds import run_round
+
+    return run_round(cfg)
 
 
 def _pretrain(cfg: PretrainConfig):
@@ -218,4 +274,4 @@ def _evaluate(cfg: EvaluateConfig):
     return evaluate(cfg)
 
 
-RUNNERS = {"memory": _memory, "pretrain": _pretrain, "collect": _collect, "train": _train, "evaluate": _evaluate}
+RUNNERS = {"memory": _memory, "pretrain": _pretrain, "collect": _collect, "train": _train, "round": _round, "evaluate": _evaluate}

@@ -218,3 +218,16 @@ def test_stratified_similar_takes_the_most_similar_other_scene_instructions(smal
         best = max(difflib.SequenceMatcher(None, t.instruction, task.instruction).ratio() for t in other)
         got = max(difflib.SequenceMatcher(None, by_id[r].instruction, task.instruction).ratio() for r in refs if by_id[r].scene_id != task.scene_id)
         assert got == best
+
+
+def test_a_references_plan_runs_exactly_those_references_without_the_plain_agent():
+    from mart_dist.config import PlanConfig
+    from mart_dist.records import Task
+    from mart_dist.rollout.plan import make_plan
+
+    tasks = [Task(t, "train", "babyai", "s0", "go to the red ball", ["go to the red ball"], "goto", ["red ball"], "{}") for t in ("a", "b")]
+    full = make_plan(tasks, [], PlanConfig(repeats=2))
+    plan = make_plan(tasks, [], PlanConfig(repeats=2), references={"a": ["m1", "m2"]})
+    assert sorted((e.task_id, e.reference_id) for e in plan) == [("a", "m1"), ("a", "m1"), ("a", "m2"), ("a", "m2")]
+    seeds = {(e.task_id, e.repeat): e.seed for e in full}
+    assert all(e.seed == seeds[(e.task_id, e.repeat)] for e in plan)  # the same starts as the main collection

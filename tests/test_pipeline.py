@@ -136,3 +136,18 @@ def test_a_pretrain_section_adds_the_stage_and_fine_tunes_from_it(tmp_path):
     assert stages["train"].model.init_from == tmp_path / "run" / "pretrain_retriever" / "scorer"
     assert stages["train"].model.template == "fused"  # the section's own model settings are kept
     assert "pretrain" not in pipeline.stage_configs(PipelineConfig(output_dir=tmp_path / "run"))
+
+
+def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_path):
+    from mart_dist import pipeline
+
+    out = tmp_path / "run"
+    stages = pipeline.stage_configs(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 2, "round_epochs": 3}))
+    assert list(stages) == ["memory", "collect", "train", "round1", "round2", "evaluate"]
+    r1, r2 = stages["round1"], stages["round2"]
+    assert r1.scorer_dir == out / "retriever" / "scorer" and r2.scorer_dir == out / "retriever_round1" / "scorer"
+    assert r2.train.model.warm_start == r2.scorer_dir and r2.train.optim.epochs == 3
+    assert r2.train.extra_collect_dirs == [out / "collect_round1", out / "collect_round2"]
+    assert r2.collect.references_file == out / "collect_round2" / "references.json"
+    assert stages["evaluate"].scorer_dir == out / "retriever_round2" / "scorer"
+    assert pipeline.depends("evaluate", stages) == ("memory", "round2")

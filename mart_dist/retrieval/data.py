@@ -63,15 +63,15 @@ NONE_ID = "<none>"  # the item id of "no reference" in a group
 
 
 def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int, val_fraction: float,
-                max_train_tasks: int | None = None) -> tuple[list[Group], list[Group]]:  # fmt: skip
+                max_train_tasks: int | None = None, extra_dirs=()) -> tuple[list[Group], list[Group]]:  # fmt: skip
     """Train and validation groups. With ``model_cfg.no_reference_item`` each group also holds the
     "no reference" item (its SR: the no-reference episodes'), paired with every reference whose SR
-    differs (preference_pairs' rule)."""
+    differs (preference_pairs' rule). ``extra_dirs``: further collections (rounds), whose episodes
+    join collect_dir's before SR and pairs are computed."""
     memory_dir, collect_dir = Path(memory_dir), Path(collect_dir)
-    pairs = schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist()
+    srs, pairs = _sr_and_pairs(collect_dir, [Path(d) for d in extra_dirs])
     if not pairs:
         raise DataError(f"{collect_dir / 'pairs.parquet'}: no preference pairs (no task's references differ in SR)")
-    srs = schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist()
     tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
     memory = {t.traj_id: t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)}
     starts = start_observations(collect_dir)
@@ -110,6 +110,20 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
     return train[:max_train_tasks], val
 
 
+def _sr_and_pairs(collect_dir: Path, extra_dirs: list[Path]) -> tuple[list[dict], list[dict]]:
+    if not extra_dirs:
+        return (schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist(),
+                schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist())  # fmt: skip
+    from ..preferences import preference_pairs, sr_table
+
+    episodes = {}
+    for d in [collect_dir, *extra_dirs]:
+        for r in schemas.read_table("episodes", d / "episodes").select(["episode_id", "task_id", "reference_id", "status", "success"]).to_pylist():
+            episodes[r["episode_id"]] = r
+    srs = sr_table(episodes.values())
+    return srs, preference_pairs(srs)
+
+
 def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
     """(train groups, validation groups, o_1 per task) for a TrainRetrieverConfig: from the
     collection's measured SR (``data: collection``), or labelled by the generator
@@ -119,7 +133,8 @@ def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
         groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)
         train, val = split_by_scene(groups, o.seed, o.val_fraction, cfg.memory_dir)
         return train[: o.max_train_tasks], val, starts
-    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks)
+    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks,
+                             cfg.extra_collect_dirs)  # fmt: skip
     return train, val, start_observations(cfg.collect_dir)
 
 

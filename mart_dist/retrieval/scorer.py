@@ -71,7 +71,13 @@ def load_backbone(path: str, cfg: ScorerModelConfig) -> tuple[nn.Module, Any, in
 
 
 def init_base(cfg: ScorerModelConfig) -> str | None:
-    """The base model of the pretrained scorer ``cfg.init_from`` (None without one)."""
+    """The base model of the scorer training starts from (``warm_start`` or ``init_from``; None
+    without one): the same tokenizer and architecture."""
+    if cfg.warm_start is not None:
+        path = Path(cfg.warm_start) / SCORER_FILE
+        if not path.exists():
+            raise FileNotFoundError(f"model.warm_start: {path} not found (a scorer directory of an earlier round)")
+        return json.loads(path.read_text())["base_model"]
     if cfg.init_from is None:
         return None
     path = Path(cfg.init_from) / SCORER_FILE
@@ -98,7 +104,13 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     if cfg.gradient_checkpointing:
         backbone.gradient_checkpointing_enable()
         backbone.enable_input_require_grads()
-    if cfg.lora.enabled:
+    if cfg.lora.enabled and cfg.warm_start is not None:  # continue an earlier round's adapter and head
+        from peft import PeftModel
+        from safetensors.torch import load_file
+
+        backbone = PeftModel.from_pretrained(backbone, Path(cfg.warm_start) / "adapter", is_trainable=True)
+        head.load_state_dict(load_file(Path(cfg.warm_start) / HEAD_FILE))
+    elif cfg.lora.enabled:
         from peft import LoraConfig, get_peft_model
 
         lcfg = LoraConfig(r=cfg.lora.r, lora_alpha=cfg.lora.alpha, lora_dropout=cfg.lora.dropout, target_modules=cfg.lora.target_modules)
@@ -107,7 +119,7 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
         for p in backbone.parameters():
             p.requires_grad_(True)
     scorer = BTScorer(backbone, hidden)
-    if cfg.init_from is not None:
+    if cfg.init_from is not None or cfg.warm_start is not None:
         scorer.score_head.load_state_dict(head.state_dict())
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():

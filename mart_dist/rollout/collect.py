@@ -166,9 +166,22 @@ def estimate_plan(cfg: CollectConfig, manifest: dict, tasks: list[Task], memory:
     return estimate(plan, tasks, memory, cfg.episode.horizon_per_subtask, templates, cfg)
 
 
+def _references(cfg: CollectConfig) -> dict[str, list[str]] | None:
+    if cfg.references_file is None:
+        return None
+    path = Path(cfg.references_file)
+    try:
+        refs = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: references_file is not a readable JSON file ({e})") from None
+    if not isinstance(refs, dict) or not all(isinstance(v, list) for v in refs.values()):
+        raise ValueError(f"{path}: references_file must map task ids to lists of reference ids")
+    return refs
+
+
 def collect_preferences(cfg: CollectConfig) -> CollectSummary:
     manifest, tasks, memory = load_inputs(cfg)
-    plan = make_plan(tasks, memory, cfg.plan)
+    plan = make_plan(tasks, memory, cfg.plan, _references(cfg))
     out = Path(cfg.output_dir)
     with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.parent.name}") as run:
         rows, stats = run_plan(cfg, manifest, tasks, memory, plan)

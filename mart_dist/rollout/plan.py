@@ -96,10 +96,17 @@ def _retrieval_shaped(task: Task, memory: list[Trajectory], k: int, rng, strateg
     return sorted(picked)
 
 
-def make_plan(tasks: list[Task], memory: list[Trajectory], cfg: PlanConfig) -> list[PlannedEpisode]:
+def make_plan(tasks: list[Task], memory: list[Trajectory], cfg: PlanConfig,
+              references: dict[str, list[str]] | None = None) -> list[PlannedEpisode]:  # fmt: skip
+    """The plan; with ``references`` (task -> reference ids, e.g. a scorer's top-k in a round of
+    the interactive loop) exactly those, without no-reference episodes (the main collection has
+    them, under the same episode ids)."""
     plan = []
     for task in tasks[: cfg.max_tasks]:
-        refs: list[str | None] = [None, *choose_references(task, memory, cfg)]
+        if references is not None:
+            refs: list[str | None] = list(references.get(task.task_id, []))
+        else:
+            refs = [None, *choose_references(task, memory, cfg)]
         for repeat in range(cfg.repeats):
             seed = stable_seed(cfg.seed, "start", task.task_id, repeat)
             for ref in refs:

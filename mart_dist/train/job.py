@@ -88,8 +88,9 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
 
     # workers run elsewhere (another cwd, another node): give them absolute paths
     cfg = cfg.model_copy(update={k: Path(getattr(cfg, k)).resolve() for k in ("memory_dir", "collect_dir", "output_dir")})
-    if cfg.model.init_from is not None:
-        cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"init_from": Path(cfg.model.init_from).resolve()})})
+    starts = {k: Path(getattr(cfg.model, k)).resolve() for k in ("init_from", "warm_start") if getattr(cfg.model, k) is not None}
+    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update=starts),
+                                 "extra_collect_dirs": [Path(d).resolve() for d in cfg.extra_collect_dirs]})  # fmt: skip
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker
     train, val, starts = training_data(cfg)
     if not train or not any(g.pairs for g in train):
