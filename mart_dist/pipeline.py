@@ -130,7 +130,9 @@ def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, 
             "output_dir": out / f"retriever_round{r}", "extra_collect_dirs": [out / f"collect_round{k}" for k in range(1, r + 1)],
             "model": train.model.model_copy(update={"warm_start": scorer}),
             "optim": train.optim.model_copy(update={"epochs": cfg.round_epochs or train.optim.epochs}),
-            "mlflow": train.mlflow.model_copy(update={"run_name": f"train-round{r}"})})  # fmt: skip
+            "mlflow": train.mlflow.model_copy(update={"run_name": f"train-round{r}"}),
+            # its own Ray Train run: in the first training's storage it would resume that run
+            "checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever_round{r}/ray_train" if cfg.storage_uri else None})  # fmt: skip
         rounds[f"round{r}"] = RoundConfig(scorer_dir=scorer, top_k=cfg.round_top_k, collect=round_collect, train=round_train)
         scorer = Path(round_train.output_dir) / "scorer"
     evaluate = built.pop("evaluate")

@@ -51,7 +51,7 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     shutil.rmtree(tmp_path / "run")  # a new head node: nothing local
     again = _run(["pipeline", "--config", str(path)], repo)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 4
+    assert "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 5  # incl. round1
     assert json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text()) == results
 
 
@@ -149,5 +149,7 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
     assert r2.train.model.warm_start == r2.scorer_dir and r2.train.optim.epochs == 3
     assert r2.train.extra_collect_dirs == [out / "collect_round1", out / "collect_round2"]
     assert r2.collect.references_file == out / "collect_round2" / "references.json"
+    stored = pipeline.stage_configs(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 1, "storage_uri": "s3://b/p"}))
+    assert stored["round1"].train.checkpoint_storage == "s3://b/p/retriever_round1/ray_train"  # not the first training's run
     assert stages["evaluate"].scorer_dir == out / "retriever_round2" / "scorer"
     assert pipeline.depends("evaluate", stages) == ("memory", "round2")
