@@ -15,6 +15,5 @@ train:
 evaluate:
   repeats: 5
   top_k: 8
-  batch_size: 160  # candidates per forward pass (the tiny local scorer; same scores as 32)
   probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
