@@ -13,7 +13,6 @@ from pathlib import Path
 from .config import (
     BuildMemoryConfig,
     CollectConfig,
-    ConfigError,
     EvaluateConfig,
     PretrainConfig,
     ReferenceEffectConfig,
@@ -21,8 +20,7 @@ from .config import (
     TrainRetrieverConfig,
     load_config,
 )
-from .errors import JobFailed
-from .schemas import SchemaError
+from .errors import InputError, JobFailed
 
 
 def _build_memory(cfg: BuildMemoryConfig) -> None:
@@ -160,17 +158,14 @@ def main(argv: list[str] | None = None) -> int:
             if args.job not in ("collect-preferences", "evaluate"):
                 parser.error("--dry-run applies to collect-preferences and evaluate")
             run = _dry_run
+    # errors by kind (mart_dist.errors): bad config or input data -> 2; a job that failed -> 1 with
+    # its message; anything else is a bug and leaves with its traceback (exit 1)
     try:
-        cfg = load_config(args.config, cls)
-    except ConfigError as e:
+        run(load_config(args.config, cls))
+    except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    try:
-        run(cfg)
-    except (SchemaError, ValueError) as e:  # bad input data: named file, field, value
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except JobFailed as e:  # a job that started and failed (its message says what was kept)
+    except JobFailed as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0

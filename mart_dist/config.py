@@ -10,59 +10,23 @@ from pathlib import Path
 from typing import Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+
+from .envs.ai2thor.settings import ThorSettings
+from .envs.babyai.settings import BenchmarkConfig, FamilyWeights
+from .envs.faults import FaultInjection
+from .errors import InputError
+from .methods import NAMES
+from .strict import Strict
+
+__all__ = ["BenchmarkConfig", "FamilyWeights", "FaultInjection", "ThorSettings"]  # backend schemas, composed here
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A config file that cannot be turned into a valid job config."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class FamilyWeights(_Strict):
-    """Relative frequency of each task family in the generated benchmark."""
-
-    goto: float = Field(2.0, ge=0)
-    pickup: float = Field(1.0, ge=0)
-    open: float = Field(0.5, ge=0)
-    put_next: float = Field(1.0, ge=0)
-    sequence: float = Field(1.0, ge=0)
-
-    @model_validator(mode="after")
-    def _some_positive(self) -> "FamilyWeights":
-        if sum(self.model_dump().values()) <= 0:
-            raise ValueError("at least one family weight must be positive")
-        return self
-
-
-class BenchmarkConfig(_Strict):
-    """The embedded BabyAI benchmark: scenes, tasks and splits, all derived from ``seed``."""
-
-    seed: int = 0
-    train_scenes: int = Field(50, ge=1, le=100_000)
-    test_scenes: int = Field(40, ge=1, le=100_000)
-    tasks_per_scene: int = Field(4, ge=1, le=64)
-    num_rows: int = Field(3, ge=1, le=4)
-    num_cols: int = Field(3, ge=1, le=4)
-    room_size: int = Field(5, ge=5, le=10)
-    objects_per_scene: int = Field(12, ge=2, le=64)
-    p_other_room: float = Field(0.75, ge=0, le=1)
-    families: FamilyWeights = FamilyWeights()
-    tile_size: int = Field(8, ge=4, le=64)
-    view_size: int = Field(7, ge=3, le=11)  # the agent sees view_size x view_size cells ahead
-
-    @model_validator(mode="after")
-    def _odd_view(self) -> "BenchmarkConfig":
-        if self.view_size % 2 == 0:
-            raise ValueError(f"view_size must be odd (minigrid's egocentric view), got {self.view_size}")
-        return self
-    first_observation: Literal["panorama", "egocentric"] = "panorama"
-    # a benchmark change for realism, not a method change: each room's floor has a colour fixed by
-    # the scene seed, as AI2-THOR homes differ in their floors and walls (grey BabyAI rooms look
-    # alike across scenes); every method, RAP included, sees the same renders
-    room_colours: bool = False
+_Strict = Strict
 
 
 class RayConfig(_Strict):
@@ -93,23 +57,10 @@ class EpisodeConfig(_Strict):
     horizon_per_subtask: int = Field(40, ge=1, le=10_000)  # the step limit H of one sub-task
 
 
-class Ai2ThorConfig(_Strict):
-    """The ai2thor backend: a task file and the Controller's settings (see mart_dist/envs/ai2thor.py)."""
+class Ai2ThorConfig(ThorSettings):
+    """The ai2thor backend: a task file and the Controller's settings (see mart_dist/envs/ai2thor/)."""
 
     tasks_file: Path
-    width: int = Field(300, ge=64)
-    height: int = Field(300, ge=64)
-    grid_size: float = Field(0.25, gt=0)
-    rotate_step_degrees: int = Field(90, gt=0, le=180)
-    visibility_distance: float = Field(1.5, gt=0)
-    field_of_view: float = Field(90, gt=0, lt=180)
-    snap_to_grid: bool = True
-    platform: Literal["CloudRendering", "Linux64"] = "CloudRendering"  # Linux64 needs an X display
-    x_display: str | None = None
-    commit_id: str | None = None
-    local_executable_path: str | None = None
-    nav_distance: float = Field(1.0, gt=0)  # navigation success: visible within this many metres
-    start_timeout_s: float = Field(300.0, gt=0)
 
     def env_kwargs(self) -> dict:
         return self.model_dump(mode="json", exclude={"tasks_file"})
@@ -186,6 +137,10 @@ class AgentSettings(_Strict):
     def uses_mllm(self) -> bool:
         return self.policy == "mllm" or self.abstraction == "mllm"
 
+    def agent_settings(self) -> "AgentSettings":
+        """Just the agent's settings (a job config that extends them has more)."""
+        return AgentSettings(**{name: getattr(self, name) for name in AgentSettings.model_fields})
+
 
 class ReferenceEffectConfig(_Strict):
     """Job ``reference-effect``: explorer SR/steps with no, a same-scene and a misleading reference."""
@@ -219,17 +174,6 @@ class FaultConfig(_Strict):
     episode_timeout_s: float = Field(600.0, gt=0)
     max_attempts: int = Field(3, ge=1, le=100)  # per episode, the simulator restarted in between
     max_actor_deaths: int = Field(3, ge=1, le=100)  # per episode, before it is an infra_error
-
-
-class FaultInjection(_Strict):
-    """Deterministic simulator faults for tests and drills (see mart_dist.envs.faults)."""
-
-    crash_once: list[str] = []  # episode ids whose first attempt raises mid-episode
-    crash_always: list[str] = []  # episode ids whose every attempt raises
-    hang_once: list[str] = []  # episode ids whose first attempt hangs in step()
-    hang_s: float = Field(3600.0, gt=0)
-    kill_actor_once: list[str] = []  # episode ids whose first attempt kills the actor process
-    slow_step_s: float = Field(0.0, ge=0)  # added to every step (to interrupt jobs mid-way)
 
 
 class MlflowConfig(_Strict):
@@ -331,7 +275,7 @@ class DistributedConfig(_Strict):
     use_gpu: bool = False
     cpus_per_worker: float = Field(1.0, gt=0)
     strategy: Literal["ddp", "deepspeed"] = "ddp"
-    zero_stage: int = Field(2, ge=0, le=3)
+    zero_stage: int = Field(2, ge=0, le=2)  # ZeRO-3 would need parameter gathering for rank-0 validation and checkpoints
 
 
 class TrainRetrieverConfig(_Strict):
@@ -393,7 +337,7 @@ class SweepConfig(_Strict):
     experiments: list[Experiment] = Field(min_length=1)
 
 
-METHODS = ("PA", "LP", "SL", "RAP", "MART", "MART+Abstain", "Sim+FTM", "MART w/o Abstraction", "Oracle")
+METHODS = NAMES  # mart_dist.methods describes each
 # with_own: the paper's protocol, the test memory holds each test task's own expert trajectory;
 # novel_task: it does not (the scene's other tasks and other scenes' tasks remain)
 PROTOCOLS = ("with_own", "novel_task")

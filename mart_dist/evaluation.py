@@ -33,20 +33,18 @@ import numpy as np
 from tqdm import tqdm
 
 from . import schemas
-from .config import METHODS, AgentSettings, CollectConfig, EvaluateConfig
+from .config import EvaluateConfig
+from .methods import COMPARED, METHODS, PROPOSED
 from .metrics import paired_difference, per_task, summarise
-from .preferences import INFRA, sr_table
-from .records import Task, Trajectory
+from .preferences import sr_table
+from .records import EpisodeRecord, Task, Trajectory
 from .retrieval.data import start_observations
-from .retrieval.retrievers import Query, Ranking
-from .rollout.collect import estimate_plan, load_inputs, mllm_totals, run_plan
+from .retrieval.retrievers import Query
 from .rollout.plan import PlannedEpisode, episode_id, make_plan
+from .rollout.pool import RolloutPool, usage_totals
+from .rollout.spec import RolloutSpec
 from .seeds import stable_seed
 from .tracking import mlflow_run
-
-FULL_FORM = {"MART w/o Abstraction": "full"}  # methods that hand the agent the raw trajectory
-SAME_RANKING = {"MART w/o Abstraction": "MART"}  # methods that reuse another's retrieval
-COMPARED = ("RAP", "PA", "Oracle")  # MART - X, paired over tasks, in results.json's differences
 
 
 def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
@@ -54,24 +52,23 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
     out = Path(cfg.output_dir)
     params = cfg.model_dump(mode="json")
     with mlflow_run(cfg.mlflow, out.parent, params, default_name=f"evaluate-{out.parent.name}") as run:
-        manifest, tasks, memory = load_inputs(_collect_cfg(cfg, out / "probe"))
-        tasks = tasks[: cfg.max_tasks]
-        probe_rows, _ = run_plan(_collect_cfg(cfg, out / "probe"), manifest, tasks, memory, probe_plan(cfg, tasks, memory))
-        measured = [r for r in probe_rows if r["reference_id"] is not None]
+        pool = RolloutPool(rollout_spec(cfg))
+        tasks = pool.tasks[: cfg.max_tasks]
+        probe_rows, _ = pool.run(probe_plan(cfg, tasks, pool.memory), out / "probe", desc="probe")
+        measured = [r for r in probe_rows if r.reference_id is not None]
         probe_sr = sr_table(measured)
         schemas.write_table("sr", probe_sr, out / "probe" / "sr.parquet")
         rankings = retrieve(cfg, tasks, probe_sr, mean_steps(measured, cfg.episode.horizon_per_subtask), out)
         plan, assigned = rollout_plan(cfg, tasks, rankings)
-        rows, _ = run_plan(_collect_cfg(cfg, out / "rollouts"), manifest, tasks, memory, plan) if plan else ([], None)
-        by_id = {r["episode_id"]: r for r in [*probe_rows, *rows]}
-        n_sub = {t.task_id: len(t.subtasks) for t in tasks}
+        rows, _ = pool.run(plan, out / "rollouts") if plan else ([], None)
+        by_id = {r.episode_id: r for r in [*probe_rows, *rows]}
         horizon = cfg.episode.horizon_per_subtask
         episodes = {p: {m: [by_id[e] for e in ids if e in by_id] for m, ids in by_m.items()} for p, by_m in assigned.items()}
-        results = {p: {m: summarise(eps, n_sub, horizon) for m, eps in by_m.items()} for p, by_m in episodes.items()}
-        differences = {p: mart_differences(by_m, n_sub, horizon) for p, by_m in episodes.items()}
+        results = {p: {m: summarise(eps, horizon) for m, eps in by_m.items()} for p, by_m in episodes.items()}
+        differences = {p: mart_differences(by_m, horizon) for p, by_m in episodes.items()}
         corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
         save_results(results, differences, corr, out, untrained_base(cfg))
-        usage = mllm_totals([*probe_rows, *rows])
+        usage = usage_totals([*probe_rows, *rows])
         if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
             (out / "mllm_usage.json").write_text(json.dumps(usage, indent=2))
         if run is not None:
@@ -79,18 +76,23 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
     return results
 
 
-def mart_differences(episodes: dict[str, list[dict]], n_sub: dict[str, int], horizon: int) -> dict[str, dict]:
+def rollout_spec(cfg: EvaluateConfig) -> RolloutSpec:
+    return RolloutSpec(memory_dir=cfg.memory_dir, split=cfg.split, agent=cfg.agent_settings(), episode=cfg.episode,
+                       faults=cfg.faults, ray=cfg.ray)
+
+
+def mart_differences(episodes: dict[str, list[EpisodeRecord]], horizon: int) -> dict[str, dict]:
     """MART - X in SR per compared method X: mean difference and 95% paired task-bootstrap interval."""
-    if "MART" not in episodes:
+    if PROPOSED not in episodes:
         return {}
-    mart = per_task(episodes["MART"], n_sub, horizon)
+    mart = per_task(episodes[PROPOSED], horizon)
     out = {}
     for other in COMPARED:
         if other in episodes:
-            theirs = per_task(episodes[other], n_sub, horizon)
+            theirs = per_task(episodes[other], horizon)
             common = sorted(set(mart) & set(theirs))
             diff, lo, hi = paired_difference([mart[t]["sr"] for t in common], [theirs[t]["sr"] for t in common])
-            out[f"MART-{other}"] = {"diff": diff, "lo": lo, "hi": hi, "n_tasks": len(common)}
+            out[f"{PROPOSED}-{other}"] = {"diff": diff, "lo": lo, "hi": hi, "n_tasks": len(common)}
     return out
 
 
@@ -108,22 +110,13 @@ def untrained_base(cfg: EvaluateConfig) -> bool:
 def dry_run(cfg: EvaluateConfig) -> str:
     """What an MLLM evaluation would cost; runs and sends nothing. Retrieval has not run, so each
     method's rollouts are costed with the task's own memory trajectory as the retrieved reference."""
-    collect_cfg = _collect_cfg(cfg, Path(cfg.output_dir) / "probe")
-    manifest, tasks, memory = load_inputs(collect_cfg)
-    tasks = tasks[: cfg.max_tasks]
-    own = {t.task_id: t.traj_id for t in memory}
-    proxy = [_episode(cfg, t.task_id, own.get(t.task_id), r, FULL_FORM.get(m, "abstraction"))
-             for m in cfg.methods if m != "PA" for t in tasks for r in range(cfg.repeats)]  # fmt: skip
-    plan = probe_plan(cfg, tasks, memory) + proxy
-    return estimate_plan(collect_cfg, manifest, tasks, memory, plan).format(cfg.mllm.model)
-
-
-def _collect_cfg(cfg: EvaluateConfig, output_dir: Path) -> CollectConfig:
-    agent = {name: getattr(cfg, name) for name in AgentSettings.model_fields}
-    return CollectConfig(
-        memory_dir=cfg.memory_dir, output_dir=output_dir, split=cfg.split, plan=cfg.probe, episode=cfg.episode,
-        ray=cfg.ray, faults=cfg.faults, mlflow={"enabled": False}, **agent,
-    )  # fmt: skip
+    pool = RolloutPool(rollout_spec(cfg))
+    tasks = pool.tasks[: cfg.max_tasks]
+    own = {t.task_id: t.traj_id for t in pool.memory}
+    retrieving = [METHODS[m] for m in cfg.methods if METHODS[m].ranking]
+    proxy = [_episode(cfg, t.task_id, own.get(t.task_id), r, m.reference_form) for m in retrieving for t in tasks
+             for r in range(cfg.repeats)]
+    return pool.estimate(probe_plan(cfg, tasks, pool.memory) + proxy).format(cfg.mllm.model)
 
 
 def eval_seed(cfg: EvaluateConfig, task_id: str, repeat: int) -> int:
@@ -141,13 +134,12 @@ def probe_plan(cfg: EvaluateConfig, tasks: list[Task], memory: list[Trajectory])
     return measured + [_episode(cfg, t.task_id, None, r) for t in tasks for r in range(cfg.repeats)]
 
 
-def mean_steps(rows: list[dict], horizon: int) -> dict[tuple[str, str], float]:
+def mean_steps(rows: list[EpisodeRecord], horizon: int) -> dict[tuple[str, str], float]:
     """(task, reference) -> mean AS of its valid probe episodes (failures at the limit)."""
     acc: dict[tuple[str, str], list[float]] = {}
     for r in rows:
-        if r["status"] != INFRA:
-            limit = horizon * len(r["subtask_successes"])
-            acc.setdefault((r["task_id"], r["reference_id"]), []).append(r["steps"] if r["success"] else limit)
+        if r.valid:
+            acc.setdefault((r.task_id, r.reference_id), []).append(r.steps_or_limit(horizon))
     return {k: float(np.mean(v)) for k, v in acc.items()}
 
 
@@ -156,7 +148,7 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
     the inputs are the same. Every query is scored once over the whole memory; each protocol
     ranks its own candidates from those scores."""
     path, ident_path = out / "retrievals.parquet", out / "retrievals.json"
-    needed = sorted({SAME_RANKING.get(m, m) for m in cfg.methods if m != "PA"})
+    needed = sorted({METHODS[m].ranking for m in cfg.methods if METHODS[m].ranking})
     ident = {
         "version": 2, "scorer": str(Path(cfg.scorer_dir).resolve()), "scorer_mtime": _mtime(cfg.scorer_dir),
         "methods": needed, "protocols": cfg.protocols, "tasks": [t.task_id for t in tasks], "repeats": cfg.repeats,
@@ -215,13 +207,14 @@ def rollout_plan(cfg: EvaluateConfig, tasks: list[Task], rankings) -> tuple[list
     for protocol in cfg.protocols:  # config order, not the order rankings were read back in: the plan must not change
         by_method = rankings[protocol]
         for m in cfg.methods:
+            method = METHODS[m]
             for task in tasks:
                 for r in range(cfg.repeats):
-                    ranking = by_method[SAME_RANKING.get(m, m)][(task.task_id, r)] if m != "PA" else [(None, 0.0)]
+                    ranking = by_method[method.ranking][(task.task_id, r)] if method.ranking else [(None, 0.0)]
                     if not ranking:
                         continue  # e.g. the Oracle for a task the probe could not measure
                     ref = ranking[0][0]
-                    ep = _episode(cfg, task.task_id, ref, r, FULL_FORM.get(m, "abstraction") if ref else "abstraction")
+                    ep = _episode(cfg, task.task_id, ref, r, method.reference_form if ref else "abstraction")
                     assigned[protocol][m].append(ep.episode_id)
                     if ref is not None:
                         plan.setdefault(ep.episode_id, ep)
@@ -235,7 +228,7 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(m, label) for m, label in (("RAP", "embedding similarity (RAP)"), ("MART", "MART score")) if m in rankings]
+    panels = [(m, label) for m, label in (("RAP", "embedding similarity (RAP)"), (PROPOSED, "MART score")) if m in rankings]
     corr: dict[str, float] = {}
     if not panels:
         return corr
@@ -282,7 +275,7 @@ def save_results(results: dict[str, dict[str, dict]], differences: dict, corr: d
 
 def method_label(method: str, untrained: bool) -> str:
     """LP and SL read the base model's LM head: say so where that base is the random local one."""
-    return f"{method} (untrained base)" if untrained and method in ("LP", "SL") else method
+    return f"{method} (untrained base)" if untrained and METHODS[method].lm_head else method
 
 
 def format_results(results: dict[str, dict], differences: dict | None = None, untrained: bool = False) -> str:
@@ -314,7 +307,7 @@ def _plot_sr(results: dict[str, dict[str, dict]], path: Path) -> None:
         methods = [m for m in METHODS if m in by_m]
         sr = np.array([by_m[m]["sr"] for m in methods])
         err = np.array([[by_m[m]["sr"] - by_m[m]["sr_lo"] for m in methods], [by_m[m]["sr_hi"] - by_m[m]["sr"] for m in methods]])
-        colours = ["tab:green" if m.startswith("MART") else "tab:grey" if m in ("PA", "Oracle") else "tab:blue" for m in methods]
+        colours = [{"ours": "tab:green", "bound": "tab:grey", "baseline": "tab:blue"}[METHODS[m].role] for m in methods]
         ax.bar(methods, np.nan_to_num(sr), yerr=np.nan_to_num(err), capsize=4, color=colours)
         ax.set_ylabel("SR (95% task bootstrap)")
         ax.set_ylim(0, 1)

@@ -20,11 +20,10 @@ from . import schemas
 from .abstraction import MilestoneAbstractor, compression
 from .config import BenchmarkConfig, BuildMemoryConfig
 from .envs import make_env
-from .envs.babyai_benchmark import generate_benchmark, instruction_overlap
-from .envs.base import SimulatorUnavailable
-from .errors import JobFailed
+from .envs.babyai.benchmark import generate_benchmark, instruction_overlap
+from .envs.capabilities import expert_planner
+from .errors import PlannerGaveUp, SimulatorError, SimulatorUnavailable
 from .images import encode_png
-from .planners import expert_rollout
 from .ray_runtime import actor_count, actor_options, init_ray
 from .records import Step, Task, Trajectory
 from .seeds import stable_seed
@@ -42,7 +41,7 @@ class PlannerWorker:
 
     def __init__(self, env_name: str, kwargs: dict, max_steps: int, store_images: bool):
         self.env = make_env(env_name, **kwargs)
-        self.rollout, self.source = expert_rollout(env_name)
+        self.rollout, self.source = expert_planner(env_name)
         self.max_steps, self.store_images = max_steps, store_images
         self.abstractor = MilestoneAbstractor()
 
@@ -51,9 +50,7 @@ class PlannerWorker:
             observations, actions, success = self.rollout(
                 self.env, task, stable_seed(task.task_id, "expert"), self.max_steps
             )
-        except SimulatorUnavailable:
-            raise  # a setup problem, not this task's: the job stops with its message
-        except Exception as e:  # noqa: BLE001 - reported per task, counted as dropped
+        except (PlannerGaveUp, SimulatorError) as e:  # reported per task, counted as dropped; anything else is a bug
             return task.task_id, None, f"{type(e).__name__}: {e}"
         if not success:
             return task.task_id, None, f"planner did not finish within {self.max_steps} steps"
@@ -98,7 +95,7 @@ class SplitSummary:
 def backend(cfg: BuildMemoryConfig) -> tuple[str, dict, dict[str, list[Task]]]:
     """(env name, env kwargs, tasks per split) of the configured backend."""
     if cfg.env == "ai2thor":
-        from .envs.ai2thor_tasks import load_tasks
+        from .envs.ai2thor.tasks import load_tasks
 
         tasks = load_tasks(cfg.ai2thor.tasks_file)
         return "ai2thor", cfg.ai2thor.env_kwargs(), {s: [t for t in tasks if t.split == s] for s in SPLITS}
@@ -153,8 +150,8 @@ def _collect(cfg: BuildMemoryConfig, env_name: str, kwargs: dict, tasks: list[Ta
             bar.update(1)
             bar.set_postfix(solved=len(results), dropped=len(errors), refresh=False)
     except ray.exceptions.RayTaskError as e:
-        if isinstance(e.cause, SimulatorUnavailable):
-            raise JobFailed(f"{env_name}: {e.cause}") from None
+        if isinstance(e.cause, SimulatorUnavailable):  # a setup problem: its message says what to do
+            raise type(e.cause)(f"{env_name}: {e.cause}") from None
         raise
     finally:
         bar.close()

@@ -19,24 +19,19 @@ from collections import defaultdict
 
 import numpy as np
 
-from .preferences import INFRA
+from .records import EpisodeRecord
 
 METRICS = ("sr", "sr_sub", "as", "as_sub")
 
 
-def episode_metrics(row: dict, n_subtasks: int, horizon: int) -> dict[str, float]:
-    done = list(row["subtask_successes"])
-    per_sub = row.get("subtask_steps")
+def episode_metrics(row: EpisodeRecord, horizon: int) -> dict[str, float]:
+    done, n = list(row.subtask_successes), row.n_subtasks
+    per_sub = row.subtask_steps
     as_sub = float("nan")
     if per_sub is not None:
-        spent = [per_sub[k] if k < len(per_sub) and done[k] else horizon for k in range(n_subtasks)]
+        spent = [per_sub[k] if k < len(per_sub) and done[k] else horizon for k in range(n)]
         as_sub = float(np.mean(spent))
-    return {
-        "sr": float(row["success"]),
-        "sr_sub": sum(done) / n_subtasks,
-        "as": float(row["steps"] if row["success"] else horizon * n_subtasks),
-        "as_sub": as_sub,
-    }
+    return {"sr": float(row.success), "sr_sub": sum(done) / n, "as": float(row.steps_or_limit(horizon)), "as_sub": as_sub}
 
 
 def bootstrap_mean(values, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
@@ -49,24 +44,24 @@ def bootstrap_mean(values, resamples: int = 2000, seed: int = 0) -> tuple[float,
     return float(v.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
-def per_task(rows: list[dict], n_subtasks: dict[str, int], horizon: int) -> dict[str, dict[str, float]]:
+def per_task(rows: list[EpisodeRecord], horizon: int) -> dict[str, dict[str, float]]:
     """Task id -> mean of each metric over the task's valid episodes."""
     by_task: dict[str, list[dict]] = defaultdict(list)
     for r in rows:
-        if r["status"] != INFRA:
-            by_task[r["task_id"]].append(episode_metrics(r, n_subtasks[r["task_id"]], horizon))
+        if r.valid:
+            by_task[r.task_id].append(episode_metrics(r, horizon))
     return {t: {m: float(np.mean([e[m] for e in eps])) for m in METRICS} for t, eps in sorted(by_task.items())}
 
 
-def summarise(rows: list[dict], n_subtasks: dict[str, int], horizon: int) -> dict[str, float]:
+def summarise(rows: list[EpisodeRecord], horizon: int) -> dict[str, float]:
     """``{sr, sr_lo, sr_hi, sr_sub, ..., n_tasks, n_episodes, infra_errors}`` for one method."""
-    tasks = per_task(rows, n_subtasks, horizon)
+    tasks = per_task(rows, horizon)
     out: dict[str, float] = {}
     for m in METRICS:
         out[m], out[f"{m}_lo"], out[f"{m}_hi"] = bootstrap_mean(t[m] for t in tasks.values())
     out["n_tasks"] = len(tasks)
-    out["n_episodes"] = sum(r["status"] != INFRA for r in rows)
-    out["infra_errors"] = sum(r["status"] == INFRA for r in rows)
+    out["n_episodes"] = sum(r.valid for r in rows)
+    out["infra_errors"] = sum(not r.valid for r in rows)
     return out
 
 

@@ -33,6 +33,7 @@ from . import storage
 from .config import (
     BuildMemoryConfig,
     CollectConfig,
+    ConfigError,
     EvaluateConfig,
     MlflowConfig,
     PretrainConfig,
@@ -41,6 +42,7 @@ from .config import (
     _describe,
     _Strict,
 )
+from .errors import InputError
 
 MARKER = "pipeline.json"
 STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
@@ -106,11 +108,11 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
             given = {**given, **pretrained}
         clash = sorted(set(given) & {k for k in paths if k.endswith("_dir")})
         if clash:
-            raise ValueError(f"{section}: {clash} derive from output_dir and cannot be set here")
+            raise ConfigError(f"{section}: {clash} derive from output_dir and cannot be set here")
         try:
             built[stage] = cls.model_validate({**paths, **given})
         except ValidationError as e:
-            raise ValueError(f"section '{section}':\n{_describe(e)}") from None
+            raise ConfigError(f"section '{section}':\n{_describe(e)}") from None
     return _with_rounds(cfg, built)
 
 
@@ -179,7 +181,7 @@ def _remove(out: Path) -> None:
     if not out.exists():
         return
     if not (out / MARKER).exists() and any(out.iterdir()):
-        raise ValueError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
+        raise InputError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
     shutil.rmtree(out)
 
 

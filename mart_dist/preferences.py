@@ -12,18 +12,18 @@ from collections import defaultdict
 from itertools import combinations
 from typing import Any, Iterable
 
-INFRA = "infra_error"
+from .records import EpisodeRecord
 
 
-def sr_table(episodes: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+def sr_table(episodes: Iterable[EpisodeRecord]) -> list[dict[str, Any]]:
     acc: dict[tuple[str, str | None], list[int]] = defaultdict(lambda: [0, 0, 0])
     for e in episodes:
-        a = acc[(e["task_id"], e["reference_id"])]
-        if e["status"] == INFRA:
-            a[2] += 1
-        else:
+        a = acc[(e.task_id, e.reference_id)]
+        if e.valid:
             a[0] += 1
-            a[1] += bool(e["success"])
+            a[1] += bool(e.success)
+        else:
+            a[2] += 1
     rows = []
     for (task_id, ref), (n, s, infra) in sorted(acc.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
         rows.append(

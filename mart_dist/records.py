@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field, fields
+from enum import Enum
 from functools import lru_cache
 from typing import Any
 
@@ -85,10 +86,82 @@ class Trajectory:
         return [s.action for s in self.steps[:-1]]
 
 
+class EpisodeStatus(str, Enum):
+    SUCCESS = "success"
+    FAILURE = "failure"
+    INFRA_ERROR = "infra_error"  # no outcome: never a task failure, excluded from every rate
+
+
+@dataclass
+class MllmUsage:
+    """An episode's share of its actor's MLLM requests and tokens (all attempts), and the success
+    judge's calls and disagreements with the verifier (said done / not done against it)."""
+
+    requests: int = 0
+    retries: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    judge_calls: int = 0
+    judge_false_positives: int = 0
+    judge_false_negatives: int = 0
+
+
+@dataclass
+class EpisodeRecord:
+    """One rollout episode; the ``episodes`` Parquet table has exactly these columns, in order."""
+
+    episode_id: str
+    task_id: str
+    subtask_index: int | None  # None: the whole task, sub-tasks in order
+    reference_id: str | None  # None: no reference (the plain agent)
+    repeat: int
+    seed: int
+    status: EpisodeStatus
+    success: bool
+    subtask_successes: list[bool]
+    steps: int
+    subtask_steps: list[int] | None  # steps spent on each sub-task reached
+    actions: list[str]
+    feedback: list[str]
+    start_image: bytes | None  # PNG of the first observation (the retriever's o_1)
+    images: list[bytes] | None  # PNG per observation, behind a flag
+    policy: str
+    env: str
+    attempts: int
+    error: str | None
+    wall_time_s: float
+    worker_id: str
+    mllm: MllmUsage | None = None  # None for a policy that asks no model
+
+    @property
+    def valid(self) -> bool:
+        """Has an outcome (not an infrastructure error)."""
+        return self.status is not EpisodeStatus.INFRA_ERROR
+
+    @property
+    def n_subtasks(self) -> int:
+        return len(self.subtask_successes)
+
+    def steps_or_limit(self, horizon: int) -> int:
+        """AS's rule: the steps taken if the task succeeded, else the limit n * H (paper 4.1)."""
+        return self.steps if self.success else horizon * self.n_subtasks
+
+    @classmethod
+    def no_outcome(cls, episode_id: str, task_id: str, reference_id: str | None, repeat: int, seed: int,
+                   n_subtasks: int, error: str, attempts: int, policy: str, env: str, worker_id: str,
+                   wall_time_s: float = 0.0, mllm: MllmUsage | None = None) -> "EpisodeRecord":
+        """An ``infra_error`` episode: no steps, no success, the errors of its attempts."""
+        return cls(episode_id, task_id, None, reference_id, repeat, seed, EpisodeStatus.INFRA_ERROR, False,
+                   [False] * n_subtasks, 0, [], [], [], None, None, policy, env, attempts, error, wall_time_s,
+                   worker_id, mllm)
+
+
 def to_row(record: Any) -> dict[str, Any]:
     row = asdict(record)
     if isinstance(record, Trajectory):
         row["n_steps"] = record.n_steps
+    if isinstance(record, EpisodeRecord):
+        row["status"] = record.status.value
     return row
 
 
@@ -98,4 +171,7 @@ def from_row(cls: type, row: dict[str, Any]) -> Any:
     if cls is Trajectory:
         kwargs["steps"] = [Step(**s) for s in row["steps"]]
         kwargs["abstraction"] = [Milestone(**m) for m in row["abstraction"]]
+    if cls is EpisodeRecord:
+        kwargs["status"] = EpisodeStatus(row["status"])
+        kwargs["mllm"] = MllmUsage(**row["mllm"]) if row.get("mllm") else None
     return cls(**kwargs)

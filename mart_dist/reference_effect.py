@@ -4,7 +4,8 @@ reference and the most similar-sounding reference from another scene (paper Fig.
 (b) "best same-scene": among trajectories of the task's own scene whose abstraction for this
 task shows a target, the one that sees it earliest (chosen a priori, not by measured SR).
 (c) "similar text, other scene": the other-scene trajectory whose instruction is most similar
-(difflib ratio; ties by traj_id). AS counts failed episodes at the step limit, as the paper does.
+(difflib ratio; ties by traj_id). The figures are the paper's metrics (:mod:`mart_dist.metrics`):
+means over tasks of per-task means, AS counting failed episodes at the step limit.
 """
 from __future__ import annotations
 
@@ -13,15 +14,14 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 from .abstraction import MilestoneAbstractor
-from .config import CollectConfig, ReferenceEffectConfig
-from .metrics import bootstrap_mean
-from .preferences import INFRA
-from .records import Task, Trajectory
-from .rollout.collect import load_inputs, run_plan
+from .config import AgentSettings, ReferenceEffectConfig
+from .metrics import bootstrap_mean, per_task, summarise
+from .records import EpisodeRecord, Task, Trajectory
 from .rollout.plan import PlannedEpisode, episode_id
+from .rollout.pool import RolloutPool
+from .rollout.spec import RolloutSpec
 from .seeds import stable_seed
 
 CONDITIONS = ("no reference", "same scene (best)", "similar text, other scene")
@@ -67,16 +67,13 @@ def output_dir(cfg: ReferenceEffectConfig) -> Path:
 
 
 def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
-    """Runs on the collection's rollout actors (same fault handling; episodes kept on disk)."""
-    out = output_dir(cfg)
-    run_cfg = CollectConfig(
-        memory_dir=cfg.memory_dir, output_dir=out, split=cfg.split, episode=cfg.episode,
-        explorer=cfg.explorer, ray=cfg.ray, mlflow={"enabled": False},
-    )  # fmt: skip
-    manifest, tasks, memory = load_inputs(run_cfg)
+    """Runs on the rollout service (same fault handling; episodes kept on disk)."""
+    spec = RolloutSpec(memory_dir=cfg.memory_dir, split=cfg.split, agent=AgentSettings(explorer=cfg.explorer),
+                       episode=cfg.episode, ray=cfg.ray)
+    pool = RolloutPool(spec)
     plan, condition_of = [], {}
-    for task in tasks[: cfg.max_tasks]:
-        refs = (None, same_scene_reference(task, memory), similar_text_reference(task, memory))
+    for task in pool.tasks[: cfg.max_tasks]:
+        refs = (None, same_scene_reference(task, pool.memory), similar_text_reference(task, pool.memory))
         for condition, traj in zip(CONDITIONS, refs):
             if condition != CONDITIONS[0] and traj is None:
                 continue
@@ -85,31 +82,18 @@ def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
                 ep = PlannedEpisode(episode_id(task.task_id, traj and traj.traj_id, r, seed), task.task_id, traj and traj.traj_id, r, seed)
                 plan.append(ep)
                 condition_of[ep.episode_id] = condition
-    rows, _ = run_plan(run_cfg, manifest, tasks, memory, plan)
-    n_sub = {t.task_id: len(t.subtasks) for t in tasks}
-    limit = cfg.episode.horizon_per_subtask
-    outcomes: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
+    rows, _ = pool.run(plan, output_dir(cfg))
+    outcomes: dict[str, list[EpisodeRecord]] = {c: [] for c in CONDITIONS}
     for row in rows:
-        if row["status"] == INFRA:  # never a task failure
-            continue
-        steps = row["steps"] if row["success"] else limit * n_sub[row["task_id"]]
-        outcomes[condition_of[row["episode_id"]]].append(dict(row, steps=steps))
-    return [_summarise(c, outcomes[c]) for c in CONDITIONS if outcomes[c]]
+        outcomes[condition_of[row.episode_id]].append(row)
+    horizon = cfg.episode.horizon_per_subtask
+    return [_summarise(c, outcomes[c], horizon) for c in CONDITIONS if any(r.valid for r in outcomes[c])]
 
 
-def _summarise(condition: str, rows: list[dict]) -> ConditionResult:
-    subs = [s for r in rows for s in r["subtask_successes"]]
-    by_task: dict[str, list[bool]] = {}
-    for r in rows:
-        by_task.setdefault(r["task_id"], []).append(r["success"])
-    return ConditionResult(
-        condition,
-        len(rows),
-        float(np.mean([r["success"] for r in rows])),
-        float(np.mean([r["steps"] for r in rows])),
-        float(np.mean(subs)),
-        {t: float(np.mean(v)) for t, v in sorted(by_task.items())},
-    )
+def _summarise(condition: str, rows: list[EpisodeRecord], horizon: int) -> ConditionResult:
+    s = summarise(rows, horizon)  # infra errors excluded, never task failures
+    tasks = per_task(rows, horizon)
+    return ConditionResult(condition, int(s["n_episodes"]), s["sr"], s["as"], s["sr_sub"], {t: m["sr"] for t, m in tasks.items()})
 
 
 def save_results(results: list[ConditionResult], out_dir: Path) -> Path:

@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .records import from_row, to_row
+from .errors import InputError
 from .storage import atomic_path
 
 # Per episode: requests sent (retries included), tokens, and the success judge's calls and its
@@ -28,7 +29,7 @@ _META_TABLE = b"mart_dist.table"
 _META_VERSION = b"mart_dist.version"
 
 
-class SchemaError(ValueError):
+class SchemaError(InputError):
     """A file that is not a readable, current mart-dist table of the expected kind."""
 
 

@@ -16,12 +16,14 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.fs as pafs
 
+from .errors import InputError
+
 
 def _resolve(uri: str) -> tuple[pafs.FileSystem, str]:
     try:
         return pafs.FileSystem.from_uri(uri)
     except (pa.ArrowInvalid, ValueError, OSError) as e:
-        raise ValueError(f"storage_uri {uri!r}: not a filesystem URI pyarrow can open ({e})") from None
+        raise InputError(f"storage_uri {uri!r}: not a filesystem URI pyarrow can open ({e})") from None
 
 
 def exists(uri: str, relative: str = "") -> bool:

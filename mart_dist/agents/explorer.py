@@ -9,24 +9,18 @@ another scene sends it to a place where the target is not; that is what makes re
 """
 from __future__ import annotations
 
-import re
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..envs.base import DOOR_CLOSED, DOOR_OPEN, FLOOR, Observation
+from ..config import ExplorerConfig
+from ..envs.base import Observation
+from ..envs.capabilities import Capabilities
+from ..errors import InputError
 from .base import Decision, Reference, Turn
 
 _DIRS = ((1, 0), (0, 1), (-1, 0), (0, -1))  # east, south, west, north (minigrid's order)
-_OBJ = r"(?:the )?([a-z]+ (?:ball|box|key|door))"
-_GRAMMAR = [
-    (re.compile(rf"^go to {_OBJ}$"), "goto"),
-    (re.compile(rf"^where is {_OBJ}\??$"), "goto"),
-    (re.compile(rf"^pick up {_OBJ}$"), "pickup"),
-    (re.compile(rf"^open {_OBJ}$"), "open"),
-    (re.compile(rf"^put {_OBJ} next to {_OBJ}$"), "put_next"),
-]
 
 
 @dataclass(frozen=True)
@@ -36,13 +30,15 @@ class Goal:
     fixed: str | None = None
 
 
-def parse_instruction(text: str) -> Goal:
+def parse_instruction(text: str, caps: Capabilities) -> Goal:
+    """The goal the backend's instruction grammar reads in ``text``; a text it cannot read is a
+    bug (config validation keeps the explorer to backends whose grammar covers their tasks)."""
     t = text.strip().lower().rstrip(".")
-    for pattern, kind in _GRAMMAR:
+    for pattern, kind in caps.instruction_grammar:
         m = pattern.match(t)
         if m:
             return Goal(kind, *m.groups())
-    raise ValueError(f"the explorer cannot read the instruction {text!r}")
+    raise ValueError(f"the explorer cannot read the instruction {text!r} with the {caps.backend} grammar")
 
 
 def _name(object_id: str) -> str:
@@ -52,19 +48,15 @@ def _name(object_id: str) -> str:
 class ReferenceFollowingExplorer:
     name = "explorer"
 
-    def __init__(
-        self,
-        epsilon: float = 0.05,
-        frontier_noise: float = 1.5,
-        anchor_weight: float = 1.0,
-        scan_steps: int = 3,
-        follow_reference: bool = True,
-    ):
-        self.scan_steps = scan_steps
-        self.epsilon = epsilon
-        self.anchor_weight = anchor_weight
-        self.frontier_noise = frontier_noise
-        self.follow_reference = follow_reference
+    def __init__(self, settings: ExplorerConfig, caps: Capabilities):
+        if caps.grid_cells is None or not caps.instruction_grammar:
+            raise InputError(f"the explorer needs a grid map and an instruction grammar; backend '{caps.backend}' has neither")
+        self.caps, self.cells_code = caps, caps.grid_cells
+        self.scan_steps = settings.scan_steps
+        self.epsilon = settings.epsilon
+        self.anchor_weight = settings.anchor_weight
+        self.frontier_noise = settings.frontier_noise
+        self.follow_reference = settings.follow_reference
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -81,7 +73,7 @@ class ReferenceFollowingExplorer:
     def act(self, instruction: str, observation: Observation, history: list[Turn], reference: Reference | None) -> Decision:
         meta = observation.metadata
         self._update_map(meta)
-        goal = parse_instruction(instruction)
+        goal = parse_instruction(instruction, self.caps)
         pose = (meta["agent"]["x"], meta["agent"]["y"], meta["agent"]["dir"])
         carrying = meta.get("carrying")
         placing = goal.kind == "put_next" and carrying is not None and _name(carrying) == goal.target
@@ -123,7 +115,8 @@ class ReferenceFollowingExplorer:
         return 0 <= cell[0] < self.extent[0] and 0 <= cell[1] < self.extent[1]
 
     def _passable(self, cell: tuple[int, int]) -> bool:
-        return self.cells.get(cell) in (FLOOR, DOOR_OPEN, DOOR_CLOSED)
+        c = self.cells_code
+        return self.cells.get(cell) in (c.floor, c.door_open, c.door_closed)
 
     # -- reference hints --------------------------------------------------------------------
     def _update_hints(self, sought: str, reference: Reference | None, instruction: str) -> None:
@@ -187,7 +180,7 @@ class ReferenceFollowingExplorer:
         want = _DIRS.index((cell[0] - x, cell[1] - y))
         if want != d:
             return Decision("RotateRight_90" if (want - d) % 4 in (1, 2) else "RotateLeft_90", why)
-        if self.cells.get(cell) == DOOR_CLOSED:
+        if self.cells.get(cell) == self.cells_code.door_closed:
             door = next((k for k, p in self.objects.items() if p == cell), None)
             if door:
                 return Decision(f"Open {door}", why)
@@ -197,7 +190,7 @@ class ReferenceFollowingExplorer:
         """Stand next to ``cell``: walk to a neighbour, face it, then ``act`` (None: facing is enough)."""
         x, y, d = pose
         stands = {(cell[0] + dx, cell[1] + dy) for dx, dy in _DIRS}
-        stands = {s for s in stands if self.cells.get(s) in (FLOOR, DOOR_OPEN) or s == (x, y)}
+        stands = {s for s in stands if self.cells.get(s) in (self.cells_code.floor, self.cells_code.door_open) or s == (x, y)}
         if (x, y) in stands:
             front = (x + _DIRS[d][0], y + _DIRS[d][1])
             if front == cell:
@@ -216,14 +209,14 @@ class ReferenceFollowingExplorer:
         if goal.kind in ("pickup", "put_next"):
             return self._face(pose, pos, f"Take {target_id}", why)
         if goal.kind == "open":
-            is_open = self.cells.get(pos) == DOOR_OPEN
+            is_open = self.cells.get(pos) == self.cells_code.door_open
             return self._face(pose, pos, f"{'Close' if is_open else 'Open'} {target_id}", why)
         return self._face(pose, pos, None, why)
 
     def _put_down(self, pose, carrying: str) -> Decision:
         x, y, d = pose
         front = (x + _DIRS[d][0], y + _DIRS[d][1])
-        if self.cells.get(front) == FLOOR and front not in self.objects.values():
+        if self.cells.get(front) == self.cells_code.floor and front not in self.objects.values():
             return Decision(f"Put {carrying}", "hands must be free")
         return Decision("RotateLeft_90", "looking for a free cell to put down")
 
@@ -235,7 +228,7 @@ class ReferenceFollowingExplorer:
         occupied = set(self.objects.values())
         spots = [
             (fx + dx, fy + dy) for dx, dy in _DIRS
-            if self.cells.get((fx + dx, fy + dy)) == FLOOR and (fx + dx, fy + dy) not in occupied
+            if self.cells.get((fx + dx, fy + dy)) == self.cells_code.floor and (fx + dx, fy + dy) not in occupied
         ]
         x, y, d = pose
         front = (x + _DIRS[d][0], y + _DIRS[d][1])
@@ -255,7 +248,7 @@ class ReferenceFollowingExplorer:
             return self._toward(pose, path[1], f"the reference saw the target near {h}")
         frontier = {
             c for c, code in self.cells.items()
-            if code in (FLOOR, DOOR_OPEN, DOOR_CLOSED)
+            if code in (self.cells_code.floor, self.cells_code.door_open, self.cells_code.door_closed)
             and any((c[0] + dx, c[1] + dy) not in self.cells for dx, dy in _DIRS)
         }
         frontier.discard((x, y))

@@ -23,7 +23,7 @@ from ..abstraction import milestone_at
 from ..records import Milestone, Task, Trajectory
 from .base import evenly
 from ..storage import atomic_path
-from .mllm_client import MllmClient, MllmUnavailable, user_message
+from .mllm import ChatClient, MllmUnavailable, user_message
 from .mllm_policy import prompt
 
 _ITEM = re.compile(r"^\s*\**\s*(\d+)\s*[.)]\s*(.+?)\s*$", re.MULTILINE)
@@ -75,7 +75,7 @@ class MllmAbstractor:
 
     name = "mllm"
 
-    def __init__(self, client: MllmClient, model: str, cache_dir: Path | None = None, attempts: int = ATTEMPTS, max_images: int | None = None):
+    def __init__(self, client: ChatClient, model: str, cache_dir: Path | None = None, attempts: int = ATTEMPTS, max_images: int | None = None):
         self.client, self.model, self.attempts, self.max_images = client, model, attempts, max_images
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._memo: dict[str, list[Milestone]] = {}

@@ -14,7 +14,7 @@ from functools import cache
 from pathlib import Path
 
 from .base import Decision, Reference, Turn
-from .mllm_client import MllmClient, action_from_answer, user_message
+from .mllm import ChatClient, action_from_answer, user_message
 
 PROMPT_DIR = Path(__file__).parent / "prompts"
 NO_ACTION = "<no action>"
@@ -48,7 +48,7 @@ def planning_images(observation, prev: Turn | None, reference: Reference | None)
 class MllmPolicy:
     name = "mllm"
 
-    def __init__(self, client: MllmClient, action_templates: list[str]):
+    def __init__(self, client: ChatClient, action_templates: list[str]):
         self.client, self.actions = client, action_templates
 
     def reset(self, seed: int) -> None:

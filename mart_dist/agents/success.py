@@ -12,7 +12,7 @@ import json
 import re
 
 from ..envs.base import Observation
-from .mllm_client import MllmClient, user_message
+from .mllm import ChatClient, user_message
 from .mllm_policy import prompt
 
 # The verifier's progress must not reach the judge; grid cells are a map, far too long for a prompt.
@@ -49,7 +49,7 @@ class MllmSuccessDetector:
     """:class:`~mart_dist.agents.base.SuccessDetector` over an MLLM; an answer without a verdict
     counts as not done (and in ``unparsable``), so the agent keeps working on the sub-task."""
 
-    def __init__(self, client: MllmClient):
+    def __init__(self, client: ChatClient):
         self.client, self.unparsable = client, 0
 
     def __call__(self, instruction: str, observation: Observation) -> bool:

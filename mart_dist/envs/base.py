@@ -6,12 +6,14 @@ Every backend takes ``announce_subtasks`` (default true): whether the feedback s
 complete." when the verifier counts one. An agent that judges success itself runs without it,
 or its judge would only be reading the verifier.
 Actions are text in the paper's style (``MoveAhead``, ``Take red ball 1``); an unparsable or
-impossible action is a failed step with a feedback message, never an exception. Exceptions
-from ``reset``/``step`` therefore mean the simulator itself broke (an infrastructure error).
+impossible action is a failed step with a feedback message, never an exception. A backend
+raises :class:`~mart_dist.errors.SimulatorError` when its simulator broke (crashed, hung, lost
+its connection) and :class:`~mart_dist.errors.SimulatorUnavailable` when it cannot start on this
+machine at all; any other exception is a bug. What each backend can do is in its
+``capabilities`` module (:mod:`mart_dist.envs.capabilities`).
 """
 from __future__ import annotations
 
-import importlib
 import json
 import re
 from dataclasses import dataclass, field
@@ -20,11 +22,10 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from ..records import Task
+from ..errors import SimulatorError, SimulatorUnavailable
+from .capabilities import capabilities, load
 
-
-# Cell codes of ``metadata['cells']`` for grid-world backends: what a map-building policy
-# needs, without simulator types.
-FLOOR, WALL, DOOR_CLOSED, DOOR_OPEN, OBJECT = range(5)
+__all__ = ["Environment", "Observation", "SimulatorError", "SimulatorUnavailable", "StepInfo", "make_env", "match_action"]
 
 
 def match_action(text: str, patterns: list[tuple[re.Pattern, str]]) -> tuple[str, tuple[str, ...]] | None:
@@ -37,11 +38,6 @@ def match_action(text: str, patterns: list[tuple[re.Pattern, str]]) -> tuple[str
         if m:
             return verb, tuple(g for g in m.groups() if g is not None)
     return None
-
-
-class SimulatorUnavailable(RuntimeError):
-    """The simulator cannot start on this machine at all (no build, no display): a setup problem
-    that retries cannot fix, so jobs stop with this message instead of recording infra errors."""
 
 
 @dataclass
@@ -77,17 +73,6 @@ class Environment(Protocol):
     def close(self) -> None: ...
 
 
-# Backends register lazily so that importing this module never imports a simulator.
-_BACKENDS = {
-    "babyai": "mart_dist.envs.babyai:BabyAIEnv",
-    "ai2thor": "mart_dist.envs.ai2thor:ThorEnv",
-}
-
-
 def make_env(name: str, **kwargs: Any) -> Environment:
-    try:
-        target = _BACKENDS[name]
-    except KeyError:
-        raise ValueError(f"unknown environment backend '{name}'; known: {sorted(_BACKENDS)}") from None
-    module, cls = target.split(":")
-    return getattr(importlib.import_module(module), cls)(**kwargs)
+    """A fresh environment of backend ``name`` (the simulator is imported here, lazily)."""
+    return load(capabilities(name).env)(**kwargs)

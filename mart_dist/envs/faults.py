@@ -1,45 +1,70 @@
 """Deterministic simulator faults, for tests and failure drills (not a simulator).
 
 ``FaultInjectingEnv`` wraps a real backend and, for the episode ids named in a
-:class:`~mart_dist.config.FaultInjection`, raises mid-episode, hangs inside ``step`` or kills
-the whole actor process, on the first attempt only or on every attempt. It stands in for what
-cannot be provoked on demand here: a Unity build that crashes, hangs or segfaults.
+:class:`FaultInjection`, raises mid-episode, hangs inside ``step`` or kills the whole actor
+process, on the first attempt only or on every attempt. It stands in for what cannot be
+provoked on demand here: a Unity build that crashes, hangs or segfaults. Which episode and
+attempt is running it reads from an :class:`Attempt` that the rollout actor keeps current.
 """
 from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 
-from ..config import FaultInjection
+from pydantic import Field
+
+from ..errors import SimulatorError
 from ..records import Task
+from ..strict import Strict
 from .base import Environment, Observation, StepInfo
 
 
-class InjectedCrash(RuntimeError):
+class FaultInjection(Strict):
+    """Deterministic simulator faults for tests and drills."""
+
+    crash_once: list[str] = []  # episode ids whose first attempt raises mid-episode
+    crash_always: list[str] = []  # episode ids whose every attempt raises
+    hang_once: list[str] = []  # episode ids whose first attempt hangs in step()
+    hang_s: float = Field(3600.0, gt=0)
+    kill_actor_once: list[str] = []  # episode ids whose first attempt kills the actor process
+    slow_step_s: float = Field(0.0, ge=0)  # added to every step (to interrupt jobs mid-way)
+
+
+@dataclass
+class Attempt:
+    """The attempt a rollout actor is running: its episode, attempt number (from 1) and how many
+    actors that episode has killed before."""
+
+    episode_id: str = ""
+    number: int = 1
+    actor_deaths: int = 0
+
+
+class InjectedCrash(SimulatorError):
     """The simulator 'crashed' (injected)."""
 
 
 class FaultInjectingEnv:
-    def __init__(self, inner: Environment, faults: FaultInjection):
-        self.inner, self.faults = inner, faults
+    def __init__(self, inner: Environment, faults: FaultInjection, attempt: Attempt):
+        self.inner, self.faults, self.attempt = inner, faults, attempt
         self.name = inner.name
         self._mode: str | None = None
         self._steps = 0
 
-    def arm(self, episode_id: str, attempt: int, actor_deaths: int) -> None:
-        """Choose the fault for the next episode (called by the rollout worker before reset)."""
-        f, first = self.faults, attempt == 1
-        if episode_id in f.kill_actor_once and actor_deaths == 0:
-            self._mode = "kill"
-        elif episode_id in f.crash_always or (first and episode_id in f.crash_once):
-            self._mode = "crash"
-        elif first and episode_id in f.hang_once:
-            self._mode = "hang"
-        else:
-            self._mode = None
+    def _choose(self) -> str | None:
+        f, a = self.faults, self.attempt
+        first = a.number == 1
+        if a.episode_id in f.kill_actor_once and a.actor_deaths == 0:
+            return "kill"
+        if a.episode_id in f.crash_always or (first and a.episode_id in f.crash_once):
+            return "crash"
+        if first and a.episode_id in f.hang_once:
+            return "hang"
+        return None
 
     def reset(self, task: Task, seed: int) -> Observation:
-        self._steps = 0
+        self._steps, self._mode = 0, self._choose()
         return self.inner.reset(task, seed)
 
     def step(self, action: str) -> tuple[Observation, StepInfo]:

@@ -17,12 +17,14 @@ import numpy as np
 
 from .. import schemas
 from ..abstraction import MilestoneAbstractor
+from ..envs.capabilities import capabilities
+from ..errors import InputError
 from ..images import decode_png
 from ..records import Task, Trajectory
 from .prompting import Prompt, load_template, render
 
 
-class DataError(ValueError):
+class DataError(InputError):
     """Training data that cannot train anything (no pairs, no validation scenes, ...)."""
 
 
@@ -115,11 +117,9 @@ def _sr_and_pairs(collect_dir: Path, extra_dirs: list[Path]) -> tuple[list[dict]
         return (schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist(),
                 schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist())  # fmt: skip
     from ..preferences import preference_pairs, sr_table
+    from ..rollout.pool import existing_episodes
 
-    episodes = {}
-    for d in [collect_dir, *extra_dirs]:
-        for r in schemas.read_table("episodes", d / "episodes").select(["episode_id", "task_id", "reference_id", "status", "success"]).to_pylist():
-            episodes[r["episode_id"]] = r
+    episodes = {r.episode_id: r for d in [collect_dir, *extra_dirs] for r in existing_episodes(d / "episodes")}
     srs = sr_table(episodes.values())
     return srs, preference_pairs(srs)
 
@@ -254,7 +254,7 @@ def reference_prompt(template, task: Task, feedback: str, image, traj: Trajector
         for i in slots:
             images[i] = _decoded(traj.steps[milestones[i].step_index].image)
     return render(
-        template, task.instruction, feedback, image if cfg.use_images else None,
+        template, capabilities(task.env).vocabulary, task.instruction, feedback, image if cfg.use_images else None,
         traj.instruction, milestones, images, cfg.max_milestone_images,
     )  # fmt: skip
 
@@ -264,7 +264,8 @@ NO_REFERENCE = "none"  # the reference task of the "no reference" item
 
 def no_reference_prompt(template, task: Task, feedback: str, image, cfg) -> Prompt:
     """The scorer's input for handing the agent no reference (abstention): no milestones."""
-    return render(template, task.instruction, feedback, image if cfg.use_images else None, NO_REFERENCE, [], [], 0)
+    vocab = capabilities(task.env).vocabulary
+    return render(template, vocab, task.instruction, feedback, image if cfg.use_images else None, NO_REFERENCE, [], [], 0)
 
 
 @lru_cache(maxsize=4096)

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 from ..config import EvaluateConfig, ScorerModelConfig
+from ..errors import InputError
 from .retrievers import (
     Abstaining,
     ClipImageEncoder,
@@ -47,7 +48,7 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get
     if name == "MART+Abstain":
         _, model_cfg = scorer_meta(cfg.scorer_dir)
         if not model_cfg.no_reference_item:
-            raise ValueError(f"{cfg.scorer_dir}: MART+Abstain needs a scorer trained with model.no_reference_item: true")
+            raise InputError(f"{cfg.scorer_dir}: MART+Abstain needs a scorer trained with model.no_reference_item: true")
         return Abstaining(get("MART"), get("MART").inner)
     if name == "LP":
         base, model_cfg = scorer_meta(cfg.scorer_dir)  # LP sees the same input as MART, from the same base model
@@ -61,4 +62,4 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get
         return Rerank("Sim+FTM", get("RAP"), get("MART"), cfg.top_k)
     if name == "Oracle":
         return OracleRetriever(probe_sr, probe_steps)
-    raise ValueError(f"no retriever for method '{name}'")
+    raise KeyError(f"no retriever named '{name}' (mart_dist.methods names the retrievers)")

@@ -2,7 +2,8 @@
 
 A template file holds a header and, after a ``--- milestone ---`` line, the block repeated for
 each milestone. Fields: ``{task}``, ``{ref_task}``, ``{feedback}``, ``{objects}`` (the object IDs
-a feedback names, a compact stand-in for it), ``{task_fused}``/``{ref_task_fused}`` (instructions with each
+a feedback names, a compact stand-in for it; what an object ID looks like is the backend's
+:class:`~mart_dist.envs.capabilities.Vocabulary`), ``{task_fused}``/``{ref_task_fused}`` (instructions with each
 object name fused into one word, ``red_ball``), ``{objects_plain}`` (the IDs without their
 numbers), ``{image}`` (the image placeholder), and per
 milestone ``{index}``, ``{description}``, ``{kind}``, ``{actions}``. Images come in prompt order:
@@ -18,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..envs.capabilities import Vocabulary
+from ..errors import InputError
 from ..records import Milestone
 
 TEMPLATE_DIR = Path(__file__).parent / "templates"
@@ -25,7 +28,6 @@ IMAGE_TOKEN = "<image>"
 _SPLIT = "--- milestone ---"
 # LLaVA-Plain's question after the scorer's input, so a generative model answers with Yes or No
 PLAIN_QUESTION = "Can the reference trajectory assist in executing the current task? Answer: Yes or No. Answer:"
-_OBJECT_ID = re.compile(r"\b([a-z]+ (?:ball|box|key|door) \d+)\b")
 
 
 @dataclass(frozen=True)
@@ -42,26 +44,26 @@ def load_template(name_or_path: str) -> Template:
         path = TEMPLATE_DIR / f"{name_or_path}.txt"
     if not path.exists():
         known = sorted(p.stem for p in TEMPLATE_DIR.glob("*.txt"))
-        raise FileNotFoundError(f"prompt template '{name_or_path}' not found ({path}); built-in: {known}")
+        raise InputError(f"prompt template '{name_or_path}' not found ({path}); built-in: {known}")
     text = path.read_text()
     if _SPLIT not in text:
-        raise ValueError(f"{path}: a template needs a '{_SPLIT}' line before the per-milestone block")
+        raise InputError(f"{path}: a template needs a '{_SPLIT}' line before the per-milestone block")
     header, block = text.split(_SPLIT, 1)
     return Template(path.stem, header.strip(), block.strip())
 
 
-_NAME = re.compile(r"\b(?:the )?([a-z]+) (ball|box|key|door)\b")
-
-
-def fuse(instruction: str) -> str:
+def fuse(instruction: str, vocab: Vocabulary) -> str:
     """'go to the red ball, then open the grey door' -> 'go to red_ball , then open grey_door'."""
-    return _NAME.sub(r"\1_\2", instruction.lower()).replace(",", " ,")
+    text = instruction.lower()
+    if vocab.object_name is not None:
+        text = vocab.object_name.sub(lambda m: "_".join(g for g in m.groups() if g), text)
+    return text.replace(",", " ,")
 
 
-def objects_in(feedback: str, numbered: bool = True) -> str:
+def objects_in(feedback: str, vocab: Vocabulary, numbered: bool = True) -> str:
     """The object IDs named in a feedback text, in order, without repeats (``red_ball_1``, or
     ``red_ball`` when not ``numbered``)."""
-    ids = (m if numbered else m.rsplit(" ", 1)[0] for m in _OBJECT_ID.findall(feedback.lower()))
+    ids = (m if numbered else m.rsplit(" ", 1)[0] for m in vocab.object_id.findall(feedback.lower()))
     return " ".join(dict.fromkeys(i.replace(" ", "_") for i in ids))
 
 
@@ -73,6 +75,7 @@ class Prompt:
 
 def render(
     template: Template,
+    vocab: Vocabulary,
     task: str,
     feedback: str,
     image: np.ndarray | None,
@@ -90,13 +93,13 @@ def render(
         blocks.append(
             template.milestone.format(
                 index=i, description=m.description, kind=m.kind.replace("+", " "), feedback=m.feedback,
-                objects=objects_in(m.feedback), objects_plain=objects_in(m.feedback, numbered=False),
+                objects=objects_in(m.feedback, vocab), objects_plain=objects_in(m.feedback, vocab, numbered=False),
                 actions=m.actions, image=IMAGE_TOKEN if use else "",
             )
         )  # fmt: skip
     text = template.header.format(
-        task=task, ref_task=ref_task, task_fused=fuse(task), ref_task_fused=fuse(ref_task),
-        feedback=feedback, objects=objects_in(feedback), objects_plain=objects_in(feedback, numbered=False),
+        task=task, ref_task=ref_task, task_fused=fuse(task, vocab), ref_task_fused=fuse(ref_task, vocab),
+        feedback=feedback, objects=objects_in(feedback, vocab), objects_plain=objects_in(feedback, vocab, numbered=False),
         image=IMAGE_TOKEN if image is not None else "", milestones="\n".join(blocks),
     )  # fmt: skip
     return Prompt(re.sub(r"[ \t]+", " ", text), images)

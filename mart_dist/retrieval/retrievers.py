@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from ..abstraction import MilestoneAbstractor
+from ..errors import InputError
 from ..images import decode_png
 from ..records import Task, Trajectory
 from .data import no_reference_prompt, reference_prompt
@@ -118,7 +119,7 @@ def yes_no_ids(tokenizer) -> tuple[int, int]:
     for word in ("Yes", "No"):
         toks = tokenizer(word, add_special_tokens=False)["input_ids"]
         if not toks or toks[0] == tokenizer.unk_token_id:
-            raise ValueError(f"LLaVA-Plain: the tokenizer has no token for '{word}' (a local base model must be built with it)")
+            raise InputError(f"LLaVA-Plain: the tokenizer has no token for '{word}' (a local base model must be built with it)")
         ids.append(toks[0])
     return ids[0], ids[1]
 
@@ -207,7 +208,7 @@ class SimilarityRetriever:
             return self.text_weight * text
         mem = self._memory_images(memory)
         if query.image is None or mem is None:
-            raise ValueError("RAP with image_weight > 0 needs the query's o_1 image and the memory's first images")
+            raise InputError("RAP with image_weight > 0 needs the query's o_1 image and the memory's first images")
         return self.text_weight * text + self.image_weight * (mem @ self.image_encoder([query.image])[0])
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:

@@ -20,6 +20,7 @@ from torch import nn
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
 from ..config import ScorerModelConfig
+from ..errors import InputError
 
 SCORER_FILE = "scorer.json"
 HEAD_FILE = "score_head.safetensors"
@@ -65,7 +66,7 @@ def load_backbone(path: str, cfg: ScorerModelConfig) -> tuple[nn.Module, Any, in
     full = AutoModelForImageTextToText.from_pretrained(path, dtype=_DTYPES[cfg.dtype])
     expected = {"llava": "llava", "llava_next": "llava_next"}[cfg.backbone]
     if full.config.model_type != expected:
-        raise ValueError(f"{path}: model_type '{full.config.model_type}' but config asks for backbone '{cfg.backbone}'")
+        raise InputError(f"{path}: model_type '{full.config.model_type}' but config asks for backbone '{cfg.backbone}'")
     processor = AutoProcessor.from_pretrained(path)
     return full.model, processor, full.config.text_config.hidden_size
 
@@ -85,7 +86,7 @@ def init_base(cfg: ScorerModelConfig) -> str | None:
         raise FileNotFoundError(f"model.init_from: {path} not found (a pretrained scorer: pretrain-retriever's output_dir/retriever/scorer)")
     meta = json.loads(path.read_text())
     if meta["model"]["lora"]["enabled"]:
-        raise ValueError(f"model.init_from: {cfg.init_from} was trained with LoRA; a pretrained scorer is a full fine-tuning")
+        raise InputError(f"model.init_from: {cfg.init_from} was trained with LoRA; a pretrained scorer is a full fine-tuning")
     return meta["base_model"]
 
 

@@ -26,6 +26,7 @@ from torch import nn
 from transformers import DynamicCache
 from transformers.modeling_outputs import BaseModelOutputWithPooling
 
+from ..errors import InputError
 from .data import encode
 from .prompting import IMAGE_TOKEN, Prompt
 
@@ -80,7 +81,7 @@ class ScoringEngine:
         text = parts[0] + "".join(IMAGE_TOKEN * f.shape[0] + p for f, p in zip(feats, parts[1:]))
         ids = self.tokenizer(text, add_special_tokens=True)["input_ids"]
         if len(ids) > self.max_length:
-            raise ValueError(f"a prompt is {len(ids)} tokens, over model.max_length={self.max_length}")
+            raise InputError(f"a prompt is {len(ids)} tokens, over model.max_length={self.max_length}")
         return ids, feats
 
     def _signature(self, ids: list[int], keys: list[str]) -> list:

@@ -6,6 +6,10 @@ system calls per step. Elsewhere (or without SIGALRM) each call runs on a daemon
 the current simulator and a late call is abandoned with it; that costs a thread hand-off per
 step. Either way a timeout raises :class:`SimulatorTimeout`, and ``restart()`` builds a fresh
 simulator.
+
+Timeouts: building the simulator and the first ``reset`` after each (re)start (where a backend
+such as ai2thor starts its server) get ``start_timeout_s``, the backend's declared start time;
+every later call gets ``step_timeout_s``, and an episode as a whole ``episode_timeout_s``.
 """
 from __future__ import annotations
 
@@ -16,10 +20,11 @@ import time
 from typing import Any, Callable
 
 from ..envs.base import Environment
+from ..errors import SimulatorError
 
 
-class SimulatorTimeout(TimeoutError):
-    pass
+class SimulatorTimeout(SimulatorError):
+    """A simulator call or episode ran past its time limit."""
 
 
 def _describe(fn: Callable) -> str:
@@ -73,18 +78,21 @@ def _use_alarm() -> bool:
 
 
 class GuardedEnv:
-    def __init__(self, factory: Callable[[], Environment], step_timeout_s: float, episode_timeout_s: float):
+    def __init__(self, factory: Callable[[], Environment], step_timeout_s: float, episode_timeout_s: float,
+                 start_timeout_s: float | None = None):
         self.factory = factory
         self.step_timeout_s, self.episode_timeout_s = step_timeout_s, episode_timeout_s
+        self.start_timeout_s = max(start_timeout_s or step_timeout_s, step_timeout_s)
         self.restarts = 0
         self.mode = "alarm" if _use_alarm() else "thread"
         self._start()
 
     def _start(self) -> None:
         self._caller = _AlarmCaller() if self.mode == "alarm" else _ThreadCaller()
-        self.env = self._caller.call(self.step_timeout_s * 4, self.factory)  # builds may be slow
+        self.env = self._caller.call(self.start_timeout_s, self.factory)
         self.name = self.env.name
         self._deadline = float("inf")
+        self._started = False  # the first reset may start the simulator's server
 
     def restart(self) -> None:
         try:
@@ -95,8 +103,11 @@ class GuardedEnv:
         self._start()
 
     def reset(self, task, seed):
+        timeout = self.step_timeout_s if self._started else self.start_timeout_s
+        obs = self._caller.call(timeout, self.env.reset, task, seed)
+        self._started = True
         self._deadline = time.monotonic() + self.episode_timeout_s
-        return self._caller.call(self.step_timeout_s, self.env.reset, task, seed)
+        return obs
 
     def step(self, action):
         if time.monotonic() > self._deadline:

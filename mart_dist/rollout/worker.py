@@ -1,12 +1,14 @@
-"""The rollout actor: one long-lived simulator and one policy, episodes in, episode rows out.
+"""The rollout actor: one long-lived simulator and one policy, episodes in, episode records out.
 
-A simulator that raises or hangs is restarted inside the actor and the episode retried, up to
-``faults.max_attempts``; an episode that still fails is returned as ``infra_error`` with the
-errors, never as a task failure. An MLLM that fails past its client's retries (or a spent
-budget) ends the episode as ``infra_error`` at once: restarting the simulator cannot help. The
-memory and tasks are shipped once per actor (object store), and abstractions are cached per
-(reference, task). With an MLLM agent each row's ``mllm`` column holds that episode's share of
-the actor's requests and tokens, and its judge's disagreements with the verifier.
+Errors by kind (:mod:`mart_dist.errors`): a :class:`~mart_dist.errors.SimulatorError` (a crash,
+a hang past its timeout) restarts the simulator inside the actor and retries the episode, up to
+``faults.max_attempts``; an episode that still fails is recorded as ``infra_error`` with the
+errors of its attempts. An :class:`~mart_dist.errors.EndpointError` (the MLLM failed past its
+client's retries, or the budget is spent) records ``infra_error`` at once: a restart cannot
+help. Anything else is a bug and propagates: the job stops with its traceback. The memory and
+tasks are shipped once per actor (object store), and abstractions are cached per (reference,
+task). With an MLLM agent each record's ``mllm`` holds that episode's share of the actor's
+requests and tokens, and its judge's disagreements with the verifier.
 """
 from __future__ import annotations
 
@@ -23,16 +25,17 @@ import ray
 from ..abstraction import ABSTRACTORS
 from ..agents.base import Reference
 from ..agents.explorer import ReferenceFollowingExplorer
-from ..agents.mllm_client import MllmUnavailable
-from ..config import CollectConfig
+from ..config import AgentSettings
 from ..envs import make_env
-from ..envs.base import SimulatorUnavailable
-from ..envs.faults import FaultInjectingEnv
-from ..episode import run_episode
+from ..envs.capabilities import Capabilities, capabilities
+from ..envs.faults import Attempt, FaultInjectingEnv
+from ..episode import EpisodeResult, run_episode
+from ..errors import EndpointError, SimulatorError
 from ..images import encode_png
-from ..records import Task, Trajectory
+from ..records import EpisodeRecord, EpisodeStatus, MllmUsage, Task, Trajectory
 from .guarded_env import GuardedEnv
 from .plan import PlannedEpisode
+from .spec import RolloutSpec
 
 
 @dataclass
@@ -47,42 +50,46 @@ class Agent:
     reference_images: int | None = None  # milestone images handed over with a reference (None: all)
 
 
-def make_agent(cfg: CollectConfig, action_templates: list[str], cache_dir: Path | None = None) -> Agent:
-    if not cfg.uses_mllm():
-        return Agent(ReferenceFollowingExplorer(**cfg.explorer.model_dump()))
+def make_agent(settings: AgentSettings, caps: Capabilities, action_templates: list[str], cache_dir: Path | None = None) -> Agent:
+    explorer = lambda: ReferenceFollowingExplorer(settings.explorer, caps)  # noqa: E731
+    if not settings.uses_mllm():
+        return Agent(explorer())
+    from ..agents.mllm import make_client
     from ..agents.mllm_abstraction import MllmAbstractor
-    from ..agents.mllm_client import make_client
     from ..agents.mllm_policy import MllmPolicy, reference_image_limit
     from ..agents.success import MllmSuccessDetector
 
-    client = make_client(cfg.mllm)
-    agent = Agent(MllmPolicy(client, action_templates) if cfg.policy == "mllm" else ReferenceFollowingExplorer(**cfg.explorer.model_dump()),
-                  client=client, reference_images=reference_image_limit(cfg.mllm.max_images))  # fmt: skip
-    if cfg.mllm.success_detection == "mllm":
+    client = make_client(settings.mllm)
+    policy = MllmPolicy(client, action_templates) if settings.policy == "mllm" else explorer()
+    agent = Agent(policy, client=client, reference_images=reference_image_limit(settings.mllm.max_images))
+    if settings.mllm.success_detection == "mllm":
         agent.detector = MllmSuccessDetector(client)
-    if cfg.abstraction == "mllm":
-        agent.abstractors["abstraction"] = MllmAbstractor(client, cfg.mllm.model, cache_dir, max_images=cfg.mllm.max_images)
+    if settings.abstraction == "mllm":
+        agent.abstractors["abstraction"] = MllmAbstractor(client, settings.mllm.model, cache_dir, max_images=settings.mllm.max_images)
     return agent
 
 
 @ray.remote
 class RolloutWorker:
-    def __init__(self, cfg: CollectConfig, env_name: str, env_kwargs: dict, tasks: list[Task], memory: list[Trajectory], index: int):
-        self.cfg = cfg
+    def __init__(self, spec: RolloutSpec, env_name: str, env_kwargs: dict, tasks: list[Task], memory: list[Trajectory],
+                 index: int, cache_dir: Path | None = None):
+        self.spec = spec
         self.env_name = env_name
         self.tasks = {t.task_id: t for t in tasks}
         self.memory = {t.traj_id: t for t in memory}
         self.worker_id = f"w{index}@{socket.gethostname()}:{os.getpid()}"
-
-        if cfg.mllm.success_detection == "mllm":  # the agent's judge must not be told by the verifier
+        self.attempt = Attempt()
+        caps = capabilities(env_name)
+        if spec.agent.mllm.success_detection == "mllm":  # the agent's judge must not be told by the verifier
             env_kwargs = {**env_kwargs, "announce_subtasks": False}
 
         def factory():
             env = make_env(env_name, **env_kwargs)
-            return FaultInjectingEnv(env, cfg.fault_injection) if cfg.fault_injection else env
+            return FaultInjectingEnv(env, spec.fault_injection, self.attempt) if spec.fault_injection else env
 
-        self.env = GuardedEnv(factory, cfg.faults.step_timeout_s, cfg.faults.episode_timeout_s)
-        self.agent = make_agent(cfg, self.env.action_templates(), Path(cfg.output_dir) / "abstractions")
+        f = spec.faults
+        self.env = GuardedEnv(factory, f.step_timeout_s, f.episode_timeout_s, caps.start_timeout_s(env_kwargs))
+        self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir)
         self.policy = self.agent.policy
         self._abstractions: dict[tuple[str, str, str], Reference] = {}
 
@@ -98,37 +105,40 @@ class RolloutWorker:
             self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.agent.reference_images)
         return self._abstractions[key]
 
-    def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> dict[str, Any]:
+    def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> EpisodeRecord:
         task = self.tasks[ep.task_id]
         start, errors, usage = time.monotonic(), [], _UsageMeter(self.agent.client)
-        for attempt in range(1, self.cfg.faults.max_attempts + 1):
-            if hasattr(self.env.env, "arm"):
-                self.env.env.arm(ep.episode_id, attempt, actor_deaths)
+        for attempt in range(1, self.spec.faults.max_attempts + 1):
+            self.attempt.episode_id, self.attempt.number, self.attempt.actor_deaths = ep.episode_id, attempt, actor_deaths
             try:
                 reference = self._reference(ep.reference_id, task, ep.reference_form)  # may ask the MLLM: inside the guard
                 retrieve = (lambda t, k, obs: reference) if reference is not None else None
                 frames: list = []
-                env = _Recorder(self.env, frames, first_only=not self.cfg.store_images)
-                result = run_episode(env, self.policy, task, ep.seed, self.cfg.episode.horizon_per_subtask, retrieve, self.agent.detector)
-            except SimulatorUnavailable:
-                raise  # no simulator on this machine at all: the job stops (retrying cannot help)
-            except MllmUnavailable as e:  # the endpoint failed past its own retries: no simulator restart needed
+                env = _Recorder(self.env, frames, first_only=not self.spec.store_images)
+                result = run_episode(env, self.policy, task, ep.seed, self.spec.episode.horizon_per_subtask, retrieve, self.agent.detector)
+            except EndpointError as e:  # no simulator restart can help
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 break
-            except Exception as e:  # noqa: BLE001 - any failure here is infrastructure, not the agent
+            except SimulatorError as e:
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 self.env.restart()
                 continue
-            status = "success" if result.success else "failure"
-            return self._row(ep, task, status, result, attempt, "; ".join(errors) or None, start, frames, usage.row(result))
-        return self._row(ep, task, "infra_error", None, len(errors), "; ".join(errors), start, [], usage.row(None))
+            return self._record(ep, result, attempt, "; ".join(errors) or None, time.monotonic() - start, frames, usage.take(result))
+        return EpisodeRecord.no_outcome(
+            ep.episode_id, ep.task_id, ep.reference_id, ep.repeat, ep.seed, len(task.subtasks), "; ".join(errors), len(errors),
+            self.policy.name, self.env_name, self.worker_id, time.monotonic() - start, usage.take(None),
+        )
 
-    def _row(self, ep, task, status, result, attempts, error, start, frames, mllm) -> dict[str, Any]:
-        row = episode_row(
-            ep, len(task.subtasks), status, result, attempts, error, time.monotonic() - start, self.worker_id,
-            self.env_name, frames, self.cfg.store_images, self.policy.name,
-        )  # fmt: skip
-        return {**row, "mllm": mllm}
+    def _record(self, ep: PlannedEpisode, result: EpisodeResult, attempts: int, error: str | None, wall: float, frames,
+                mllm: MllmUsage | None) -> EpisodeRecord:
+        return EpisodeRecord(
+            ep.episode_id, ep.task_id, None, ep.reference_id, ep.repeat, ep.seed,
+            EpisodeStatus.SUCCESS if result.success else EpisodeStatus.FAILURE, result.success,
+            list(result.subtask_successes), result.steps, list(result.subtask_steps), result.actions, result.feedback,
+            encode_png(frames[0]) if frames else None,
+            [encode_png(f) for f in frames] if self.spec.store_images else None,
+            self.policy.name, self.env_name, attempts, error, wall, self.worker_id, mllm,
+        )
 
 
 class _UsageMeter:
@@ -138,50 +148,20 @@ class _UsageMeter:
         self.client = client
         self.start = dataclasses.replace(client.usage) if client is not None else None
 
-    def row(self, result) -> dict[str, int] | None:
+    def take(self, result: EpisodeResult | None) -> MllmUsage | None:
         if self.client is None:
             return None
         now, then = self.client.usage, self.start
         judge = result.judge if result is not None and result.judge is not None else None
-        return {
-            "requests": now.requests - then.requests,
-            "retries": now.retries - then.retries,
-            "prompt_tokens": now.prompt_tokens - then.prompt_tokens,
-            "completion_tokens": now.completion_tokens - then.completion_tokens,
-            "judge_calls": judge.calls if judge else 0,
-            "judge_false_positives": judge.false_positives if judge else 0,
-            "judge_false_negatives": judge.false_negatives if judge else 0,
-        }
-
-
-def episode_row(ep: PlannedEpisode, n_subtasks: int, status: str, result, attempts: int, error: str | None,
-                wall_time_s: float, worker_id: str, env: str, frames=(), store_images: bool = False,
-                policy: str = ReferenceFollowingExplorer.name) -> dict[str, Any]:  # fmt: skip
-    """One row of the episodes table; ``result`` None is an episode with no outcome (infra_error)."""
-    return {
-        "episode_id": ep.episode_id,
-        "task_id": ep.task_id,
-        "subtask_index": None,
-        "reference_id": ep.reference_id,
-        "repeat": ep.repeat,
-        "seed": ep.seed,
-        "status": status,
-        "success": bool(result and result.success),
-        "subtask_successes": list(result.subtask_successes) if result else [False] * n_subtasks,
-        "steps": result.steps if result else 0,
-        "subtask_steps": list(result.subtask_steps) if result else [],
-        "actions": result.actions if result else [],
-        "feedback": result.feedback if result else [],
-        "start_image": encode_png(frames[0]) if frames else None,
-        "images": [encode_png(f) for f in frames] if store_images and result else None,
-        "policy": policy,
-        "env": env,
-        "attempts": attempts,
-        "error": error,
-        "wall_time_s": wall_time_s,
-        "worker_id": worker_id,
-        "mllm": None,
-    }
+        return MllmUsage(
+            requests=now.requests - then.requests,
+            retries=now.retries - then.retries,
+            prompt_tokens=now.prompt_tokens - then.prompt_tokens,
+            completion_tokens=now.completion_tokens - then.completion_tokens,
+            judge_calls=judge.calls if judge else 0,
+            judge_false_positives=judge.false_positives if judge else 0,
+            judge_false_negatives=judge.false_negatives if judge else 0,
+        )
 
 
 class _Recorder:

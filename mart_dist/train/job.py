@@ -15,15 +15,17 @@ import shutil
 from pathlib import Path
 
 from ..config import TrainRetrieverConfig
-from ..errors import JobFailed
+from ..errors import InputError, JobFailed
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..retrieval.scorer import init_base
-from ..tracking import flatten, metric_batch, tracking_uri
-from .loop import evaluate
+from ..tracking import create_run, metric_batch
+from .loop import NonFiniteLoss, evaluate, read_history
 
 RUN_ID_FILE = "mlflow_run_id.txt"
 DEPLOYMENT_KEYS = tuple(f"val_{p}_top1_{k}" for p in ("with_own", "novel_task") for k in ("same_scene", "saw_target", "probed_sr"))
+HISTORY_KEYS = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "val_trap_acc", "items_per_s",
+                *DEPLOYMENT_KEYS)
 
 
 class TrainingFailed(JobFailed):
@@ -45,30 +47,10 @@ def base_model_path(cfg: TrainRetrieverConfig, texts: list[str]) -> str:
 
 
 def _mlflow_run(cfg: TrainRetrieverConfig) -> dict | None:
-    """Create (or, on a rerun, reopen) the training's MLflow run; params are the whole config."""
-    if not cfg.mlflow.enabled:
-        return None
-    import mlflow
-
+    """The training's MLflow run (a rerun reopens it); params are the whole config."""
     out = Path(cfg.output_dir)
-    uri = tracking_uri(cfg.mlflow, out.parent)
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    id_file = out / RUN_ID_FILE
-    if id_file.exists():
-        return {"uri": uri, "run_id": id_file.read_text().strip()}
-    exp = client.get_experiment_by_name(cfg.mlflow.experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(
-        cfg.mlflow.experiment, artifact_location=(out.parent / "mlartifacts").resolve().as_uri()
-    )
-    run = client.create_run(exp_id, run_name=cfg.mlflow.run_name or f"train-{out.name}")
-    from mlflow.entities import Param
-
-    items = [Param(k, v) for k, v in flatten(cfg.model_dump(mode="json")).items()]
-    for i in range(0, len(items), 100):
-        client.log_batch(run.info.run_id, params=items[i : i + 100])
-    out.mkdir(parents=True, exist_ok=True)
-    id_file.write_text(run.info.run_id)
-    return {"uri": uri, "run_id": run.info.run_id}
+    ref = create_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), f"train-{out.name}", resume_file=out / RUN_ID_FILE)
+    return {"uri": ref.uri, "run_id": ref.run_id} if ref else None
 
 
 def similarity_baseline(val, deploy, decisive_margin: float) -> dict[str, float]:
@@ -83,7 +65,7 @@ def similarity_baseline(val, deploy, decisive_margin: float) -> dict[str, float]
 
 
 def train_retriever(cfg: TrainRetrieverConfig) -> dict:
-    from ray.train import CheckpointConfig, RunConfig, ScalingConfig
+    from ray.train import CheckpointConfig, RunConfig, ScalingConfig, TrainingFailedError
     from ray.train.torch import TorchConfig, TorchTrainer
 
     # workers run elsewhere (another cwd, another node): give them absolute paths
@@ -121,19 +103,21 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     )
     try:
         result = trainer.fit()
-    except Exception as e:  # Ray wraps worker errors; name the cause
-        raise TrainingFailed(f"training failed: {_root_cause(e)} (checkpoints kept in {_checkpoint_storage(cfg)})") from None
+    except TrainingFailedError as e:
+        cause = worker_cause(e)
+        if isinstance(cause, NonFiniteLoss):  # the training diverged: say so, with what was kept
+            raise TrainingFailed(f"training failed: {type(cause).__name__}: {cause} (checkpoints kept in {_checkpoint_storage(cfg)})") from None
+        if isinstance(cause, InputError):
+            raise cause from None
+        raise  # a bug: Ray's error carries the worker's traceback
     final = out / "scorer"
     if final.exists():
         shutil.rmtree(final)
     with result.checkpoint.as_directory() as ckpt:
         shutil.copytree(Path(ckpt) / "scorer", final)
-    history = _history(run)
-    last = dict(result.metrics or {})
-    # a rerun of a finished training reports nothing new: the run's own history has the last epoch
-    last.update({k: pts[-1][1] for k, pts in history.items() if pts})
-    if history.get("val_decisive_acc"):
-        last["epoch"] = history["val_decisive_acc"][-1][0]
+        epochs = read_history(Path(ckpt))  # rank 0's metrics of every epoch, carried across resumes
+    history = {k: [(int(e["epoch"]), e[k]) for e in epochs if k in e] for k in HISTORY_KEYS}
+    last = {**(result.metrics or {}), **(epochs[-1] if epochs else {})}
     summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": last, "text_similarity": baseline}
     if run:
         (final / RUN_ID_FILE).write_text(run["run_id"])
@@ -162,17 +146,6 @@ def _train_loop_entry(config):
     train_loop(config)
 
 
-def _history(run: dict | None) -> dict[str, list[tuple[int, float]]]:
-    if not run:
-        return {}
-    from mlflow import MlflowClient
-
-    client = MlflowClient(run["uri"])
-    keys = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "val_trap_acc", "items_per_s",
-            *DEPLOYMENT_KEYS)  # fmt: skip
-    return {k: sorted((m.step, m.value) for m in client.get_metric_history(run["run_id"], k)) for k in keys}
-
-
 def _plot(history, baseline, path: Path) -> Path:
     import matplotlib
 
@@ -198,12 +171,13 @@ def _plot(history, baseline, path: Path) -> Path:
     return path
 
 
-def _root_cause(e: BaseException) -> str:
-    """The worker's own exception line out of Ray's wrapped traceback."""
-    import re
-
-    lines = re.findall(r"^(?:\S+\.)?(\w+(?:Error|Loss|Exception): .*)$", str(e), flags=re.MULTILINE)
-    return lines[-1][:500] if lines else f"{type(e).__name__}: {str(e)[:500]}"
+def worker_cause(e: BaseException) -> BaseException | None:
+    """The first failed worker's own exception (Ray Train's ``WorkerGroupError.worker_failures``;
+    a ``RayTaskError`` there is unwrapped to its cause)."""
+    failures = getattr(e, "worker_failures", None) or {}
+    for rank in sorted(failures):
+        return getattr(failures[rank], "cause", None) or failures[rank]
+    return None
 
 
 def format_summary(summary: dict) -> str:

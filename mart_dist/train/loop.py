@@ -8,6 +8,8 @@ each report costs ~2 s here).
 """
 from __future__ import annotations
 
+import json
+
 import math
 import tempfile
 import time
@@ -23,6 +25,7 @@ from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_score
 from .losses import bt_loss, gather_pairs
 
 STATE_FILE = "train_state.pt"
+HISTORY_FILE = "history.json"  # in every checkpoint: rank 0's metrics of each epoch so far (epoch 0 = untrained)
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -168,7 +171,7 @@ def train_loop(config: dict[str, Any]) -> None:
 
     scheduler = get_scheduler(cfg.optim.scheduler if cfg.optim.scheduler != "constant" else "constant_with_warmup",
                               optimizer, num_warmup_steps=math.ceil(cfg.optim.warmup_ratio * total), num_training_steps=total)  # fmt: skip
-    start_epoch, step = _restore(model, optimizer, scheduler, cfg)
+    start_epoch, step, history = _restore(model, optimizer, scheduler, cfg)
     engine = None
     if cfg.distributed.strategy == "deepspeed":
         import deepspeed
@@ -182,7 +185,8 @@ def train_loop(config: dict[str, Any]) -> None:
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
     deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model) if rank == 0 else []
     if start_epoch == 0:
-        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}, rank, logger, None)
+        untrained = {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}
+        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, untrained, rank, logger, None, history)
     for epoch in range(start_epoch, cfg.optim.epochs):
         model.train()
         order = np.random.default_rng([cfg.optim.seed, epoch]).permutation(len(train))
@@ -213,7 +217,8 @@ def train_loop(config: dict[str, Any]) -> None:
             "lr": float(scheduler.get_last_lr()[0]),
             "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
         }
-        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, (optimizer, scheduler, engine, config))
+        state = (optimizer, scheduler, engine, config)
+        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history)
 
 
 def _global_sum(value: float, world: int) -> float:
@@ -231,7 +236,7 @@ def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None
         raise NonFiniteLoss(f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept")
 
 
-def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state) -> None:
+def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state, history: list[dict]) -> None:
     import ray.train
 
     metrics = {"epoch": epoch, "step": step, **train_metrics}
@@ -242,6 +247,7 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
             metrics.update(deployment_metrics(score_groups(model, processor, deploy, cfg.model.max_length), deploy))
         if logger:
             logger.log(metrics, epoch)
+        history.append({k: float(v) for k, v in metrics.items()})
     if state is None:
         ray.train.report(metrics)
         return
@@ -257,21 +263,23 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
                 Path(d) / STATE_FILE,
             )  # fmt: skip
             save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model)
+            (Path(d) / HISTORY_FILE).write_text(json.dumps(history))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d))
         else:
             ray.train.report(metrics)
 
 
-def _restore(model, optimizer, scheduler, cfg) -> tuple[int, int]:
-    """Resume from Ray Train's latest checkpoint, if this run has one. (With DeepSpeed only the
-    weights come back; optimizer moments restart.)"""
+def _restore(model, optimizer, scheduler, cfg) -> tuple[int, int, list[dict]]:
+    """Resume from Ray Train's latest checkpoint, if this run has one: (epoch, step, history).
+    (With DeepSpeed only the weights come back; optimizer moments restart.)"""
     import ray.train
 
     ckpt = ray.train.get_checkpoint()
     if ckpt is None:
-        return 0, 0
+        return 0, 0, []
     with ckpt.as_directory() as d:
         state = torch.load(Path(d) / STATE_FILE, weights_only=False)
+        history = read_history(Path(d))
     params = dict(model.named_parameters())
     with torch.no_grad():
         for name, value in state["trainable"].items():
@@ -279,7 +287,12 @@ def _restore(model, optimizer, scheduler, cfg) -> tuple[int, int]:
     if state["optimizer"] is not None and cfg.distributed.strategy == "ddp":
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-    return int(state["epoch"]), int(state["step"])
+    return int(state["epoch"]), int(state["step"]), history
+
+
+def read_history(checkpoint_dir: Path) -> list[dict]:
+    path = Path(checkpoint_dir) / HISTORY_FILE
+    return json.loads(path.read_text()) if path.exists() else []
 
 
 class _MlflowLogger:

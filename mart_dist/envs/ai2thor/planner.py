@@ -14,7 +14,6 @@ import math
 from collections import deque
 
 SOURCE = "thor_planner"
-HEADINGS = (0, 90, 180, 270)  # THOR yaw: 0 = +z, 90 = +x
 _STEP = {0: (0, 1), 90: (1, 0), 180: (0, -1), 270: (-1, 0)}
 
 

@@ -9,72 +9,16 @@ names and never stored in configs, logs or MLflow params.
 """
 from __future__ import annotations
 
-import base64
 import os
 import random
-import re
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import numpy as np
-
-from ..images import encode_png
-
-
-class MllmUnavailable(RuntimeError):
-    """The model endpoint failed after retries (or refused the request): an infrastructure error."""
+from .messages import with_detail
+from .protocol import MllmUnavailable, Usage, charge
 
 
-class BudgetExhausted(MllmUnavailable):
-    """The run's request budget is spent."""
-
-
-@dataclass
-class Usage:
-    requests: int = 0
-    retries: int = 0
-    prompt_tokens: int = 0
-    completion_tokens: int = 0
-    latency_s: float = 0.0
-    errors: list[str] = field(default_factory=list)
-
-
-def charge(usage: Usage, cfg) -> None:
-    """Count one request against the budget (``mllm.max_requests``), or refuse it."""
-    if cfg.max_requests is not None and usage.requests >= cfg.max_requests:
-        raise BudgetExhausted(f"request budget of {cfg.max_requests} spent (mllm.max_requests)")
-    usage.requests += 1
-
-
-def make_client(cfg):
-    """The client ``cfg.backend`` names; both speak ``chat(messages) -> str`` with OpenAI-format messages."""
-    if cfg.backend == "local":
-        from .local_vlm import LocalVlmClient
-
-        return LocalVlmClient(cfg)
-    return MllmClient(cfg)
-
-
-def image_part(image: np.ndarray | bytes) -> dict[str, Any]:
-    """An image content part; ``image`` is an HxWx3 array or PNG bytes (as the memory stores them)."""
-    png = image if isinstance(image, bytes) else encode_png(image)
-    url = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
-    return {"type": "image_url", "image_url": {"url": url}}
-
-
-def with_detail(messages: list[dict[str, Any]], detail: str) -> list[dict[str, Any]]:
-    def part(p):
-        return {**p, "image_url": {**p["image_url"], "detail": detail}} if p.get("type") == "image_url" else p
-
-    return [{**m, "content": [part(p) for p in m["content"]]} if isinstance(m["content"], list) else m for m in messages]
-
-
-def user_message(text: str, images: list[np.ndarray | bytes] = ()) -> dict[str, Any]:
-    return {"role": "user", "content": [{"type": "text", "text": text}, *(image_part(i) for i in images)]}
-
-
-class MllmClient:
+class OpenAIChatClient:
     def __init__(self, cfg, sleep: Callable[[float], None] = time.sleep, seed: int = 0):
         import openai
 
@@ -117,14 +61,3 @@ class MllmClient:
         raise AssertionError("unreachable")
 
 
-_ACTION_LINE = re.compile(r"^\s*\**\s*action\s*\**\s*[:：]\s*(.+?)\s*$", re.IGNORECASE | re.MULTILINE)
-
-
-def action_from_answer(answer: str) -> str | None:
-    """The text after the last ``Action:`` line (markdown bold, case and trailing punctuation
-    tolerated); ``None`` when the answer has none."""
-    found = _ACTION_LINE.findall(answer or "")
-    if not found:
-        return None
-    action = found[-1].strip("`*\"' ").rstrip(".!;,").strip()
-    return action or None

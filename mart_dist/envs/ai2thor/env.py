@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from ..records import Task
-from .base import Observation, SimulatorUnavailable, StepInfo, match_action
+from ...records import Task
+from ..base import Observation, SimulatorError, SimulatorUnavailable, StepInfo, match_action
+from .settings import ThorSettings
 
 ACTION_TEMPLATES = [
     "MoveAhead",
@@ -78,10 +79,6 @@ def assign_ids(objects: list[dict]) -> dict[str, str]:
 def _words(object_type: str) -> str:
     """'CoffeeMachine' -> 'coffeemachine' (one word, so ids stay 'coffeemachine 1')."""
     return object_type.lower()
-
-
-def display_name(object_type: str, number: int) -> str:
-    return f"{object_type} {number}"
 
 
 def to_thor(verb: str, args: tuple[str, ...], ids: dict[str, str], rotate_step: int, look_step: int = 30) -> dict[str, Any]:
@@ -212,30 +209,27 @@ class ThorEnv:
 
     name = "ai2thor"
 
-    def __init__(self, width: int = 300, height: int = 300, grid_size: float = 0.25, rotate_step_degrees: int = 90,
-                 visibility_distance: float = 1.5, field_of_view: float = 90, snap_to_grid: bool = True,
-                 platform: str = "CloudRendering", x_display: str | None = None, commit_id: str | None = None,
-                 local_executable_path: str | None = None, nav_distance: float = 1.0, start_timeout_s: float = 300.0,
-                 announce_subtasks: bool = True):  # fmt: skip
-        self.rotate_step = rotate_step_degrees
+    def __init__(self, announce_subtasks: bool = True, **settings: Any):
+        self.settings = st = ThorSettings(**settings)
+        self.rotate_step = st.rotate_step_degrees
         self.announce_subtasks = announce_subtasks
-        self.nav_distance = nav_distance
+        self.nav_distance = st.nav_distance
         self.controller_kwargs: dict[str, Any] = {
-            "width": width, "height": height, "gridSize": grid_size, "rotateStepDegrees": rotate_step_degrees,
-            "visibilityDistance": visibility_distance, "fieldOfView": field_of_view, "snapToGrid": snap_to_grid,
-            "server_start_timeout": start_timeout_s,
-        }  # fmt: skip
-        if commit_id:
-            self.controller_kwargs["commit_id"] = commit_id
-        if local_executable_path:
-            self.controller_kwargs["local_executable_path"] = local_executable_path
-        if platform == "CloudRendering":
+            "width": st.width, "height": st.height, "gridSize": st.grid_size, "rotateStepDegrees": st.rotate_step_degrees,
+            "visibilityDistance": st.visibility_distance, "fieldOfView": st.field_of_view, "snapToGrid": st.snap_to_grid,
+            "server_start_timeout": st.start_timeout_s,
+        }
+        if st.commit_id:
+            self.controller_kwargs["commit_id"] = st.commit_id
+        if st.local_executable_path:
+            self.controller_kwargs["local_executable_path"] = st.local_executable_path
+        if st.platform == "CloudRendering":
             self.controller_kwargs["platform"] = "CloudRendering"
             device = gpu_device()
             if device is not None:
                 self.controller_kwargs["gpu_device"] = device
-        elif x_display:
-            self.controller_kwargs["x_display"] = x_display
+        elif st.x_display:
+            self.controller_kwargs["x_display"] = st.x_display
         self.controller = None
         self.task: Task | None = None
 
@@ -250,7 +244,7 @@ class ThorEnv:
         if "platform" in kwargs:  # ai2thor wants the platform class, not its name
             kwargs["platform"] = getattr(ai2thor.platform, kwargs["platform"])
         try:
-            self.controller = Controller(scene=scene, **kwargs)
+            self.controller = _simulator_call(Controller, scene=scene, **kwargs)
         except ValueError as e:
             if "no build exists" in str(e) or "Invalid commit_id" in str(e):
                 raise ThorBuildMissing(missing_build_message(self.controller_kwargs, e)) from None
@@ -261,13 +255,14 @@ class ThorEnv:
         if self.controller is None:
             self._start(spec["scene"])
         else:
-            self.controller.reset(scene=spec["scene"])
-        event = self.controller.step(action="GetReachablePositions")
+            _simulator_call(self.controller.reset, scene=spec["scene"])
+        event = _simulator_call(self.controller.step, action="GetReachablePositions")
         positions = event.metadata["actionReturn"] or []
         if positions:  # a random start pose per episode seed, as the paper's memory does
             rng = np.random.default_rng(seed)
             p = positions[int(rng.integers(len(positions)))]
-            event = self.controller.step(action="Teleport", position=p, rotation={"x": 0, "y": int(rng.integers(4)) * 90, "z": 0})
+            rotation = {"x": 0, "y": int(rng.integers(4)) * 90, "z": 0}
+            event = _simulator_call(self.controller.step, action="Teleport", position=p, rotation=rotation)
         self.task, self.spec = task, spec
         self.ids = assign_ids(event.metadata["objects"])
         self.types = {o["objectId"]: o["objectType"] for o in event.metadata["objects"]}
@@ -287,7 +282,7 @@ class ThorEnv:
             call = to_thor(*parsed, self.ids, self.rotate_step)
         except KeyError as e:
             return self._invalid(index, action, str(e.args[0]))
-        event = self.controller.step(**call)  # TimeoutError / RuntimeError: the simulator broke (infra)
+        event = _simulator_call(self.controller.step, **call)
         self.tracked.update(event.metadata)
         done_now = subtask_done(self.spec["subtasks"][index], event.metadata, self.tracked, self.nav_distance)
         if done_now:
@@ -332,6 +327,18 @@ class ThorEnv:
             self.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
+
+
+# what ai2thor raises when Unity died, hung or dropped its socket/FIFO
+_BROKEN = (TimeoutError, ConnectionError, BrokenPipeError, EOFError, OSError, RuntimeError)
+
+
+def _simulator_call(fn, *args: Any, **kwargs: Any):
+    """``fn`` with the simulator's own failures as :class:`SimulatorError` (restart and retry)."""
+    try:
+        return fn(*args, **kwargs)
+    except _BROKEN as e:
+        raise SimulatorError(f"ai2thor: {type(e).__name__}: {e}") from e
 
 
 def missing_build_message(kwargs: dict, err: Exception) -> str:

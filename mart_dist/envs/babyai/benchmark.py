@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import BenchmarkConfig
-from ..records import Task
+from .settings import BenchmarkConfig
+from ...errors import InputError
+from ...records import Task
 
 COLORS = ("red", "green", "blue", "purple", "yellow", "grey")
 OBJECT_TYPES = ("ball", "box", "key")
@@ -49,7 +50,7 @@ def generate_scene(scene_id: str, seed: int, cfg: BenchmarkConfig) -> Scene:
                 colours = np.random.default_rng([seed, 0xF100]).integers(30, 150, size=(cfg.num_rows, cfg.num_cols, 3))
                 layout["floors"] = colours.tolist()
             return Scene(scene_id, layout)
-    raise RuntimeError(f"scene {scene_id}: no connected layout after 100 tries (room_size too small?)")
+    raise InputError(f"scene {scene_id}: no connected layout after 100 tries (benchmark.room_size too small?)")
 
 
 def _try_layout(rng: np.random.Generator, cfg: BenchmarkConfig) -> dict:
@@ -85,7 +86,7 @@ def _try_layout(rng: np.random.Generator, cfg: BenchmarkConfig) -> dict:
         c for j in range(rows) for i in range(cols) for c in _interior(i, j, rs) if c not in near_door
     ]
     if len(cells) < cfg.objects_per_scene:
-        raise ValueError(f"objects_per_scene={cfg.objects_per_scene} does not fit {len(cells)} free cells")
+        raise InputError(f"benchmark.objects_per_scene={cfg.objects_per_scene} does not fit {len(cells)} free cells")
     objects = [
         {"type": str(rng.choice(OBJECT_TYPES)), "color": str(rng.choice(COLORS)), "pos": list(cells[int(p)])}
         for p in rng.choice(len(cells), size=cfg.objects_per_scene, replace=False)

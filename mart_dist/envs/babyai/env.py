@@ -1,6 +1,6 @@
 """The ``babyai`` backend: minigrid's BabyAI ``RoomGridLevel`` behind the text action protocol.
 
-Scenes and tasks come from :mod:`.babyai_benchmark` (the task's ``spec``); success and sub-task
+Scenes and tasks come from :mod:`.benchmark` (the task's ``spec``); success and sub-task
 success come from BabyAI's own verifier classes (``GoToInstr``, ``PickupInstr``, ``OpenInstr``,
 ``PutNextInstr``), one per sub-task, checked after every primitive action.
 """
@@ -20,8 +20,11 @@ from minigrid.envs.babyai.core.verifier import (
     PutNextInstr,
 )
 
-from ..records import Task
-from .base import DOOR_CLOSED, DOOR_OPEN, FLOOR, OBJECT, WALL, Observation, StepInfo, match_action
+from ...records import Task
+from ..base import Observation, StepInfo, match_action
+from .capabilities import CAPABILITIES
+
+CELLS = CAPABILITIES.grid_cells
 
 _OBJ_CLASSES = {"ball": Ball, "box": Box, "key": Key}
 DIR_NAMES = ("east", "south", "west", "north")
@@ -92,7 +95,8 @@ class SceneLevel(RoomGridLevel):
             self.room_from_pos(x, y).objs.append(obj)
         self.place_agent(*self.spec["start_room"])
         # BabyAI's grammar nests at most two clauses, so the mission is the current sub-task
-        # (a planner swaps it per sub-task); progress is verified by BabyAIEnv's own instances.
+        # (BabyAIEnv moves it on with the task, for minigrid's planner); progress is verified by
+        # BabyAIEnv's own instances.
         self.instrs = instr_for(self.spec["subtasks"][0])
 
     def validate_instrs(self, instr):
@@ -150,6 +154,8 @@ class BabyAIEnv:
             self._current += 1
             if self._current < len(self._verifiers):
                 self._verifiers[self._current].reset_verifier(self.level)
+                self.level.instrs = instr_for(self.task.spec_dict["subtasks"][self._current])
+                self.level.instrs.reset_verifier(self.level)
         return self._result(index, True, done_now, None, action)
 
     def action_templates(self) -> list[str]:
@@ -257,14 +263,14 @@ class BabyAIEnv:
                     continue
                 cell = lv.grid.get(x, y)
                 if cell is None:
-                    cells.append([x, y, FLOOR])
+                    cells.append([x, y, CELLS.floor])
                 elif cell.type == "wall":
-                    cells.append([x, y, WALL])
+                    cells.append([x, y, CELLS.wall])
                 elif cell.type == "door":
-                    cells.append([x, y, DOOR_OPEN if cell.is_open else DOOR_CLOSED])
+                    cells.append([x, y, CELLS.door_open if cell.is_open else CELLS.door_closed])
                     objects.append(self._object_entry(cell, x, y))
                 else:
-                    cells.append([x, y, OBJECT])
+                    cells.append([x, y, CELLS.object])
                     objects.append(self._object_entry(cell, x, y))
         return objects, cells
 

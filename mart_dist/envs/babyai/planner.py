@@ -7,9 +7,10 @@ from __future__ import annotations
 
 from minigrid.utils.baby_ai_bot import BabyAIBot
 
-from ..envs.babyai import BabyAIEnv, instr_for
-from ..envs.base import Observation
-from ..records import Task
+from .env import BabyAIEnv
+from ...errors import PlannerGaveUp
+from ..base import Observation
+from ...records import Task
 
 SOURCE = "babyai_bot"
 
@@ -23,9 +24,7 @@ def run_bot(env: BabyAIEnv, task: Task, seed: int, max_steps: int) -> tuple[list
     success = False
     while len(actions) < max_steps:
         k = env.current_subtask
-        if k != bot_for:
-            env.level.instrs = instr_for(subs[k])
-            env.level.instrs.reset_verifier(env.level)
+        if k != bot_for:  # the level's mission is the current sub-task (BabyAIEnv keeps it so)
             bot, bot_for = BabyAIBot(env.level), k
         primitive = bot.replan()
         if primitive == env.level.actions.done:
@@ -36,7 +35,7 @@ def run_bot(env: BabyAIEnv, task: Task, seed: int, max_steps: int) -> tuple[list
         observations.append(obs)
         actions.append(text)
         if not info.valid:
-            raise RuntimeError(f"{task.task_id}: planner action {text!r} rejected: {info.error}")
+            raise PlannerGaveUp(f"{task.task_id}: planner action {text!r} rejected: {info.error}")
         if info.success:
             success = True
             break

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import yaml
 
-from ..records import Task
+from ...records import Task
+from ...errors import InputError
 
 TYPES = ("pick_and_place", "pick_clean_then_place", "pick_cool_then_place", "pick_heat_then_place", "navigate")
 KINDS = ("navigate", "pickup", "put", "clean", "cool", "heat", "open", "toggle_on", "slice")
@@ -36,7 +37,7 @@ _MIDDLE = {"pick_clean_then_place": ("clean", "clean the {o} in the sink"),
            "pick_heat_then_place": ("heat", "heat the {o} in the microwave")}  # fmt: skip
 
 
-class TaskFileError(ValueError):
+class TaskFileError(InputError):
     """A task file entry that cannot become a task (names the file, entry and field)."""
 
 

@@ -2,11 +2,11 @@
 without an API: a LLaVA-family checkpoint (e.g. a local copy of llava-hf/llava-v1.6-mistral-7b-hf)
 loaded from ``mllm.model_path``, prompted through its processor's chat template.
 
-It speaks the same ``chat(messages) -> str`` as :class:`~mart_dist.agents.mllm_client.MllmClient`
+It speaks the same ``chat(messages) -> str`` as :class:`~mart_dist.agents.mllm.openai_api.OpenAIChatClient`
 (OpenAI-format messages, images as data URLs), so the policy, the judge and the abstraction use
 the same prompts with either. Greedy decoding at temperature 0, sampling otherwise; at most
 ``max_tokens`` new tokens. A failure inside generation (out of memory, a broken checkpoint) is
-an :class:`~mart_dist.agents.mllm_client.MllmUnavailable`: an infrastructure error, not the agent's.
+an :class:`~mart_dist.agents.mllm.protocol.MllmUnavailable`: an infrastructure error, not the agent's.
 """
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .mllm_client import MllmUnavailable, Usage, charge
+from ...errors import InputError
+from .protocol import MllmUnavailable, Usage, charge
 
 def hf_conversation(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list]:
     """OpenAI-format messages -> (the chat-template conversation, the PIL images in order)."""
@@ -46,13 +47,13 @@ class LocalVlmClient:
 
         path = Path(cfg.model_path)
         if not (path / "config.json").exists():
-            raise ValueError(f"mllm.model_path {str(path)!r}: no HF model directory there (config.json missing)")
+            raise InputError(f"mllm.model_path {str(path)!r}: no HF model directory there (config.json missing)")
         self.cfg, self.usage = cfg, Usage()
         self.device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
         dtype = getattr(torch, cfg.dtype) if cfg.dtype != "auto" else (torch.bfloat16 if self.device.startswith("cuda") else torch.float32)
         self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
         if not getattr(self.processor, "chat_template", None):
-            raise ValueError(f"mllm.model_path {str(path)!r}: its processor has no chat template to format the prompts with")
+            raise InputError(f"mllm.model_path {str(path)!r}: its processor has no chat template to format the prompts with")
         self.model = AutoModelForImageTextToText.from_pretrained(path, local_files_only=True, dtype=dtype).to(self.device).eval()
         self._torch = torch
 

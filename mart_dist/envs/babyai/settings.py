@@ -1,0 +1,53 @@
+"""Settings of the embedded BabyAI benchmark (no simulator import: job configs compose them)."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from ...strict import Strict
+
+class FamilyWeights(Strict):
+    """Relative frequency of each task family in the generated benchmark."""
+
+    goto: float = Field(2.0, ge=0)
+    pickup: float = Field(1.0, ge=0)
+    open: float = Field(0.5, ge=0)
+    put_next: float = Field(1.0, ge=0)
+    sequence: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _some_positive(self) -> "FamilyWeights":
+        if sum(self.model_dump().values()) <= 0:
+            raise ValueError("at least one family weight must be positive")
+        return self
+
+
+class BenchmarkConfig(Strict):
+    """The embedded BabyAI benchmark: scenes, tasks and splits, all derived from ``seed``."""
+
+    seed: int = 0
+    train_scenes: int = Field(50, ge=1, le=100_000)
+    test_scenes: int = Field(40, ge=1, le=100_000)
+    tasks_per_scene: int = Field(4, ge=1, le=64)
+    num_rows: int = Field(3, ge=1, le=4)
+    num_cols: int = Field(3, ge=1, le=4)
+    room_size: int = Field(5, ge=5, le=10)
+    objects_per_scene: int = Field(12, ge=2, le=64)
+    p_other_room: float = Field(0.75, ge=0, le=1)
+    families: FamilyWeights = FamilyWeights()
+    tile_size: int = Field(8, ge=4, le=64)
+    view_size: int = Field(7, ge=3, le=11)  # the agent sees view_size x view_size cells ahead
+
+    @model_validator(mode="after")
+    def _odd_view(self) -> "BenchmarkConfig":
+        if self.view_size % 2 == 0:
+            raise ValueError(f"view_size must be odd (minigrid's egocentric view), got {self.view_size}")
+        return self
+    first_observation: Literal["panorama", "egocentric"] = "panorama"
+    # a benchmark change for realism, not a method change: each room's floor has a colour fixed by
+    # the scene seed, as AI2-THOR homes differ in their floors and walls (grey BabyAI rooms look
+    # alike across scenes); every method, RAP included, sees the same renders
+    room_colours: bool = False
+
+

@@ -1,0 +1,236 @@
+"""The rollout service: ``RolloutPool(spec).run(plan, output_dir)``, the one way jobs run episodes.
+
+The pool loads the memory and tasks of ``spec.memory_dir`` (checking that the backend supports
+the spec's policy), owns the Ray actors, replaces dead ones, retries and writes the episode
+records as atomic Parquet shards. Layout of an ``output_dir``::
+
+    plan.json                   size and identity of the plan (a rerun must match it)
+    episodes/part-*.parquet     episode records, written as work completes
+
+Rerunning with the same ``output_dir`` skips every episode already on disk, so a job killed at
+any point and rerun ends with exactly one record per planned episode. A dead actor is replaced
+and its in-flight episodes are rescheduled; an episode that keeps killing actors ends as
+``infra_error``. A worker that raises anything but an infrastructure error is a bug: the records
+so far are flushed and the error propagates with the worker's traceback.
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import ray
+from ray.exceptions import RayActorError, RayTaskError
+from tqdm import tqdm
+
+from .. import schemas
+from ..envs.capabilities import capabilities
+from ..errors import InputError, SimulatorUnavailable
+from ..ray_runtime import actor_count, actor_options, init_ray
+from ..records import EpisodeRecord, MllmUsage, Task, Trajectory
+from .plan import PlannedEpisode
+from .spec import RolloutSpec
+from .worker import RolloutWorker
+
+FLUSH_SECONDS = 30.0
+
+
+class PlanMismatch(InputError):
+    """The output directory holds episodes of another plan."""
+
+
+@dataclass
+class RunStats:
+    planned: int
+    skipped: int  # already on disk when the run started
+    ran: int
+    replacements: int
+    env_steps: int
+    seconds: float  # since the actors were up
+
+
+def load_inputs(memory_dir: Path, split: str, with_images: bool) -> tuple[dict, list[Task], list[Trajectory]]:
+    """(manifest, the split's tasks the planner solved, the split's memory). Without images the
+    trajectories' pixels are dropped: the explorer needs poses and feedback, the MLLM the images."""
+    root = Path(memory_dir)
+    manifest_path = root / "manifest.json"
+    if not manifest_path.exists():
+        raise schemas.SchemaError(f"{manifest_path}: no such file (run build-memory first)")
+    manifest = json.loads(manifest_path.read_text())
+    tasks = schemas.read_records("tasks", root / "tasks" / f"{split}.parquet", Task)
+    memory = schemas.read_records("memory", root / "memory" / f"{split}.parquet", Trajectory)
+    if not with_images:
+        for traj in memory:
+            for s in traj.steps:
+                s.image = None
+    solved = {t.task_id for t in memory}
+    return manifest, [t for t in tasks if t.task_id in solved], memory
+
+
+def existing_episodes(directory: Path) -> list[EpisodeRecord]:
+    if not directory.exists() or not any(directory.glob("*.parquet")):
+        return []
+    return schemas.read_records("episodes", directory, EpisodeRecord)
+
+
+def usage_totals(records: list[EpisodeRecord]) -> dict[str, int]:
+    """MLLM requests, tokens and judge counts summed over ``records`` (zeros for the explorer)."""
+    used = [r.mllm for r in records if r.mllm is not None]
+    total = {f.name: sum(getattr(u, f.name) for u in used) for f in MllmUsage.__dataclass_fields__.values()}
+    return {
+        "mllm_requests": total["requests"], "mllm_prompt_tokens": total["prompt_tokens"],
+        "mllm_completion_tokens": total["completion_tokens"], "judge_calls": total["judge_calls"],
+        "judge_false_positives": total["judge_false_positives"], "judge_false_negatives": total["judge_false_negatives"],
+    }
+
+
+class ShardWriter:
+    """Buffers episode records and writes them as atomic Parquet shards."""
+
+    def __init__(self, directory: Path, every: int):
+        self.dir, self.every = directory, every
+        self.records: list[EpisodeRecord] = []
+        self.last = time.monotonic()
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for stale in self.dir.glob(".*.tmp"):  # left by a job killed mid-write
+            stale.unlink()
+
+    def add(self, record: EpisodeRecord) -> None:
+        self.records.append(record)
+        if len(self.records) >= self.every or time.monotonic() - self.last > FLUSH_SECONDS:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.records:
+            schemas.write_records("episodes", self.records, self.dir / f"part-{time.time_ns()}.parquet")
+            self.records = []
+        self.last = time.monotonic()
+
+
+class RolloutPool:
+    def __init__(self, spec: RolloutSpec):
+        self.spec = spec
+        self.manifest, self.tasks, self.memory = load_inputs(spec.memory_dir, spec.split, spec.agent.uses_mllm())
+        self.env = self.manifest["env"]
+        capabilities(self.env).check_policy(spec.agent.policy, f"{Path(spec.memory_dir) / 'manifest.json'} (env '{self.env}')")
+
+    def action_templates(self) -> list[str]:
+        from ..envs import make_env
+
+        env = make_env(self.env, **self.manifest["env_kwargs"])  # only for its action list; never reset
+        try:
+            return env.action_templates()
+        finally:
+            env.close()
+
+    def estimate(self, plan: list[PlannedEpisode]):
+        """The :class:`~mart_dist.agents.cost.Estimate` of ``plan`` with the spec's agent; sends nothing."""
+        from ..agents.cost import estimate
+
+        a = self.spec.agent
+        if not a.uses_mllm():
+            raise InputError(f"--dry-run estimates MLLM requests; this config's policy is '{a.policy}' and its abstraction "
+                             f"'{a.abstraction}' (set policy: mllm or abstraction: mllm)")
+        return estimate(plan, self.tasks, self.memory, self.spec.episode.horizon_per_subtask, self.action_templates(), a)
+
+    def run(self, plan: list[PlannedEpisode], output_dir: Path, desc: str = "rollouts") -> tuple[list[EpisodeRecord], RunStats]:
+        """Run the episodes of ``plan`` not yet in ``output_dir``; returns (every record on disk, stats)."""
+        out = Path(output_dir)
+        self._check_plan(out, plan)
+        done_ids = {r.episode_id for r in existing_episodes(out / "episodes")}
+        strangers = done_ids - {e.episode_id for e in plan}
+        if strangers:
+            raise PlanMismatch(f"{out / 'episodes'}: {len(strangers)} episodes are not in this plan (another config wrote here)")
+        todo = [e for e in plan if e.episode_id not in done_ids]
+        ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), desc) if todo else (0, 0, 0, 0.0)
+        return existing_episodes(out / "episodes"), RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
+
+    def _check_plan(self, out: Path, plan: list[PlannedEpisode]) -> None:
+        """Episodes on disk are reused only for the same plan under the same spec identity."""
+        ident = {
+            "episodes": len(plan),
+            "first": plan[0].episode_id if plan else None,
+            "last": plan[-1].episode_id if plan else None,
+            **self.spec.identity(),
+        }
+        path = out / "plan.json"
+        if path.exists():
+            old = json.loads(path.read_text())
+            changed = sorted(k for k in ident if old.get(k) != ident[k])
+            if changed:
+                raise PlanMismatch(f"{path}: output_dir holds another plan (differs in: {', '.join(changed)}); use a new output_dir")
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(ident, indent=2))
+
+    def _run(self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, desc: str) -> tuple[int, int, int, float]:
+        """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the actors were up)."""
+        spec = self.spec
+        init_ray(spec.ray)
+        used = {e.task_id for e in todo}
+        tasks = [t for t in self.tasks if t.task_id in used]
+        n_sub = {t.task_id: len(t.subtasks) for t in tasks}
+        tasks_ref, memory_ref = ray.put(tasks), ray.put(self.memory)
+        cache_dir = out / "abstractions"
+
+        def spawn(i: int):
+            return RolloutWorker.options(**actor_options(spec.ray)).remote(
+                spec, self.env, self.manifest["env_kwargs"], tasks_ref, memory_ref, i, cache_dir
+            )
+
+        actors = {i: (spawn(i), 0) for i in range(actor_count(spec.ray, len(todo)))}
+        ray.get([a.ready.remote() for a, _ in actors.values()])
+        inflight: dict = {}  # ObjectRef -> (actor index, generation, episode)
+        queue: deque[PlannedEpisode] = deque(todo)
+        deaths: Counter = Counter()
+        writer = ShardWriter(out / "episodes", spec.shard_episodes)
+        replacements = ran = steps = successes = infra = valid = 0
+        bar = tqdm(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05)
+        t0 = time.monotonic()
+        try:
+            while queue or inflight:
+                for i, (actor, gen) in actors.items():
+                    while queue and sum(1 for v in inflight.values() if v[0] == i) < spec.max_in_flight_per_actor:
+                        ep = queue.popleft()
+                        inflight[actor.run.remote(ep, deaths[ep.episode_id])] = (i, gen, ep)
+                ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
+                for ref in ready:
+                    i, gen, ep = inflight.pop(ref)
+                    try:
+                        record = ray.get(ref)
+                    except RayActorError as e:
+                        deaths[ep.episode_id] += 1
+                        if actors[i][1] == gen:  # first news of this death: replace the actor once
+                            ray.kill(actors[i][0], no_restart=True)
+                            actors[i] = (spawn(i), gen + 1)
+                            replacements += 1
+                        if deaths[ep.episode_id] < spec.faults.max_actor_deaths:
+                            queue.appendleft(ep)
+                            continue
+                        record = EpisodeRecord.no_outcome(
+                            ep.episode_id, ep.task_id, ep.reference_id, ep.repeat, ep.seed, n_sub[ep.task_id],
+                            f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}", 0, spec.agent.policy, self.env, "driver",
+                        )
+                    except RayTaskError as e:
+                        if isinstance(e.cause, SimulatorUnavailable):  # a setup problem: say what to do, no traceback
+                            raise type(e.cause)(f"{self.env}: {e.cause} (episodes so far are kept in {out})") from None
+                        raise  # a bug in the worker or the agent: stop, with the worker's traceback
+                    writer.add(record)
+                    ran += 1
+                    steps += record.steps
+                    if record.valid:
+                        valid += 1
+                        successes += record.success
+                    else:
+                        infra += 1
+                    bar.update(1)
+                    bar.set_postfix(sr=f"{successes / max(valid, 1):.2f}", infra=infra, eps=f"{ran / (time.monotonic() - t0):.1f}/s",
+                                    refresh=False)
+        finally:
+            writer.flush()  # whatever completed is kept, also on Ctrl-C or a bug
+            bar.close()
+            for actor, _ in actors.values():
+                ray.kill(actor, no_restart=True)
+        return ran, replacements, steps, time.monotonic() - t0
