@@ -16,19 +16,21 @@ from pathlib import Path
 from mart_dist.abstraction import MilestoneAbstractor
 from mart_dist.agents.base import Reference
 from mart_dist.agents.explorer import ReferenceFollowingExplorer
-from mart_dist.config import CollectConfig
+from mart_dist.config import PlanConfig, RayConfig
 from mart_dist.envs import make_env
+from mart_dist.envs.capabilities import capabilities
 from mart_dist.episode import run_episode
-from mart_dist.rollout.collect import collect_preferences, existing_episodes, load_inputs
 from mart_dist.rollout.plan import make_plan
+from mart_dist.rollout.pool import RolloutPool
+from mart_dist.rollout.spec import RolloutSpec
 
 
-def in_process(cfg: CollectConfig) -> tuple[float, int, float]:
-    manifest, tasks, memory = load_inputs(cfg)
-    plan = make_plan(tasks, memory, cfg.plan)
-    by_task, by_traj = {t.task_id: t for t in tasks}, {t.traj_id: t for t in memory}
-    env = make_env(manifest["env"], **manifest["env_kwargs"])
-    policy, ab = ReferenceFollowingExplorer(**cfg.explorer.model_dump()), MilestoneAbstractor()
+def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
+    """The same episodes in a plain loop: one simulator, one explorer, no Ray."""
+    spec = pool.spec
+    by_task, by_traj = {t.task_id: t for t in pool.tasks}, {t.traj_id: t for t in pool.memory}
+    env = make_env(pool.env, **pool.manifest["env_kwargs"])
+    policy, ab = ReferenceFollowingExplorer(spec.agent.explorer, capabilities(pool.env)), MilestoneAbstractor()
     start, steps = time.perf_counter(), 0
     for ep in plan:
         task = by_task[ep.task_id]
@@ -36,19 +38,19 @@ def in_process(cfg: CollectConfig) -> tuple[float, int, float]:
         if ep.reference_id:
             traj = by_traj[ep.reference_id]
             ref = Reference(traj.traj_id, traj.instruction, ab(traj, task))
-        r = run_episode(env, policy, task, ep.seed, cfg.episode.horizon_per_subtask, (lambda t, k, o, ref=ref: ref) if ref else None)
+        r = run_episode(env, policy, task, ep.seed, spec.episode.horizon_per_subtask, (lambda t, k, o, ref=ref: ref) if ref else None)
         steps += r.steps
     elapsed = time.perf_counter() - start
-    return steps / elapsed, len(plan), elapsed
+    return steps / elapsed, elapsed
 
 
-def on_ray(cfg: CollectConfig, actors: int) -> tuple[float, float, float]:
+def on_ray(spec: RolloutSpec, plan, actors: int) -> tuple[float, float, float]:
+    """(env steps/s, seconds, actors' busy share) of the plan on the rollout service."""
+    pool = RolloutPool(spec.model_copy(update={"ray": spec.ray.model_copy(update={"num_actors": actors})}))
     with tempfile.TemporaryDirectory() as d:
-        c = cfg.model_copy(update={"output_dir": Path(d) / "collect", "ray": cfg.ray.model_copy(update={"num_actors": actors})})
-        s = collect_preferences(c)
-        busy = sum(r["wall_time_s"] for r in existing_episodes(c.output_dir / "episodes"))
-    elapsed = s.ran / s.episodes_per_s
-    return s.env_steps_per_s, elapsed, busy / (elapsed * actors)
+        records, stats = pool.run(plan, Path(d) / "rollouts")
+    busy = sum(r.wall_time_s for r in records)
+    return stats.env_steps / stats.seconds, stats.seconds, busy / (stats.seconds * actors)
 
 
 def main() -> None:
@@ -56,19 +58,14 @@ def main() -> None:
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--tasks", type=int, default=30)
     args = ap.parse_args()
-    cfg = CollectConfig.model_validate(
-        {
-            "memory_dir": args.memory,
-            "output_dir": "unused",
-            "plan": {"references_per_task": 4, "repeats": 2, "max_tasks": args.tasks},
-            "ray": {"num_cpus": 2, "actor_num_cpus": 1.0, "num_actors": 2},
-            "mlflow": {"enabled": False},
-            "shard_episodes": 10_000,
-        }
-    )
-    plain, n, plain_s = in_process(cfg)
-    one, one_s, one_util = on_ray(cfg, 1)
-    two, two_s, two_util = on_ray(cfg, 2)
+    spec = RolloutSpec(memory_dir=args.memory, split="train", ray=RayConfig(num_cpus=2, actor_num_cpus=1.0, num_actors=2),
+                       shard_episodes=10_000)
+    pool = RolloutPool(spec)
+    plan = make_plan(pool.tasks, pool.memory, PlanConfig(references_per_task=4, repeats=2, max_tasks=args.tasks))
+    n = len(plan)
+    plain, plain_s = in_process(pool, plan)
+    one, one_s, one_util = on_ray(spec, plan, 1)
+    two, two_s, two_util = on_ray(spec, plan, 2)
     print(f"{n} episodes per mode")
     print(f"in-process loop : {plain:8.0f} env steps/s  ({plain_s:.1f} s)")
     print(f"Ray, 1 actor    : {one:8.0f} env steps/s  ({one_s:.1f} s, actors busy {one_util:.0%})")

@@ -18,7 +18,7 @@ def ray_local():
 @pytest.fixture(scope="session")
 def smoke_benchmark():
     from mart_dist.config import BenchmarkConfig
-    from mart_dist.envs.babyai_benchmark import generate_benchmark
+    from mart_dist.envs.babyai.benchmark import generate_benchmark
 
     return generate_benchmark(BenchmarkConfig(train_scenes=4, test_scenes=3, tasks_per_scene=3))
 
@@ -39,3 +39,13 @@ def small_memory(tmp_path_factory, ray_local):
         )
     )
     return out
+
+
+def episode_record(task_id, reference_id, success, status=None, steps=0, subtask_successes=None, subtask_steps=None, repeat=0):
+    """An episode record as the rollout service writes it (for the math tests)."""
+    from mart_dist.records import EpisodeRecord, EpisodeStatus
+
+    status = EpisodeStatus(status or ("success" if success else "failure"))
+    subs = list(subtask_successes) if subtask_successes is not None else [bool(success)]
+    return EpisodeRecord(f"{task_id}/{reference_id}/{repeat}/{id(subs)}", task_id, None, reference_id, repeat, 0, status, bool(success),
+                         subs, steps, subtask_steps, [], [], None, None, "explorer", "babyai", 1, None, 0.0, "w")

@@ -6,11 +6,14 @@ from mart_dist.agents.base import Reference
 from mart_dist.agents.explorer import ReferenceFollowingExplorer, parse_instruction
 from mart_dist.config import BenchmarkConfig, EpisodeConfig, ExplorerConfig
 from mart_dist.envs import make_env
-from mart_dist.envs.babyai_benchmark import generate_benchmark
+from mart_dist.envs.babyai.benchmark import generate_benchmark
+from mart_dist.envs.capabilities import capabilities
 from mart_dist.episode import run_episode
-from mart_dist.planners.babyai_bot import run_bot
+from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.records import Step, Trajectory
 from mart_dist.reference_effect import same_scene_reference, similar_text_reference
+
+BABYAI = capabilities("babyai")
 
 
 def test_compress_actions():
@@ -46,6 +49,9 @@ def memory(bench):
 
 def test_milestones_keep_interactions_subtasks_target_and_ends(bench, memory):
     ab = MilestoneAbstractor()
+    long = [(task, traj) for task, traj in zip(bench["test"], memory) if traj.n_steps > 10]
+    assert len(long) >= 3  # the benchmark has long expert trajectories to abstract
+    assert all(len(ab(traj, task)) < traj.n_steps / 2 for task, traj in long)  # it abstracts
     for task, traj in zip(bench["test"], memory):
         ms = ab(traj, task)
         idx = [m.step_index for m in ms]
@@ -57,8 +63,6 @@ def test_milestones_keep_interactions_subtasks_target_and_ends(bench, memory):
         # overarching actions cover the trajectory exactly once
         total = sum(int(p.split(" x")[1]) if " x" in p else 1 for m in ms for p in m.actions.split(", ") if p)
         assert total == traj.n_steps
-        if traj.n_steps > 10:
-            assert len(ms) < traj.n_steps / 2  # it abstracts
 
 
 def test_abstraction_depends_on_the_current_task(bench, memory):
@@ -71,16 +75,23 @@ def test_abstraction_depends_on_the_current_task(bench, memory):
 
 
 def test_parse_instruction():
-    g = parse_instruction("put the red ball next to the blue box")
+    g = parse_instruction("put the red ball next to the blue box", BABYAI)
     assert (g.kind, g.target, g.fixed) == ("put_next", "red ball", "blue box")
-    assert parse_instruction("open the grey door").target == "grey door"
+    assert parse_instruction("open the grey door", BABYAI).target == "grey door"
     with pytest.raises(ValueError, match="cannot read"):
-        parse_instruction("make me a sandwich")
+        parse_instruction("make me a sandwich", BABYAI)
+
+
+def test_the_explorer_refuses_a_backend_without_a_grid_map():
+    from mart_dist.errors import InputError
+
+    with pytest.raises(InputError, match="'ai2thor' has neither"):
+        ReferenceFollowingExplorer(ExplorerConfig(), capabilities("ai2thor"))
 
 
 def test_explorer_is_seeded():
     bench = generate_benchmark(BenchmarkConfig(train_scenes=1, test_scenes=2))
-    env, pol = make_env("babyai"), ReferenceFollowingExplorer(epsilon=0.2)
+    env, pol = make_env("babyai"), ReferenceFollowingExplorer(ExplorerConfig(epsilon=0.2), BABYAI)
     runs = [run_episode(env, pol, bench["test"][1], s, 40).actions for s in (4, 4, 5)]
     assert runs[0] == runs[1] and runs[0] != runs[2]
 
@@ -91,7 +102,7 @@ def test_reference_changes_success_the_right_way():
     bench = generate_benchmark(BenchmarkConfig(train_scenes=1, test_scenes=10))
     env = make_env("babyai")
     memory = _memory(bench["test"], env)
-    explorer = ReferenceFollowingExplorer(**ExplorerConfig().model_dump())
+    explorer = ReferenceFollowingExplorer(ExplorerConfig(), BABYAI)
     horizon = EpisodeConfig().horizon_per_subtask
     ab = MilestoneAbstractor()
     steps = {"none": [], "same": [], "other": []}

@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from mart_dist.envs.ai2thor import (
+from mart_dist.envs.ai2thor.env import (
     Tracked,
     ThorBuildMissing,
     ThorEnv,
@@ -20,8 +20,8 @@ from mart_dist.envs.ai2thor import (
     subtask_done,
     to_thor,
 )
-from mart_dist.envs.ai2thor_tasks import TaskFileError, load_tasks
-from mart_dist.planners.thor_planner import facing, interaction_script, plan_path
+from mart_dist.envs.ai2thor.tasks import TaskFileError, load_tasks
+from mart_dist.envs.ai2thor.planner import facing, interaction_script, plan_path
 
 
 def _obj(oid, otype, **kw):
@@ -288,7 +288,7 @@ def test_interaction_scripts():
 @pytest.mark.ai2thor
 @pytest.mark.skipif(os.environ.get("MART_AI2THOR_LIVE") != "1", reason="needs an AI2-THOR build (set MART_AI2THOR_LIVE=1)")
 def test_live_planner_solves_an_example_task():
-    from mart_dist.planners.thor_planner import run_planner
+    from mart_dist.envs.ai2thor.planner import run_planner
 
     task = next(t for t in load_tasks("configs/ai2thor_tasks.yaml") if t.family == "pick_and_place")
     env = ThorEnv(platform=os.environ.get("MART_AI2THOR_PLATFORM", "CloudRendering"))

@@ -3,9 +3,9 @@ import pytest
 
 from mart_dist.config import BenchmarkConfig
 from mart_dist.envs import Environment, make_env
-from mart_dist.envs.babyai import parse_action
-from mart_dist.envs.babyai_benchmark import generate_benchmark, instruction_overlap
-from mart_dist.planners.babyai_bot import run_bot
+from mart_dist.envs.babyai.env import parse_action
+from mart_dist.envs.babyai.benchmark import generate_benchmark, instruction_overlap
+from mart_dist.envs.babyai.planner import run_bot
 
 
 @pytest.mark.parametrize(
@@ -143,8 +143,8 @@ def test_room_colours_tint_the_floor_and_leave_the_layout_alone():
     import numpy as np
 
     from mart_dist.config import BenchmarkConfig
-    from mart_dist.envs.babyai import BabyAIEnv
-    from mart_dist.envs.babyai_benchmark import generate_benchmark
+    from mart_dist.envs.babyai.env import BabyAIEnv
+    from mart_dist.envs.babyai.benchmark import generate_benchmark
 
     coloured = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=True))["train"]
     grey = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1))["train"]

@@ -9,10 +9,12 @@ import pytest
 import yaml
 
 from mart_dist import schemas
+from conftest import episode_record
 from mart_dist.config import CollectConfig, FaultInjection, PlanConfig
 from mart_dist.preferences import preference_pairs, sr_table
 from mart_dist.records import Task
-from mart_dist.rollout.collect import PlanMismatch, collect_preferences, load_inputs
+from mart_dist.rollout.collect import collect_preferences, rollout_spec
+from mart_dist.rollout.pool import PlanMismatch, RolloutPool, existing_episodes
 from mart_dist.rollout.plan import make_plan
 
 PLAN = {"references_per_task": 4, "repeats": 2, "max_tasks": 3}
@@ -32,18 +34,19 @@ def _cfg(memory, out, **kw) -> CollectConfig:
 
 
 def _episodes(out):
-    return schemas.read_table("episodes", out / "episodes").to_pylist()
+    return existing_episodes(out / "episodes")
 
 
 @pytest.fixture(scope="module")
 def clean(small_memory, tmp_path_factory):
     out = tmp_path_factory.mktemp("clean") / "collect"
     collect_preferences(_cfg(small_memory, out))
-    return {r["episode_id"]: r for r in _episodes(out)}
+    return {r.episode_id: r for r in _episodes(out)}
 
 
 def test_plan_is_deterministic_and_mixes_scenes(small_memory):
-    _, tasks, memory = load_inputs(_cfg(small_memory, "x"))
+    pool = RolloutPool(rollout_spec(_cfg(small_memory, "x")))
+    tasks, memory = pool.tasks, pool.memory
     cfg = PlanConfig(**PLAN)
     plan = make_plan(tasks, memory, cfg)
     assert plan == make_plan(tasks, memory, cfg)
@@ -62,7 +65,7 @@ def test_plan_is_deterministic_and_mixes_scenes(small_memory):
 
 def test_sr_and_pairs_math():
     def ep(task, ref, ok, status=None):
-        return {"task_id": task, "reference_id": ref, "success": ok, "status": status or ("success" if ok else "failure")}
+        return episode_record(task, ref, ok, status)
 
     rows = [ep("t", "a", True), ep("t", "a", True), ep("t", "b", True), ep("t", "b", False),
             ep("t", "c", True), ep("t", "c", False), ep("t", "c", False, "infra_error"),
@@ -83,7 +86,7 @@ def test_collect_tracks_in_mlflow_and_rerun_skips_done(small_memory, tmp_path, c
     s = collect_preferences(cfg)
     rows = _episodes(out)
     assert s.planned == s.episodes == len(rows) == len(clean) and s.ran == s.planned
-    assert {r["episode_id"]: r["success"] for r in rows} == {k: v["success"] for k, v in clean.items()}  # deterministic
+    assert {r.episode_id: r.success for r in rows} == {k: v.success for k, v in clean.items()}  # deterministic
     assert s.pairs == len(schemas.read_table("pairs", out / "pairs.parquet"))
     assert schemas.read_table("sr", out / "sr.parquet").num_rows == 3 * 5
 
@@ -112,11 +115,11 @@ def test_killed_actor_is_replaced_and_its_episodes_rescheduled(small_memory, tmp
     out = tmp_path / "collect"
     s = collect_preferences(_cfg(small_memory, out, fault_injection={"kill_actor_once": victims}))
     rows = _episodes(out)
-    ids = [r["episode_id"] for r in rows]
+    ids = [r.episode_id for r in rows]
     assert len(ids) == len(set(ids)) == len(clean) and s.actor_replacements >= 1
     for v in victims:
-        row = next(r for r in rows if r["episode_id"] == v)
-        assert row["status"] != "infra_error" and row["success"] == clean[v]["success"]
+        row = next(r for r in rows if r.episode_id == v)
+        assert row.valid and row.success == clean[v].success
 
 
 def test_injected_crashes_retry_or_become_infra_errors(small_memory, tmp_path, clean):
@@ -127,16 +130,16 @@ def test_injected_crashes_retry_or_become_infra_errors(small_memory, tmp_path, c
     collect_preferences(
         _cfg(small_memory, out, fault_injection=faults.model_dump(), faults={"step_timeout_s": 1.0, "max_attempts": 2})
     )
-    rows = {r["episode_id"]: r for r in _episodes(out)}
+    rows = {r.episode_id: r for r in _episodes(out)}
     assert len(rows) == len(clean)
     for i in once + hang:
-        assert rows[i]["attempts"] == 2 and rows[i]["status"] != "infra_error"
-        assert rows[i]["success"] == clean[i]["success"] and rows[i]["actions"] == clean[i]["actions"]
+        assert rows[i].attempts == 2 and rows[i].valid
+        assert rows[i].success == clean[i].success and rows[i].actions == clean[i].actions
     for i in always:
-        assert rows[i]["status"] == "infra_error" and not rows[i]["success"]
-        assert "injected simulator crash" in rows[i]["error"]
-    assert "did not return within 1.0 s" in rows[hang[0]]["error"]  # earlier attempts stay on record
-    assert all("injected simulator crash" in rows[i]["error"] for i in once)
+        assert not rows[i].valid and not rows[i].success
+        assert "injected simulator crash" in rows[i].error
+    assert "did not return within 1.0 s" in rows[hang[0]].error  # earlier attempts stay on record
+    assert all("injected simulator crash" in rows[i].error for i in once)
     # success rates are those of the clean run without the lost episodes: infra errors change nothing
     expected = sr_table([r for k, r in clean.items() if k not in always])
     got = schemas.read_table("sr", out / "sr.parquet").to_pylist()
@@ -164,7 +167,7 @@ def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_
     s = collect_preferences(CollectConfig.model_validate(dict(cfg, fault_injection=None)))
     rows = _episodes(out)
     assert s.skipped == len(partial) and s.ran == total - len(partial)
-    assert len(rows) == total and len({r["episode_id"] for r in rows}) == total
+    assert len(rows) == total and len({r.episode_id for r in rows}) == total
 
 
 @pytest.mark.parametrize("in_thread", [False, True])
@@ -173,16 +176,16 @@ def test_guarded_env_times_out_a_hang_and_restarts(small_memory, in_thread):
     import threading
 
     from mart_dist.envs import make_env
-    from mart_dist.envs.faults import FaultInjectingEnv
+    from mart_dist.envs.faults import Attempt, FaultInjectingEnv
     from mart_dist.rollout.guarded_env import GuardedEnv, SimulatorTimeout
 
     task = schemas.read_records("tasks", small_memory / "tasks" / "train.parquet", Task)[0]
     result = {}
+    attempt = Attempt("e", 1, 0)
 
     def body():
-        g = GuardedEnv(lambda: FaultInjectingEnv(make_env("babyai"), FaultInjection(hang_once=["e"], hang_s=20)), 0.5, 60)
+        g = GuardedEnv(lambda: FaultInjectingEnv(make_env("babyai"), FaultInjection(hang_once=["e"], hang_s=20), attempt), 0.5, 60)
         result["mode"] = g.mode
-        g.env.arm("e", 1, 0)
         g.reset(task, 1)
         start = time.monotonic()
         try:
@@ -191,7 +194,7 @@ def test_guarded_env_times_out_a_hang_and_restarts(small_memory, in_thread):
         except SimulatorTimeout as e:
             result["error"], result["waited"] = str(e), time.monotonic() - start
         g.restart()
-        g.env.arm("e", 2, 0)
+        attempt.number = 2
         g.reset(task, 1)
         result["after"] = [g.step("RotateLeft_90")[1].valid for _ in range(5)]
 
@@ -206,10 +209,45 @@ def test_guarded_env_times_out_a_hang_and_restarts(small_memory, in_thread):
     assert result["after"] == [True] * 5
 
 
+class _SlowStart:
+    """A real babyai env whose reset takes ``delay`` seconds (like a simulator server starting)."""
+
+    def __init__(self, delay):
+        from mart_dist.envs import make_env
+
+        self.inner, self.delay, self.name = make_env("babyai"), delay, "babyai"
+
+    def reset(self, task, seed):
+        time.sleep(self.delay)
+        return self.inner.reset(task, seed)
+
+    def step(self, action):
+        return self.inner.step(action)
+
+    def action_templates(self):
+        return self.inner.action_templates()
+
+    def close(self):
+        self.inner.close()
+
+
+def test_the_first_reset_after_a_start_gets_the_start_timeout(small_memory):
+    from mart_dist.rollout.guarded_env import GuardedEnv, SimulatorTimeout
+
+    task = schemas.read_records("tasks", small_memory / "tasks" / "train.parquet", Task)[0]
+    g = GuardedEnv(lambda: _SlowStart(1.0), step_timeout_s=0.5, episode_timeout_s=60, start_timeout_s=5.0)
+    g.reset(task, 1)  # 1 s: within the start timeout, over the step timeout
+    with pytest.raises(SimulatorTimeout, match="within 0.5 s"):
+        g.reset(task, 1)  # the simulator is up: a reset is a step now
+    g.restart()
+    g.reset(task, 1)  # a fresh simulator starts again
+
+
 def test_stratified_similar_takes_the_most_similar_other_scene_instructions(small_memory):
     import difflib
 
-    _, tasks, memory = load_inputs(_cfg(small_memory, "x"))
+    pool = RolloutPool(rollout_spec(_cfg(small_memory, "x")))
+    tasks, memory = pool.tasks, pool.memory
     cfg = PlanConfig(references_per_task=6, repeats=1, strategy="stratified_similar")
     by_id = {t.traj_id: t for t in memory}
     for task in tasks:

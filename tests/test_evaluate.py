@@ -4,6 +4,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import episode_record
 from mart_dist import schemas
 from mart_dist.config import EvaluateConfig, LocalModelConfig, ScorerModelConfig
 from mart_dist.evaluation import evaluate, format_results
@@ -133,24 +134,24 @@ def test_lp_needs_yes_and_no_tokens(tmp_path):
         PlainRetriever(str(base), cfg)
 
 
-def _row(success, subs, steps, sub_steps, status="success"):
-    return {"task_id": "t", "status": status, "success": success, "subtask_successes": subs, "steps": steps, "subtask_steps": sub_steps}
+def _row(success, subs, steps, sub_steps, status=None, task_id="t"):
+    return episode_record(task_id, None, success, status, steps, subs, sub_steps)
 
 
 def test_metrics_count_failures_at_the_step_limit():
     h = 10
-    ok = episode_metrics(_row(True, [True, True], 7, [3, 4]), 2, h)
+    ok = episode_metrics(_row(True, [True, True], 7, [3, 4]), h)
     assert ok == {"sr": 1.0, "sr_sub": 1.0, "as": 7.0, "as_sub": 3.5}
-    failed_second = episode_metrics(_row(False, [True, False], 13, [3, 10]), 2, h)
+    failed_second = episode_metrics(_row(False, [True, False], 13, [3, 10]), h)
     assert failed_second == {"sr": 0.0, "sr_sub": 0.5, "as": 20.0, "as_sub": 6.5}
-    failed_first = episode_metrics(_row(False, [False, False], 10, [10]), 2, h)  # sub-task 2 never reached
+    failed_first = episode_metrics(_row(False, [False, False], 10, [10]), h)  # sub-task 2 never reached
     assert failed_first["as"] == 20.0 and failed_first["as_sub"] == 10.0
     rows = [_row(True, [True, True], 7, [3, 4]), _row(False, [True, False], 13, [3, 10]),
             _row(False, [False, False], 0, [], status="infra_error")]  # fmt: skip
-    s = summarise(rows, {"t": 2}, h)
+    s = summarise(rows, h)
     assert s["sr"] == 0.5 and s["as"] == 13.5 and s["n_episodes"] == 2 and s["infra_errors"] == 1  # infra excluded
-    rows2 = [dict(r, task_id=t) for r, t in zip([_row(True, [True], 5, [5]), _row(False, [False], 10, [10])], "ab")]
-    s2 = summarise(rows2 * 2, {"a": 1, "b": 1}, h)
+    rows2 = [_row(True, [True], 5, [5], task_id="a"), _row(False, [False], 10, [10], task_id="b")]
+    s2 = summarise(rows2 * 2, h)
     assert s2["sr"] == 0.5 and s2["sr_lo"] <= 0.5 <= s2["sr_hi"] and s2["n_tasks"] == 2
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mart_dist import schemas
-from mart_dist.agents.mllm_client import BudgetExhausted, make_client, user_message
+from mart_dist.agents.mllm import BudgetExhausted, make_client, user_message
 from mart_dist.agents.mllm_policy import MllmPolicy, prompt
 from mart_dist.config import BenchmarkConfig, CollectConfig, ConfigError, LocalModelConfig, MllmConfig, load_config
 from mart_dist.envs import make_env
@@ -13,7 +13,8 @@ from mart_dist.episode import run_episode
 from mart_dist.memory import env_kwargs
 from mart_dist.records import Task
 from mart_dist.retrieval.local_model import build_local_model
-from mart_dist.rollout.collect import load_inputs, run_plan
+from mart_dist.rollout.collect import rollout_spec
+from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
 
 TEXTS = [prompt("planning"), prompt("reflection"), prompt("reference"), "action : moveahead reasoning"]
@@ -62,11 +63,10 @@ def test_local_backend_on_rollout_actors(small_memory, tmp_path, ray_local):
         "mllm": {"backend": "local", "model_path": str(tiny_vlm), "max_tokens": 6},
         "ray": {"num_actors": 1, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, "episode": {"horizon_per_subtask": 2},
     })  # fmt: skip
-    manifest, tasks, memory = load_inputs(cfg)
     plan = [PlannedEpisode(episode_id(task.task_id, None, 0, 5), task.task_id, None, 0, 5)]
-    rows, _ = run_plan(cfg, manifest, tasks, memory, plan)
-    assert rows[0]["status"] == "failure" and rows[0]["policy"] == "mllm"  # a random model fails; it is not infra
-    assert rows[0]["mllm"]["requests"] == 2 + 1 and rows[0]["mllm"]["prompt_tokens"] > 0
+    rows, _ = RolloutPool(rollout_spec(cfg)).run(plan, cfg.output_dir)
+    assert rows[0].status == "failure" and rows[0].policy == "mllm"  # a random model fails; it is not infra
+    assert rows[0].mllm.requests == 2 + 1 and rows[0].mllm.prompt_tokens > 0
 
 
 def test_local_backend_errors_name_the_field(tmp_path):

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from fake_openai import FakeEndpoint
 
-from mart_dist.agents.mllm_client import (
+from mart_dist.agents.mllm.openai_api import OpenAIChatClient
+from mart_dist.agents.mllm import (
     BudgetExhausted,
-    MllmClient,
     MllmUnavailable,
     action_from_answer,
     user_message,
@@ -25,7 +25,7 @@ def _client(ep, monkeypatch, **kw):
     monkeypatch.setenv("MART_TEST_KEY", "sk-test-secret")
     cfg = MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env="MART_TEST_KEY", backoff_base_s=0.0, **kw)
     sleeps = []
-    return MllmClient(cfg, sleep=sleeps.append), sleeps
+    return OpenAIChatClient(cfg, sleep=sleeps.append), sleeps
 
 
 @pytest.mark.parametrize("endpoint", [[(200, "Reasoning: go.\nAction: Take red ball 1")]], indirect=True)
@@ -93,7 +93,7 @@ def test_budget_is_enforced(endpoint, monkeypatch):
 def test_missing_key_variable_is_named(monkeypatch):
     monkeypatch.delenv("MART_NO_SUCH_KEY", raising=False)
     with pytest.raises(MllmUnavailable, match="MART_NO_SUCH_KEY"):
-        MllmClient(MllmConfig(api_key_env="MART_NO_SUCH_KEY"))
+        OpenAIChatClient(MllmConfig(api_key_env="MART_NO_SUCH_KEY"))
 
 
 @pytest.mark.parametrize(

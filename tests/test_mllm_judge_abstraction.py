@@ -8,9 +8,12 @@ import pyarrow.parquet as pq
 import pytest
 from fake_openai import FakeEndpoint
 
+import dataclasses
+
+from conftest import episode_record
 from mart_dist import schemas
 from mart_dist.agents.mllm_abstraction import AbstractionUnparsable, MllmAbstractor, abstraction_prompt, parse_milestones
-from mart_dist.agents.mllm_client import MllmClient
+from mart_dist.agents.mllm.openai_api import OpenAIChatClient
 from mart_dist.agents.success import judged_success, success_prompt
 from mart_dist.config import BenchmarkConfig, CollectConfig, ConfigError, MllmConfig, load_config
 from mart_dist.envs import make_env
@@ -18,9 +21,10 @@ from mart_dist.envs.base import Observation
 from mart_dist.episode import run_episode
 from mart_dist.images import encode_png
 from mart_dist.memory import env_kwargs
-from mart_dist.planners.babyai_bot import run_bot
+from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.records import Step, Task, Trajectory
-from mart_dist.rollout.collect import load_inputs, mllm_totals, run_plan
+from mart_dist.rollout.collect import rollout_spec
+from mart_dist.rollout.pool import RolloutPool, usage_totals
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
 
 SEED = 11
@@ -159,7 +163,7 @@ def test_mllm_abstraction_asks_once_per_trajectory_and_task(tmp_path):
     traj = _trajectory()
     ep = FakeEndpoint(script=[(200, "I cannot tell."), (200, GOOD), (200, GOOD)])
     try:
-        client = MllmClient(MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None))
+        client = OpenAIChatClient(MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None))
         abstractor = MllmAbstractor(client, "fake-vlm", tmp_path / "cache")
         first = abstractor(traj, _current())
         assert [m.step_index for m in first] == [0, 2, 3] and len(ep.requests) == 2  # the unusable answer asked again
@@ -180,7 +184,7 @@ def test_mllm_abstraction_asks_once_per_trajectory_and_task(tmp_path):
 def test_mllm_abstraction_that_stays_unusable_is_an_infra_error(tmp_path):
     ep = FakeEndpoint(script=[(200, "1. Somewhere: <Image 7>."), (200, "nothing useful")])
     try:
-        client = MllmClient(MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None))
+        client = OpenAIChatClient(MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None))
         abstractor = MllmAbstractor(client, "fake-vlm", tmp_path / "cache")
         for _ in range(2):  # the second episode with this pair fails alike, without asking again
             with pytest.raises(AbstractionUnparsable, match=r"traj-a for task task-b: 2 answers .* 0\.\.3"):
@@ -233,18 +237,17 @@ def test_mllm_agent_with_judge_and_abstraction_on_actors(small_memory, tmp_path,
             "ray": {"num_actors": 1, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, "max_in_flight_per_actor": 1,
             "episode": {"horizon_per_subtask": 200},
         })  # fmt: skip
-        manifest, tasks, mem = load_inputs(cfg)
-        rows, _ = run_plan(cfg, manifest, tasks, mem, plan)
+        rows, _ = RolloutPool(rollout_spec(cfg)).run(plan, cfg.output_dir)
     finally:
         ep.close()
-    assert [r["status"] for r in rows] == ["success", "success"]
+    assert [r.status for r in rows] == ["success", "success"]
     assert agent.kinds.count("abstraction") == 1  # both repeats share one abstraction
     assert len(list((tmp_path / "out" / "abstractions").glob("*.json"))) == 1
     planning = next(r["body"] for r in ep.requests if r["body"]["messages"][0]["content"][0]["text"].startswith("[planning]"))
     assert "1. Start; feedback:" in planning["messages"][0]["content"][0]["text"]  # the MLLM's milestones reach the agent
-    totals = mllm_totals(rows)
+    totals = usage_totals(rows)
     assert totals["mllm_requests"] == len(ep.requests) and totals["mllm_prompt_tokens"] == 11 * len(ep.requests)
-    assert totals["judge_calls"] == agent.kinds.count("success") == sum(r["steps"] for r in rows)
+    assert totals["judge_calls"] == agent.kinds.count("success") == sum(r.steps for r in rows)
     assert totals["judge_false_positives"] == totals["judge_false_negatives"] == 0
     assert not any("complete." in t for t in agent.judged)  # the environment did not announce sub-tasks to the judge
     table = pq.read_table(next((tmp_path / "out" / "episodes").glob("*.parquet")))
@@ -278,11 +281,10 @@ def test_summary_reports_spend_and_judge_disagreement():
 def test_infra_errors_are_counted_by_cause():
     from mart_dist.rollout.collect import infra_causes
 
-    rows = [{"status": "infra_error", "error": "attempt 1: AbstractionUnparsable: abstraction of t ..."},
-            {"status": "infra_error", "error": "attempt 1: TimeoutError: step; attempt 2: MllmUnavailable: 503"},
-            {"status": "infra_error", "error": "attempt 1: AbstractionUnparsable: again"},
-            {"status": "infra_error", "error": "actor died 3 times: RayActorError"},
-            {"status": "failure", "error": None}]  # fmt: skip
+    errors = ["attempt 1: AbstractionUnparsable: abstraction of t ...", "attempt 1: TimeoutError: step; attempt 2: MllmUnavailable: 503",
+              "attempt 1: AbstractionUnparsable: again", "actor died 3 times: RayActorError"]
+    rows = [dataclasses.replace(episode_record("t", None, False, "infra_error"), error=e) for e in errors]
+    rows.append(episode_record("t", None, False))
     assert infra_causes(rows) == {"AbstractionUnparsable": 2, "MllmUnavailable": 1, "actor died 3 times": 1}
 
 

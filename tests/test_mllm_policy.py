@@ -4,15 +4,16 @@ import pytest
 from fake_openai import FakeEndpoint
 
 from mart_dist import schemas
-from mart_dist.agents.mllm_client import MllmClient
+from mart_dist.agents.mllm.openai_api import OpenAIChatClient
 from mart_dist.agents.mllm_policy import NO_ACTION, MllmPolicy
 from mart_dist.config import BenchmarkConfig, CollectConfig, MllmConfig
 from mart_dist.envs import make_env
 from mart_dist.episode import run_episode
 from mart_dist.memory import env_kwargs
-from mart_dist.planners.babyai_bot import run_bot
+from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.records import Task
-from mart_dist.rollout.collect import load_inputs, run_plan
+from mart_dist.rollout.collect import rollout_spec
+from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
 
 SEED = 11
@@ -55,7 +56,7 @@ def test_mllm_policy_episode_reaches_success_through_the_real_env(small_memory, 
     try:
         cfg = MllmConfig(base_url=ep.url, model="fake-vlm", api_key_env=None)
         env = make_env("babyai", **env_kwargs(BenchmarkConfig()))
-        policy = MllmPolicy(MllmClient(cfg), env.action_templates())
+        policy = MllmPolicy(OpenAIChatClient(cfg), env.action_templates())
         result = run_episode(env, policy, task, SEED, 200)
     finally:
         ep.close()
@@ -85,18 +86,17 @@ def test_mllm_episode_on_rollout_actors_and_endpoint_outage_is_infra(small_memor
     ep = FakeEndpoint(responder=Replay(_expert_actions(task)))
     try:
         cfg = _collect_cfg(small_memory, tmp_path / "ok", ep.url)
-        manifest, tasks, memory = load_inputs(cfg)
-        rows, _ = run_plan(cfg, manifest, tasks, memory, plan)
+        rows, _ = RolloutPool(rollout_spec(cfg)).run(plan, cfg.output_dir)
     finally:
         ep.close()
-    assert [(r["status"], r["policy"]) for r in rows] == [("success", "mllm")]
+    assert [(r.status, r.policy) for r in rows] == [("success", "mllm")]
     down = FakeEndpoint(responder=lambda body: (503, "overloaded"))
     try:
         cfg = _collect_cfg(small_memory, tmp_path / "down", down.url)
-        rows, _ = run_plan(cfg, manifest, tasks, memory, plan)
+        rows, _ = RolloutPool(rollout_spec(cfg)).run(plan, cfg.output_dir)
     finally:
         down.close()
-    assert rows[0]["status"] == "infra_error" and "MllmUnavailable" in rows[0]["error"]  # never a task failure
+    assert rows[0].status == "infra_error" and "MllmUnavailable" in rows[0].error  # never a task failure
 
 
 def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
@@ -109,7 +109,8 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
     })  # fmt: skip
     text = dry_run(cfg)
     assert "nothing was sent" in text and not (tmp_path / "out").exists()
-    _, tasks, memory = load_inputs(cfg)
+    pool = RolloutPool(rollout_spec(cfg))
+    tasks, memory = pool.tasks, pool.memory
     plan = make_plan(tasks, memory, cfg.plan)
     n_sub = {t.task_id: len(t.subtasks) for t in tasks}
     most = sum(2 * cfg.episode.horizon_per_subtask * n_sub[e.task_id] - n_sub[e.task_id] for e in plan)
@@ -136,6 +137,7 @@ def test_evaluation_dry_run_counts_probe_and_method_rollouts(small_memory, tmp_p
         "policy": "mllm", "mllm": {"api_key_env": None}, "repeats": 2, "methods": ["PA", "RAP", "MART"],
     })  # fmt: skip
     text = dry_run(cfg)
-    _, tasks, memory = load_inputs(CollectConfig(memory_dir=small_memory, output_dir=tmp_path / "x", split="test"))
+    pool = RolloutPool(rollout_spec(CollectConfig(memory_dir=small_memory, output_dir=tmp_path / "x", split="test")))
+    tasks, memory = pool.tasks, pool.memory
     episodes = len(probe_plan(cfg, tasks, memory)) + 2 * len(tasks) * 2  # probe (with PA) + RAP and MART x R
     assert f"episodes            {episodes:,}" in text and not (tmp_path / "eval").exists()

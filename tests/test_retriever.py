@@ -203,18 +203,21 @@ def test_deepspeed_zero2_training_on_cpu(ray_local, small_memory, collected, tmp
 
 
 def test_exploding_training_stops_with_a_clear_error(ray_local, small_memory, collected, tmp_path):
+    """Epoch 1 trains and checkpoints; its weights are then poisoned, so the resumed epoch 2 blows
+    up: the job names the cause and the epoch-1 checkpoint stays the latest."""
     from mart_dist.train.job import TrainingFailed
+    from mart_dist.train.loop import STATE_FILE
 
-    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", optim={"lr": 1e30, "epochs": 2, "tasks_per_batch": 1},
-                     distributed={"num_workers": 1, "cpus_per_worker": 1})  # fmt: skip
-    with pytest.raises(TrainingFailed, match=r"NonFiniteLoss: non-finite loss at epoch (\d+)") as e:
-        train_retriever(cfg)
-    import re
-
-    failed_epoch = int(re.search(r"epoch (\d+)", str(e.value)).group(1))
-    ckpts = sorted((tmp_path / "retriever" / "ray_train").rglob("train_state.pt"))
-    if failed_epoch > 1:  # the epochs before the blow-up left their checkpoints
-        assert ckpts and torch.load(ckpts[-1], weights_only=False)["epoch"] == failed_epoch - 1
+    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", distributed={"num_workers": 1, "cpus_per_worker": 1})
+    train_retriever(cfg)
+    (state_path,) = sorted((tmp_path / "retriever" / "ray_train").rglob(STATE_FILE))
+    state = torch.load(state_path, weights_only=False)
+    state["trainable"] = {k: torch.full_like(v, float("nan")) for k, v in state["trainable"].items()}
+    torch.save(state, state_path)
+    with pytest.raises(TrainingFailed, match=r"NonFiniteLoss: non-finite loss at epoch 2, step \d+"):
+        train_retriever(cfg.model_copy(update={"optim": cfg.optim.model_copy(update={"epochs": 2})}))
+    ckpts = sorted((tmp_path / "retriever" / "ray_train").rglob(STATE_FILE))
+    assert ckpts == [state_path] and torch.load(ckpts[-1], weights_only=False)["epoch"] == 1
 
 
 def test_trap_pairs_are_same_scene_vs_other_scene_same_instruction():

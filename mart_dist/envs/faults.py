@@ -1,8 +1,8 @@
 """Deterministic simulator faults, for tests and failure drills (not a simulator).
 
 ``FaultInjectingEnv`` wraps a real backend and, for the episode ids named in a
-:class:`FaultInjection`, raises mid-episode, hangs inside ``step`` or kills the whole actor
-process, on the first attempt only or on every attempt. It stands in for what cannot be
+:class:`FaultInjection`, crashes mid-episode, hangs inside ``step``, kills the whole actor
+process or raises a plain error (a bug), on the first attempt only or on every attempt. It stands in for what cannot be
 provoked on demand here: a Unity build that crashes, hangs or segfaults. Which episode and
 attempt is running it reads from an :class:`Attempt` that the rollout actor keeps current.
 """
@@ -28,6 +28,7 @@ class FaultInjection(Strict):
     hang_once: list[str] = []  # episode ids whose first attempt hangs in step()
     hang_s: float = Field(3600.0, gt=0)
     kill_actor_once: list[str] = []  # episode ids whose first attempt kills the actor process
+    bug_once: list[str] = []  # episode ids whose first attempt raises a plain error: a bug, which stops the job
     slow_step_s: float = Field(0.0, ge=0)  # added to every step (to interrupt jobs mid-way)
 
 
@@ -43,6 +44,10 @@ class Attempt:
 
 class InjectedCrash(SimulatorError):
     """The simulator 'crashed' (injected)."""
+
+
+class InjectedBug(RuntimeError):
+    """A plain error inside an episode (injected): no infrastructure kind, so a bug."""
 
 
 class FaultInjectingEnv:
@@ -61,6 +66,8 @@ class FaultInjectingEnv:
             return "crash"
         if first and a.episode_id in f.hang_once:
             return "hang"
+        if first and a.episode_id in f.bug_once:
+            return "bug"
         return None
 
     def reset(self, task: Task, seed: int) -> Observation:
@@ -78,6 +85,8 @@ class FaultInjectingEnv:
                 raise InjectedCrash("injected simulator crash")
             if self._mode == "hang":
                 time.sleep(self.faults.hang_s)
+            if self._mode == "bug":
+                raise InjectedBug("injected bug (not a simulator failure)")
         return self.inner.step(action)
 
     def action_templates(self) -> list[str]:
