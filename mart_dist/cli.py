@@ -24,7 +24,7 @@ from .errors import InputError, JobFailed
 
 
 def _build_memory(cfg: BuildMemoryConfig) -> None:
-    from .memory import build_memory, format_summary
+    from .jobs.build_memory import build_memory, format_summary
 
     summaries = build_memory(cfg)
     print(f"\nexpert memory written to {cfg.output_dir}")
@@ -34,7 +34,7 @@ def _build_memory(cfg: BuildMemoryConfig) -> None:
 
 
 def _reference_effect(cfg: ReferenceEffectConfig) -> None:
-    from .reference_effect import format_results, output_dir, run_reference_effect, save_results
+    from .jobs.reference_effect import format_results, output_dir, run_reference_effect, save_results
 
     results = run_reference_effect(cfg)
     plot = save_results(results, output_dir(cfg))
@@ -44,7 +44,7 @@ def _reference_effect(cfg: ReferenceEffectConfig) -> None:
 
 
 def _collect_preferences(cfg: CollectConfig) -> None:
-    from .rollout.collect import collect_preferences, format_summary
+    from .jobs.collect import collect_preferences, format_summary
 
     summary = collect_preferences(cfg)
     print(f"\npreference collection in {cfg.output_dir}")
@@ -52,8 +52,8 @@ def _collect_preferences(cfg: CollectConfig) -> None:
 
 
 def _pretrain_retriever(cfg: PretrainConfig) -> None:
-    from .pretrain import pretrain_retriever, pretrained_scorer
-    from .train.job import format_summary
+    from .jobs.pretrain import pretrain_retriever, pretrained_scorer
+    from .jobs.train import format_summary
 
     summary = pretrain_retriever(cfg)
     print(f"\nscorer pretrained on generated scenes; fine-tune from it with model.init_from: {pretrained_scorer(cfg.output_dir)}")
@@ -61,7 +61,7 @@ def _pretrain_retriever(cfg: PretrainConfig) -> None:
 
 
 def _train_retriever(cfg: TrainRetrieverConfig) -> None:
-    from .train.job import format_summary, train_retriever
+    from .jobs.train import format_summary, train_retriever
 
     summary = train_retriever(cfg)
     print(f"\nretriever trained; scorer saved in {cfg.output_dir / 'scorer'}")
@@ -69,13 +69,13 @@ def _train_retriever(cfg: TrainRetrieverConfig) -> None:
 
 
 def _sweep_retriever(cfg: SweepConfig) -> None:
-    from .train.sweep import format_table, run_sweep
+    from .jobs.sweep import format_table, run_sweep
 
     print(format_table(run_sweep(cfg)))
 
 
 def _evaluate(cfg: EvaluateConfig) -> None:
-    from .evaluation import evaluate
+    from .jobs.evaluate import evaluate
 
     evaluate(cfg)
     _print_evaluation(cfg.output_dir)
@@ -89,7 +89,7 @@ def _print_evaluation(out: Path) -> None:
 
 
 def _pipeline(cfg, fresh: bool = False) -> None:
-    from .pipeline import run_pipeline
+    from .jobs.pipeline import run_pipeline
 
     summary = run_pipeline(cfg, fresh=fresh)
     print("\nstage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in summary["timings"].items()))
@@ -114,8 +114,8 @@ def ui(root: Path, port: int) -> int:
 
 
 def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
-    from .evaluation import dry_run as evaluation_dry_run
-    from .rollout.collect import dry_run as collection_dry_run
+    from .jobs.evaluate import dry_run as evaluation_dry_run
+    from .jobs.collect import dry_run as collection_dry_run
 
     print((evaluation_dry_run if isinstance(cfg, EvaluateConfig) else collection_dry_run)(cfg))
 
@@ -132,7 +132,7 @@ JOBS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .pipeline import PipelineConfig
+    from .jobs.pipeline import PipelineConfig
 
     parser = argparse.ArgumentParser(prog="mart", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("job", choices=sorted([*JOBS, "pipeline", "ui"]))

@@ -27,7 +27,7 @@ def smoke_benchmark():
 def small_memory(tmp_path_factory, ray_local):
     """A built memory (3 train scenes x 3 tasks, 2 test scenes x 3) through the real job."""
     from mart_dist.config import BenchmarkConfig, BuildMemoryConfig, RayConfig
-    from mart_dist.memory import build_memory
+    from mart_dist.jobs.build_memory import build_memory
 
     out = tmp_path_factory.mktemp("memory")
     build_memory(

@@ -13,7 +13,7 @@ from conftest import episode_record
 from mart_dist.config import CollectConfig, FaultInjection, PlanConfig
 from mart_dist.preferences import preference_pairs, sr_table
 from mart_dist.records import Task
-from mart_dist.rollout.collect import collect_preferences, rollout_spec
+from mart_dist.jobs.collect import collect_preferences, rollout_spec
 from mart_dist.rollout.pool import PlanMismatch, RolloutPool, existing_episodes
 from mart_dist.rollout.plan import make_plan
 

@@ -68,7 +68,7 @@ def test_every_shipped_config_is_valid():
     from mart_dist.cli import JOBS
 
     from mart_dist.envs.ai2thor.tasks import load_tasks
-    from mart_dist.pipeline import PipelineConfig
+    from mart_dist.jobs.pipeline import PipelineConfig
 
     by_prefix = {name.replace("-", "_"): cls for name, (cls, _) in JOBS.items()} | {"pipeline": PipelineConfig}
     files = sorted(Path("configs").glob("*.yaml"))

@@ -13,7 +13,7 @@ from mart_dist import schemas
 from mart_dist.cli import main
 from mart_dist.config import CollectConfig
 from mart_dist.errors import InputError
-from mart_dist.rollout.collect import collect_preferences, rollout_spec
+from mart_dist.jobs.collect import collect_preferences, rollout_spec
 from mart_dist.rollout.plan import make_plan
 from mart_dist.rollout.pool import RolloutPool, existing_episodes
 
@@ -87,7 +87,7 @@ def test_bad_input_data_exits_2_naming_the_file(tmp_path, capsys):
 def test_a_failed_training_names_the_worker_cause():
     from ray.train import WorkerGroupError
 
-    from mart_dist.train.job import worker_cause
+    from mart_dist.jobs.train import worker_cause
     from mart_dist.train.loop import NonFiniteLoss
 
     cause = NonFiniteLoss("non-finite loss at epoch 2, step 5")

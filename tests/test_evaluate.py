@@ -7,7 +7,7 @@ import pytest
 from conftest import episode_record
 from mart_dist import schemas
 from mart_dist.config import EvaluateConfig, LocalModelConfig, ScorerModelConfig
-from mart_dist.evaluation import evaluate, format_results
+from mart_dist.jobs.evaluate import evaluate, format_results
 from mart_dist.metrics import episode_metrics, summarise
 from mart_dist.records import Step, Task, Trajectory
 from mart_dist.retrieval.local_model import build_local_model
@@ -221,7 +221,7 @@ def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_lo
 def test_each_repeat_retrieves_from_its_own_first_observation(small_memory, tmp_path, ray_local):
     """Repeats start elsewhere: repeat r's query is PA's repeat-r o_1, and repeat r's episode
     follows repeat r's top-1."""
-    from mart_dist.evaluation import eval_seed
+    from mart_dist.jobs.evaluate import eval_seed
     from mart_dist.retrieval.data import start_observations
 
     out = tmp_path / "eval"

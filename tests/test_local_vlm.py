@@ -10,10 +10,10 @@ from mart_dist.agents.mllm_policy import MllmPolicy, prompt
 from mart_dist.config import BenchmarkConfig, CollectConfig, ConfigError, LocalModelConfig, MllmConfig, load_config
 from mart_dist.envs import make_env
 from mart_dist.episode import run_episode
-from mart_dist.memory import env_kwargs
+from mart_dist.jobs.build_memory import env_kwargs
 from mart_dist.records import Task
 from mart_dist.retrieval.local_model import build_local_model
-from mart_dist.rollout.collect import rollout_spec
+from mart_dist.jobs.collect import rollout_spec
 from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
 

@@ -20,10 +20,10 @@ from mart_dist.envs import make_env
 from mart_dist.envs.base import Observation
 from mart_dist.episode import run_episode
 from mart_dist.images import encode_png
-from mart_dist.memory import env_kwargs
+from mart_dist.jobs.build_memory import env_kwargs
 from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.records import Step, Task, Trajectory
-from mart_dist.rollout.collect import rollout_spec
+from mart_dist.jobs.collect import rollout_spec
 from mart_dist.rollout.pool import RolloutPool, usage_totals
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
 
@@ -267,7 +267,7 @@ def test_episodes_v2_files_read_as_v3_with_null_usage(tmp_path):
 
 
 def test_summary_reports_spend_and_judge_disagreement():
-    from mart_dist.rollout.collect import CollectSummary, format_summary
+    from mart_dist.jobs.collect import CollectSummary, format_summary
 
     s = CollectSummary(10, 0, 10, 10, 0.5, 0.5, 0.0, 3, 2, 1.0, 1.0, 10.0, 0, mllm_requests=40, mllm_prompt_tokens=9000,
                        mllm_completion_tokens=800, judge_calls=20, judge_false_positives=1, judge_false_negatives=3)  # fmt: skip
@@ -279,7 +279,7 @@ def test_summary_reports_spend_and_judge_disagreement():
 
 
 def test_infra_errors_are_counted_by_cause():
-    from mart_dist.rollout.collect import infra_causes
+    from mart_dist.jobs.collect import infra_causes
 
     errors = ["attempt 1: AbstractionUnparsable: abstraction of t ...", "attempt 1: TimeoutError: step; attempt 2: MllmUnavailable: 503",
               "attempt 1: AbstractionUnparsable: again", "actor died 3 times: RayActorError"]

@@ -9,10 +9,10 @@ from mart_dist.agents.mllm_policy import NO_ACTION, MllmPolicy
 from mart_dist.config import BenchmarkConfig, CollectConfig, MllmConfig
 from mart_dist.envs import make_env
 from mart_dist.episode import run_episode
-from mart_dist.memory import env_kwargs
+from mart_dist.jobs.build_memory import env_kwargs
 from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.records import Task
-from mart_dist.rollout.collect import rollout_spec
+from mart_dist.jobs.collect import rollout_spec
 from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
 
@@ -100,7 +100,7 @@ def test_mllm_episode_on_rollout_actors_and_endpoint_outage_is_infra(small_memor
 
 
 def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
-    from mart_dist.rollout.collect import dry_run
+    from mart_dist.jobs.collect import dry_run
     from mart_dist.rollout.plan import make_plan
 
     cfg = CollectConfig.model_validate({
@@ -130,7 +130,7 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
 
 def test_evaluation_dry_run_counts_probe_and_method_rollouts(small_memory, tmp_path):
     from mart_dist.config import EvaluateConfig
-    from mart_dist.evaluation import dry_run, probe_plan
+    from mart_dist.jobs.evaluate import dry_run, probe_plan
 
     cfg = EvaluateConfig.model_validate({
         "memory_dir": str(small_memory), "scorer_dir": str(tmp_path / "no-scorer"), "output_dir": str(tmp_path / "eval"),

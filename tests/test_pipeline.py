@@ -7,7 +7,7 @@ import sys
 import yaml
 
 from mart_dist.config import ConfigError, load_config
-from mart_dist.pipeline import PipelineConfig
+from mart_dist.jobs.pipeline import PipelineConfig
 
 
 def _run(args, cwd):

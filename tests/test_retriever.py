@@ -12,8 +12,8 @@ from mart_dist.config import CollectConfig, ScorerModelConfig, TrainRetrieverCon
 from mart_dist.retrieval.data import DataError, encode, load_groups
 from mart_dist.retrieval.local_model import build_local_model
 from mart_dist.retrieval.scorer import build_scorer, last_token_index, load_scorer, save_scorer
-from mart_dist.rollout.collect import collect_preferences
-from mart_dist.train.job import train_retriever
+from mart_dist.jobs.collect import collect_preferences
+from mart_dist.jobs.train import train_retriever
 from mart_dist.train.loop import _check_finite, NonFiniteLoss, batch_loss, evaluate
 
 
@@ -205,7 +205,7 @@ def test_deepspeed_zero2_training_on_cpu(ray_local, small_memory, collected, tmp
 def test_exploding_training_stops_with_a_clear_error(ray_local, small_memory, collected, tmp_path):
     """Epoch 1 trains and checkpoints; its weights are then poisoned, so the resumed epoch 2 blows
     up: the job names the cause and the epoch-1 checkpoint stays the latest."""
-    from mart_dist.train.job import TrainingFailed
+    from mart_dist.jobs.train import TrainingFailed
     from mart_dist.train.loop import STATE_FILE
 
     cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", distributed={"num_workers": 1, "cpus_per_worker": 1})
@@ -260,7 +260,7 @@ def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, sma
     """pretrain-retriever builds its own memory of other scenes, trains the whole scorer on the
     generator's labels, and train-retriever with model.init_from starts from those weights."""
     from mart_dist.config import PretrainConfig
-    from mart_dist.pretrain import pretrain_retriever, pretrained_scorer
+    from mart_dist.jobs.pretrain import pretrain_retriever, pretrained_scorer
     from mart_dist.retrieval.data import generated_groups
 
     tiny = {"hidden": 32, "intermediate": 64, "layers": 1}

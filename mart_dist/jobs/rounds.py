@@ -17,9 +17,9 @@ from pathlib import Path
 
 from pydantic import Field
 
-from . import schemas
-from .config import CollectConfig, TrainRetrieverConfig, _Strict
-from .records import Task, Trajectory
+from .. import schemas
+from ..config import CollectConfig, TrainRetrieverConfig, _Strict
+from ..records import Task, Trajectory
 
 
 class RoundConfig(_Strict):
@@ -32,8 +32,8 @@ class RoundConfig(_Strict):
 
 
 def run_round(cfg: RoundConfig) -> dict:
-    from .rollout.collect import collect_preferences
-    from .train.job import train_retriever
+    from .collect import collect_preferences
+    from .train import train_retriever
 
     refs_path = Path(cfg.collect.references_file)
     if not refs_path.exists():
@@ -48,8 +48,8 @@ def top_k_references(cfg: RoundConfig) -> dict[str, list[str]]:
     earlier collection rolled out for that task."""
     from tqdm import tqdm
 
-    from .retrieval.data import start_observations
-    from .retrieval.retrievers import MartRetriever, Query
+    from ..retrieval.data import start_observations
+    from ..retrieval.retrievers import MartRetriever, Query
 
     memory_dir = Path(cfg.collect.memory_dir)
     tasks = schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)

@@ -27,9 +27,9 @@ from ..errors import InputError
 from ..preferences import preference_pairs, sr_spread, sr_table
 from ..records import EpisodeRecord
 from ..tracking import mlflow_run
-from .plan import make_plan
-from .pool import RolloutPool, RunStats, usage_totals
-from .spec import RolloutSpec
+from ..rollout.plan import make_plan
+from ..rollout.pool import RolloutPool, RunStats, usage_totals
+from ..rollout.spec import RolloutSpec
 
 
 @dataclass

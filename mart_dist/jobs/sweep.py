@@ -22,7 +22,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def run_sweep(cfg: SweepConfig) -> list[dict[str, Any]]:
-    from .job import train_retriever
+    from .train import train_retriever
 
     base = load_config(cfg.base, TrainRetrieverConfig).model_dump(mode="json")
     rows = []

@@ -16,17 +16,17 @@ import ray
 from ray.util import ActorPool
 from tqdm import tqdm
 
-from . import schemas
-from .abstraction import MilestoneAbstractor, compression
-from .config import BenchmarkConfig, BuildMemoryConfig
-from .envs import make_env
-from .envs.babyai.benchmark import generate_benchmark, instruction_overlap
-from .envs.capabilities import expert_planner
-from .errors import PlannerGaveUp, SimulatorError, SimulatorUnavailable
-from .images import encode_png
-from .ray_runtime import actor_count, actor_options, init_ray
-from .records import Step, Task, Trajectory
-from .seeds import stable_seed
+from .. import schemas
+from ..abstraction import MilestoneAbstractor, compression
+from ..config import BenchmarkConfig, BuildMemoryConfig
+from ..envs import make_env
+from ..envs.babyai.benchmark import generate_benchmark, instruction_overlap
+from ..envs.capabilities import expert_planner
+from ..errors import PlannerGaveUp, SimulatorError, SimulatorUnavailable
+from ..images import encode_png
+from ..ray_runtime import actor_count, actor_options, init_ray
+from ..records import Step, Task, Trajectory
+from ..seeds import stable_seed
 
 SPLITS = ("train", "test")
 
@@ -95,7 +95,7 @@ class SplitSummary:
 def backend(cfg: BuildMemoryConfig) -> tuple[str, dict, dict[str, list[Task]]]:
     """(env name, env kwargs, tasks per split) of the configured backend."""
     if cfg.env == "ai2thor":
-        from .envs.ai2thor.tasks import load_tasks
+        from ..envs.ai2thor.tasks import load_tasks
 
         tasks = load_tasks(cfg.ai2thor.tasks_file)
         return "ai2thor", cfg.ai2thor.env_kwargs(), {s: [t for t in tasks if t.split == s] for s in SPLITS}

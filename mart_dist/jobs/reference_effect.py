@@ -15,14 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
-from .abstraction import MilestoneAbstractor
-from .config import AgentSettings, ReferenceEffectConfig
-from .metrics import bootstrap_mean, per_task, summarise
-from .records import EpisodeRecord, Task, Trajectory
-from .rollout.plan import PlannedEpisode, episode_id
-from .rollout.pool import RolloutPool
-from .rollout.spec import RolloutSpec
-from .seeds import stable_seed
+from ..abstraction import MilestoneAbstractor
+from ..config import AgentSettings, ReferenceEffectConfig
+from ..metrics import bootstrap_mean, per_task, summarise
+from ..records import EpisodeRecord, Task, Trajectory
+from ..rollout.plan import PlannedEpisode, episode_id
+from ..rollout.pool import RolloutPool
+from ..rollout.spec import RolloutSpec
+from ..seeds import stable_seed
 
 CONDITIONS = ("no reference", "same scene (best)", "similar text, other scene")
 

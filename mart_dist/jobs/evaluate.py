@@ -32,19 +32,19 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import schemas
-from .config import EvaluateConfig
-from .methods import COMPARED, METHODS, PROPOSED
-from .metrics import paired_difference, per_task, summarise
-from .preferences import sr_table
-from .records import EpisodeRecord, Task, Trajectory
-from .retrieval.data import start_observations
-from .retrieval.retrievers import Query
-from .rollout.plan import PlannedEpisode, episode_id, make_plan
-from .rollout.pool import RolloutPool, usage_totals
-from .rollout.spec import RolloutSpec
-from .seeds import stable_seed
-from .tracking import mlflow_run
+from .. import schemas
+from ..config import EvaluateConfig
+from ..methods import COMPARED, METHODS, PROPOSED
+from ..metrics import paired_difference, per_task, summarise
+from ..preferences import sr_table
+from ..records import EpisodeRecord, Task, Trajectory
+from ..retrieval.data import start_observations
+from ..retrieval.retrievers import Query
+from ..rollout.plan import PlannedEpisode, episode_id, make_plan
+from ..rollout.pool import RolloutPool, usage_totals
+from ..rollout.spec import RolloutSpec
+from ..seeds import stable_seed
+from ..tracking import mlflow_run
 
 
 def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
@@ -98,7 +98,7 @@ def mart_differences(episodes: dict[str, list[EpisodeRecord]], horizon: int) -> 
 
 def untrained_base(cfg: EvaluateConfig) -> bool:
     """LP and SL score with the base model's own LM head: locally that base is random."""
-    from .retrieval.factory import scorer_meta
+    from ..retrieval.factory import scorer_meta
 
     try:
         base, model_cfg = scorer_meta(cfg.scorer_dir)
@@ -156,7 +156,7 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
     }  # fmt: skip
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
         return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
-    from .retrieval.factory import build_retrievers
+    from ..retrieval.factory import build_retrievers
 
     memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
     starts = start_observations(out / "probe", per_repeat=True)

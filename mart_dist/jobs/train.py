@@ -20,7 +20,7 @@ from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..retrieval.scorer import init_base
 from ..tracking import create_run, metric_batch
-from .loop import NonFiniteLoss, evaluate, read_history
+from ..train.loop import NonFiniteLoss, evaluate, read_history
 
 RUN_ID_FILE = "mlflow_run_id.txt"
 DEPLOYMENT_KEYS = tuple(f"val_{p}_top1_{k}" for p in ("with_own", "novel_task") for k in ("same_scene", "saw_target", "probed_sr"))
@@ -55,7 +55,7 @@ def _mlflow_run(cfg: TrainRetrieverConfig) -> dict | None:
 
 def similarity_baseline(val, deploy, decisive_margin: float) -> dict[str, float]:
     from ..retrieval.similarity import text_cosine
-    from .loop import deployment_metrics
+    from ..train.loop import deployment_metrics
 
     scores = text_cosine([g.instruction for g in val], [g.ref_instructions for g in val])
     out = evaluate(scores, val, decisive_margin)
@@ -141,7 +141,7 @@ def _checkpoint_storage(cfg: TrainRetrieverConfig) -> str:
 
 
 def _train_loop_entry(config):
-    from .loop import train_loop
+    from ..train.loop import train_loop
 
     train_loop(config)
 

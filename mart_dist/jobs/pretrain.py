@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .config import BuildMemoryConfig, PretrainConfig, TrainRetrieverConfig
+from ..config import BuildMemoryConfig, PretrainConfig, TrainRetrieverConfig
 
 MEMORY, RETRIEVER = "pretrain_memory", "pretrain_retriever"
 
@@ -30,8 +30,8 @@ def pretrained_scorer(output_dir: Path) -> Path:
 
 
 def pretrain_retriever(cfg: PretrainConfig) -> dict:
-    from .memory import build_memory
-    from .train.job import train_retriever
+    from .build_memory import build_memory
+    from .train import train_retriever
 
     out = Path(cfg.output_dir)
     memory = out / MEMORY

@@ -29,8 +29,8 @@ from typing import Any, Callable
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from . import storage
-from .config import (
+from .. import storage
+from ..config import (
     BuildMemoryConfig,
     CollectConfig,
     ConfigError,
@@ -42,7 +42,7 @@ from .config import (
     _describe,
     _Strict,
 )
-from .errors import InputError
+from ..errors import InputError
 
 MARKER = "pipeline.json"
 STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
@@ -255,25 +255,25 @@ def _pretrain(cfg: PretrainConfig):
 
 
 def _memory(cfg: BuildMemoryConfig):
-    from .memory import build_memory
+    from .build_memory import build_memory
 
     return build_memory(cfg)
 
 
 def _collect(cfg: CollectConfig):
-    from .rollout.collect import collect_preferences
+    from .collect import collect_preferences
 
     return collect_preferences(cfg)
 
 
 def _train(cfg: TrainRetrieverConfig):
-    from .train.job import train_retriever
+    from .train import train_retriever
 
     return train_retriever(cfg)
 
 
 def _evaluate(cfg: EvaluateConfig):
-    from .evaluation import evaluate
+    from .evaluate import evaluate
 
     return evaluate(cfg)
 
