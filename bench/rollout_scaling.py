@@ -6,6 +6,7 @@
 Usage: python bench/rollout_scaling.py [--memory runs/local] [--tasks 30]
 The memory must exist (mart build-memory); the same planned episodes run in every mode.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,7 +39,9 @@ def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
         if ep.reference_id:
             traj = by_traj[ep.reference_id]
             ref = Reference(traj.traj_id, traj.instruction, ab(traj, task))
-        r = run_episode(env, policy, task, ep.seed, spec.episode.horizon_per_subtask, (lambda t, k, o, ref=ref: ref) if ref else None)
+        r = run_episode(
+            env, policy, task, ep.seed, spec.episode.horizon_per_subtask, (lambda t, k, o, ref=ref: ref) if ref else None
+        )
         steps += r.steps
     elapsed = time.perf_counter() - start
     return steps / elapsed, elapsed
@@ -58,8 +61,9 @@ def main() -> None:
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--tasks", type=int, default=30)
     args = ap.parse_args()
-    spec = RolloutSpec(memory_dir=args.memory, split="train", ray=RayConfig(num_cpus=2, actor_num_cpus=1.0, num_actors=2),
-                       shard_episodes=10_000)
+    spec = RolloutSpec(
+        memory_dir=args.memory, split="train", ray=RayConfig(num_cpus=2, actor_num_cpus=1.0, num_actors=2), shard_episodes=10_000
+    )
     pool = RolloutPool(spec)
     plan = make_plan(pool.tasks, pool.memory, PlanConfig(references_per_task=4, repeats=2, max_tasks=args.tasks))
     n = len(plan)

@@ -8,6 +8,7 @@ steady state of an evaluation that queries the same memory many times. Goal: rat
 Usage: python bench/scoring.py [--memory runs/local] [--scorer runs/local/retriever/scorer] [--queries 4]
        (without a trained scorer a tiny untrained one is built: speed does not depend on weights)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,8 +67,10 @@ def main() -> None:
         t_warm = time.perf_counter() - t0
     diff = max(float(np.abs(a - b).max()) for a, b in zip(naive, cold + warm))
     images = sum(len(p.images) for ps in prompts for p in ps)
-    print(f"{len(queries)} queries x {len(memory)} candidates = {n} prompts, {images} images in them; "
-          f"images on the model: {mart.cfg.use_images}")  # fmt: skip
+    print(
+        f"{len(queries)} queries x {len(memory)} candidates = {n} prompts, {images} images in them; "
+        f"images on the model: {mart.cfg.use_images}"
+    )
     print(f"naive per-candidate     {t_naive:7.2f} s   {n / t_naive:7.1f} candidates/s")
     print(f"engine, cold            {t_cold:7.2f} s   {n / t_cold:7.1f} candidates/s   ratio {t_naive / t_cold:5.2f}x")
     print(f"engine, warm            {t_warm:7.2f} s   {n / t_warm:7.1f} candidates/s   ratio {t_naive / t_warm:5.2f}x")

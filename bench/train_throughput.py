@@ -7,6 +7,7 @@ the same prompts with every pair of distinct references ("all pairs").
 
 Usage: python bench/train_throughput.py [--memory runs/local] [--collect runs/local/collect] [--tasks 24]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,9 +54,17 @@ def main() -> None:
         k = sum(len(g.prompts) for g in train) / len(train)
         variants = {
             "collected pairs": train,
-            "all pairs": [replace(g, pairs=[(w, l) if g.srs[w] >= g.srs[l] else (l, w)
-                                             for w, l in itertools.combinations(range(len(g.prompts)), 2)]) for g in train],
-        }  # fmt: skip
+            "all pairs": [
+                replace(
+                    g,
+                    pairs=[
+                        (w, lo) if g.srs[w] >= g.srs[lo] else (lo, w)
+                        for w, lo in itertools.combinations(range(len(g.prompts)), 2)
+                    ],
+                )
+                for g in train
+            ],
+        }
         print(f"{len(train)} tasks, K = {k:.1f} references per task, 1 thread")
         for name, groups in variants.items():
             pairs = sum(len(g.pairs) for g in groups) / len(groups)
@@ -64,8 +73,10 @@ def main() -> None:
                 cfg = base_cfg.model_copy(update={"optim": base_cfg.optim.model_copy(update={"loss": form})})
                 t[form] = epoch_seconds(cfg, base, groups)
             ratio, ideal = t["pairwise"] / t["listwise"], 2 * pairs / k
-            print(f"{name:>16}: {pairs:.1f} pairs/task; pairwise {t['pairwise']:.2f} s, listwise {t['listwise']:.2f} s per epoch "
-                  f"-> listwise {ratio:.2f}x faster (ideal 2P/K = {ideal:.2f}x; goal 0.8 x (K-1) = {0.8 * (k - 1):.2f}x)")  # fmt: skip
+            print(
+                f"{name:>16}: {pairs:.1f} pairs/task; pairwise {t['pairwise']:.2f} s, listwise {t['listwise']:.2f} s per epoch "
+                f"-> listwise {ratio:.2f}x faster (ideal 2P/K = {ideal:.2f}x; goal 0.8 x (K-1) = {0.8 * (k - 1):.2f}x)"
+            )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/build_memory.py --config configs/build_memory.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

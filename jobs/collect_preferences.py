@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/collect_preferences.py --config configs/collect_preferences.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

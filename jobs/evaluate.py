@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/evaluate.py --config configs/evaluate.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/pipeline.py --config configs/pipeline.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/pretrain_retriever.py --config configs/pretrain_retriever.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

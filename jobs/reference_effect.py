@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/reference_effect.py --config configs/reference_effect.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/sweep_retriever.py --config configs/sweep_retriever.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

@@ -1,4 +1,5 @@
 """`ray job submit --working-dir . -- python jobs/train_retriever.py --config configs/train_retriever.yaml`"""
+
 import sys
 
 from mart_dist.cli import main

@@ -7,6 +7,7 @@ until the next milestone, compressed as ``MoveAhead x3, RotateLeft_90``. The MLL
 (the paper's prompt, :mod:`mart_dist.agents.mllm_abstraction`) implements the same
 :class:`Abstractor` protocol.
 """
+
 from __future__ import annotations
 
 import json

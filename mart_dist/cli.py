@@ -3,6 +3,7 @@
 ``mart pipeline`` runs every stage (``--preset smoke`` reads configs/pipeline_smoke.yaml,
 ``--fresh`` starts over); ``mart ui`` serves the MLflow UI of a run folder on 127.0.0.1.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -114,8 +115,8 @@ def ui(root: Path, port: int) -> int:
 
 
 def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
-    from .jobs.evaluate import dry_run as evaluation_dry_run
     from .jobs.collect import dry_run as collection_dry_run
+    from .jobs.evaluate import dry_run as evaluation_dry_run
 
     print((evaluation_dry_run if isinstance(cfg, EvaluateConfig) else collection_dry_run)(cfg))
 
@@ -139,7 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="YAML config of the job (pipeline: default configs/pipeline.yaml)")
     parser.add_argument("--preset", help="pipeline: configs/pipeline_<preset>.yaml")
     parser.add_argument("--fresh", action="store_true", help="pipeline: delete its output folder and start over")
-    parser.add_argument("--dry-run", action="store_true", help="collect-preferences, evaluate with an MLLM agent: print the requests, images and tokens they would need, send nothing")
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="collect-preferences, evaluate with an MLLM agent: print the requests, images and tokens they would "
+        "need, send nothing",
+    )
     parser.add_argument("--root", type=Path, default=Path("runs/pipeline"), help="ui: the run folder holding mlflow.db")
     parser.add_argument("--port", type=int, default=5000, help="ui: port on 127.0.0.1")
     args = parser.parse_args(argv)

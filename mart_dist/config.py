@@ -4,6 +4,7 @@ A bad file, an unknown key, a wrong type or an out-of-range value raises :class:
 whose message names the file, the field path and the offending value; the CLI turns it into a
 non-zero exit, so nothing is written before the config is valid.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -137,7 +138,7 @@ class AgentSettings(_Strict):
     def uses_mllm(self) -> bool:
         return self.policy == "mllm" or self.abstraction == "mllm"
 
-    def agent_settings(self) -> "AgentSettings":
+    def agent_settings(self) -> AgentSettings:
         """Just the agent's settings (a job config that extends them has more)."""
         return AgentSettings(**{name: getattr(self, name) for name in AgentSettings.model_fields})
 

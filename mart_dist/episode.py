@@ -1,13 +1,15 @@
 """The single-process episode runner: sub-tasks presented one at a time, horizon per sub-task.
 
 As in the paper's AI2-THOR protocol, the agent gets sub-task k only after sub-task k-1 is done
-(as the verifier says, or as the agent's own success detector judges), and a retrieval hook may pick a new reference for each sub-task (given the observation at the
-moment the sub-task starts). A sub-task that runs out of steps ends the episode.
+(as the verifier says, or as the agent's own success detector judges), and a retrieval hook
+may pick a new reference for each sub-task (given the observation at the moment the sub-task
+starts). A sub-task that runs out of steps ends the episode.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from .agents.base import Policy, Reference, SuccessDetector, Turn
 from .envs.base import Environment, Observation

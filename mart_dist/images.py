@@ -1,4 +1,5 @@
 """PNG encoding of observation images (how images are stored in the tables)."""
+
 from __future__ import annotations
 
 import io

@@ -3,6 +3,7 @@
 Every special case of a method lives in its :class:`Method` entry; the evaluation, the
 retriever factory and the plots read these fields instead of comparing method names.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,17 +20,20 @@ class Method:
     role: Literal["ours", "baseline", "bound"] = "baseline"  # MART and its variants, baselines, PA/Oracle
 
 
-METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("PA", None, role="bound"),
-    Method("LP", "LP", lm_head=True),
-    Method("SL", "SL", lm_head=True),
-    Method("RAP", "RAP"),
-    Method("MART", "MART", role="ours"),
-    Method("MART+Abstain", "MART+Abstain", role="ours"),
-    Method("Sim+FTM", "Sim+FTM", role="ours"),
-    Method("MART w/o Abstraction", "MART", reference_form="full", role="ours"),
-    Method("Oracle", "Oracle", role="bound"),
-)}
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("PA", None, role="bound"),
+        Method("LP", "LP", lm_head=True),
+        Method("SL", "SL", lm_head=True),
+        Method("RAP", "RAP"),
+        Method("MART", "MART", role="ours"),
+        Method("MART+Abstain", "MART+Abstain", role="ours"),
+        Method("Sim+FTM", "Sim+FTM", role="ours"),
+        Method("MART w/o Abstraction", "MART", reference_form="full", role="ours"),
+        Method("Oracle", "Oracle", role="bound"),
+    )
+}
 NAMES = tuple(METHODS)
 PROPOSED = "MART"
 COMPARED = ("RAP", "PA", "Oracle")  # MART - X, paired over tasks, in results.json's differences

@@ -12,6 +12,7 @@ A method's figure is the mean over tasks of its per-task means (every task weigh
 also when infrastructure errors removed some of its episodes); the 95% interval resamples
 tasks. Infrastructure errors are excluded, never counted as failures.
 """
+
 from __future__ import annotations
 
 import math

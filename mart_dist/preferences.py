@@ -6,11 +6,13 @@ gives one pair (chosen = the higher SR, rejected = the lower, margin = SR_chosen
 at most C(K, 2) per task, ties dropped. Infra errors are counted but never enter a rate; the
 no-reference rows (reference_id null) give the plain agent's rate and no pairs.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterable
 from itertools import combinations
-from typing import Any, Iterable
+from typing import Any
 
 from .records import EpisodeRecord
 
@@ -27,7 +29,14 @@ def sr_table(episodes: Iterable[EpisodeRecord]) -> list[dict[str, Any]]:
     rows = []
     for (task_id, ref), (n, s, infra) in sorted(acc.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
         rows.append(
-            {"task_id": task_id, "reference_id": ref, "episodes": n, "successes": s, "infra_errors": infra, "sr": s / n if n else None}
+            {
+                "task_id": task_id,
+                "reference_id": ref,
+                "episodes": n,
+                "successes": s,
+                "infra_errors": infra,
+                "sr": s / n if n else None,
+            }
         )
     return rows
 

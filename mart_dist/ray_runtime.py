@@ -1,5 +1,6 @@
 """Connecting to Ray: the cluster when an address is given (or RAY_ADDRESS is set, as under
 ``ray job submit``), otherwise a local Ray sized by the config."""
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Plain records that flow between stages; their on-disk form is defined in :mod:`mart_dist.schemas`."""
+
 from __future__ import annotations
 
 import json
@@ -147,13 +148,47 @@ class EpisodeRecord:
         return self.steps if self.success else horizon * self.n_subtasks
 
     @classmethod
-    def no_outcome(cls, episode_id: str, task_id: str, reference_id: str | None, repeat: int, seed: int,
-                   n_subtasks: int, error: str, attempts: int, policy: str, env: str, worker_id: str,
-                   wall_time_s: float = 0.0, mllm: MllmUsage | None = None) -> "EpisodeRecord":
+    def no_outcome(
+        cls,
+        episode_id: str,
+        task_id: str,
+        reference_id: str | None,
+        repeat: int,
+        seed: int,
+        n_subtasks: int,
+        error: str,
+        attempts: int,
+        policy: str,
+        env: str,
+        worker_id: str,
+        wall_time_s: float = 0.0,
+        mllm: MllmUsage | None = None,
+    ) -> EpisodeRecord:
         """An ``infra_error`` episode: no steps, no success, the errors of its attempts."""
-        return cls(episode_id, task_id, None, reference_id, repeat, seed, EpisodeStatus.INFRA_ERROR, False,
-                   [False] * n_subtasks, 0, [], [], [], None, None, policy, env, attempts, error, wall_time_s,
-                   worker_id, mllm)
+        return cls(
+            episode_id,
+            task_id,
+            None,
+            reference_id,
+            repeat,
+            seed,
+            EpisodeStatus.INFRA_ERROR,
+            False,
+            [False] * n_subtasks,
+            0,
+            [],
+            [],
+            [],
+            None,
+            None,
+            policy,
+            env,
+            attempts,
+            error,
+            wall_time_s,
+            worker_id,
+            mllm,
+        )
 
 
 def to_row(record: Any) -> dict[str, Any]:

@@ -5,25 +5,37 @@ in the Parquet key-value metadata, so a reader can tell a foreign or outdated fi
 corrupt one and say which. Writers go through a temp file in the target directory and
 ``os.replace``, so a crash never leaves a half-written table under the final name.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .records import from_row, to_row
 from .errors import InputError
+from .records import from_row, to_row
 from .storage import atomic_path
 
 # Per episode: requests sent (retries included), tokens, and the success judge's calls and its
 # disagreements with the verifier (said done / not done against the verifier's account).
 _MLLM_USAGE = pa.struct(
-    [pa.field(n, pa.int64(), nullable=False) for n in ("requests", "retries", "prompt_tokens", "completion_tokens",
-                                                          "judge_calls", "judge_false_positives", "judge_false_negatives")]
-)  # fmt: skip
+    [
+        pa.field(n, pa.int64(), nullable=False)
+        for n in (
+            "requests",
+            "retries",
+            "prompt_tokens",
+            "completion_tokens",
+            "judge_calls",
+            "judge_false_positives",
+            "judge_false_negatives",
+        )
+    ]
+)
 
 _META_TABLE = b"mart_dist.table"
 _META_VERSION = b"mart_dist.version"
@@ -42,9 +54,7 @@ class TableSpec:
     upgrades: dict[int, Callable[[pa.Table], pa.Table]] = field(default_factory=dict)
 
     def with_metadata(self) -> pa.Schema:
-        return self.schema.with_metadata(
-            {_META_TABLE: self.name.encode(), _META_VERSION: str(self.version).encode()}
-        )
+        return self.schema.with_metadata({_META_TABLE: self.name.encode(), _META_VERSION: str(self.version).encode()})
 
 
 _STEP = pa.struct(
@@ -276,9 +286,7 @@ def _check_schema(name: str, schema: pa.Schema, where: str) -> None:
         raise SchemaError(f"{where}: holds table '{found.decode()}', expected '{name}'")
     version = meta.get(_META_VERSION)
     if version is not None and int(version) != s.version:
-        raise SchemaError(
-            f"{where}: table '{name}' has schema version {int(version)}, this code reads v{s.version}"
-        )
+        raise SchemaError(f"{where}: table '{name}' has schema version {int(version)}, this code reads v{s.version}")
     if found is None and version is None and not _same_fields(schema, s.schema):
         raise SchemaError(f"{where}: not a mart-dist '{name}' table (no mart_dist metadata)")
     if not _same_fields(schema, s.schema):

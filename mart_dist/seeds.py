@@ -1,4 +1,5 @@
 """Deterministic seeds from names, so plans and episodes are reproducible across processes."""
+
 from __future__ import annotations
 
 import hashlib

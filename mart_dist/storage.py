@@ -5,13 +5,14 @@ mirrors that folder to ``storage_uri`` after every stage and restores it from th
 machine (a fresh head node) starts the same pipeline, so nothing depends on one node's disk.
 Ray Train checkpoints go to the URI directly (Ray Train speaks pyarrow filesystems itself).
 """
+
 from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import pyarrow as pa
 import pyarrow.fs as pafs

@@ -5,13 +5,15 @@ Ray Train workers log into the run it made). Params are the whole job config, fl
 (``plan.references_per_task``); a key whose *name* is a secret's (``api_key``, ``token``,
 ``password``, ...) is dropped, and secrets never enter configs anyway (they come from env vars).
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from .config import MlflowConfig
 
@@ -51,8 +53,9 @@ class RunRef:
     run_id: str
 
 
-def create_run(cfg: MlflowConfig, run_root: Path, params: dict[str, Any], default_name: str,
-               resume_file: Path | None = None) -> RunRef | None:
+def create_run(
+    cfg: MlflowConfig, run_root: Path, params: dict[str, Any], default_name: str, resume_file: Path | None = None
+) -> RunRef | None:
     """A new run with ``params`` (None when tracking is disabled). With ``resume_file``, a rerun
     reopens the run whose id that file holds, and a new run's id is written there."""
     if not cfg.enabled:
@@ -66,8 +69,10 @@ def create_run(cfg: MlflowConfig, run_root: Path, params: dict[str, Any], defaul
     Path(run_root).mkdir(parents=True, exist_ok=True)
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(cfg.experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(
-        cfg.experiment, artifact_location=(Path(run_root) / "mlartifacts").resolve().as_uri()
+    exp_id = (
+        exp.experiment_id
+        if exp
+        else client.create_experiment(cfg.experiment, artifact_location=(Path(run_root) / "mlartifacts").resolve().as_uri())
     )
     run_id = client.create_run(exp_id, run_name=cfg.run_name or default_name).info.run_id
     items = [Param(k, v) for k, v in flatten(params).items()]

@@ -47,5 +47,26 @@ def episode_record(task_id, reference_id, success, status=None, steps=0, subtask
 
     status = EpisodeStatus(status or ("success" if success else "failure"))
     subs = list(subtask_successes) if subtask_successes is not None else [bool(success)]
-    return EpisodeRecord(f"{task_id}/{reference_id}/{repeat}/{id(subs)}", task_id, None, reference_id, repeat, 0, status, bool(success),
-                         subs, steps, subtask_steps, [], [], None, None, "explorer", "babyai", 1, None, 0.0, "w")
+    return EpisodeRecord(
+        f"{task_id}/{reference_id}/{repeat}/{id(subs)}",
+        task_id,
+        None,
+        reference_id,
+        repeat,
+        0,
+        status,
+        bool(success),
+        subs,
+        steps,
+        subtask_steps,
+        [],
+        [],
+        None,
+        None,
+        "explorer",
+        "babyai",
+        1,
+        None,
+        0.0,
+        "w",
+    )

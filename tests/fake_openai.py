@@ -1,5 +1,6 @@
 """A FAKE OpenAI chat-completions endpoint for tests: a local HTTP server on 127.0.0.1 with scripted
 (or computed) replies. No LLM is reachable from these machines; this only speaks the wire format."""
+
 import json
 import threading
 import time
@@ -27,7 +28,9 @@ class FakeEndpoint:
                 if status == "sleep":
                     time.sleep(payload)
                     status, payload = 200, "late"
-                data = json.dumps(_completion(payload) if status == 200 else {"error": {"message": payload, "type": "x"}}).encode()
+                data = json.dumps(
+                    _completion(payload) if status == 200 else {"error": {"message": payload, "type": "x"}}
+                ).encode()
                 self.send_response(status)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(data)))
@@ -43,6 +46,11 @@ class FakeEndpoint:
 
 
 def _completion(text):
-    return {"id": "c1", "object": "chat.completion", "created": 0, "model": "fake",
-            "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
-            "usage": {"prompt_tokens": 11, "completion_tokens": 3, "total_tokens": 14}}  # fmt: skip
+    return {
+        "id": "c1",
+        "object": "chat.completion",
+        "created": 0,
+        "model": "fake",
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+        "usage": {"prompt_tokens": 11, "completion_tokens": 3, "total_tokens": 14},
+    }

@@ -7,11 +7,11 @@ from mart_dist.agents.explorer import ReferenceFollowingExplorer, parse_instruct
 from mart_dist.config import BenchmarkConfig, EpisodeConfig, ExplorerConfig
 from mart_dist.envs import make_env
 from mart_dist.envs.babyai.benchmark import generate_benchmark
+from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.envs.capabilities import capabilities
 from mart_dist.episode import run_episode
-from mart_dist.envs.babyai.planner import run_bot
-from mart_dist.records import Step, Trajectory
 from mart_dist.jobs.reference_effect import same_scene_reference, similar_text_reference
+from mart_dist.records import Step, Trajectory
 
 BABYAI = capabilities("babyai")
 

@@ -4,6 +4,7 @@ The Unity build cannot be downloaded on CI machines, so the live test is marked 
 runs only where a build is present (``MART_AI2THOR_LIVE=1``). The controller in the other tests
 is a recording stand-in: it replays metadata and records the calls it receives; it says so.
 """
+
 import copy
 import os
 
@@ -11,23 +12,38 @@ import numpy as np
 import pytest
 
 from mart_dist.envs.ai2thor.env import (
-    Tracked,
     ThorBuildMissing,
     ThorEnv,
+    Tracked,
     assign_ids,
     feedback_text,
     parse_action,
     subtask_done,
     to_thor,
 )
-from mart_dist.envs.ai2thor.tasks import TaskFileError, load_tasks
 from mart_dist.envs.ai2thor.planner import facing, interaction_script, plan_path
+from mart_dist.envs.ai2thor.tasks import TaskFileError, load_tasks
 
 
 def _obj(oid, otype, **kw):
-    base = {"objectId": oid, "objectType": otype, "visible": False, "distance": 3.0, "position": {"x": 0.0, "y": 0.9, "z": 0.0},
-            "isPickedUp": False, "isOpen": False, "openable": False, "isToggled": False, "isSliced": False, "isDirty": False,
-            "dirtyable": False, "isCooked": False, "temperature": "RoomTemp", "parentReceptacles": None, "receptacleObjectIds": None}  # fmt: skip
+    base = {
+        "objectId": oid,
+        "objectType": otype,
+        "visible": False,
+        "distance": 3.0,
+        "position": {"x": 0.0, "y": 0.9, "z": 0.0},
+        "isPickedUp": False,
+        "isOpen": False,
+        "openable": False,
+        "isToggled": False,
+        "isSliced": False,
+        "isDirty": False,
+        "dirtyable": False,
+        "isCooked": False,
+        "temperature": "RoomTemp",
+        "parentReceptacles": None,
+        "receptacleObjectIds": None,
+    }
     base.update(kw)
     return base
 
@@ -39,8 +55,16 @@ META = {
     "agent": {"position": {"x": 0.0, "y": 0.9, "z": 0.0}, "rotation": {"x": 0, "y": 0, "z": 0}, "cameraHorizon": 0},
     "inventoryObjects": [],
     "objects": [
-        _obj("Mug|+01.00|+00.90|-01.50", "Mug", visible=True, distance=0.8, position={"x": 1.0, "y": 0.9, "z": -1.5},
-             dirtyable=True, isDirty=True, parentReceptacles=["CounterTop|+01.00|+00.90|-01.50"]),  # fmt: skip
+        _obj(
+            "Mug|+01.00|+00.90|-01.50",
+            "Mug",
+            visible=True,
+            distance=0.8,
+            position={"x": 1.0, "y": 0.9, "z": -1.5},
+            dirtyable=True,
+            isDirty=True,
+            parentReceptacles=["CounterTop|+01.00|+00.90|-01.50"],
+        ),
         _obj("Mug|-02.00|+00.90|+01.00", "Mug", distance=2.5),
         _obj("CounterTop|+01.00|+00.90|-01.50", "CounterTop", visible=True, distance=0.9),
         _obj("Fridge|-02.10|+00.00|+01.00", "Fridge", openable=True),
@@ -119,8 +143,12 @@ def _with(meta, oid, **kw):
     return m
 
 
-MUG, FRIDGE, MICRO, SINK = (META["objects"][0]["objectId"], META["objects"][3]["objectId"], META["objects"][4]["objectId"],
-                            META["objects"][5]["objectId"])  # fmt: skip
+MUG, FRIDGE, MICRO, SINK = (
+    META["objects"][0]["objectId"],
+    META["objects"][3]["objectId"],
+    META["objects"][4]["objectId"],
+    META["objects"][5]["objectId"],
+)
 
 
 def test_success_rules_true_and_false():
@@ -255,7 +283,12 @@ def test_task_file_default_decompositions_and_errors(tmp_path):
 
 def test_example_task_file_loads():
     tasks = load_tasks("configs/ai2thor_tasks.yaml")
-    assert {t.family for t in tasks} >= {"pick_and_place", "pick_clean_then_place", "pick_cool_then_place", "pick_heat_then_place"}
+    assert {t.family for t in tasks} >= {
+        "pick_and_place",
+        "pick_clean_then_place",
+        "pick_cool_then_place",
+        "pick_heat_then_place",
+    }
 
 
 def test_planner_path_reaches_and_faces_the_target():
@@ -280,7 +313,10 @@ def test_planner_path_reaches_and_faces_the_target():
 
 def test_interaction_scripts():
     assert interaction_script({"kind": "put"}, "mug 1", "fridge 1", {"openable": True, "isOpen": False}) == [
-        "Open fridge 1", "Put mug 1 in fridge 1", "Close fridge 1"]  # fmt: skip
+        "Open fridge 1",
+        "Put mug 1 in fridge 1",
+        "Close fridge 1",
+    ]
     assert interaction_script({"kind": "clean"}, "mug 1", "sinkbasin 1", {"faucet": "faucet 1"})[1] == "ToggleOn faucet 1"
     assert all(parse_action(a) for a in interaction_script({"kind": "heat"}, "mug 1", "microwave 1", {}))
 
@@ -308,9 +344,13 @@ def test_build_memory_without_a_build_stops_with_the_message(tmp_path):
     import sys
 
     cfg = tmp_path / "m.yaml"
-    cfg.write_text(f"output_dir: {tmp_path / 'out'}\nenv: ai2thor\nai2thor: {{tasks_file: configs/ai2thor_tasks.yaml}}\n"
-                   "ray: {num_cpus: 2, num_actors: 1}\n")  # fmt: skip
-    out = subprocess.run([sys.executable, "-m", "mart_dist", "build-memory", "--config", str(cfg)], capture_output=True, text=True, timeout=300)
+    cfg.write_text(
+        f"output_dir: {tmp_path / 'out'}\nenv: ai2thor\nai2thor: {{tasks_file: configs/ai2thor_tasks.yaml}}\n"
+        "ray: {num_cpus: 2, num_actors: 1}\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "mart_dist", "build-memory", "--config", str(cfg)], capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 1, out.stderr[-2000:]
     assert "no AI2-THOR Unity build" in out.stderr and "local_executable_path" in out.stderr
     assert "dropped" not in out.stdout

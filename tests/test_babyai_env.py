@@ -3,8 +3,8 @@ import pytest
 
 from mart_dist.config import BenchmarkConfig
 from mart_dist.envs import Environment, make_env
-from mart_dist.envs.babyai.env import parse_action
 from mart_dist.envs.babyai.benchmark import generate_benchmark, instruction_overlap
+from mart_dist.envs.babyai.env import parse_action
 from mart_dist.envs.babyai.planner import run_bot
 
 
@@ -140,11 +140,9 @@ def test_room_colours_tint_the_floor_and_leave_the_layout_alone():
     """The realism variant of the benchmark: each room's floor colour is fixed by the scene seed."""
     import json
 
-    import numpy as np
-
     from mart_dist.config import BenchmarkConfig
-    from mart_dist.envs.babyai.env import BabyAIEnv
     from mart_dist.envs.babyai.benchmark import generate_benchmark
+    from mart_dist.envs.babyai.env import BabyAIEnv
 
     coloured = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=True))["train"]
     grey = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1))["train"]

@@ -1,4 +1,5 @@
 """cluster.yaml against Ray's own schema, and a job submitted to a real local Ray cluster."""
+
 import json
 import os
 import shutil
@@ -49,13 +50,27 @@ def test_ray_job_submit_runs_a_job_on_a_local_cluster(tmp_path):
     gcs, dash = _free_port(), _free_port()
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
     head = subprocess.Popen(
-        [f"{bin_dir}/ray", "start", "--head", "--block", "--num-cpus=2", f"--port={gcs}", f"--dashboard-port={dash}",
-         "--include-dashboard=true", "--dashboard-host=127.0.0.1", f"--ray-client-server-port={_free_port()}",
-         f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
-         f"--metrics-export-port={_free_port()}", f"--runtime-env-agent-port={_free_port()}",
-         f"--temp-dir={temp_dir}"],  # its own session dir: other Ray instances never see it
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            f"{bin_dir}/ray",
+            "start",
+            "--head",
+            "--block",
+            "--num-cpus=2",
+            f"--port={gcs}",
+            f"--dashboard-port={dash}",
+            "--include-dashboard=true",
+            "--dashboard-host=127.0.0.1",
+            f"--ray-client-server-port={_free_port()}",
+            f"--dashboard-agent-listen-port={_free_port()}",
+            f"--dashboard-agent-grpc-port={_free_port()}",
+            f"--metrics-export-port={_free_port()}",
+            f"--runtime-env-agent-port={_free_port()}",
+            f"--temp-dir={temp_dir}",
+        ],  # its own session dir: other Ray instances never see it
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     address = f"http://127.0.0.1:{dash}"
     try:
         deadline = time.monotonic() + 120
@@ -70,16 +85,38 @@ def test_ray_job_submit_runs_a_job_on_a_local_cluster(tmp_path):
                 time.sleep(1)
         cfg = tmp_path / "memory.yaml"
         out = tmp_path / "memory"
-        cfg.write_text(yaml.safe_dump({
-            "output_dir": str(out), "benchmark": {"train_scenes": 2, "test_scenes": 1, "tasks_per_scene": 2},
-            "ray": {"num_cpus": 2, "num_actors": 2, "actor_num_cpus": 0.5}, "store_images": False,
-        }))  # fmt: skip
+        cfg.write_text(
+            yaml.safe_dump(
+                {
+                    "output_dir": str(out),
+                    "benchmark": {"train_scenes": 2, "test_scenes": 1, "tasks_per_scene": 2},
+                    "ray": {"num_cpus": 2, "num_actors": 2, "actor_num_cpus": 0.5},
+                    "store_images": False,
+                }
+            )
+        )
         for _ in range(20):  # the dashboard answers before its job agent is up
             job = subprocess.run(
-                [f"{bin_dir}/ray", "job", "submit", "--address", address, "--working-dir", ".", "--",
-                 "python", "jobs/build_memory.py", "--config", str(cfg)],
-                cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
-            )  # fmt: skip
+                [
+                    f"{bin_dir}/ray",
+                    "job",
+                    "submit",
+                    "--address",
+                    address,
+                    "--working-dir",
+                    ".",
+                    "--",
+                    "python",
+                    "jobs/build_memory.py",
+                    "--config",
+                    str(cfg),
+                ],
+                cwd=REPO,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
             if "No available agent" not in job.stdout + job.stderr:
                 break
             time.sleep(3)

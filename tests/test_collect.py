@@ -1,4 +1,5 @@
 """Distributed collection in Ray local mode: plan, resume, dead actors, simulator faults."""
+
 import os
 import signal
 import subprocess
@@ -7,15 +8,15 @@ import time
 
 import pytest
 import yaml
+from conftest import episode_record
 
 from mart_dist import schemas
-from conftest import episode_record
 from mart_dist.config import CollectConfig, FaultInjection, PlanConfig
+from mart_dist.jobs.collect import collect_preferences, rollout_spec
 from mart_dist.preferences import preference_pairs, sr_table
 from mart_dist.records import Task
-from mart_dist.jobs.collect import collect_preferences, rollout_spec
-from mart_dist.rollout.pool import PlanMismatch, RolloutPool, existing_episodes
 from mart_dist.rollout.plan import make_plan
+from mart_dist.rollout.pool import PlanMismatch, RolloutPool, existing_episodes
 
 PLAN = {"references_per_task": 4, "repeats": 2, "max_tasks": 3}
 
@@ -67,9 +68,18 @@ def test_sr_and_pairs_math():
     def ep(task, ref, ok, status=None):
         return episode_record(task, ref, ok, status)
 
-    rows = [ep("t", "a", True), ep("t", "a", True), ep("t", "b", True), ep("t", "b", False),
-            ep("t", "c", True), ep("t", "c", False), ep("t", "c", False, "infra_error"),
-            ep("t", None, False), ep("t", None, True), ep("u", "a", False)]  # fmt: skip
+    rows = [
+        ep("t", "a", True),
+        ep("t", "a", True),
+        ep("t", "b", True),
+        ep("t", "b", False),
+        ep("t", "c", True),
+        ep("t", "c", False),
+        ep("t", "c", False, "infra_error"),
+        ep("t", None, False),
+        ep("t", None, True),
+        ep("u", "a", False),
+    ]
     srs = {(r["task_id"], r["reference_id"]): r for r in sr_table(rows)}
     assert srs[("t", "a")]["sr"] == 1.0 and srs[("t", "b")]["sr"] == 0.5
     assert srs[("t", "c")]["sr"] == 0.5 and srs[("t", "c")]["infra_errors"] == 1 and srs[("t", "c")]["episodes"] == 2
@@ -154,8 +164,12 @@ def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_
     path = tmp_path / "job.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, RAY_ADDRESS=ray_local.get_runtime_context().gcs_address)
-    proc = subprocess.Popen([sys.executable, "jobs/collect_preferences.py", "--config", str(path)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "jobs/collect_preferences.py", "--config", str(path)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "episodes").glob("part-*.parquet"))) < 2:
         time.sleep(0.2)
@@ -184,7 +198,9 @@ def test_guarded_env_times_out_a_hang_and_restarts(small_memory, in_thread):
     attempt = Attempt("e", 1, 0)
 
     def body():
-        g = GuardedEnv(lambda: FaultInjectingEnv(make_env("babyai"), FaultInjection(hang_once=["e"], hang_s=20), attempt), 0.5, 60)
+        g = GuardedEnv(
+            lambda: FaultInjectingEnv(make_env("babyai"), FaultInjection(hang_once=["e"], hang_s=20), attempt), 0.5, 60
+        )
         result["mode"] = g.mode
         g.reset(task, 1)
         start = time.monotonic()
@@ -254,7 +270,11 @@ def test_stratified_similar_takes_the_most_similar_other_scene_instructions(smal
         refs = {e.reference_id for e in make_plan([task], memory, cfg)} - {None}
         other = [t for t in memory if t.scene_id != task.scene_id]
         best = max(difflib.SequenceMatcher(None, t.instruction, task.instruction).ratio() for t in other)
-        got = max(difflib.SequenceMatcher(None, by_id[r].instruction, task.instruction).ratio() for r in refs if by_id[r].scene_id != task.scene_id)
+        got = max(
+            difflib.SequenceMatcher(None, by_id[r].instruction, task.instruction).ratio()
+            for r in refs
+            if by_id[r].scene_id != task.scene_id
+        )
         assert got == best
 
 
@@ -263,7 +283,10 @@ def test_a_references_plan_runs_exactly_those_references_without_the_plain_agent
     from mart_dist.records import Task
     from mart_dist.rollout.plan import make_plan
 
-    tasks = [Task(t, "train", "babyai", "s0", "go to the red ball", ["go to the red ball"], "goto", ["red ball"], "{}") for t in ("a", "b")]
+    tasks = [
+        Task(t, "train", "babyai", "s0", "go to the red ball", ["go to the red ball"], "goto", ["red ball"], "{}")
+        for t in ("a", "b")
+    ]
     full = make_plan(tasks, [], PlanConfig(repeats=2))
     plan = make_plan(tasks, [], PlanConfig(repeats=2), references={"a": ["m1", "m2"]})
     assert sorted((e.task_id, e.reference_id) for e in plan) == [("a", "m1"), ("a", "m1"), ("a", "m2"), ("a", "m2")]

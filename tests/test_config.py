@@ -66,7 +66,6 @@ def test_every_shipped_config_is_valid():
     from pathlib import Path
 
     from mart_dist.cli import JOBS
-
     from mart_dist.envs.ai2thor.tasks import load_tasks
     from mart_dist.jobs.pipeline import PipelineConfig
 

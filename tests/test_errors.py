@@ -1,6 +1,7 @@
 """Errors by kind (mart_dist.errors), each path end to end: a simulator crash is retried, an
 endpoint failure is an infra error without a restart, a bug stops the job with its traceback,
 bad input exits 2 naming the file, and an unsupported policy/backend pair is a config error."""
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,17 @@ PLAN = {"references_per_task": 2, "repeats": 1, "seed": 0, "max_tasks": 2}
 
 
 def _cfg(memory, out, **kw) -> CollectConfig:
-    return CollectConfig.model_validate({"memory_dir": str(memory), "output_dir": str(out), "plan": PLAN,
-                                         "ray": {"num_actors": 1}, "mlflow": {"enabled": False}, "shard_episodes": 1, **kw})
+    return CollectConfig.model_validate(
+        {
+            "memory_dir": str(memory),
+            "output_dir": str(out),
+            "plan": PLAN,
+            "ray": {"num_actors": 1},
+            "mlflow": {"enabled": False},
+            "shard_episodes": 1,
+            **kw,
+        }
+    )
 
 
 def _first_ids(memory, n):
@@ -48,11 +58,25 @@ def test_a_bug_in_an_episode_stops_the_job_and_keeps_what_was_done(small_memory,
 def test_a_bug_exits_1_with_a_traceback_from_the_cli(small_memory, tmp_path):
     plan_ids = _first_ids(small_memory, 1)
     path = tmp_path / "collect.yaml"
-    path.write_text(json.dumps({"memory_dir": str(small_memory), "output_dir": str(tmp_path / "out"), "plan": PLAN,
-                                "ray": {"num_actors": 1, "num_cpus": 1}, "mlflow": {"enabled": False},
-                                "fault_injection": {"bug_once": plan_ids}}))
-    done = subprocess.run([sys.executable, "-m", "mart_dist", "collect-preferences", "--config", str(path)],
-                          capture_output=True, text=True, timeout=300, env={"RAY_USAGE_STATS_ENABLED": "0", "PATH": "/usr/bin:/bin"})
+    path.write_text(
+        json.dumps(
+            {
+                "memory_dir": str(small_memory),
+                "output_dir": str(tmp_path / "out"),
+                "plan": PLAN,
+                "ray": {"num_actors": 1, "num_cpus": 1},
+                "mlflow": {"enabled": False},
+                "fault_injection": {"bug_once": plan_ids},
+            }
+        )
+    )
+    done = subprocess.run(
+        [sys.executable, "-m", "mart_dist", "collect-preferences", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={"RAY_USAGE_STATS_ENABLED": "0", "PATH": "/usr/bin:/bin"},
+    )
     assert done.returncode == 1 and "Traceback" in done.stderr and "InjectedBug" in done.stderr
 
 
@@ -68,7 +92,9 @@ def _ai2thor_memory(root):
 
 def test_the_explorer_on_an_ai2thor_memory_is_a_config_error(tmp_path, capsys):
     memory = _ai2thor_memory(tmp_path / "thor")
-    with pytest.raises(InputError, match=r"manifest.json \(env 'ai2thor'\): policy 'explorer' cannot act in the 'ai2thor' backend"):
+    with pytest.raises(
+        InputError, match=r"manifest.json \(env 'ai2thor'\): policy 'explorer' cannot act in the 'ai2thor' backend"
+    ):
         RolloutPool(rollout_spec(_cfg(memory, tmp_path / "out")))
     path = tmp_path / "c.yaml"
     path.write_text(json.dumps({"memory_dir": str(memory), "output_dir": str(tmp_path / "out")}))

@@ -1,13 +1,14 @@
 """Retrievers, the cached scoring path, the paper's metrics and the evaluation job (Ray local mode)."""
+
 import json
 
 import numpy as np
 import pytest
-
 from conftest import episode_record
+
 from mart_dist import schemas
 from mart_dist.config import EvaluateConfig, LocalModelConfig, ScorerModelConfig
-from mart_dist.jobs.evaluate import evaluate, format_results
+from mart_dist.jobs.evaluate import evaluate
 from mart_dist.metrics import episode_metrics, summarise
 from mart_dist.records import Step, Task, Trajectory
 from mart_dist.retrieval.local_model import build_local_model
@@ -31,7 +32,9 @@ TEXT = "task go to the red ball now <image> red_ball_1 ref go to the blue key m 
 
 def _scorer_dir(tmp, backbone="llava", use_images=True):
     cfg = ScorerModelConfig(backbone=backbone, use_images=use_images, local=TINY, lora={"dropout": 0.0})
-    base = build_local_model(tmp / "base", [TEXT, PLAIN_QUESTION, "go to the grey box , pick up the green key"], cfg.local, backbone)
+    base = build_local_model(
+        tmp / "base", [TEXT, PLAIN_QUESTION, "go to the grey box , pick up the green key"], cfg.local, backbone
+    )
     scorer, processor = build_scorer(str(base), cfg)
     return save_scorer(scorer, processor, tmp / "scorer", str(base), cfg), base, cfg
 
@@ -107,7 +110,9 @@ def test_rap_ranks_same_text_first_and_breaks_ties_by_image():
 
 def test_mart_lp_rerank_and_oracle_rankings(tmp_path):
     scorer_dir, base, cfg = _scorer_dir(tmp_path, use_images=False)
-    memory = [_traj(f"m{i}", f"s{i % 2}", ["go to the red ball", "open the grey door", "go to the blue key"][i % 3]) for i in range(6)]
+    memory = [
+        _traj(f"m{i}", f"s{i % 2}", ["go to the red ball", "open the grey door", "go to the blue key"][i % 3]) for i in range(6)
+    ]
     query = Query(_task(), "You see a red ball 1.", None)
     mart = MartRetriever(scorer_dir).rank(query, memory)
     assert sorted(i for i, _ in mart) == sorted(t.traj_id for t in memory)
@@ -146,8 +151,11 @@ def test_metrics_count_failures_at_the_step_limit():
     assert failed_second == {"sr": 0.0, "sr_sub": 0.5, "as": 20.0, "as_sub": 6.5}
     failed_first = episode_metrics(_row(False, [False, False], 10, [10]), h)  # sub-task 2 never reached
     assert failed_first["as"] == 20.0 and failed_first["as_sub"] == 10.0
-    rows = [_row(True, [True, True], 7, [3, 4]), _row(False, [True, False], 13, [3, 10]),
-            _row(False, [False, False], 0, [], status="infra_error")]  # fmt: skip
+    rows = [
+        _row(True, [True, True], 7, [3, 4]),
+        _row(False, [True, False], 13, [3, 10]),
+        _row(False, [False, False], 0, [], status="infra_error"),
+    ]
     s = summarise(rows, h)
     assert s["sr"] == 0.5 and s["as"] == 13.5 and s["n_episodes"] == 2 and s["infra_errors"] == 1  # infra excluded
     rows2 = [_row(True, [True], 5, [5], task_id="a"), _row(False, [False], 10, [10], task_id="b")]
@@ -156,18 +164,29 @@ def test_metrics_count_failures_at_the_step_limit():
 
 
 def _eval_cfg(memory, scorer_dir, out, **kw):
-    return EvaluateConfig.model_validate({
-        "memory_dir": str(memory), "scorer_dir": str(scorer_dir), "output_dir": str(out), "repeats": 2, "max_tasks": 3,
-        "top_k": 3, "rap": {"image_weight": 0.0}, "probe": {"references_per_task": 3, "repeats": 1, "seed": 1, "strategy": "coverage"},
-        "ray": {"num_actors": 2, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, **kw,
-    })  # fmt: skip
+    return EvaluateConfig.model_validate(
+        {
+            "memory_dir": str(memory),
+            "scorer_dir": str(scorer_dir),
+            "output_dir": str(out),
+            "repeats": 2,
+            "max_tasks": 3,
+            "top_k": 3,
+            "rap": {"image_weight": 0.0},
+            "probe": {"references_per_task": 3, "repeats": 1, "seed": 1, "strategy": "coverage"},
+            "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+            "mlflow": {"enabled": False},
+            **kw,
+        }
+    )
 
 
 def _untrained_scorer(small_memory, tmp_path, template="compact"):
     from mart_dist.retrieval.local_model import build_local_model as build
 
-    cfg_m = ScorerModelConfig(use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0}, template=template,
-                              max_length=4096)  # fmt: skip
+    cfg_m = ScorerModelConfig(
+        use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0}, template=template, max_length=4096
+    )
     texts = [t.instruction for t in schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)]
     base = build(tmp_path / "base", [*texts, TEXT, PLAIN_QUESTION, "you see a red ball 1 . the door is open"], cfg_m.local)
     scorer, processor = build_scorer(str(base), cfg_m)
@@ -194,15 +213,21 @@ def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_lo
     assert any(r["reference_id"] == own[r["task_id"]] for r in rows if r["protocol"] == "with_own")
     probe_sr = schemas.read_table("sr", out / "probe" / "sr.parquet").to_pylist()
     probed = {(r["task_id"], r["reference_id"]): r["sr"] for r in probe_sr if r["reference_id"]}
-    for (protocol, method, t, rep), ref in top1.items():  # each protocol's Oracle took its best-measured candidate
+    for (protocol, method, t, _), ref in top1.items():  # each protocol's Oracle took its best-measured candidate
         if method == "Oracle":
             allowed = [s for (tt, i), s in probed.items() if tt == t and (protocol == "with_own" or i != own[t])]
             assert probed[(t, ref)] == max(allowed)
     assert all((t, own[t]) in probed for t in own if t in {k[2] for k in top1})  # the coverage probe has the own one
     saved = json.loads((out / "results.json").read_text())
-    assert saved["novel_task"]["MART"]["n_episodes"] == 6 and saved["with_own"]["MART"]["sr_lo"] <= saved["with_own"]["MART"]["sr"]
+    assert (
+        saved["novel_task"]["MART"]["n_episodes"] == 6 and saved["with_own"]["MART"]["sr_lo"] <= saved["with_own"]["MART"]["sr"]
+    )
     diff = saved["differences"]["novel_task"]["MART-PA"]
-    assert diff["lo"] <= diff["diff"] <= diff["hi"] and set(saved["differences"]["with_own"]) == {"MART-RAP", "MART-PA", "MART-Oracle"}
+    assert diff["lo"] <= diff["diff"] <= diff["hi"] and set(saved["differences"]["with_own"]) == {
+        "MART-RAP",
+        "MART-PA",
+        "MART-Oracle",
+    }
     assert (out / "figure2.png").exists() and (out / "sr_by_method.png").exists()
     md = (out / "results.md").read_text()
     assert md.count("| SR ↑ |") == 2 and "memory protocol: novel_task" in md and "LP (untrained base)" in md
@@ -239,7 +264,10 @@ def test_each_repeat_retrieves_from_its_own_first_observation(small_memory, tmp_
     differ = [t for t in tasks if starts[(t, 0)][0] != starts[(t, 1)][0]]
     assert any(scores[(t, 0)] != scores[(t, 1)] for t in differ)  # scored from each repeat's own o_1
     top1 = {(r["task_id"], r["repeat"]): r["reference_id"] for r in rows if r["rank"] == 0}
-    ran = {(e["task_id"], e["seed"]): e["reference_id"] for e in schemas.read_table("episodes", out / "rollouts" / "episodes").to_pylist()}
+    ran = {
+        (e["task_id"], e["seed"]): e["reference_id"]
+        for e in schemas.read_table("episodes", out / "rollouts" / "episodes").to_pylist()
+    }
     for (t, rep), ref in top1.items():
         assert ran[(t, eval_seed(cfg, t, rep))] == ref
 
@@ -266,10 +294,18 @@ def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memo
 
     ep = FakeEndpoint(responder=answer)
     try:
-        cfg = _eval_cfg(small_memory, _untrained_scorer(small_memory, tmp_path), tmp_path / "eval", repeats=1, max_tasks=2,
-                        methods=["PA", "MART", "MART w/o Abstraction"], policy="mllm", abstraction="mllm",
-                        mllm={"base_url": ep.url, "model": "fake-vlm", "api_key_env": None, "success_detection": "mllm"},
-                        episode={"horizon_per_subtask": 2})  # fmt: skip
+        cfg = _eval_cfg(
+            small_memory,
+            _untrained_scorer(small_memory, tmp_path),
+            tmp_path / "eval",
+            repeats=1,
+            max_tasks=2,
+            methods=["PA", "MART", "MART w/o Abstraction"],
+            policy="mllm",
+            abstraction="mllm",
+            mllm={"base_url": ep.url, "model": "fake-vlm", "api_key_env": None, "success_detection": "mllm"},
+            episode={"horizon_per_subtask": 2},
+        )
         results = evaluate(cfg)
     finally:
         ep.close()

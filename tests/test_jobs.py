@@ -1,11 +1,12 @@
 """The jobs end to end in Ray local mode (the real actors, the real Parquet files)."""
+
 import json
 
 from mart_dist import schemas
 from mart_dist.cli import main
 from mart_dist.config import ReferenceEffectConfig, load_config
-from mart_dist.jobs.reference_effect import CONDITIONS, run_reference_effect, save_results
 from mart_dist.images import decode_png
+from mart_dist.jobs.reference_effect import CONDITIONS, run_reference_effect, save_results
 from mart_dist.records import Task, Trajectory
 
 

@@ -1,5 +1,6 @@
 """The package's architecture, checked: no import cycles (lazy imports included), and nothing
 above the environment layer imports a simulator."""
+
 from __future__ import annotations
 
 import ast
@@ -86,6 +87,12 @@ def test_only_the_env_layer_imports_a_simulator():
         if path.is_relative_to(PACKAGE / "envs"):
             continue
         for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] in SIMULATORS]
     assert offenders == []

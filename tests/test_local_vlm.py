@@ -1,6 +1,7 @@
 """The agent's local VLM backend (mllm.backend: local): HF generation with a tiny LLaVA / LLaVA-Next
 built from configs in code (random init, a locally trained tokenizer, a plain chat template), the
 same prompts as the API backend, on the real environment and the real rollout actors."""
+
 import numpy as np
 import pytest
 
@@ -11,11 +12,11 @@ from mart_dist.config import BenchmarkConfig, CollectConfig, ConfigError, LocalM
 from mart_dist.envs import make_env
 from mart_dist.episode import run_episode
 from mart_dist.jobs.build_memory import env_kwargs
+from mart_dist.jobs.collect import rollout_spec
 from mart_dist.records import Task
 from mart_dist.retrieval.local_model import build_local_model
-from mart_dist.jobs.collect import rollout_spec
-from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
+from mart_dist.rollout.pool import RolloutPool
 
 TEXTS = [prompt("planning"), prompt("reflection"), prompt("reference"), "action : moveahead reasoning"]
 
@@ -58,11 +59,18 @@ def test_local_policy_runs_an_episode_and_is_deterministic(tiny_vlm, small_memor
 def test_local_backend_on_rollout_actors(small_memory, tmp_path, ray_local):
     tiny_vlm = build_local_model(tmp_path / "vlm", TEXTS, LocalModelConfig(), "llava")
     task = schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)[0]
-    cfg = CollectConfig.model_validate({
-        "memory_dir": str(small_memory), "output_dir": str(tmp_path / "out"), "split": "test", "policy": "mllm",
-        "mllm": {"backend": "local", "model_path": str(tiny_vlm), "max_tokens": 6},
-        "ray": {"num_actors": 1, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, "episode": {"horizon_per_subtask": 2},
-    })  # fmt: skip
+    cfg = CollectConfig.model_validate(
+        {
+            "memory_dir": str(small_memory),
+            "output_dir": str(tmp_path / "out"),
+            "split": "test",
+            "policy": "mllm",
+            "mllm": {"backend": "local", "model_path": str(tiny_vlm), "max_tokens": 6},
+            "ray": {"num_actors": 1, "actor_num_cpus": 0.5},
+            "mlflow": {"enabled": False},
+            "episode": {"horizon_per_subtask": 2},
+        }
+    )
     plan = [PlannedEpisode(episode_id(task.task_id, None, 0, 5), task.task_id, None, 0, 5)]
     rows, _ = RolloutPool(rollout_spec(cfg)).run(plan, cfg.output_dir)
     assert rows[0].status == "failure" and rows[0].policy == "mllm"  # a random model fails; it is not infra

@@ -1,16 +1,17 @@
 """The MLLM client against a FAKE endpoint: a local HTTP server this test starts on 127.0.0.1 that
 speaks the OpenAI chat-completions wire format with scripted replies (no LLM is reachable here)."""
+
 import numpy as np
 import pytest
 from fake_openai import FakeEndpoint
 
-from mart_dist.agents.mllm.openai_api import OpenAIChatClient
 from mart_dist.agents.mllm import (
     BudgetExhausted,
     MllmUnavailable,
     action_from_answer,
     user_message,
 )
+from mart_dist.agents.mllm.openai_api import OpenAIChatClient
 from mart_dist.config import MllmConfig
 
 

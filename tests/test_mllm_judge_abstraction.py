@@ -1,31 +1,31 @@
 """Success detection (the agent's judge vs the environment's verifier) and the MLLM trajectory
 abstraction. Model answers come from a FAKE endpoint (tests/fake_openai.py: a local HTTP server,
 no LLM) or from the scripted detectors below; environments, runner and actors are the real ones."""
+
+import dataclasses
 import json
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import episode_record
 from fake_openai import FakeEndpoint
 
-import dataclasses
-
-from conftest import episode_record
 from mart_dist import schemas
-from mart_dist.agents.mllm_abstraction import AbstractionUnparsable, MllmAbstractor, abstraction_prompt, parse_milestones
 from mart_dist.agents.mllm.openai_api import OpenAIChatClient
+from mart_dist.agents.mllm_abstraction import AbstractionUnparsable, MllmAbstractor, abstraction_prompt, parse_milestones
 from mart_dist.agents.success import judged_success, success_prompt
 from mart_dist.config import BenchmarkConfig, CollectConfig, ConfigError, MllmConfig, load_config
 from mart_dist.envs import make_env
+from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.envs.base import Observation
 from mart_dist.episode import run_episode
 from mart_dist.images import encode_png
 from mart_dist.jobs.build_memory import env_kwargs
-from mart_dist.envs.babyai.planner import run_bot
-from mart_dist.records import Step, Task, Trajectory
 from mart_dist.jobs.collect import rollout_spec
-from mart_dist.rollout.pool import RolloutPool, usage_totals
+from mart_dist.records import Step, Task, Trajectory
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
+from mart_dist.rollout.pool import RolloutPool, usage_totals
 
 SEED = 11
 
@@ -77,9 +77,16 @@ class ScriptedJudge:
 
 @pytest.mark.parametrize(
     "answer, verdict",
-    [("Answer: True", True), ("answer: false.", False), ("**Answer:** Yes", True), ("Answer: False\nAnswer: True", True),
-     ("Answer:True", True), ("I think it worked", None), ("", None)],
-)  # fmt: skip
+    [
+        ("Answer: True", True),
+        ("answer: false.", False),
+        ("**Answer:** Yes", True),
+        ("Answer: False\nAnswer: True", True),
+        ("Answer:True", True),
+        ("I think it worked", None),
+        ("", None),
+    ],
+)
 def test_judge_verdict_parsing(answer, verdict):
     assert judged_success(answer) is verdict
 
@@ -128,11 +135,19 @@ def test_success_detection_needs_the_mllm_agent(tmp_path):
 
 # -- MLLM trajectory abstraction ---------------------------------------------------------------
 
+
 def _trajectory(n=4, images=True) -> Trajectory:
     rng = np.random.default_rng(0)
-    steps = [Step(i, f"feedback {i}: you see box {i}", "MoveAhead" if i < n - 1 else "", json.dumps({"agent": {"x": i}}),
-                  encode_png(rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)) if images else None)
-             for i in range(n)]  # fmt: skip
+    steps = [
+        Step(
+            i,
+            f"feedback {i}: you see box {i}",
+            "MoveAhead" if i < n - 1 else "",
+            json.dumps({"agent": {"x": i}}),
+            encode_png(rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)) if images else None,
+        )
+        for i in range(n)
+    ]
     return Trajectory("traj-a", "task-a", "test", "scene-0", "go to the box", "planner", steps)
 
 
@@ -197,6 +212,7 @@ def test_mllm_abstraction_that_stays_unusable_is_an_infra_error(tmp_path):
 
 # -- the whole MLLM agent on the rollout actors --------------------------------------------------
 
+
 class Agent:
     """Fake model answers by prompt kind: planning replays the expert, the judge says True right
     after the expert's actions that completed a sub-task, the abstraction names steps 0 and 2."""
@@ -206,7 +222,7 @@ class Agent:
 
     def __call__(self, body):
         text = body["messages"][0]["content"][0]["text"]
-        kind = text[1:text.index("]")]
+        kind = text[1 : text.index("]")]
         self.kinds.append(kind)
         if kind == "planning":
             self.step += 1
@@ -231,12 +247,20 @@ def test_mllm_agent_with_judge_and_abstraction_on_actors(small_memory, tmp_path,
     agent = Agent(actions, completing)
     ep = FakeEndpoint(responder=agent)
     try:
-        cfg = CollectConfig.model_validate({
-            "memory_dir": str(small_memory), "output_dir": str(tmp_path / "out"), "split": "train", "policy": "mllm",
-            "abstraction": "mllm", "mllm": {"base_url": ep.url, "model": "fake-vlm", "api_key_env": None, "success_detection": "mllm"},
-            "ray": {"num_actors": 1, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, "max_in_flight_per_actor": 1,
-            "episode": {"horizon_per_subtask": 200},
-        })  # fmt: skip
+        cfg = CollectConfig.model_validate(
+            {
+                "memory_dir": str(small_memory),
+                "output_dir": str(tmp_path / "out"),
+                "split": "train",
+                "policy": "mllm",
+                "abstraction": "mllm",
+                "mllm": {"base_url": ep.url, "model": "fake-vlm", "api_key_env": None, "success_detection": "mllm"},
+                "ray": {"num_actors": 1, "actor_num_cpus": 0.5},
+                "mlflow": {"enabled": False},
+                "max_in_flight_per_actor": 1,
+                "episode": {"horizon_per_subtask": 200},
+            }
+        )
         rows, _ = RolloutPool(rollout_spec(cfg)).run(plan, cfg.output_dir)
     finally:
         ep.close()
@@ -255,10 +279,30 @@ def test_mllm_agent_with_judge_and_abstraction_on_actors(small_memory, tmp_path,
 
 
 def test_episodes_v2_files_read_as_v3_with_null_usage(tmp_path):
-    row = {"episode_id": "e", "task_id": "t", "subtask_index": None, "reference_id": None, "repeat": 0, "seed": 1,
-           "status": "success", "success": True, "subtask_successes": [True], "steps": 3, "subtask_steps": [3],
-           "actions": ["a"], "feedback": ["f"], "start_image": None, "images": None, "policy": "explorer", "env": "babyai",
-           "attempts": 1, "error": None, "wall_time_s": 0.1, "worker_id": "w", "mllm": None}  # fmt: skip
+    row = {
+        "episode_id": "e",
+        "task_id": "t",
+        "subtask_index": None,
+        "reference_id": None,
+        "repeat": 0,
+        "seed": 1,
+        "status": "success",
+        "success": True,
+        "subtask_successes": [True],
+        "steps": 3,
+        "subtask_steps": [3],
+        "actions": ["a"],
+        "feedback": ["f"],
+        "start_image": None,
+        "images": None,
+        "policy": "explorer",
+        "env": "babyai",
+        "attempts": 1,
+        "error": None,
+        "wall_time_s": 0.1,
+        "worker_id": "w",
+        "mllm": None,
+    }
     table = schemas.to_arrow("episodes", [row]).drop_columns(["mllm"])
     meta = {**schemas.spec("episodes").with_metadata().metadata, b"mart_dist.version": b"2"}
     pq.write_table(table.replace_schema_metadata(meta), tmp_path / "old.parquet")
@@ -269,8 +313,27 @@ def test_episodes_v2_files_read_as_v3_with_null_usage(tmp_path):
 def test_summary_reports_spend_and_judge_disagreement():
     from mart_dist.jobs.collect import CollectSummary, format_summary
 
-    s = CollectSummary(10, 0, 10, 10, 0.5, 0.5, 0.0, 3, 2, 1.0, 1.0, 10.0, 0, mllm_requests=40, mllm_prompt_tokens=9000,
-                       mllm_completion_tokens=800, judge_calls=20, judge_false_positives=1, judge_false_negatives=3)  # fmt: skip
+    s = CollectSummary(
+        10,
+        0,
+        10,
+        10,
+        0.5,
+        0.5,
+        0.0,
+        3,
+        2,
+        1.0,
+        1.0,
+        10.0,
+        0,
+        mllm_requests=40,
+        mllm_prompt_tokens=9000,
+        mllm_completion_tokens=800,
+        judge_calls=20,
+        judge_false_positives=1,
+        judge_false_negatives=3,
+    )
     text = format_summary(s)
     assert s.judge_disagreement_rate == pytest.approx(0.2)
     assert "MLLM requests          40 (9,000 input, 800 output tokens)" in text
@@ -281,8 +344,12 @@ def test_summary_reports_spend_and_judge_disagreement():
 def test_infra_errors_are_counted_by_cause():
     from mart_dist.jobs.collect import infra_causes
 
-    errors = ["attempt 1: AbstractionUnparsable: abstraction of t ...", "attempt 1: TimeoutError: step; attempt 2: MllmUnavailable: 503",
-              "attempt 1: AbstractionUnparsable: again", "actor died 3 times: RayActorError"]
+    errors = [
+        "attempt 1: AbstractionUnparsable: abstraction of t ...",
+        "attempt 1: TimeoutError: step; attempt 2: MllmUnavailable: 503",
+        "attempt 1: AbstractionUnparsable: again",
+        "actor died 3 times: RayActorError",
+    ]
     rows = [dataclasses.replace(episode_record("t", None, False, "infra_error"), error=e) for e in errors]
     rows.append(episode_record("t", None, False))
     assert infra_causes(rows) == {"AbstractionUnparsable": 2, "MllmUnavailable": 1, "actor died 3 times": 1}

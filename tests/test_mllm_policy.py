@@ -1,5 +1,6 @@
 """The MLLM policy end to end on the embedded benchmark, against a FAKE endpoint (tests/fake_openai.py:
 a local HTTP server, no LLM) whose answers replay BabyAIBot's plan for the episode's start seed."""
+
 import pytest
 from fake_openai import FakeEndpoint
 
@@ -8,13 +9,13 @@ from mart_dist.agents.mllm.openai_api import OpenAIChatClient
 from mart_dist.agents.mllm_policy import NO_ACTION, MllmPolicy
 from mart_dist.config import BenchmarkConfig, CollectConfig, MllmConfig
 from mart_dist.envs import make_env
+from mart_dist.envs.babyai.planner import run_bot
 from mart_dist.episode import run_episode
 from mart_dist.jobs.build_memory import env_kwargs
-from mart_dist.envs.babyai.planner import run_bot
-from mart_dist.records import Task
 from mart_dist.jobs.collect import rollout_spec
-from mart_dist.rollout.pool import RolloutPool
+from mart_dist.records import Task
 from mart_dist.rollout.plan import PlannedEpisode, episode_id
+from mart_dist.rollout.pool import RolloutPool
 
 SEED = 11
 
@@ -72,12 +73,19 @@ def test_mllm_policy_episode_reaches_success_through_the_real_env(small_memory, 
 
 
 def _collect_cfg(small_memory, out, url):
-    return CollectConfig.model_validate({
-        "memory_dir": str(small_memory), "output_dir": str(out), "split": "test", "policy": "mllm",
-        "mllm": {"base_url": url, "model": "fake-vlm", "api_key_env": None, "max_retries": 1, "backoff_base_s": 0.0},
-        "ray": {"num_actors": 1, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False}, "max_in_flight_per_actor": 1,
-        "episode": {"horizon_per_subtask": 200},
-    })  # fmt: skip
+    return CollectConfig.model_validate(
+        {
+            "memory_dir": str(small_memory),
+            "output_dir": str(out),
+            "split": "test",
+            "policy": "mllm",
+            "mllm": {"base_url": url, "model": "fake-vlm", "api_key_env": None, "max_retries": 1, "backoff_base_s": 0.0},
+            "ray": {"num_actors": 1, "actor_num_cpus": 0.5},
+            "mlflow": {"enabled": False},
+            "max_in_flight_per_actor": 1,
+            "episode": {"horizon_per_subtask": 200},
+        }
+    )
 
 
 def test_mllm_episode_on_rollout_actors_and_endpoint_outage_is_infra(small_memory, tmp_path, ray_local):
@@ -103,10 +111,15 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
     from mart_dist.jobs.collect import dry_run
     from mart_dist.rollout.plan import make_plan
 
-    cfg = CollectConfig.model_validate({
-        "memory_dir": str(small_memory), "output_dir": str(tmp_path / "out"), "policy": "mllm",
-        "mllm": {"base_url": "http://127.0.0.1:9/v1", "api_key_env": None}, "plan": {"references_per_task": 2, "repeats": 1},
-    })  # fmt: skip
+    cfg = CollectConfig.model_validate(
+        {
+            "memory_dir": str(small_memory),
+            "output_dir": str(tmp_path / "out"),
+            "policy": "mllm",
+            "mllm": {"base_url": "http://127.0.0.1:9/v1", "api_key_env": None},
+            "plan": {"references_per_task": 2, "repeats": 1},
+        }
+    )
     text = dry_run(cfg)
     assert "nothing was sent" in text and not (tmp_path / "out").exists()
     pool = RolloutPool(rollout_spec(cfg))
@@ -121,7 +134,9 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
     judged = cfg.model_copy(update={"abstraction": "mllm", "mllm": cfg.mllm.model_copy(update={"success_detection": "mllm"})})
     pairs = {(e.reference_id, e.task_id) for e in plan if e.reference_id}
     judge = sum(cfg.episode.horizon_per_subtask * n_sub[e.task_id] for e in plan)
-    assert f".. {most + judge + 2 * len(pairs):,}" in dry_run(judged).splitlines()[2]  # + judge per step, abstraction <= 2 per pair
+    assert (
+        f".. {most + judge + 2 * len(pairs):,}" in dry_run(judged).splitlines()[2]
+    )  # + judge per step, abstraction <= 2 per pair
     short = judged.model_copy(update={"episode": cfg.episode.model_copy(update={"horizon_per_subtask": 1})})
     for line in dry_run(short).splitlines()[2:5]:  # experts longer than the limit: the lower bound is the limit
         lo, hi = (int(x.replace(",", "")) for x in line.split()[-3::2])
@@ -132,10 +147,17 @@ def test_evaluation_dry_run_counts_probe_and_method_rollouts(small_memory, tmp_p
     from mart_dist.config import EvaluateConfig
     from mart_dist.jobs.evaluate import dry_run, probe_plan
 
-    cfg = EvaluateConfig.model_validate({
-        "memory_dir": str(small_memory), "scorer_dir": str(tmp_path / "no-scorer"), "output_dir": str(tmp_path / "eval"),
-        "policy": "mllm", "mllm": {"api_key_env": None}, "repeats": 2, "methods": ["PA", "RAP", "MART"],
-    })  # fmt: skip
+    cfg = EvaluateConfig.model_validate(
+        {
+            "memory_dir": str(small_memory),
+            "scorer_dir": str(tmp_path / "no-scorer"),
+            "output_dir": str(tmp_path / "eval"),
+            "policy": "mllm",
+            "mllm": {"api_key_env": None},
+            "repeats": 2,
+            "methods": ["PA", "RAP", "MART"],
+        }
+    )
     text = dry_run(cfg)
     pool = RolloutPool(rollout_spec(CollectConfig(memory_dir=small_memory, output_dir=tmp_path / "x", split="test")))
     tasks, memory = pool.tasks, pool.memory

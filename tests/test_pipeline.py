@@ -1,4 +1,5 @@
 """The main job end to end: `mart pipeline --preset smoke` in a fresh process, then a rerun that skips."""
+
 import json
 import os
 import subprocess
@@ -13,7 +14,9 @@ from mart_dist.jobs.pipeline import PipelineConfig
 def _run(args, cwd):
     # mlflow.set_tracking_uri() in earlier tests exports MLFLOW_TRACKING_URI; the job must use its own store
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    return subprocess.run([sys.executable, "-m", "mart_dist", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "mart_dist", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
+    )
 
 
 def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
@@ -31,7 +34,9 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
     assert set(results) == {"with_own", "novel_task", "differences"}
     for protocol in ("with_own", "novel_task"):
-        assert {"PA", "MART", "MART+Abstain", "RAP", "LP", "SL", "Sim+FTM", "Oracle", "MART w/o Abstraction"} == set(results[protocol])
+        assert {"PA", "MART", "MART+Abstain", "RAP", "LP", "SL", "Sim+FTM", "Oracle", "MART w/o Abstraction"} == set(
+            results[protocol]
+        )
         assert all(r["n_episodes"] > 0 for r in results[protocol].values())
     import mlflow
 
@@ -105,10 +110,13 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "RUNNERS", {s: recorder(s) for s in pipeline.STAGES})
 
     def cfg(seed, repeats=2):
-        return PipelineConfig.model_validate({
-            "output_dir": str(tmp_path / "run"), "build_memory": {"benchmark": {"seed": seed}},
-            "evaluate": {"repeats": repeats},
-        })  # fmt: skip
+        return PipelineConfig.model_validate(
+            {
+                "output_dir": str(tmp_path / "run"),
+                "build_memory": {"benchmark": {"seed": seed}},
+                "evaluate": {"repeats": repeats},
+            }
+        )
 
     quiet = lambda _msg: None  # noqa: E731
     every = ["memory", "collect", "train", "evaluate"]  # no pretrain section: that stage is off
@@ -129,8 +137,9 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
 def test_a_pretrain_section_adds_the_stage_and_fine_tunes_from_it(tmp_path):
     from mart_dist import pipeline
 
-    cfg = PipelineConfig.model_validate({"output_dir": str(tmp_path / "run"), "pretrain": {"optim": {"epochs": 1}},
-                                         "train": {"model": {"template": "fused"}}})  # fmt: skip
+    cfg = PipelineConfig.model_validate(
+        {"output_dir": str(tmp_path / "run"), "pretrain": {"optim": {"epochs": 1}}, "train": {"model": {"template": "fused"}}}
+    )
     stages = pipeline.stage_configs(cfg)
     assert stages["pretrain"].output_dir == tmp_path / "run" and stages["pretrain"].optim.epochs == 1
     assert stages["train"].model.init_from == tmp_path / "run" / "pretrain_retriever" / "scorer"
@@ -149,7 +158,9 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
     assert r2.train.model.warm_start == r2.scorer_dir and r2.train.optim.epochs == 3
     assert r2.train.extra_collect_dirs == [out / "collect_round1", out / "collect_round2"]
     assert r2.collect.references_file == out / "collect_round2" / "references.json"
-    stored = pipeline.stage_configs(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 1, "storage_uri": "s3://b/p"}))
+    stored = pipeline.stage_configs(
+        PipelineConfig.model_validate({"output_dir": str(out), "rounds": 1, "storage_uri": "s3://b/p"})
+    )
     assert stored["round1"].train.checkpoint_storage == "s3://b/p/retriever_round1/ray_train"  # not the first training's run
     assert stages["evaluate"].scorer_dir == out / "retriever_round2" / "scorer"
     assert pipeline.depends("evaluate", stages) == ("memory", "round2")

@@ -1,4 +1,5 @@
 """The retriever: pooling, prompts, losses, save/load, and Ray Train runs (DDP and DeepSpeed)."""
+
 import json
 import shutil
 
@@ -7,34 +8,44 @@ import pytest
 import torch
 
 from mart_dist import schemas
-from mart_dist.records import Task
 from mart_dist.config import CollectConfig, ScorerModelConfig, TrainRetrieverConfig
+from mart_dist.jobs.collect import collect_preferences
+from mart_dist.jobs.train import train_retriever
+from mart_dist.records import Task
 from mart_dist.retrieval.data import DataError, encode, load_groups
 from mart_dist.retrieval.local_model import build_local_model
 from mart_dist.retrieval.scorer import build_scorer, last_token_index, load_scorer, save_scorer
-from mart_dist.jobs.collect import collect_preferences
-from mart_dist.jobs.train import train_retriever
-from mart_dist.train.loop import _check_finite, NonFiniteLoss, batch_loss, evaluate
+from mart_dist.train.loop import NonFiniteLoss, _check_finite, batch_loss, evaluate
 
 
 @pytest.fixture(scope="module")
 def collected(small_memory, tmp_path_factory):
     out = tmp_path_factory.mktemp("collected") / "collect"
-    collect_preferences(CollectConfig.model_validate({
-        "memory_dir": str(small_memory), "output_dir": str(out), "mlflow": {"enabled": False},
-        "plan": {"references_per_task": 4, "repeats": 2}, "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
-    }))  # fmt: skip
+    collect_preferences(
+        CollectConfig.model_validate(
+            {
+                "memory_dir": str(small_memory),
+                "output_dir": str(out),
+                "mlflow": {"enabled": False},
+                "plan": {"references_per_task": 4, "repeats": 2},
+                "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+            }
+        )
+    )
     return out
 
 
 def _train_cfg(small_memory, collected, out, **over) -> TrainRetrieverConfig:
     base = {
-        "memory_dir": str(small_memory), "collect_dir": str(collected), "output_dir": str(out),
+        "memory_dir": str(small_memory),
+        "collect_dir": str(collected),
+        "output_dir": str(out),
         "model": {"lora": {"dropout": 0.0}, "local": {"hidden": 32, "intermediate": 64, "layers": 1}},
         "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.34},
         "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
-        "mlflow": {"enabled": False}, "similarity_baseline": False,
-    }  # fmt: skip
+        "mlflow": {"enabled": False},
+        "similarity_baseline": False,
+    }
     for k, v in over.items():
         base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
     return TrainRetrieverConfig.model_validate(base)
@@ -59,7 +70,7 @@ def test_split_is_by_scene_and_pairs_index_items(groups):
     assert train and val and not {g.scene_id for g in train} & {g.scene_id for g in val}
     for g in train + val:
         assert len(g.prompts) == len(g.ref_ids) == len(g.srs)
-        assert all(g.srs[w] > g.srs[l] for w, l in g.pairs)
+        assert all(g.srs[w] > g.srs[lo] for w, lo in g.pairs)
         assert g.prompts[0].text.startswith("task ") and len(g.prompts[0].images) <= 3  # o_1 + 2 milestones
 
 
@@ -88,7 +99,9 @@ def test_pairwise_and_listwise_give_same_loss_and_gradients(groups, base_dir, sm
     train, _ = groups
     results = {}
     for form in ("pairwise", "listwise"):
-        cfg = _train_cfg(small_memory, collected, tmp_path, optim={"loss": form, "center_rewards_coefficient": 0.01, "margin_scale": 0.5})
+        cfg = _train_cfg(
+            small_memory, collected, tmp_path, optim={"loss": form, "center_rewards_coefficient": 0.01, "margin_scale": 0.5}
+        )
         torch.manual_seed(0)
         model, proc = build_scorer(str(base_dir), cfg.model)
         loss, n = batch_loss(model, proc, train[:2], cfg)
@@ -108,7 +121,7 @@ def test_saved_adapter_and_head_reload_to_identical_scores(groups, base_dir, tmp
     cfg = ScorerModelConfig(lora={"dropout": 0.0}, train_projector=True)
     model, proc = build_scorer(str(base_dir), cfg)
     with torch.no_grad():  # make the trained parts differ from init
-        for n, p in model.named_parameters():
+        for p in model.parameters():
             if p.requires_grad:
                 p.add_(torch.randn_like(p) * 0.05)
     model.eval()
@@ -146,8 +159,13 @@ def test_degenerate_pairs_fail_before_any_worker(small_memory, collected, tmp_pa
 
 def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, collected, tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cfg = _train_cfg(small_memory, collected, tmp_path / "retriever", mlflow={"enabled": True, "tracking_uri": uri, "experiment": "r"},
-                     similarity_baseline=True)  # fmt: skip
+    cfg = _train_cfg(
+        small_memory,
+        collected,
+        tmp_path / "retriever",
+        mlflow={"enabled": True, "tracking_uri": uri, "experiment": "r"},
+        similarity_baseline=True,
+    )
     s1 = train_retriever(cfg)
     run_id = (tmp_path / "retriever" / "mlflow_run_id.txt").read_text()
     assert s1["mlflow_run_id"] == run_id == (tmp_path / "retriever" / "scorer" / "mlflow_run_id.txt").read_text()
@@ -223,9 +241,18 @@ def test_exploding_training_stops_with_a_clear_error(ray_local, small_memory, co
 def test_trap_pairs_are_same_scene_vs_other_scene_same_instruction():
     from mart_dist.retrieval.data import Group
 
-    g = Group("t", "s1", ["own", "trap", "other"], [1.0, 0.0, 0.5], [None] * 3, [(0, 1), (0, 2), (2, 1)], targets=["red ball"],
-              instruction="go to the red ball", ref_instructions=["go to the red ball", "go to the red ball", "open the door"],
-              ref_scenes=["s1", "s2", "s1"])  # fmt: skip
+    g = Group(
+        "t",
+        "s1",
+        ["own", "trap", "other"],
+        [1.0, 0.0, 0.5],
+        [None] * 3,
+        [(0, 1), (0, 2), (2, 1)],
+        targets=["red ball"],
+        instruction="go to the red ball",
+        ref_instructions=["go to the red ball", "go to the red ball", "open the door"],
+        ref_scenes=["s1", "s2", "s1"],
+    )
     assert g.trap_pairs() == [True, False, True]
     m = evaluate([np.array([0.0, 1.0, 0.5])], [g], 0.5)  # ranks the trap first
     assert m["val_trap_acc"] == 0.0 and m["val_trap_pairs"] == 2 and m["val_pair_acc"] == 0.0
@@ -248,8 +275,17 @@ def test_deployment_metrics_rank_the_whole_memory_under_both_protocols():
     from mart_dist.retrieval.data import Group
     from mart_dist.train.loop import deployment_metrics
 
-    g = Group("t", "s1", ["own", "sib", "trap"], [1.0, float("nan"), 0.0], [None] * 3, [],
-              ref_scenes=["s1", "s1", "s2"], seen_target=[True, False, False], own=[True, False, False])  # fmt: skip
+    g = Group(
+        "t",
+        "s1",
+        ["own", "sib", "trap"],
+        [1.0, float("nan"), 0.0],
+        [None] * 3,
+        [],
+        ref_scenes=["s1", "s1", "s2"],
+        seen_target=[True, False, False],
+        own=[True, False, False],
+    )
     m = deployment_metrics([np.array([2.0, 0.5, 1.0])], [g])  # own first, then the trap
     assert m["val_with_own_top1_same_scene"] == 1.0 and m["val_with_own_top1_saw_target"] == 1.0
     assert m["val_with_own_top1_probed_sr"] == 1.0 and m["val_own_rank"] == 0.0
@@ -264,19 +300,28 @@ def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, sma
     from mart_dist.retrieval.data import generated_groups
 
     tiny = {"hidden": 32, "intermediate": 64, "layers": 1}
-    cfg = PretrainConfig.model_validate({
-        "output_dir": str(tmp_path / "pre"), "benchmark": {"seed": 1000003, "train_scenes": 4, "test_scenes": 1, "tasks_per_scene": 3},
-        "references_per_task": 4, "model": {"lora": {"enabled": False}, "no_reference_item": False, "local": tiny},
-        "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.25}, "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
-        "ray": {"num_actors": 2, "actor_num_cpus": 0.5}, "mlflow": {"enabled": False},
-    })  # fmt: skip
+    cfg = PretrainConfig.model_validate(
+        {
+            "output_dir": str(tmp_path / "pre"),
+            "benchmark": {"seed": 1000003, "train_scenes": 4, "test_scenes": 1, "tasks_per_scene": 3},
+            "references_per_task": 4,
+            "model": {"lora": {"enabled": False}, "no_reference_item": False, "local": tiny},
+            "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.25},
+            "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
+            "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+            "mlflow": {"enabled": False},
+        }
+    )
     summary = pretrain_retriever(cfg)
     assert summary["final"]["epoch"] == 1 and "val_novel_task_top1_same_scene" in summary["final"]
     groups, _ = generated_groups(tmp_path / "pre" / "pretrain_memory", cfg.model, 4, 0)
     for g in groups:  # labels are the generator's: useful = same scene and saw a target
         assert all((s == 1.0) == (g.ref_scenes[i] == g.scene_id and g.seen_target[i]) for i, s in enumerate(g.srs))
+
     def layouts(path):
-        return {json.dumps([json.loads(t.spec)[k] for k in ("doors", "objects")]) for t in schemas.read_records("tasks", path, Task)}
+        return {
+            json.dumps([json.loads(t.spec)[k] for k in ("doors", "objects")]) for t in schemas.read_records("tasks", path, Task)
+        }
 
     bench = layouts(small_memory / "tasks" / "train.parquet") | layouts(small_memory / "tasks" / "test.parquet")
     assert not layouts(tmp_path / "pre" / "pretrain_memory" / "tasks" / "train.parquet") & bench  # disjoint scenes
@@ -289,7 +334,10 @@ def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, sma
     pre_model, _, _ = load_scorer(init)
     ft_model, _, _ = load_scorer(tmp_path / "ft" / "scorer")
     pre_w = dict(pre_model.backbone.named_parameters())
-    moved = [n for n, p in ft_model.backbone.get_base_model().named_parameters() if "lora" not in n and n in pre_w
-             and not torch.equal(p, pre_w[n])]  # fmt: skip
+    moved = [
+        n
+        for n, p in ft_model.backbone.get_base_model().named_parameters()
+        if "lora" not in n and n in pre_w and not torch.equal(p, pre_w[n])
+    ]
     assert not moved  # LoRA adapts the pretrained backbone, which stays as pretrained
     assert s["final"]["epoch"] == 1 and bench

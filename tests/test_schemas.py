@@ -12,8 +12,16 @@ def _traj():
         Step(0, "You see: red ball 1 (2 ahead).", "MoveAhead", '{"agent": {"x": 1, "y": 1, "dir": 0}}', b"\x89PNG..."),
         Step(1, "Last action 'MoveAhead' succeeded.", "", "{}", None),
     ]
-    return Trajectory("t1-bot", "t1", "test", "s1", "go to the red ball", "babyai_bot", steps,
-                      [Milestone("Start", 0, "fb", "MoveAhead", "start", "{}")])
+    return Trajectory(
+        "t1-bot",
+        "t1",
+        "test",
+        "s1",
+        "go to the red ball",
+        "babyai_bot",
+        steps,
+        [Milestone("Start", 0, "fb", "MoveAhead", "start", "{}")],
+    )
 
 
 def test_round_trip_tasks_and_memory(tmp_path, smoke_benchmark):

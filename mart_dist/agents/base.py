@@ -1,4 +1,5 @@
 """The agent's protocol: pi(a | current (sub-)task, observation, history, reference abstraction)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -25,7 +26,12 @@ class Reference:
         steps = trajectory.steps
         images = [steps[m.step_index].image if 0 <= m.step_index < len(steps) else None for m in milestones]
         keep = set(evenly([i for i, png in enumerate(images) if png], max_images))
-        return cls(trajectory.traj_id, trajectory.instruction, milestones, tuple(png if i in keep else None for i, png in enumerate(images)))
+        return cls(
+            trajectory.traj_id,
+            trajectory.instruction,
+            milestones,
+            tuple(png if i in keep else None for i, png in enumerate(images)),
+        )
 
 
 def evenly(items: list, k: int | None) -> list:

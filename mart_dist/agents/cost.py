@@ -12,6 +12,7 @@ stored images. Input tokens: rendered prompts at ~4 characters per token plus
 ``tokens_per_image`` per image; output tokens are bounded by ``max_tokens`` per request.
 Milestone counts come from the deterministic abstraction.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,14 +38,16 @@ class Estimate:
 
     def format(self, model: str) -> str:
         lo_hi = lambda p: f"{p[0]:,} .. {p[1]:,}"  # noqa: E731
-        return "\n".join([
-            f"dry run for model {model}: nothing was sent",
-            f"episodes            {self.episodes:,}",
-            f"requests            {lo_hi(self.requests)}",
-            f"images              {lo_hi(self.images)}",
-            f"input tokens        {lo_hi(self.input_tokens)}",
-            f"output tokens       <= {self.max_output_tokens:,}",
-        ])  # fmt: skip
+        return "\n".join(
+            [
+                f"dry run for model {model}: nothing was sent",
+                f"episodes            {self.episodes:,}",
+                f"requests            {lo_hi(self.requests)}",
+                f"images              {lo_hi(self.images)}",
+                f"input tokens        {lo_hi(self.input_tokens)}",
+                f"output tokens       <= {self.max_output_tokens:,}",
+            ]
+        )
 
 
 class _Tally:
@@ -61,8 +64,9 @@ def _tokens(text: str) -> int:
     return len(text) // CHARS_PER_TOKEN
 
 
-def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, action_templates: list[str],
-             agent: AgentSettings) -> Estimate:  # fmt: skip
+def estimate(
+    plan, tasks: list[Task], memory: list[Trajectory], horizon: int, action_templates: list[str], agent: AgentSettings
+) -> Estimate:
     by_task = {t.task_id: t for t in tasks}
     by_traj = {t.traj_id: t for t in memory}
     expert = {t.task_id: t.n_steps for t in memory}
@@ -77,7 +81,12 @@ def estimate(plan, tasks: list[Task], memory: list[Trajectory], horizon: int, ac
         milestones = (abstractor if ep.reference_form == "abstraction" else FullTrajectory())(ref, task) if ref else []
         reference = Reference.of(ref, milestones, reference_image_limit(agent.mllm.max_images)) if ref else None
         milestone_images = sum(1 for png in reference.images if png) if reference else 0
-        if agent.abstraction == "mllm" and ref and ep.reference_form == "abstraction" and (ref.traj_id, task.task_id) not in abstracted:
+        if (
+            agent.abstraction == "mllm"
+            and ref
+            and ep.reference_form == "abstraction"
+            and (ref.traj_id, task.task_id) not in abstracted
+        ):
             abstracted.add((ref.traj_id, task.task_id))
             images, text = len(shown_steps(ref, agent.mllm.max_images)), abstraction_prompt(ref, task, agent.mllm.max_images)
             for bound, attempts in enumerate((1, ATTEMPTS)):

@@ -7,6 +7,7 @@ changes where it explores: objects matching the current target in the reference'
 A same-scene reference that passed the target therefore leads it straight there, one from
 another scene sends it to a place where the target is not; that is what makes retrieval matter.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -227,7 +228,8 @@ class ReferenceFollowingExplorer:
         fx, fy = self.objects[fixed_id]
         occupied = set(self.objects.values())
         spots = [
-            (fx + dx, fy + dy) for dx, dy in _DIRS
+            (fx + dx, fy + dy)
+            for dx, dy in _DIRS
             if self.cells.get((fx + dx, fy + dy)) == self.cells_code.floor and (fx + dx, fy + dy) not in occupied
         ]
         x, y, d = pose
@@ -247,7 +249,8 @@ class ReferenceFollowingExplorer:
             path = self._path((x, y), self._around(h), optimistic=True)
             return self._toward(pose, path[1], f"the reference saw the target near {h}")
         frontier = {
-            c for c, code in self.cells.items()
+            c
+            for c, code in self.cells.items()
             if code in (self.cells_code.floor, self.cells_code.door_open, self.cells_code.door_closed)
             and any((c[0] + dx, c[1] + dy) not in self.cells for dx, dy in _DIRS)
         }
@@ -260,7 +263,8 @@ class ReferenceFollowingExplorer:
             return Decision("RotateLeft_90", "no reachable frontier")
         # Spent hints still anchor the search: the reference said "around here", so look around here.
         score = {
-            c: dist[c] + self.frontier_noise * self.rng.random()
+            c: dist[c]
+            + self.frontier_noise * self.rng.random()
             + self.anchor_weight * min((abs(c[0] - a[0]) + abs(c[1] - a[1]) for a in self.anchors), default=0)
             for c in reachable
         }

@@ -11,6 +11,7 @@ the same actor with that (trajectory, task) fail the same way without asking aga
 (model, prompt, trajectory, current task): in memory, and as one JSON file per key under
 ``cache_dir`` (written atomically), so repeated episodes and other actors do not ask again.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -21,8 +22,8 @@ from pathlib import Path
 
 from ..abstraction import milestone_at
 from ..records import Milestone, Task, Trajectory
-from .base import evenly
 from ..storage import atomic_path
+from .base import evenly
 from .mllm import ChatClient, MllmUnavailable, user_message
 from .mllm_policy import prompt
 
@@ -49,9 +50,11 @@ def abstraction_prompt(trajectory: Trajectory, current_task: Task, max_images: i
         image = f"<Image {s.index}>" if s.index in shown else f"<Image {s.index}> (not shown)"
         lines.append(f"{image}, <Feedback {s.index}>: {s.feedback}, <Action {s.index}>: {s.action or '(end)'};")
     return prompt("abstraction").format(
-        trajectory_task=trajectory.instruction, current_task=current_task.instruction,
-        steps="\n".join(lines), last=len(trajectory.steps) - 1,
-    )  # fmt: skip
+        trajectory_task=trajectory.instruction,
+        current_task=current_task.instruction,
+        steps="\n".join(lines),
+        last=len(trajectory.steps) - 1,
+    )
 
 
 def parse_milestones(answer: str, trajectory: Trajectory) -> tuple[list[Milestone], int]:
@@ -64,7 +67,7 @@ def parse_milestones(answer: str, trajectory: Trajectory) -> tuple[list[Mileston
             continue
         index = int(image.group(1))
         description = body[: image.start()].strip().rstrip(":-–— ").strip("*").strip() or f"Step {index}"
-        actions = _ACTIONS.search(body[image.end():])
+        actions = _ACTIONS.search(body[image.end() :])
         by_index.setdefault(index, (description, actions.group(1).strip().rstrip(".") if actions else ""))
     milestones = [milestone_at(steps, i, d, a, "mllm") for i, (d, a) in sorted(by_index.items())]
     return milestones, dropped
@@ -75,7 +78,14 @@ class MllmAbstractor:
 
     name = "mllm"
 
-    def __init__(self, client: ChatClient, model: str, cache_dir: Path | None = None, attempts: int = ATTEMPTS, max_images: int | None = None):
+    def __init__(
+        self,
+        client: ChatClient,
+        model: str,
+        cache_dir: Path | None = None,
+        attempts: int = ATTEMPTS,
+        max_images: int | None = None,
+    ):
         self.client, self.model, self.attempts, self.max_images = client, model, attempts, max_images
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._memo: dict[str, list[Milestone]] = {}
@@ -124,7 +134,12 @@ class MllmAbstractor:
         path = self._path(key)
         if path is None:
             return
-        record = {"traj_id": trajectory.traj_id, "task_id": task.task_id, "model": self.model, "answer": answer,
-                  "milestones": [asdict(m) for m in milestones]}  # fmt: skip
+        record = {
+            "traj_id": trajectory.traj_id,
+            "task_id": task.task_id,
+            "model": self.model,
+            "answer": answer,
+            "milestones": [asdict(m) for m in milestones],
+        }
         with atomic_path(path) as tmp:  # another actor reading the cache sees no file or the whole one
             Path(tmp).write_text(json.dumps(record))

@@ -8,6 +8,7 @@ backend rejects as an invalid step with feedback — never a crash. An endpoint 
 survives the client's retries raises, and the rollout worker records the episode as an
 infrastructure error. Recorded success always comes from the environment's verifier.
 """
+
 from __future__ import annotations
 
 from functools import cache
@@ -28,8 +29,11 @@ def prompt(name: str) -> str:
 def reference_text(reference: Reference | None) -> str:
     if reference is None:
         return "No reference trajectory is available."
-    lines = [f"{i + 1}. {m.description}{' (image)' if i < len(reference.images) and reference.images[i] else ''}; "
-             f"feedback: {m.feedback}; actions: {m.actions or '-'}" for i, m in enumerate(reference.milestones)]  # fmt: skip
+    lines = [
+        f"{i + 1}. {m.description}{' (image)' if i < len(reference.images) and reference.images[i] else ''}; "
+        f"feedback: {m.feedback}; actions: {m.actions or '-'}"
+        for i, m in enumerate(reference.milestones)
+    ]
     return prompt("reference").format(ref_task=reference.instruction, milestones="\n".join(lines))
 
 
@@ -64,7 +68,6 @@ class MllmPolicy:
         return Decision(action_from_answer(answer) or NO_ACTION, answer)
 
 
-
 def _fields(instruction: str, feedback: str, prev: Turn | None) -> dict[str, str]:
     return {
         "instruction": instruction,
@@ -75,8 +78,12 @@ def _fields(instruction: str, feedback: str, prev: Turn | None) -> dict[str, str
     }
 
 
-def planning_prompt(instruction: str, feedback: str, prev: Turn | None, reference: Reference | None, reflection: str,
-                    actions: list[str]) -> str:  # fmt: skip
+def planning_prompt(
+    instruction: str, feedback: str, prev: Turn | None, reference: Reference | None, reflection: str, actions: list[str]
+) -> str:
     return prompt("planning").format(
-        **_fields(instruction, feedback, prev), reference=reference_text(reference), reflection=reflection, actions="\n".join(actions)
+        **_fields(instruction, feedback, prev),
+        reference=reference_text(reference),
+        reflection=reflection,
+        actions="\n".join(actions),
     )

@@ -6,6 +6,7 @@ success is always the environment verifier's, and the episode runner counts wher
 disagree. The judge never sees the verifier's own progress fields (``subtasks_done``,
 ``subtask_index``): they would make the judgement a copy of the verifier.
 """
+
 from __future__ import annotations
 
 import json

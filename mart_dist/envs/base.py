@@ -12,6 +12,7 @@ its connection) and :class:`~mart_dist.errors.SimulatorUnavailable` when it cann
 machine at all; any other exception is a bug. What each backend can do is in its
 ``capabilities`` module (:mod:`mart_dist.envs.capabilities`).
 """
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..records import Task
 from ..errors import SimulatorError, SimulatorUnavailable
+from ..records import Task
 from .capabilities import capabilities, load
 
 __all__ = ["Environment", "Observation", "SimulatorError", "SimulatorUnavailable", "StepInfo", "make_env", "match_action"]

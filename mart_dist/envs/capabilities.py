@@ -6,12 +6,14 @@ live, the vocabulary its feedback and instructions use, which policies can act i
 long its simulator may take to start. Prompting, the explorer, the rollout guard and config
 validation read these instead of knowing any backend.
 """
+
 from __future__ import annotations
 
 import importlib
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from ..errors import InputError
 
@@ -57,8 +59,10 @@ class Capabilities:
         """An unsupported policy/backend pair is a config error, found before any actor starts."""
         if policy not in self.policies:
             why = self.notes.get(policy, "")
-            raise InputError(f"{where}: policy '{policy}' cannot act in the '{self.backend}' backend"
-                             f"{' (' + why + ')' if why else ''}; supported: {list(self.policies)}")
+            raise InputError(
+                f"{where}: policy '{policy}' cannot act in the '{self.backend}' backend"
+                f"{' (' + why + ')' if why else ''}; supported: {list(self.policies)}"
+            )
 
 
 def capabilities(backend: str) -> Capabilities:

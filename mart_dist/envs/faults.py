@@ -6,6 +6,7 @@ process or raises a plain error (a bug), on the first attempt only or on every a
 provoked on demand here: a Unity build that crashes, hangs or segfaults. Which episode and
 attempt is running it reads from an :class:`Attempt` that the rollout actor keeps current.
 """
+
 from __future__ import annotations
 
 import os

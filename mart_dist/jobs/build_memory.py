@@ -6,6 +6,7 @@ Layout of ``output_dir``::
     memory/{train,test}.parquet    the memory table (one expert trajectory per solved task)
     manifest.json                  the benchmark config and the summary figures
 """
+
 from __future__ import annotations
 
 import json
@@ -47,9 +48,7 @@ class PlannerWorker:
 
     def collect(self, task: Task) -> tuple[str, Trajectory | None, str | None]:
         try:
-            observations, actions, success = self.rollout(
-                self.env, task, stable_seed(task.task_id, "expert"), self.max_steps
-            )
+            observations, actions, success = self.rollout(self.env, task, stable_seed(task.task_id, "expert"), self.max_steps)
         except (PlannerGaveUp, SimulatorError) as e:  # reported per task, counted as dropped; anything else is a bug
             return task.task_id, None, f"{type(e).__name__}: {e}"
         if not success:
@@ -129,7 +128,9 @@ def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
     return summaries
 
 
-def _collect(cfg: BuildMemoryConfig, env_name: str, kwargs: dict, tasks: list[Task], split: str) -> tuple[list[Trajectory], dict[str, str]]:
+def _collect(
+    cfg: BuildMemoryConfig, env_name: str, kwargs: dict, tasks: list[Task], split: str
+) -> tuple[list[Trajectory], dict[str, str]]:
     if not tasks:
         return [], {}
     n = actor_count(cfg.ray, len(tasks))
@@ -162,7 +163,10 @@ def _collect(cfg: BuildMemoryConfig, env_name: str, kwargs: dict, tasks: list[Ta
 
 
 def format_summary(summaries: list[SplitSummary]) -> str:
-    head = f"{'split':<6} {'tasks':>6} {'solved':>7} {'dropped':>8} {'planner SR':>11} {'steps':>7} {'milestones':>11} {'shared instr':>13}"
+    head = (
+        f"{'split':<6} {'tasks':>6} {'solved':>7} {'dropped':>8} {'planner SR':>11} {'steps':>7} {'milestones':>11} "
+        f"{'shared instr':>13}"
+    )
     rows = [
         f"{s.split:<6} {s.tasks:>6} {s.solved:>7} {s.dropped:>8} {s.planner_success:>11.3f} "
         f"{s.mean_steps:>7.2f} {s.mean_milestones:>11.2f} {s.instruction_overlap:>13.2f}"

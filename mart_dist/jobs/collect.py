@@ -11,6 +11,7 @@ Layout of ``output_dir``::
 Episodes run on the rollout service (:mod:`mart_dist.rollout.pool`): resumable, with dead-actor
 replacement and infrastructure errors kept apart from task failures.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,10 +27,10 @@ from ..config import CollectConfig
 from ..errors import InputError
 from ..preferences import preference_pairs, sr_spread, sr_table
 from ..records import EpisodeRecord
-from ..tracking import mlflow_run
 from ..rollout.plan import make_plan
 from ..rollout.pool import RolloutPool, RunStats, usage_totals
 from ..rollout.spec import RolloutSpec
+from ..tracking import mlflow_run
 
 
 @dataclass
@@ -64,8 +65,15 @@ class CollectSummary:
 
 def rollout_spec(cfg: CollectConfig) -> RolloutSpec:
     return RolloutSpec(
-        memory_dir=cfg.memory_dir, split=cfg.split, agent=cfg.agent_settings(), episode=cfg.episode, faults=cfg.faults,
-        fault_injection=cfg.fault_injection, ray=cfg.ray, store_images=cfg.store_images, shard_episodes=cfg.shard_episodes,
+        memory_dir=cfg.memory_dir,
+        split=cfg.split,
+        agent=cfg.agent_settings(),
+        episode=cfg.episode,
+        faults=cfg.faults,
+        fault_injection=cfg.fault_injection,
+        ray=cfg.ray,
+        store_images=cfg.store_images,
+        shard_episodes=cfg.shard_episodes,
         max_in_flight_per_actor=cfg.max_in_flight_per_actor,
     )
 
@@ -176,10 +184,15 @@ def format_summary(s: CollectSummary) -> str:
     if s.extra.get("infra_causes"):
         more.append("infra error causes     " + ", ".join(f"{k} x{v}" for k, v in s.extra["infra_causes"].items()))
     if s.mllm_requests:
-        more.append(f"MLLM requests          {s.mllm_requests:,} ({s.mllm_prompt_tokens:,} input, {s.mllm_completion_tokens:,} output tokens)")
+        more.append(
+            f"MLLM requests          {s.mllm_requests:,} ({s.mllm_prompt_tokens:,} input, "
+            f"{s.mllm_completion_tokens:,} output tokens)"
+        )
     if s.judge_calls:
-        more.append(f"judge vs verifier      {s.judge_disagreement_rate:.3f} of {s.judge_calls:,} judgements disagree "
-                    f"({s.judge_false_positives:,} said done too early, {s.judge_false_negatives:,} missed a done sub-task)")  # fmt: skip
+        more.append(
+            f"judge vs verifier      {s.judge_disagreement_rate:.3f} of {s.judge_calls:,} judgements disagree "
+            f"({s.judge_false_positives:,} said done too early, {s.judge_false_negatives:,} missed a done sub-task)"
+        )
     return "\n".join(
         [
             f"episodes on disk       {s.episodes} / {s.planned} planned ({s.skipped} skipped as done, {s.ran} run now)",

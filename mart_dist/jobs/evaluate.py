@@ -24,6 +24,7 @@ probe seeds (the ``coverage`` probe holds every candidate that matters under eit
 and evaluated on the evaluation's seeds, so it is not flattered by the noise that selected it.
 ``differences`` compare MART with RAP, PA and the Oracle by a paired task bootstrap.
 """
+
 from __future__ import annotations
 
 import json
@@ -77,8 +78,14 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
 
 
 def rollout_spec(cfg: EvaluateConfig) -> RolloutSpec:
-    return RolloutSpec(memory_dir=cfg.memory_dir, split=cfg.split, agent=cfg.agent_settings(), episode=cfg.episode,
-                       faults=cfg.faults, ray=cfg.ray)
+    return RolloutSpec(
+        memory_dir=cfg.memory_dir,
+        split=cfg.split,
+        agent=cfg.agent_settings(),
+        episode=cfg.episode,
+        faults=cfg.faults,
+        ray=cfg.ray,
+    )
 
 
 def mart_differences(episodes: dict[str, list[EpisodeRecord]], horizon: int) -> dict[str, dict]:
@@ -114,8 +121,12 @@ def dry_run(cfg: EvaluateConfig) -> str:
     tasks = pool.tasks[: cfg.max_tasks]
     own = {t.task_id: t.traj_id for t in pool.memory}
     retrieving = [METHODS[m] for m in cfg.methods if METHODS[m].ranking]
-    proxy = [_episode(cfg, t.task_id, own.get(t.task_id), r, m.reference_form) for m in retrieving for t in tasks
-             for r in range(cfg.repeats)]
+    proxy = [
+        _episode(cfg, t.task_id, own.get(t.task_id), r, m.reference_form)
+        for m in retrieving
+        for t in tasks
+        for r in range(cfg.repeats)
+    ]
     return pool.estimate(probe_plan(cfg, tasks, pool.memory) + proxy).format(cfg.mllm.model)
 
 
@@ -150,10 +161,17 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
     path, ident_path = out / "retrievals.parquet", out / "retrievals.json"
     needed = sorted({METHODS[m].ranking for m in cfg.methods if METHODS[m].ranking})
     ident = {
-        "version": 2, "scorer": str(Path(cfg.scorer_dir).resolve()), "scorer_mtime": _mtime(cfg.scorer_dir),
-        "methods": needed, "protocols": cfg.protocols, "tasks": [t.task_id for t in tasks], "repeats": cfg.repeats,
-        "top_k": cfg.top_k, "rap": cfg.rap.model_dump(mode="json"), "probe": cfg.probe.model_dump(mode="json"),
-    }  # fmt: skip
+        "version": 2,
+        "scorer": str(Path(cfg.scorer_dir).resolve()),
+        "scorer_mtime": _mtime(cfg.scorer_dir),
+        "methods": needed,
+        "protocols": cfg.protocols,
+        "tasks": [t.task_id for t in tasks],
+        "repeats": cfg.repeats,
+        "top_k": cfg.top_k,
+        "rap": cfg.rap.model_dump(mode="json"),
+        "probe": cfg.probe.model_dump(mode="json"),
+    }
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
         return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
     from ..retrieval.factory import build_retrievers
@@ -172,9 +190,11 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
                 rankings[protocol][m][(task.task_id, repeat)] = retrievers[m].rank(query, candidates) if query else []
     rows = [
         {"protocol": p, "method": m, "task_id": t, "repeat": rep, "reference_id": ref, "rank": i, "score": s}
-        for p, by_m in rankings.items() for m, by_q in by_m.items() for (t, rep), ranking in by_q.items()
+        for p, by_m in rankings.items()
+        for m, by_q in by_m.items()
+        for (t, rep), ranking in by_q.items()
         for i, (ref, s) in enumerate(ranking)
-    ]  # fmt: skip
+    ]
     schemas.write_table("retrievals", rows, path)
     ident_path.write_text(json.dumps(ident, indent=2))
     return rankings
@@ -199,7 +219,9 @@ def _rankings_from_rows(rows: list[dict]) -> dict:
     return out
 
 
-def rollout_plan(cfg: EvaluateConfig, tasks: list[Task], rankings) -> tuple[list[PlannedEpisode], dict[str, dict[str, list[str]]]]:
+def rollout_plan(
+    cfg: EvaluateConfig, tasks: list[Task], rankings
+) -> tuple[list[PlannedEpisode], dict[str, dict[str, list[str]]]]:
     """The unique episodes to run and, per protocol and method, the episode ids that measure it.
     A reference of None (PA, or MART abstaining) is PA's own episode of that repeat."""
     plan: dict[str, PlannedEpisode] = {}
@@ -235,7 +257,11 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
     for ax, (m, label) in zip(axes[0], panels):
         score = {(t, ref): s for (t, rep), ranking in rankings[m].items() if rep == 0 for ref, s in ranking if ref}
-        pts = [(score[(r["task_id"], r["reference_id"])], r["sr"]) for r in probe_sr if r["sr"] is not None and (r["task_id"], r["reference_id"]) in score]
+        pts = [
+            (score[(r["task_id"], r["reference_id"])], r["sr"])
+            for r in probe_sr
+            if r["sr"] is not None and (r["task_id"], r["reference_id"]) in score
+        ]
         if len(pts) < 3:
             continue
         x, y = np.array(pts).T
@@ -255,21 +281,34 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
     return corr
 
 
-def save_results(results: dict[str, dict[str, dict]], differences: dict, corr: dict[str, float], out: Path,
-                 untrained: bool = False) -> None:  # fmt: skip
+def save_results(
+    results: dict[str, dict[str, dict]], differences: dict, corr: dict[str, float], out: Path, untrained: bool = False
+) -> None:
     rows = [{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]
     schemas.write_table("results", rows, out / "results.parquet")
     keys = ("sr", "sr_sub", "as", "as_sub")
     compact = {
-        p: {m: {**{k: r[k] for k in keys}, **{f"{k}_{b}": r[f"{k}_{b}"] for k in keys for b in ("lo", "hi")},
-                "n_tasks": r["n_tasks"], "n_episodes": r["n_episodes"]} for m, r in by_m.items()}
+        p: {
+            m: {
+                **{k: r[k] for k in keys},
+                **{f"{k}_{b}": r[f"{k}_{b}"] for k in keys for b in ("lo", "hi")},
+                "n_tasks": r["n_tasks"],
+                "n_episodes": r["n_episodes"],
+            }
+            for m, r in by_m.items()
+        }
         for p, by_m in results.items()
-    }  # fmt: skip
+    }
     compact["differences"] = differences
     (out / "results.json").write_text(json.dumps(compact, indent=2))
-    tables = [f"### memory protocol: {p}\n\n" + format_results(by_m, differences.get(p), untrained) for p, by_m in results.items()]
-    (out / "results.md").write_text("\n\n".join(tables) + (f"\n\nfigure 2, Pearson r of SR with: " + ", ".join(
-        f"{m} {v:.3f}" for m, v in corr.items()) if corr else "") + "\n")  # fmt: skip
+    tables = [
+        f"### memory protocol: {p}\n\n" + format_results(by_m, differences.get(p), untrained) for p, by_m in results.items()
+    ]
+    (out / "results.md").write_text(
+        "\n\n".join(tables)
+        + ("\n\nfigure 2, Pearson r of SR with: " + ", ".join(f"{m} {v:.3f}" for m, v in corr.items()) if corr else "")
+        + "\n"
+    )
     _plot_sr(results, out / "sr_by_method.png")
 
 
@@ -283,14 +322,23 @@ def format_results(results: dict[str, dict], differences: dict | None = None, un
     MART's paired differences."""
     methods = [m for m in METHODS if m in results]
     lines = ["| metric | " + " | ".join(method_label(m, untrained) for m in methods) + " |", "|---|" + "---|" * len(methods)]
-    for key, label, fmt in (("sr", "SR ↑", ".3f"), ("sr_sub", "SR-Sub ↑", ".3f"), ("as", "AS ↓", ".1f"), ("as_sub", "AS-Sub ↓", ".1f")):
+    for key, label, fmt in (
+        ("sr", "SR ↑", ".3f"),
+        ("sr_sub", "SR-Sub ↑", ".3f"),
+        ("as", "AS ↓", ".1f"),
+        ("as_sub", "AS-Sub ↓", ".1f"),
+    ):
         cells = [f"{results[m][key]:{fmt}} [{results[m][f'{key}_lo']:{fmt}}, {results[m][f'{key}_hi']:{fmt}}]" for m in methods]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines.append("| tasks / episodes | " + " | ".join(f"{results[m]['n_tasks']} / {results[m]['n_episodes']}" for m in methods) + " |")
+    lines.append(
+        "| tasks / episodes | " + " | ".join(f"{results[m]['n_tasks']} / {results[m]['n_episodes']}" for m in methods) + " |"
+    )
     if differences:
         lines.append("")
-        lines.append("SR differences (paired task bootstrap, 95%): " + ", ".join(
-            f"{k} {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" for k, d in differences.items()))  # fmt: skip
+        lines.append(
+            "SR differences (paired task bootstrap, 95%): "
+            + ", ".join(f"{k} {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" for k, d in differences.items())
+        )
     return "\n".join(lines)
 
 
@@ -327,16 +375,38 @@ def _log_to_mlflow(results: dict, differences: dict, corr: dict[str, float], out
     import mlflow
     import pandas as pd
 
-    metrics = {f"{p}.{metric_key(m)}.{k}": float(v) for p, by_m in results.items() for m, r in by_m.items()
-               for k, v in r.items() if np.isfinite(v)}  # fmt: skip
-    metrics.update({f"{p}.{metric_key(k)}.{b}": float(d[b]) for p, by_k in differences.items() for k, d in by_k.items()
-                    for b in ("diff", "lo", "hi") if np.isfinite(d[b])})  # fmt: skip
+    metrics = {
+        f"{p}.{metric_key(m)}.{k}": float(v)
+        for p, by_m in results.items()
+        for m, r in by_m.items()
+        for k, v in r.items()
+        if np.isfinite(v)
+    }
+    metrics.update(
+        {
+            f"{p}.{metric_key(k)}.{b}": float(d[b])
+            for p, by_k in differences.items()
+            for k, d in by_k.items()
+            for b in ("diff", "lo", "hi")
+            if np.isfinite(d[b])
+        }
+    )
     metrics.update({f"figure2_r_{metric_key(m)}": v for m, v in corr.items() if np.isfinite(v)})
     if usage["mllm_requests"]:
         metrics.update({f"mllm.{k}": float(v) for k, v in usage.items()})
     mlflow.log_metrics(metrics)
-    mlflow.log_table(pd.DataFrame([{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]),
-                     "results_table.json")  # fmt: skip
-    for name in ("results.json", "results.md", "results.parquet", "sr_by_method.png", "figure2.png", "retrievals.parquet", "mllm_usage.json"):
+    mlflow.log_table(
+        pd.DataFrame([{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]),
+        "results_table.json",
+    )
+    for name in (
+        "results.json",
+        "results.md",
+        "results.parquet",
+        "sr_by_method.png",
+        "figure2.png",
+        "retrievals.parquet",
+        "mllm_usage.json",
+    ):
         if (out / name).exists():
             mlflow.log_artifact(str(out / name))

@@ -18,14 +18,16 @@ disk (episodes, checkpoints). Outputs left by a run with another identity are st
 would attach to new trajectories) and are deleted before the stage runs. ``fresh`` deletes ``output_dir`` first (only a folder
 this pipeline made).
 """
+
 from __future__ import annotations
 
 import hashlib
 import json
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
@@ -46,11 +48,22 @@ from ..errors import InputError
 
 MARKER = "pipeline.json"
 STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
-DEPENDS = {"memory": (), "pretrain": (), "collect": ("memory",), "train": ("memory", "collect", "pretrain"), "evaluate": ("memory", "train")}
+DEPENDS = {
+    "memory": (),
+    "pretrain": (),
+    "collect": ("memory",),
+    "train": ("memory", "collect", "pretrain"),
+    "evaluate": ("memory", "train"),
+}
 # evaluate also reads the last round when there are rounds: see depends()
 # what each stage writes under output_dir: deleted when a run with another identity left it
-OUTPUTS = {"memory": ("manifest.json", "memory", "tasks"), "pretrain": ("pretrain_memory", "pretrain_retriever"),
-           "collect": ("collect",), "train": ("retriever",), "evaluate": ("evaluation",)}  # fmt: skip
+OUTPUTS = {
+    "memory": ("manifest.json", "memory", "tasks"),
+    "pretrain": ("pretrain_memory", "pretrain_retriever"),
+    "collect": ("collect",),
+    "train": ("retriever",),
+    "evaluate": ("evaluation",),
+}
 
 
 class PipelineConfig(_Strict):
@@ -93,12 +106,30 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
         "pretrain": (PretrainConfig, "pretrain", {"output_dir": out, **shared, **tracked}),
         "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **shared, **tracked}),
-        "train": (TrainRetrieverConfig, "train", {
-            "memory_dir": out, "collect_dir": out / "collect", "output_dir": out / "retriever", **shared, **tracked,
-            **({"checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever/ray_train"} if cfg.storage_uri else {})}),
-        "evaluate": (EvaluateConfig, "evaluate", {
-            "memory_dir": out, "scorer_dir": out / "retriever" / "scorer", "output_dir": out / "evaluation", **shared, **tracked}),
-    }  # fmt: skip
+        "train": (
+            TrainRetrieverConfig,
+            "train",
+            {
+                "memory_dir": out,
+                "collect_dir": out / "collect",
+                "output_dir": out / "retriever",
+                **shared,
+                **tracked,
+                **({"checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever/ray_train"} if cfg.storage_uri else {}),
+            },
+        ),
+        "evaluate": (
+            EvaluateConfig,
+            "evaluate",
+            {
+                "memory_dir": out,
+                "scorer_dir": out / "retriever" / "scorer",
+                "output_dir": out / "evaluation",
+                **shared,
+                **tracked,
+            },
+        ),
+    }
     built: dict[str, BaseModel] = {}
     for stage, (cls, section, paths) in specs.items():
         given = getattr(cfg, section)
@@ -125,16 +156,24 @@ def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, 
     rounds: dict[str, BaseModel] = {}
     for r in range(1, cfg.rounds + 1):
         collect_dir = out / f"collect_round{r}"
-        round_collect = collect.model_copy(update={
-            "output_dir": collect_dir, "references_file": collect_dir / "references.json",
-            "mlflow": collect.mlflow.model_copy(update={"run_name": f"collect-round{r}"})})  # fmt: skip
-        round_train = train.model_copy(update={
-            "output_dir": out / f"retriever_round{r}", "extra_collect_dirs": [out / f"collect_round{k}" for k in range(1, r + 1)],
-            "model": train.model.model_copy(update={"warm_start": scorer}),
-            "optim": train.optim.model_copy(update={"epochs": cfg.round_epochs or train.optim.epochs}),
-            "mlflow": train.mlflow.model_copy(update={"run_name": f"train-round{r}"}),
-            # its own Ray Train run: in the first training's storage it would resume that run
-            "checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever_round{r}/ray_train" if cfg.storage_uri else None})  # fmt: skip
+        round_collect = collect.model_copy(
+            update={
+                "output_dir": collect_dir,
+                "references_file": collect_dir / "references.json",
+                "mlflow": collect.mlflow.model_copy(update={"run_name": f"collect-round{r}"}),
+            }
+        )
+        round_train = train.model_copy(
+            update={
+                "output_dir": out / f"retriever_round{r}",
+                "extra_collect_dirs": [out / f"collect_round{k}" for k in range(1, r + 1)],
+                "model": train.model.model_copy(update={"warm_start": scorer}),
+                "optim": train.optim.model_copy(update={"epochs": cfg.round_epochs or train.optim.epochs}),
+                "mlflow": train.mlflow.model_copy(update={"run_name": f"train-round{r}"}),
+                # its own Ray Train run: in the first training's storage it would resume that run
+                "checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever_round{r}/ray_train" if cfg.storage_uri else None,
+            }
+        )
         rounds[f"round{r}"] = RoundConfig(scorer_dir=scorer, top_k=cfg.round_top_k, collect=round_collect, train=round_train)
         scorer = Path(round_train.output_dir) / "scorer"
     evaluate = built.pop("evaluate")

@@ -15,6 +15,7 @@ dense labels. This job
 BT fine-tuning then starts from ``pretrain_retriever/scorer`` (``model.init_from``). The
 generator's facts supervise this stage only; the scorer's input stays what retrieval sees.
 """
+
 from __future__ import annotations
 
 import json
@@ -39,8 +40,17 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
     if not manifest.exists() or json.loads(manifest.read_text())["benchmark"] != cfg.benchmark.model_dump(mode="json"):
         build_memory(BuildMemoryConfig(output_dir=memory, benchmark=cfg.benchmark, planner=cfg.planner, ray=cfg.ray))
     mlflow = cfg.mlflow.model_copy(update={"run_name": cfg.mlflow.run_name or "pretrain-retriever"})
-    return train_retriever(TrainRetrieverConfig(
-        memory_dir=memory, collect_dir=memory, output_dir=out / RETRIEVER, model=cfg.model, optim=cfg.optim,
-        distributed=cfg.distributed, ray=cfg.ray, mlflow=mlflow, data="generated",
-        generated_references=cfg.references_per_task,
-    ))  # fmt: skip
+    return train_retriever(
+        TrainRetrieverConfig(
+            memory_dir=memory,
+            collect_dir=memory,
+            output_dir=out / RETRIEVER,
+            model=cfg.model,
+            optim=cfg.optim,
+            distributed=cfg.distributed,
+            ray=cfg.ray,
+            mlflow=mlflow,
+            data="generated",
+            generated_references=cfg.references_per_task,
+        )
+    )

@@ -7,13 +7,13 @@ task shows a target, the one that sees it earliest (chosen a priori, not by meas
 (difflib ratio; ties by traj_id). The figures are the paper's metrics (:mod:`mart_dist.metrics`):
 means over tasks of per-task means, AS counting failed episodes at the step limit.
 """
+
 from __future__ import annotations
 
 import difflib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-
 
 from ..abstraction import MilestoneAbstractor
 from ..config import AgentSettings, ReferenceEffectConfig
@@ -27,7 +27,10 @@ from ..seeds import stable_seed
 CONDITIONS = ("no reference", "same scene (best)", "similar text, other scene")
 
 
-def same_scene_reference(task: Task, memory: list[Trajectory], abstractor=MilestoneAbstractor()) -> Trajectory | None:
+def same_scene_reference(
+    task: Task, memory: list[Trajectory], abstractor: MilestoneAbstractor | None = None
+) -> Trajectory | None:
+    abstractor = abstractor or MilestoneAbstractor()
     best, best_step = None, None
     for traj in memory:
         if traj.scene_id != task.scene_id:
@@ -68,8 +71,9 @@ def output_dir(cfg: ReferenceEffectConfig) -> Path:
 
 def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
     """Runs on the rollout service (same fault handling; episodes kept on disk)."""
-    spec = RolloutSpec(memory_dir=cfg.memory_dir, split=cfg.split, agent=AgentSettings(explorer=cfg.explorer),
-                       episode=cfg.episode, ray=cfg.ray)
+    spec = RolloutSpec(
+        memory_dir=cfg.memory_dir, split=cfg.split, agent=AgentSettings(explorer=cfg.explorer), episode=cfg.episode, ray=cfg.ray
+    )
     pool = RolloutPool(spec)
     plan, condition_of = [], {}
     for task in pool.tasks[: cfg.max_tasks]:
@@ -79,7 +83,9 @@ def run_reference_effect(cfg: ReferenceEffectConfig) -> list[ConditionResult]:
                 continue
             for r in range(cfg.repeats):
                 seed = stable_seed(cfg.seed, task.task_id, r)
-                ep = PlannedEpisode(episode_id(task.task_id, traj and traj.traj_id, r, seed), task.task_id, traj and traj.traj_id, r, seed)
+                ep = PlannedEpisode(
+                    episode_id(task.task_id, traj and traj.traj_id, r, seed), task.task_id, traj and traj.traj_id, r, seed
+                )
                 plan.append(ep)
                 condition_of[ep.episode_id] = condition
     rows, _ = pool.run(plan, output_dir(cfg))

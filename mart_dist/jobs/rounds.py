@@ -10,6 +10,7 @@ training are each an MLflow run)::
     retriever_round<r>/                training on the union of all collections so far, warm
                                        started from the previous round's scorer (model.warm_start)
 """
+
 from __future__ import annotations
 
 import json

@@ -4,6 +4,7 @@ Each experiment is the base ``train-retriever`` config with nested overrides, tr
 ``<output_dir>/<name>`` and tracked as its own MLflow run; the table (``sweep.md``, printed)
 lists configuration, data size, steps, minutes and the final validation metrics.
 """
+
 from __future__ import annotations
 
 import json
@@ -62,13 +63,15 @@ def _f(v: Any, spec: str = ".3f") -> str:
 def format_table(rows: list[dict[str, Any]]) -> str:
     """One row per experiment; the text-similarity columns are measured on that experiment's own
     validation split (experiments over different data have different validation tasks)."""
-    head = ("| experiment | overrides | train/val tasks | epochs | steps | min | decisive acc | pair acc | top-1 regret | "
-            "trap acc | text-sim regret | text-sim trap acc |")  # fmt: skip
+    head = (
+        "| experiment | overrides | train/val tasks | epochs | steps | min | decisive acc | pair acc | top-1 regret | "
+        "trap acc | text-sim regret | text-sim trap acc |"
+    )
     lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(
             f"| {r['name']} | `{r['overrides']}` | {r['train_tasks']}/{r['val_tasks']} | {r['epochs']} | {r['steps']} | "
-            f"{r['minutes']:.1f} | {_f(r['decisive_acc'])} | {_f(r['pair_acc'])} | {_f(r['top1_regret'])} | {_f(r['trap_acc'])} | "
-            f"{_f(r['text_sim_regret'])} | {_f(r['text_sim_trap_acc'])} |"
+            f"{r['minutes']:.1f} | {_f(r['decisive_acc'])} | {_f(r['pair_acc'])} | {_f(r['top1_regret'])} | "
+            f"{_f(r['trap_acc'])} | {_f(r['text_sim_regret'])} | {_f(r['text_sim_trap_acc'])} |"
         )
     return "\n".join(lines) + "\n"

@@ -8,6 +8,7 @@ Layout of ``output_dir``::
     mlflow_run_id.txt    the MLflow run of this training (also in scorer/)
     learning_curve.png   validation metrics per epoch, with the baselines
 """
+
 from __future__ import annotations
 
 import json
@@ -23,9 +24,19 @@ from ..tracking import create_run, metric_batch
 from ..train.loop import NonFiniteLoss, evaluate, read_history
 
 RUN_ID_FILE = "mlflow_run_id.txt"
-DEPLOYMENT_KEYS = tuple(f"val_{p}_top1_{k}" for p in ("with_own", "novel_task") for k in ("same_scene", "saw_target", "probed_sr"))
-HISTORY_KEYS = ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc", "val_top1_regret", "val_trap_acc", "items_per_s",
-                *DEPLOYMENT_KEYS)
+DEPLOYMENT_KEYS = tuple(
+    f"val_{p}_top1_{k}" for p in ("with_own", "novel_task") for k in ("same_scene", "saw_target", "probed_sr")
+)
+HISTORY_KEYS = (
+    "train_loss",
+    "val_bt_loss",
+    "val_pair_acc",
+    "val_decisive_acc",
+    "val_top1_regret",
+    "val_trap_acc",
+    "items_per_s",
+    *DEPLOYMENT_KEYS,
+)
 
 
 class TrainingFailed(JobFailed):
@@ -71,8 +82,12 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     # workers run elsewhere (another cwd, another node): give them absolute paths
     cfg = cfg.model_copy(update={k: Path(getattr(cfg, k)).resolve() for k in ("memory_dir", "collect_dir", "output_dir")})
     starts = {k: Path(getattr(cfg.model, k)).resolve() for k in ("init_from", "warm_start") if getattr(cfg.model, k) is not None}
-    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update=starts),
-                                 "extra_collect_dirs": [Path(d).resolve() for d in cfg.extra_collect_dirs]})  # fmt: skip
+    cfg = cfg.model_copy(
+        update={
+            "model": cfg.model.model_copy(update=starts),
+            "extra_collect_dirs": [Path(d).resolve() for d in cfg.extra_collect_dirs],
+        }
+    )
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker
     train, val, starts = training_data(cfg)
     if not train or not any(g.pairs for g in train):
@@ -89,7 +104,9 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     if run and baseline:
         from mlflow import MlflowClient
 
-        MlflowClient(run["uri"]).log_batch(run["run_id"], metrics=metric_batch({f"text_sim_{k}": v for k, v in baseline.items()}, 0))
+        MlflowClient(run["uri"]).log_batch(
+            run["run_id"], metrics=metric_batch({f"text_sim_{k}": v for k, v in baseline.items()}, 0)
+        )
     from ..ray_runtime import init_ray
 
     init_ray(cfg.ray)
@@ -97,8 +114,12 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     trainer = TorchTrainer(
         _train_loop_entry,
         train_loop_config={"cfg": cfg.model_dump(mode="json"), "base_model": base, "mlflow": run},
-        scaling_config=ScalingConfig(num_workers=d.num_workers, use_gpu=d.use_gpu, resources_per_worker={"CPU": d.cpus_per_worker}),
-        run_config=RunConfig(name="train", storage_path=_checkpoint_storage(cfg), checkpoint_config=CheckpointConfig(num_to_keep=2)),
+        scaling_config=ScalingConfig(
+            num_workers=d.num_workers, use_gpu=d.use_gpu, resources_per_worker={"CPU": d.cpus_per_worker}
+        ),
+        run_config=RunConfig(
+            name="train", storage_path=_checkpoint_storage(cfg), checkpoint_config=CheckpointConfig(num_to_keep=2)
+        ),
         torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
     )
     try:
@@ -106,7 +127,9 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     except TrainingFailedError as e:
         cause = worker_cause(e)
         if isinstance(cause, NonFiniteLoss):  # the training diverged: say so, with what was kept
-            raise TrainingFailed(f"training failed: {type(cause).__name__}: {cause} (checkpoints kept in {_checkpoint_storage(cfg)})") from None
+            raise TrainingFailed(
+                f"training failed: {type(cause).__name__}: {cause} (checkpoints kept in {_checkpoint_storage(cfg)})"
+            ) from None
         if isinstance(cause, InputError):
             raise cause from None
         raise  # a bug: Ray's error carries the worker's traceback
@@ -153,9 +176,13 @@ def _plot(history, baseline, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 5, figsize=(21, 3.6))
-    panels = [("val_decisive_acc", "decisive-pair accuracy"), ("val_top1_regret", "top-1 regret"), ("train_loss", "train BT loss"),
-              ("val_novel_task_top1_same_scene", "top-1 same scene, whole val memory\n(novel_task)"),
-              ("val_with_own_top1_same_scene", "top-1 same scene, whole val memory\n(with_own)")]  # fmt: skip
+    panels = [
+        ("val_decisive_acc", "decisive-pair accuracy"),
+        ("val_top1_regret", "top-1 regret"),
+        ("train_loss", "train BT loss"),
+        ("val_novel_task_top1_same_scene", "top-1 same scene, whole val memory\n(novel_task)"),
+        ("val_with_own_top1_same_scene", "top-1 same scene, whole val memory\n(with_own)"),
+    ]
     for ax, (key, title) in zip(axes, panels):
         pts = history.get(key, [])
         if pts:
@@ -184,8 +211,10 @@ def format_summary(summary: dict) -> str:
     lines = [f"train tasks {summary['train_tasks']}, validation tasks {summary['val_tasks']} (unseen scenes)"]
     h = summary.get("history", {})
     if h.get("val_decisive_acc"):
-        lines.append(f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7} {'trap':>6} "
-                     f"{'top1 same scene (novel_task)':>28}")  # fmt: skip
+        lines.append(
+            f"{'epoch':>5} {'train loss':>10} {'val loss':>9} {'pair acc':>9} {'decisive':>9} {'regret':>7} {'trap':>6} "
+            f"{'top1 same scene (novel_task)':>28}"
+        )
         rows = {k: dict(v) for k, v in h.items()}
         for ep in sorted(rows["val_decisive_acc"]):
             lines.append(

@@ -5,6 +5,7 @@ first observation o_1 from its repeat-0 no-reference episode, the reference's ab
 this task with milestone images) and the task's preference pairs as index pairs into them.
 Train and validation are split by scene, so validation scenes are never seen in training.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,7 +45,7 @@ class Group:
     own: list[bool] = field(default_factory=list)  # per item: the task's own trajectory
 
     def margins(self) -> list[float]:
-        return [self.srs[w] - self.srs[l] for w, l in self.pairs]
+        return [self.srs[w] - self.srs[lo] for w, lo in self.pairs]
 
     def is_trap(self, i: int) -> bool:
         """Reference i comes from another scene but names the current target (text similarity's
@@ -56,16 +57,24 @@ class Group:
     def trap_pairs(self) -> list[bool]:
         """Pairs of a same-scene reference against a trap reference."""
         return [
-            (self.is_trap(w) and self.ref_scenes[l] == self.scene_id) or (self.is_trap(l) and self.ref_scenes[w] == self.scene_id)
-            for w, l in self.pairs
+            (self.is_trap(w) and self.ref_scenes[lo] == self.scene_id)
+            or (self.is_trap(lo) and self.ref_scenes[w] == self.scene_id)
+            for w, lo in self.pairs
         ]
 
 
 NONE_ID = "<none>"  # the item id of "no reference" in a group
 
 
-def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int, val_fraction: float,
-                max_train_tasks: int | None = None, extra_dirs=()) -> tuple[list[Group], list[Group]]:  # fmt: skip
+def load_groups(
+    memory_dir: Path,
+    collect_dir: Path,
+    model_cfg,
+    split_seed: int,
+    val_fraction: float,
+    max_train_tasks: int | None = None,
+    extra_dirs=(),
+) -> tuple[list[Group], list[Group]]:
     """Train and validation groups. With ``model_cfg.no_reference_item`` each group also holds the
     "no reference" item (its SR: the no-reference episodes'), paired with every reference whose SR
     differs (preference_pairs' rule). ``extra_dirs``: further collections (rounds), whose episodes
@@ -96,13 +105,20 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
         feedback, image = starts[task_id]
         refs = sorted(by_task[task_id], key=lambda r: r["reference_id"])
         index = {r["reference_id"]: i for i, r in enumerate(refs)}
-        prompts = [reference_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs]
+        prompts = [
+            reference_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs
+        ]
         group = Group(
-            task_id, task.scene_id, [r["reference_id"] for r in refs], [r["sr"] for r in refs], prompts,
+            task_id,
+            task.scene_id,
+            [r["reference_id"] for r in refs],
+            [r["sr"] for r in refs],
+            prompts,
             [(index[p["chosen_id"]], index[p["rejected_id"]]) for p in pairs_by_task[task_id]],
-            task.instruction, [memory[r["reference_id"]].instruction for r in refs],
+            task.instruction,
+            [memory[r["reference_id"]].instruction for r in refs],
             [memory[r["reference_id"]].scene_id for r in refs],
-        )  # fmt: skip
+        )
         group.seen_target = [saw_target(task, memory[r["reference_id"]]) for r in refs]
         group.targets = list(task.targets)
         if model_cfg.no_reference_item and task_id in none_sr:
@@ -114,8 +130,10 @@ def load_groups(memory_dir: Path, collect_dir: Path, model_cfg, split_seed: int,
 
 def _sr_and_pairs(collect_dir: Path, extra_dirs: list[Path]) -> tuple[list[dict], list[dict]]:
     if not extra_dirs:
-        return (schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist(),
-                schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist())  # fmt: skip
+        return (
+            schemas.read_table("sr", collect_dir / "sr.parquet").to_pylist(),
+            schemas.read_table("pairs", collect_dir / "pairs.parquet").to_pylist(),
+        )
     from ..preferences import preference_pairs, sr_table
     from ..rollout.pool import existing_episodes
 
@@ -133,8 +151,9 @@ def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
         groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)
         train, val = split_by_scene(groups, o.seed, o.val_fraction, cfg.memory_dir)
         return train[: o.max_train_tasks], val, starts
-    train, val = load_groups(cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks,
-                             cfg.extra_collect_dirs)  # fmt: skip
+    train, val = load_groups(
+        cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks, cfg.extra_collect_dirs
+    )
     return train, val, start_observations(cfg.collect_dir)
 
 
@@ -165,10 +184,19 @@ def generated_groups(memory_dir: Path, model_cfg, k: int, seed: int) -> tuple[li
         if not pairs:
             continue
         feedback, image = starts[task.task_id]
-        g = Group(task.task_id, task.scene_id, [r.traj_id for r in refs], labels,
-                  [reference_prompt(template, task, feedback, image, r, abstractor, model_cfg) for r in refs], pairs,
-                  task.instruction, [r.instruction for r in refs], [r.scene_id for r in refs],
-                  [saw_target(task, r) for r in refs], list(task.targets))  # fmt: skip
+        g = Group(
+            task.task_id,
+            task.scene_id,
+            [r.traj_id for r in refs],
+            labels,
+            [reference_prompt(template, task, feedback, image, r, abstractor, model_cfg) for r in refs],
+            pairs,
+            task.instruction,
+            [r.instruction for r in refs],
+            [r.scene_id for r in refs],
+            [saw_target(task, r) for r in refs],
+            list(task.targets),
+        )
         groups.append(g)
     if not groups:
         raise DataError(f"{memory_dir}: the generated memory gives no task a useful and a useless candidate")
@@ -191,8 +219,10 @@ def deployment_groups(memory_dir: Path, starts: dict, val: list[Group], model_cf
     measured (NaN otherwise) and no pairs. ``starts``: o_1 per task."""
     memory_dir = Path(memory_dir)
     scenes = {g.scene_id for g in val}
-    pool = sorted((t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)
-                   if t.scene_id in scenes), key=lambda t: t.traj_id)  # fmt: skip
+    pool = sorted(
+        (t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory) if t.scene_id in scenes),
+        key=lambda t: t.traj_id,
+    )
     tasks = {t.task_id: t for t in schemas.read_records("tasks", memory_dir / "tasks" / "train.parquet", Task)}
     template, abstractor = load_template(model_cfg.template), MilestoneAbstractor()
     out = []
@@ -201,11 +231,18 @@ def deployment_groups(memory_dir: Path, starts: dict, val: list[Group], model_cf
         feedback, image = starts[g.task_id]
         measured = dict(zip(g.ref_ids, g.srs))
         d = Group(
-            g.task_id, g.scene_id, [t.traj_id for t in pool], [measured.get(t.traj_id, math.nan) for t in pool],
-            [reference_prompt(template, task, feedback, image, t, abstractor, model_cfg) for t in pool], [],
-            g.instruction, [t.instruction for t in pool], [t.scene_id for t in pool],
-            [saw_target(task, t) for t in pool], list(task.targets),
-        )  # fmt: skip
+            g.task_id,
+            g.scene_id,
+            [t.traj_id for t in pool],
+            [measured.get(t.traj_id, math.nan) for t in pool],
+            [reference_prompt(template, task, feedback, image, t, abstractor, model_cfg) for t in pool],
+            [],
+            g.instruction,
+            [t.instruction for t in pool],
+            [t.scene_id for t in pool],
+            [saw_target(task, t) for t in pool],
+            list(task.targets),
+        )
         d.own = [t.task_id == g.task_id for t in pool]
         out.append(d)
     return out
@@ -254,9 +291,16 @@ def reference_prompt(template, task: Task, feedback: str, image, traj: Trajector
         for i in slots:
             images[i] = _decoded(traj.steps[milestones[i].step_index].image)
     return render(
-        template, capabilities(task.env).vocabulary, task.instruction, feedback, image if cfg.use_images else None,
-        traj.instruction, milestones, images, cfg.max_milestone_images,
-    )  # fmt: skip
+        template,
+        capabilities(task.env).vocabulary,
+        task.instruction,
+        feedback,
+        image if cfg.use_images else None,
+        traj.instruction,
+        milestones,
+        images,
+        cfg.max_milestone_images,
+    )
 
 
 NO_REFERENCE = "none"  # the reference task of the "no reference" item

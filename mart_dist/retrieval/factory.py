@@ -1,4 +1,5 @@
 """Build the evaluation's retrievers by method name (models loaded once, shared by the methods)."""
+
 from __future__ import annotations
 
 import json
@@ -30,7 +31,9 @@ def scorer_meta(scorer_dir: Path) -> tuple[str, ScorerModelConfig]:
     return meta["base_model"], ScorerModelConfig.model_validate(meta["model"])
 
 
-def build_retrievers(cfg: EvaluateConfig, methods: list[str], probe_sr: list[dict], probe_steps: dict | None = None) -> dict[str, Retriever]:
+def build_retrievers(
+    cfg: EvaluateConfig, methods: list[str], probe_sr: list[dict], probe_steps: dict | None = None
+) -> dict[str, Retriever]:
     cache: dict[str, Retriever] = {}
 
     def get(name: str) -> Retriever:

@@ -5,10 +5,11 @@ processor matches the tiny vision tower. Everything is saved as a normal HF mode
 (config, weights, tokenizer, processor), so downstream code loads it like any checkpoint, the
 same way it loads ``llava-hf/llava-v1.6-mistral-7b-hf``.
 """
+
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, trainers
 from transformers import (
@@ -31,7 +32,8 @@ from .prompting import IMAGE_TOKEN
 SPECIALS = ["<pad>", "<unk>", "<s>", "</s>", IMAGE_TOKEN]
 # A plain chat template, so the tiny model also serves as the agent's local VLM (mllm.backend: local).
 CHAT_TEMPLATE = (
-    "{% for m in messages %}{{ m['role'] }} :{% for c in m['content'] %}{% if c['type'] == 'image' %} " + IMAGE_TOKEN
+    "{% for m in messages %}{{ m['role'] }} :{% for c in m['content'] %}{% if c['type'] == 'image' %} "
+    + IMAGE_TOKEN
     + "{% else %} {{ c['text'] }}{% endif %}{% endfor %}\n{% endfor %}{% if add_generation_prompt %}assistant :{% endif %}"
 )
 
@@ -45,9 +47,14 @@ def train_tokenizer(texts: Iterable[str], min_frequency: int = 1) -> PreTrainedT
         (t.lower() for t in texts), trainers.WordLevelTrainer(special_tokens=SPECIALS, min_frequency=min_frequency)
     )
     fast = PreTrainedTokenizerFast(
-        tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>", bos_token="<s>", eos_token="</s>",
-        extra_special_tokens={"image_token": IMAGE_TOKEN}, do_lower_case=True,
-    )  # fmt: skip
+        tokenizer_object=tok,
+        pad_token="<pad>",
+        unk_token="<unk>",
+        bos_token="<s>",
+        eos_token="</s>",
+        extra_special_tokens={"image_token": IMAGE_TOKEN},
+        do_lower_case=True,
+    )
     fast.padding_side = "right"
     return fast
 
@@ -60,38 +67,60 @@ def build_local_model(out_dir: str | Path, texts: Iterable[str], cfg: LocalModel
     tok = train_tokenizer(texts)
     torch.manual_seed(cfg.seed)
     vision = CLIPVisionConfig(
-        hidden_size=cfg.vision_hidden, intermediate_size=2 * cfg.vision_hidden, num_hidden_layers=cfg.vision_layers,
-        num_attention_heads=cfg.vision_heads, image_size=cfg.image_size, patch_size=cfg.patch_size,
-    )  # fmt: skip
+        hidden_size=cfg.vision_hidden,
+        intermediate_size=2 * cfg.vision_hidden,
+        num_hidden_layers=cfg.vision_layers,
+        num_attention_heads=cfg.vision_heads,
+        image_size=cfg.image_size,
+        patch_size=cfg.patch_size,
+    )
     text = LlamaConfig(
-        vocab_size=len(tok), hidden_size=cfg.hidden, intermediate_size=cfg.intermediate, num_hidden_layers=cfg.layers,
-        num_attention_heads=cfg.heads, num_key_value_heads=cfg.heads, max_position_embeddings=cfg.max_positions,
-        pad_token_id=tok.pad_token_id, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
-    )  # fmt: skip
+        vocab_size=len(tok),
+        hidden_size=cfg.hidden,
+        intermediate_size=cfg.intermediate,
+        num_hidden_layers=cfg.layers,
+        num_attention_heads=cfg.heads,
+        num_key_value_heads=cfg.heads,
+        max_position_embeddings=cfg.max_positions,
+        pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+    )
     image_token_id = tok.convert_tokens_to_ids(IMAGE_TOKEN)
     patches = (cfg.image_size // cfg.patch_size) ** 2
     common = dict(
-        vision_config=vision, text_config=text, image_token_index=image_token_id,
-        vision_feature_select_strategy="default", vision_feature_layer=-1,
-    )  # fmt: skip
+        vision_config=vision,
+        text_config=text,
+        image_token_index=image_token_id,
+        vision_feature_select_strategy="default",
+        vision_feature_layer=-1,
+    )
     size = {"shortest_edge": cfg.image_size}
     crop = {"height": cfg.image_size, "width": cfg.image_size}
     if backbone == "llava":
         model = LlavaForConditionalGeneration(LlavaConfig(image_seq_length=patches, **common))
         image_processor = CLIPImageProcessor(size=size, crop_size=crop)
         processor = LlavaProcessor(
-            image_processor=image_processor, tokenizer=tok, patch_size=cfg.patch_size,
-            vision_feature_select_strategy="default", image_token=IMAGE_TOKEN, num_additional_image_tokens=1,
-        )  # fmt: skip
+            image_processor=image_processor,
+            tokenizer=tok,
+            patch_size=cfg.patch_size,
+            vision_feature_select_strategy="default",
+            image_token=IMAGE_TOKEN,
+            num_additional_image_tokens=1,
+        )
     elif backbone == "llava_next":
         s = cfg.image_size
         pinpoints = [[s, s], [s, 2 * s], [2 * s, s]]
         model = LlavaNextForConditionalGeneration(LlavaNextConfig(image_grid_pinpoints=pinpoints, **common))
         image_processor = LlavaNextImageProcessor(size=size, crop_size=crop, image_grid_pinpoints=pinpoints)
         processor = LlavaNextProcessor(
-            image_processor=image_processor, tokenizer=tok, patch_size=cfg.patch_size,
-            vision_feature_select_strategy="default", image_token=IMAGE_TOKEN, num_additional_image_tokens=1,
-        )  # fmt: skip
+            image_processor=image_processor,
+            tokenizer=tok,
+            patch_size=cfg.patch_size,
+            vision_feature_select_strategy="default",
+            image_token=IMAGE_TOKEN,
+            num_additional_image_tokens=1,
+        )
     else:
         raise ValueError(f"unknown local backbone '{backbone}' (llava | llava_next)")
     processor.chat_template = CHAT_TEMPLATE

@@ -10,11 +10,12 @@ milestone ``{index}``, ``{description}``, ``{kind}``, ``{actions}``. Images come
 the current observation, then one per milestone that has an image slot left
 (``max_milestone_images``); later milestones keep their text without an image.
 """
+
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ class Template:
     milestone: str
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_template(name_or_path: str) -> Template:
     path = Path(name_or_path)
     if not path.suffix:
@@ -92,14 +93,25 @@ def render(
             images.append(img)
         blocks.append(
             template.milestone.format(
-                index=i, description=m.description, kind=m.kind.replace("+", " "), feedback=m.feedback,
-                objects=objects_in(m.feedback, vocab), objects_plain=objects_in(m.feedback, vocab, numbered=False),
-                actions=m.actions, image=IMAGE_TOKEN if use else "",
+                index=i,
+                description=m.description,
+                kind=m.kind.replace("+", " "),
+                feedback=m.feedback,
+                objects=objects_in(m.feedback, vocab),
+                objects_plain=objects_in(m.feedback, vocab, numbered=False),
+                actions=m.actions,
+                image=IMAGE_TOKEN if use else "",
             )
-        )  # fmt: skip
+        )
     text = template.header.format(
-        task=task, ref_task=ref_task, task_fused=fuse(task, vocab), ref_task_fused=fuse(ref_task, vocab),
-        feedback=feedback, objects=objects_in(feedback, vocab), objects_plain=objects_in(feedback, vocab, numbered=False),
-        image=IMAGE_TOKEN if image is not None else "", milestones="\n".join(blocks),
-    )  # fmt: skip
+        task=task,
+        ref_task=ref_task,
+        task_fused=fuse(task, vocab),
+        ref_task_fused=fuse(ref_task, vocab),
+        feedback=feedback,
+        objects=objects_in(feedback, vocab),
+        objects_plain=objects_in(feedback, vocab, numbered=False),
+        image=IMAGE_TOKEN if image is not None else "",
+        milestones="\n".join(blocks),
+    )
     return Prompt(re.sub(r"[ \t]+", " ", text), images)

@@ -13,6 +13,7 @@
 
 A ranking is a list of (traj_id, score), best first; ties break by traj_id so it is deterministic.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -79,13 +80,22 @@ class _PromptScorer:
     def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
         out = []
         o1 = image_key(query.image) if query.image is not None else None
-        settings = (self.template.name, self.cfg.use_images, self.cfg.max_milestone_images, query.task.task_id, query.feedback, o1)
+        settings = (
+            self.template.name,
+            self.cfg.use_images,
+            self.cfg.max_milestone_images,
+            query.task.task_id,
+            query.feedback,
+            o1,
+        )
         for traj in memory:
             key = (*settings, traj.traj_id)
             if key not in _PROMPTS:  # MART and LP render the same input: once
                 if len(_PROMPTS) > 200_000:
                     _PROMPTS.clear()
-                _PROMPTS[key] = reference_prompt(self.template, query.task, query.feedback, query.image, traj, self.abstractor, self.cfg)
+                _PROMPTS[key] = reference_prompt(
+                    self.template, query.task, query.feedback, query.image, traj, self.abstractor, self.cfg
+                )
             p = _PROMPTS[key]
             out.append(Prompt(p.text + self.suffix, p.images) if self.suffix else p)
         return out

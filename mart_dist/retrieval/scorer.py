@@ -9,6 +9,7 @@ A trained scorer is saved as ``adapter/`` (peft) + ``score_head.safetensors`` (+
 + the processor + ``scorer.json`` (base model and prompt settings); :func:`load_scorer` needs
 only that directory and the base model, not the training code.
 """
+
 from __future__ import annotations
 
 import json
@@ -83,7 +84,9 @@ def init_base(cfg: ScorerModelConfig) -> str | None:
         return None
     path = Path(cfg.init_from) / SCORER_FILE
     if not path.exists():
-        raise FileNotFoundError(f"model.init_from: {path} not found (a pretrained scorer: pretrain-retriever's output_dir/retriever/scorer)")
+        raise FileNotFoundError(
+            f"model.init_from: {path} not found (a pretrained scorer: pretrain-retriever's output_dir/retriever/scorer)"
+        )
     meta = json.loads(path.read_text())
     if meta["model"]["lora"]["enabled"]:
         raise InputError(f"model.init_from: {cfg.init_from} was trained with LoRA; a pretrained scorer is a full fine-tuning")
@@ -114,7 +117,9 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     elif cfg.lora.enabled:
         from peft import LoraConfig, get_peft_model
 
-        lcfg = LoraConfig(r=cfg.lora.r, lora_alpha=cfg.lora.alpha, lora_dropout=cfg.lora.dropout, target_modules=cfg.lora.target_modules)
+        lcfg = LoraConfig(
+            r=cfg.lora.r, lora_alpha=cfg.lora.alpha, lora_dropout=cfg.lora.dropout, target_modules=cfg.lora.target_modules
+        )
         backbone = get_peft_model(backbone, lcfg)
     else:
         for p in backbone.parameters():

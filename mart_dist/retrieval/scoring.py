@@ -15,10 +15,12 @@ in the reference part. :class:`ScoringEngine` therefore
 A head maps the last hidden state to a score: the Bradley-Terry linear head (MART), or the
 language-model head's p(Yes) / (p(Yes) + p(No)) (LLaVA-Plain).
 """
+
 from __future__ import annotations
 
 import hashlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,8 +44,9 @@ def _inner(backbone: nn.Module) -> nn.Module:
 
 
 class ScoringEngine:
-    def __init__(self, backbone: nn.Module, head: Head, processor: Any, max_length: int, batch_size: int = 32,
-                 prefix_cache: bool = True):  # fmt: skip
+    def __init__(
+        self, backbone: nn.Module, head: Head, processor: Any, max_length: int, batch_size: int = 32, prefix_cache: bool = True
+    ):
         self.backbone, self.head, self.processor = backbone, head, processor
         self.max_length, self.batch_size, self.prefix_cache = max_length, batch_size, prefix_cache
         self.model = _inner(backbone)
@@ -63,9 +66,12 @@ class ScoringEngine:
             kwargs = {"image_sizes": out["image_sizes"]} if "image_sizes" in out else {}
             dtype = next(self.model.parameters()).dtype
             feats = self.model.get_image_features(
-                pixel_values=out["pixel_values"].to(dtype), vision_feature_layer=self.config.vision_feature_layer,
-                vision_feature_select_strategy=self.config.vision_feature_select_strategy, return_dict=True, **kwargs,
-            ).pooler_output  # fmt: skip
+                pixel_values=out["pixel_values"].to(dtype),
+                vision_feature_layer=self.config.vision_feature_layer,
+                vision_feature_select_strategy=self.config.vision_feature_select_strategy,
+                return_dict=True,
+                **kwargs,
+            ).pooler_output
             for k, f in zip(todo, feats):
                 self._features[k] = f.reshape(-1, f.shape[-1])
             self.stats["images_embedded"] += len(todo)
@@ -151,9 +157,13 @@ class ScoringEngine:
         cache = DynamicCache()
         t = torch.tensor([ids])
         self.backbone(
-            input_ids=t, attention_mask=torch.ones_like(t), position_ids=torch.arange(len(ids))[None], cache=cache,
-            use_cache=True, **self._vision(self._images_in(ids, feats)),
-        )  # fmt: skip
+            input_ids=t,
+            attention_mask=torch.ones_like(t),
+            position_ids=torch.arange(len(ids))[None],
+            cache=cache,
+            use_cache=True,
+            **self._vision(self._images_in(ids, feats)),
+        )
         self.stats["prefix_tokens"] += len(ids)
         return [(layer.keys, layer.values) for layer in cache.layers]
 
@@ -193,6 +203,8 @@ def naive_scores(backbone: nn.Module, head: Head, processor: Any, prompts: list[
         mask = batch["attention_mask"]
         vision = {k: batch[k] for k in ("pixel_values", "image_sizes") if k in batch}
         position_ids = (mask.long().cumsum(-1) - 1).clamp(min=0)
-        hidden = backbone(input_ids=batch["input_ids"], attention_mask=mask, position_ids=position_ids, **vision).last_hidden_state
+        hidden = backbone(
+            input_ids=batch["input_ids"], attention_mask=mask, position_ids=position_ids, **vision
+        ).last_hidden_state
         out.append(head(hidden[torch.arange(1), last_token_index(mask)]))
     return torch.cat(out).float().numpy()

@@ -11,13 +11,15 @@ Timeouts: building the simulator and the first ``reset`` after each (re)start (w
 such as ai2thor starts its server) get ``start_timeout_s``, the backend's declared start time;
 every later call gets ``step_timeout_s``, and an episode as a whole ``episode_timeout_s``.
 """
+
 from __future__ import annotations
 
 import queue
 import signal
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..envs.base import Environment
 from ..errors import SimulatorError
@@ -78,8 +80,13 @@ def _use_alarm() -> bool:
 
 
 class GuardedEnv:
-    def __init__(self, factory: Callable[[], Environment], step_timeout_s: float, episode_timeout_s: float,
-                 start_timeout_s: float | None = None):
+    def __init__(
+        self,
+        factory: Callable[[], Environment],
+        step_timeout_s: float,
+        episode_timeout_s: float,
+        start_timeout_s: float | None = None,
+    ):
         self.factory = factory
         self.step_timeout_s, self.episode_timeout_s = step_timeout_s, episode_timeout_s
         self.start_timeout_s = max(start_timeout_s or step_timeout_s, step_timeout_s)

@@ -5,6 +5,7 @@ always yields the same plan and a rerun can tell done episodes from missing ones
 uses the same start seed for every reference of a task (common random numbers): differences
 between references are then not blurred by different start poses.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -96,8 +97,9 @@ def _retrieval_shaped(task: Task, memory: list[Trajectory], k: int, rng, strateg
     return sorted(picked)
 
 
-def make_plan(tasks: list[Task], memory: list[Trajectory], cfg: PlanConfig,
-              references: dict[str, list[str]] | None = None) -> list[PlannedEpisode]:  # fmt: skip
+def make_plan(
+    tasks: list[Task], memory: list[Trajectory], cfg: PlanConfig, references: dict[str, list[str]] | None = None
+) -> list[PlannedEpisode]:
     """The plan; with ``references`` (task -> reference ids, e.g. a scorer's top-k in a round of
     the interactive loop) exactly those, without no-reference episodes (the main collection has
     them, under the same episode ids)."""

@@ -13,6 +13,7 @@ and its in-flight episodes are rescheduled; an episode that keeps killing actors
 ``infra_error``. A worker that raises anything but an infrastructure error is a bug: the records
 so far are flushed and the error propagates with the worker's traceback.
 """
+
 from __future__ import annotations
 
 import json
@@ -80,9 +81,12 @@ def usage_totals(records: list[EpisodeRecord]) -> dict[str, int]:
     used = [r.mllm for r in records if r.mllm is not None]
     total = {f.name: sum(getattr(u, f.name) for u in used) for f in MllmUsage.__dataclass_fields__.values()}
     return {
-        "mllm_requests": total["requests"], "mllm_prompt_tokens": total["prompt_tokens"],
-        "mllm_completion_tokens": total["completion_tokens"], "judge_calls": total["judge_calls"],
-        "judge_false_positives": total["judge_false_positives"], "judge_false_negatives": total["judge_false_negatives"],
+        "mllm_requests": total["requests"],
+        "mllm_prompt_tokens": total["prompt_tokens"],
+        "mllm_completion_tokens": total["completion_tokens"],
+        "judge_calls": total["judge_calls"],
+        "judge_false_positives": total["judge_false_positives"],
+        "judge_false_negatives": total["judge_false_negatives"],
     }
 
 
@@ -131,8 +135,10 @@ class RolloutPool:
 
         a = self.spec.agent
         if not a.uses_mllm():
-            raise InputError(f"--dry-run estimates MLLM requests; this config's policy is '{a.policy}' and its abstraction "
-                             f"'{a.abstraction}' (set policy: mllm or abstraction: mllm)")
+            raise InputError(
+                f"--dry-run estimates MLLM requests; this config's policy is '{a.policy}' and its abstraction "
+                f"'{a.abstraction}' (set policy: mllm or abstraction: mllm)"
+            )
         return estimate(plan, self.tasks, self.memory, self.spec.episode.horizon_per_subtask, self.action_templates(), a)
 
     def run(self, plan: list[PlannedEpisode], output_dir: Path, desc: str = "rollouts") -> tuple[list[EpisodeRecord], RunStats]:
@@ -160,7 +166,9 @@ class RolloutPool:
             old = json.loads(path.read_text())
             changed = sorted(k for k in ident if old.get(k) != ident[k])
             if changed:
-                raise PlanMismatch(f"{path}: output_dir holds another plan (differs in: {', '.join(changed)}); use a new output_dir")
+                raise PlanMismatch(
+                    f"{path}: output_dir holds another plan (differs in: {', '.join(changed)}); use a new output_dir"
+                )
             return
         out.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(ident, indent=2))
@@ -210,8 +218,17 @@ class RolloutPool:
                             queue.appendleft(ep)
                             continue
                         record = EpisodeRecord.no_outcome(
-                            ep.episode_id, ep.task_id, ep.reference_id, ep.repeat, ep.seed, n_sub[ep.task_id],
-                            f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}", 0, spec.agent.policy, self.env, "driver",
+                            ep.episode_id,
+                            ep.task_id,
+                            ep.reference_id,
+                            ep.repeat,
+                            ep.seed,
+                            n_sub[ep.task_id],
+                            f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}",
+                            0,
+                            spec.agent.policy,
+                            self.env,
+                            "driver",
                         )
                     except RayTaskError as e:
                         if isinstance(e.cause, SimulatorUnavailable):  # a setup problem: say what to do, no traceback
@@ -226,8 +243,12 @@ class RolloutPool:
                     else:
                         infra += 1
                     bar.update(1)
-                    bar.set_postfix(sr=f"{successes / max(valid, 1):.2f}", infra=infra, eps=f"{ran / (time.monotonic() - t0):.1f}/s",
-                                    refresh=False)
+                    bar.set_postfix(
+                        sr=f"{successes / max(valid, 1):.2f}",
+                        infra=infra,
+                        eps=f"{ran / (time.monotonic() - t0):.1f}/s",
+                        refresh=False,
+                    )
         finally:
             writer.flush()  # whatever completed is kept, also on Ctrl-C or a bug
             bar.close()

@@ -4,6 +4,7 @@ Collection, the evaluation's probe and rollouts, the reference-effect study and 
 all describe their rollouts with a :class:`RolloutSpec` and hand it to
 :class:`~mart_dist.rollout.pool.RolloutPool`; none of them builds another job's config.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -39,9 +40,19 @@ class RolloutSpec(_Strict):
             "explorer": self.agent.explorer.model_dump(mode="json"),
         }
         if self.agent.uses_mllm():
-            shaping = self.agent.mllm.model_dump(mode="json", include={
-                "backend", "model_path", "base_url", "model", "temperature", "max_tokens", "success_detection",
-                "max_images", "image_detail",
-            })
+            shaping = self.agent.mllm.model_dump(
+                mode="json",
+                include={
+                    "backend",
+                    "model_path",
+                    "base_url",
+                    "model",
+                    "temperature",
+                    "max_tokens",
+                    "success_detection",
+                    "max_images",
+                    "image_detail",
+                },
+            )
             ident["policy"] = {"name": self.agent.policy, "abstraction": self.agent.abstraction, "mllm": shaping}
         return ident

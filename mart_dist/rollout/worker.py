@@ -10,6 +10,7 @@ tasks are shipped once per actor (object store), and abstractions are cached per
 task). With an MLLM agent each record's ``mllm`` holds that episode's share of the actor's
 requests and tokens, and its judge's disagreements with the verifier.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -65,14 +66,24 @@ def make_agent(settings: AgentSettings, caps: Capabilities, action_templates: li
     if settings.mllm.success_detection == "mllm":
         agent.detector = MllmSuccessDetector(client)
     if settings.abstraction == "mllm":
-        agent.abstractors["abstraction"] = MllmAbstractor(client, settings.mllm.model, cache_dir, max_images=settings.mllm.max_images)
+        agent.abstractors["abstraction"] = MllmAbstractor(
+            client, settings.mllm.model, cache_dir, max_images=settings.mllm.max_images
+        )
     return agent
 
 
 @ray.remote
 class RolloutWorker:
-    def __init__(self, spec: RolloutSpec, env_name: str, env_kwargs: dict, tasks: list[Task], memory: list[Trajectory],
-                 index: int, cache_dir: Path | None = None):
+    def __init__(
+        self,
+        spec: RolloutSpec,
+        env_name: str,
+        env_kwargs: dict,
+        tasks: list[Task],
+        memory: list[Trajectory],
+        index: int,
+        cache_dir: Path | None = None,
+    ):
         self.spec = spec
         self.env_name = env_name
         self.tasks = {t.task_id: t for t in tasks}
@@ -112,10 +123,12 @@ class RolloutWorker:
             self.attempt.episode_id, self.attempt.number, self.attempt.actor_deaths = ep.episode_id, attempt, actor_deaths
             try:
                 reference = self._reference(ep.reference_id, task, ep.reference_form)  # may ask the MLLM: inside the guard
-                retrieve = (lambda t, k, obs: reference) if reference is not None else None
+                retrieve = (lambda t, k, obs, ref=reference: ref) if reference is not None else None
                 frames: list = []
                 env = _Recorder(self.env, frames, first_only=not self.spec.store_images)
-                result = run_episode(env, self.policy, task, ep.seed, self.spec.episode.horizon_per_subtask, retrieve, self.agent.detector)
+                result = run_episode(
+                    env, self.policy, task, ep.seed, self.spec.episode.horizon_per_subtask, retrieve, self.agent.detector
+                )
             except EndpointError as e:  # no simulator restart can help
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 break
@@ -123,21 +136,58 @@ class RolloutWorker:
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 self.env.restart()
                 continue
-            return self._record(ep, result, attempt, "; ".join(errors) or None, time.monotonic() - start, frames, usage.take(result))
+            return self._record(
+                ep, result, attempt, "; ".join(errors) or None, time.monotonic() - start, frames, usage.take(result)
+            )
         return EpisodeRecord.no_outcome(
-            ep.episode_id, ep.task_id, ep.reference_id, ep.repeat, ep.seed, len(task.subtasks), "; ".join(errors), len(errors),
-            self.policy.name, self.env_name, self.worker_id, time.monotonic() - start, usage.take(None),
+            ep.episode_id,
+            ep.task_id,
+            ep.reference_id,
+            ep.repeat,
+            ep.seed,
+            len(task.subtasks),
+            "; ".join(errors),
+            len(errors),
+            self.policy.name,
+            self.env_name,
+            self.worker_id,
+            time.monotonic() - start,
+            usage.take(None),
         )
 
-    def _record(self, ep: PlannedEpisode, result: EpisodeResult, attempts: int, error: str | None, wall: float, frames,
-                mllm: MllmUsage | None) -> EpisodeRecord:
+    def _record(
+        self,
+        ep: PlannedEpisode,
+        result: EpisodeResult,
+        attempts: int,
+        error: str | None,
+        wall: float,
+        frames,
+        mllm: MllmUsage | None,
+    ) -> EpisodeRecord:
         return EpisodeRecord(
-            ep.episode_id, ep.task_id, None, ep.reference_id, ep.repeat, ep.seed,
-            EpisodeStatus.SUCCESS if result.success else EpisodeStatus.FAILURE, result.success,
-            list(result.subtask_successes), result.steps, list(result.subtask_steps), result.actions, result.feedback,
+            ep.episode_id,
+            ep.task_id,
+            None,
+            ep.reference_id,
+            ep.repeat,
+            ep.seed,
+            EpisodeStatus.SUCCESS if result.success else EpisodeStatus.FAILURE,
+            result.success,
+            list(result.subtask_successes),
+            result.steps,
+            list(result.subtask_steps),
+            result.actions,
+            result.feedback,
             encode_png(frames[0]) if frames else None,
             [encode_png(f) for f in frames] if self.spec.store_images else None,
-            self.policy.name, self.env_name, attempts, error, wall, self.worker_id, mllm,
+            self.policy.name,
+            self.env_name,
+            attempts,
+            error,
+            wall,
+            self.worker_id,
+            mllm,
         )
 
 

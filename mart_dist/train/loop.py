@@ -6,10 +6,10 @@ evaluates the validation scenes after every epoch (and once before training: the
 scorer), logs to MLflow, and reports metrics plus a checkpoint to Ray Train (once per epoch:
 each report costs ~2 s here).
 """
+
 from __future__ import annotations
 
 import json
-
 import math
 import tempfile
 import time
@@ -105,7 +105,9 @@ def score_groups(model: BTScorer, processor, groups: list[Group], max_length: in
     return scores
 
 
-def batch_loss(model, processor, groups: list[Group], cfg: TrainRetrieverConfig, reduction: str = "mean") -> tuple[torch.Tensor, int]:
+def batch_loss(
+    model, processor, groups: list[Group], cfg: TrainRetrieverConfig, reduction: str = "mean"
+) -> tuple[torch.Tensor, int]:
     """Loss of one batch of tasks (mean or sum over its pairs) and the number of sequences the model ran."""
     o, max_len = cfg.optim, cfg.model.max_length
     if o.loss == "listwise":
@@ -169,8 +171,12 @@ def train_loop(config: dict[str, Any]) -> None:
     total = steps_per_epoch * cfg.optim.epochs
     from transformers import get_scheduler
 
-    scheduler = get_scheduler(cfg.optim.scheduler if cfg.optim.scheduler != "constant" else "constant_with_warmup",
-                              optimizer, num_warmup_steps=math.ceil(cfg.optim.warmup_ratio * total), num_training_steps=total)  # fmt: skip
+    scheduler = get_scheduler(
+        cfg.optim.scheduler if cfg.optim.scheduler != "constant" else "constant_with_warmup",
+        optimizer,
+        num_warmup_steps=math.ceil(cfg.optim.warmup_ratio * total),
+        num_training_steps=total,
+    )
     start_epoch, step, history = _restore(model, optimizer, scheduler, cfg)
     engine = None
     if cfg.distributed.strategy == "deepspeed":
@@ -181,7 +187,11 @@ def train_loop(config: dict[str, Any]) -> None:
         )
         runner = engine
     else:
-        runner = ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False}) if world > 1 else model
+        runner = (
+            ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False})
+            if world > 1
+            else model
+        )
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
     deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model) if rank == 0 else []
     if start_epoch == 0:
@@ -191,8 +201,10 @@ def train_loop(config: dict[str, Any]) -> None:
         model.train()
         order = np.random.default_rng([cfg.optim.seed, epoch]).permutation(len(train))
         mine = [train[order[(rank + world * i) % len(train)]] for i in range(per_rank)]
-        batches = [mine[b * cfg.optim.tasks_per_batch : (b + 1) * cfg.optim.tasks_per_batch] or mine[: cfg.optim.tasks_per_batch]
-                   for b in range(steps_per_epoch)]  # fmt: skip
+        batches = [
+            mine[b * cfg.optim.tasks_per_batch : (b + 1) * cfg.optim.tasks_per_batch] or mine[: cfg.optim.tasks_per_batch]
+            for b in range(steps_per_epoch)
+        ]
         n_pairs = _global_sum(sum(len(g.pairs) for batch in batches for g in batch), world)
         scale = steps_per_epoch * world / n_pairs  # the epoch optimises the mean over all its pairs (losses.py)
         pair_loss_sum, items, t0 = 0.0, 0, time.monotonic()
@@ -233,7 +245,9 @@ def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None
     if world > 1:
         torch.distributed.all_reduce(bad)
     if bad.item():
-        raise NonFiniteLoss(f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept")
+        raise NonFiniteLoss(
+            f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept"
+        )
 
 
 def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state, history: list[dict]) -> None:
@@ -256,12 +270,14 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
         if rank == 0:
             torch.save(
                 {
-                    "epoch": epoch, "step": step, "trainable": _trainable(model),
+                    "epoch": epoch,
+                    "step": step,
+                    "trainable": _trainable(model),
                     "optimizer": optimizer.state_dict() if engine is None else None,
                     "scheduler": scheduler.state_dict() if engine is None else None,
                 },
                 Path(d) / STATE_FILE,
-            )  # fmt: skip
+            )
             save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model)
             (Path(d) / HISTORY_FILE).write_text(json.dumps(history))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d))

@@ -20,14 +20,16 @@ task takes its two scores from that vector. The loss is the same function of the
 so value and gradients are identical, with forward passes per epoch = unique (task, reference)
 items instead of 2 x pairs (up to C(K,2) pairs from K items).
 """
+
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 
 
-def bt_loss(s_w: torch.Tensor, s_l: torch.Tensor, margin: torch.Tensor | None = None, center: float = 0.0,
-            reduction: str = "mean") -> torch.Tensor:  # fmt: skip
+def bt_loss(
+    s_w: torch.Tensor, s_l: torch.Tensor, margin: torch.Tensor | None = None, center: float = 0.0, reduction: str = "mean"
+) -> torch.Tensor:
     diff = s_w - s_l
     if margin is not None:
         diff = diff - margin

@@ -1,4 +1,5 @@
 """Reading the model's answers."""
+
 from __future__ import annotations
 
 import re

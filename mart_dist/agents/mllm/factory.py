@@ -1,4 +1,5 @@
 """The chat client ``mllm.backend`` names."""
+
 from __future__ import annotations
 
 from .protocol import ChatClient

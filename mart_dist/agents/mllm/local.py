@@ -8,6 +8,7 @@ the same prompts with either. Greedy decoding at temperature 0, sampling otherwi
 ``max_tokens`` new tokens. A failure inside generation (out of memory, a broken checkpoint) is
 an :class:`~mart_dist.agents.mllm.protocol.MllmUnavailable`: an infrastructure error, not the agent's.
 """
+
 from __future__ import annotations
 
 import base64
@@ -18,6 +19,7 @@ from typing import Any
 
 from ...errors import InputError
 from .protocol import MllmUnavailable, Usage, charge
+
 
 def hf_conversation(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list]:
     """OpenAI-format messages -> (the chat-template conversation, the PIL images in order)."""
@@ -50,7 +52,11 @@ class LocalVlmClient:
             raise InputError(f"mllm.model_path {str(path)!r}: no HF model directory there (config.json missing)")
         self.cfg, self.usage = cfg, Usage()
         self.device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        dtype = getattr(torch, cfg.dtype) if cfg.dtype != "auto" else (torch.bfloat16 if self.device.startswith("cuda") else torch.float32)
+        dtype = (
+            getattr(torch, cfg.dtype)
+            if cfg.dtype != "auto"
+            else (torch.bfloat16 if self.device.startswith("cuda") else torch.float32)
+        )
         self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
         if not getattr(self.processor, "chat_template", None):
             raise InputError(f"mllm.model_path {str(path)!r}: its processor has no chat template to format the prompts with")
@@ -64,7 +70,9 @@ class LocalVlmClient:
         try:
             text = self.processor.apply_chat_template(conversation, add_generation_prompt=True)
             inputs = self.processor(images=images or None, text=text, return_tensors="pt").to(self.device)
-            sampling = {"do_sample": True, "temperature": self.cfg.temperature} if self.cfg.temperature > 0 else {"do_sample": False}
+            sampling = (
+                {"do_sample": True, "temperature": self.cfg.temperature} if self.cfg.temperature > 0 else {"do_sample": False}
+            )
             with self._torch.inference_mode():
                 out = self.model.generate(**inputs, max_new_tokens=self.cfg.max_tokens, **sampling)
         except (RuntimeError, ValueError) as e:  # OOM, device or checkpoint trouble: not the agent's doing

@@ -1,4 +1,5 @@
 """OpenAI-format chat messages: text and images (base64 PNG data URLs), for any :class:`ChatClient`."""
+
 from __future__ import annotations
 
 import base64
@@ -25,5 +26,3 @@ def with_detail(messages: list[dict[str, Any]], detail: str) -> list[dict[str, A
 
 def user_message(text: str, images: list[np.ndarray | bytes] = ()) -> dict[str, Any]:
     return {"role": "user", "content": [{"type": "text", "text": text}, *(image_part(i) for i in images)]}
-
-

@@ -7,12 +7,14 @@ error for the episode, never the agent's task failure. A per-client request budg
 spending (:class:`BudgetExhausted`). The API key is read from the environment variable the config
 names and never stored in configs, logs or MLflow params.
 """
+
 from __future__ import annotations
 
 import os
 import random
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from .messages import with_detail
 from .protocol import MllmUnavailable, Usage, charge
@@ -59,5 +61,3 @@ class OpenAIChatClient:
                 self.usage.completion_tokens += reply.usage.completion_tokens or 0
             return reply.choices[0].message.content or ""
         raise AssertionError("unreachable")
-
-

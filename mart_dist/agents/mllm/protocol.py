@@ -6,6 +6,7 @@ A client takes OpenAI-format messages (text parts and images as data URLs, built
 own retries is an :class:`MllmUnavailable`: an infrastructure error of the episode
 (:class:`~mart_dist.errors.EndpointError`), never the agent's task failure.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -1,4 +1,5 @@
 """The ai2thor backend's capabilities (no ai2thor import)."""
+
 from __future__ import annotations
 
 import re

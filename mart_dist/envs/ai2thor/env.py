@@ -14,6 +14,7 @@ pickup = it is held; put = the receptacle holds it; clean / cool / heat = the ob
 (``isDirty`` false / ``temperature`` Cold / ``isCooked`` or Hot) or, for objects without that
 state, having been in a running sink basin / a closed fridge / a running microwave (tracked).
 """
+
 from __future__ import annotations
 
 import os
@@ -56,8 +57,14 @@ _PATTERNS = [
     (re.compile(rf"^toggle ?off {_ID}$"), "ToggleOff"),
     (re.compile(rf"^slice {_ID}$"), "Slice"),
 ]
-_OBJECT_ACTIONS = {"Take": "PickupObject", "Open": "OpenObject", "Close": "CloseObject", "ToggleOn": "ToggleObjectOn",
-                   "ToggleOff": "ToggleObjectOff", "Slice": "SliceObject"}  # fmt: skip
+_OBJECT_ACTIONS = {
+    "Take": "PickupObject",
+    "Open": "OpenObject",
+    "Close": "CloseObject",
+    "ToggleOn": "ToggleObjectOn",
+    "ToggleOff": "ToggleObjectOff",
+    "Slice": "SliceObject",
+}
 
 
 class ThorBuildMissing(SimulatorUnavailable):
@@ -124,7 +131,9 @@ def feedback_text(metadata: dict, ids: dict[str, str], action: str | None, types
     else:
         lines.append("You see no objects.")
     held = metadata.get("inventoryObjects") or []
-    lines.append("You hold " + ", ".join(_pretty(names, types, h["objectId"]) for h in held) + "." if held else "You hold nothing.")
+    lines.append(
+        "You hold " + ", ".join(_pretty(names, types, h["objectId"]) for h in held) + "." if held else "You hold nothing."
+    )
     return " ".join(lines)
 
 
@@ -133,8 +142,13 @@ def _pretty(names: dict[str, str], types: dict[str, str], object_id: str) -> str
 
 
 def _state(o: dict) -> str:
-    flags = [("open", o.get("isOpen")), ("on", o.get("isToggled")), ("sliced", o.get("isSliced")),
-             ("dirty", o.get("isDirty")), ("cooked", o.get("isCooked"))]  # fmt: skip
+    flags = [
+        ("open", o.get("isOpen")),
+        ("on", o.get("isToggled")),
+        ("sliced", o.get("isSliced")),
+        ("dirty", o.get("isDirty")),
+        ("cooked", o.get("isCooked")),
+    ]
     return "".join(f", {name}" for name, on in flags if on)
 
 
@@ -215,8 +229,13 @@ class ThorEnv:
         self.announce_subtasks = announce_subtasks
         self.nav_distance = st.nav_distance
         self.controller_kwargs: dict[str, Any] = {
-            "width": st.width, "height": st.height, "gridSize": st.grid_size, "rotateStepDegrees": st.rotate_step_degrees,
-            "visibilityDistance": st.visibility_distance, "fieldOfView": st.field_of_view, "snapToGrid": st.snap_to_grid,
+            "width": st.width,
+            "height": st.height,
+            "gridSize": st.grid_size,
+            "rotateStepDegrees": st.rotate_step_degrees,
+            "visibilityDistance": st.visibility_distance,
+            "fieldOfView": st.field_of_view,
+            "snapToGrid": st.snap_to_grid,
             "server_start_timeout": st.start_timeout_s,
         }
         if st.commit_id:
@@ -304,12 +323,28 @@ class ThorEnv:
     def _observe(self, event, action: str | None) -> Observation:
         meta = event.metadata
         agent = meta.get("agent", {})
-        visible = [{"id": _display_of(self.ids).get(o["objectId"], o["objectId"]), "type": o["objectType"],
-                    "position": o.get("position"), "distance": o.get("distance")}
-                   for o in meta.get("objects", []) if o.get("visible")]  # fmt: skip
+        visible = [
+            {
+                "id": _display_of(self.ids).get(o["objectId"], o["objectId"]),
+                "type": o["objectType"],
+                "position": o.get("position"),
+                "distance": o.get("distance"),
+            }
+            for o in meta.get("objects", [])
+            if o.get("visible")
+        ]
         held = [_display_of(self.ids).get(h["objectId"], h["objectId"]) for h in meta.get("inventoryObjects") or []]
-        metadata = {"agent": {"position": agent.get("position"), "rotation": agent.get("rotation"), "horizon": agent.get("cameraHorizon")},
-                    "visible": visible, "held": held, "subtasks_done": list(self.done), "scene": meta.get("sceneName")}  # fmt: skip
+        metadata = {
+            "agent": {
+                "position": agent.get("position"),
+                "rotation": agent.get("rotation"),
+                "horizon": agent.get("cameraHorizon"),
+            },
+            "visible": visible,
+            "held": held,
+            "subtasks_done": list(self.done),
+            "scene": meta.get("sceneName"),
+        }
         return Observation(np.asarray(event.frame, dtype=np.uint8), feedback_text(meta, self.ids, action, self.types), metadata)
 
     def action_templates(self) -> list[str]:
@@ -347,8 +382,8 @@ def missing_build_message(kwargs: dict, err: Exception) -> str:
         f"no AI2-THOR Unity build is available for platform {platform} on this machine "
         f"(ai2thor said: {err}). ai2thor downloads its build on first use; this machine cannot reach "
         "its servers. Either pre-fetch the build on a machine with internet access and copy ~/.ai2thor "
-        "here (python -c \"from ai2thor.controller import Controller; from ai2thor.platform import CloudRendering; "
-        "Controller(platform=CloudRendering).stop()\"), or set ai2thor.local_executable_path in the job config to "
+        'here (python -c "from ai2thor.controller import Controller; from ai2thor.platform import CloudRendering; '
+        'Controller(platform=CloudRendering).stop()"), or set ai2thor.local_executable_path in the job config to '
         "at an unpacked build (thor-<platform>-<commit>/thor-<platform>-<commit>). CloudRendering needs a GPU "
         "with Vulkan (apt-get install libvulkan1 mesa-vulkan-drivers)."
     )

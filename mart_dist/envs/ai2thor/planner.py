@@ -8,6 +8,7 @@ Everything goes through :class:`~mart_dist.envs.ai2thor.ThorEnv`'s text actions,
 trajectory is exactly what an agent could have done; a sub-task the script cannot finish drops
 the task (never a half-solved memory entry).
 """
+
 from __future__ import annotations
 
 import math
@@ -85,14 +86,23 @@ def interaction_script(sub: dict, obj_id: str, receptacle_id: str | None, state:
         return [f"Take {obj_id}"]
     if kind == "put":
         opened = state.get("openable") and not state.get("isOpen")
-        return [*([f"Open {receptacle_id}"] if opened else []), f"Put {obj_id} in {receptacle_id}", *([f"Close {receptacle_id}"] if opened else [])]
+        return [
+            *([f"Open {receptacle_id}"] if opened else []),
+            f"Put {obj_id} in {receptacle_id}",
+            *([f"Close {receptacle_id}"] if opened else []),
+        ]
     if kind == "clean":  # into the sink basin, run the faucet
         return [f"Put {obj_id} in {receptacle_id}", f"ToggleOn {state['faucet']}", f"ToggleOff {state['faucet']}"]
     if kind == "cool":  # into the fridge, closed
         return [f"Open {receptacle_id}", f"Put {obj_id} in {receptacle_id}", f"Close {receptacle_id}"]
     if kind == "heat":  # into the microwave, run it
-        return [f"Open {receptacle_id}", f"Put {obj_id} in {receptacle_id}", f"Close {receptacle_id}",
-                f"ToggleOn {receptacle_id}", f"ToggleOff {receptacle_id}"]  # fmt: skip
+        return [
+            f"Open {receptacle_id}",
+            f"Put {obj_id} in {receptacle_id}",
+            f"Close {receptacle_id}",
+            f"ToggleOn {receptacle_id}",
+            f"ToggleOff {receptacle_id}",
+        ]
     if kind == "open":
         return [f"Open {obj_id}"]
     if kind == "toggle_on":
@@ -121,7 +131,9 @@ def run_planner(env, task, seed: int, max_steps: int):
         if goal is None or obj is None:
             return observations, actions, False
         reachable = env.controller.step(action="GetReachablePositions").metadata["actionReturn"] or []
-        path = plan_path(reachable, meta["agent"]["position"], int(round(meta["agent"]["rotation"]["y"])), goal["position"], grid, reach)
+        path = plan_path(
+            reachable, meta["agent"]["position"], int(round(meta["agent"]["rotation"]["y"])), goal["position"], grid, reach
+        )
         if path is None:
             return observations, actions, False
         state = dict(goal)

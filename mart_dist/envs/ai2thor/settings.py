@@ -1,4 +1,5 @@
 """The AI2-THOR Controller's settings, as ``ThorEnv`` takes them (no ai2thor import)."""
+
 from __future__ import annotations
 
 from typing import Literal

@@ -19,6 +19,7 @@ clean / cool / heat = pick up, clean in the sink / cool in the fridge / heat in 
 microwave, put; navigate = go to the object. Sub-task kinds and their success rules live in
 :func:`mart_dist.envs.ai2thor.subtask_done`.
 """
+
 from __future__ import annotations
 
 import json
@@ -27,14 +28,16 @@ from pathlib import Path
 
 import yaml
 
-from ...records import Task
 from ...errors import InputError
+from ...records import Task
 
 TYPES = ("pick_and_place", "pick_clean_then_place", "pick_cool_then_place", "pick_heat_then_place", "navigate")
 KINDS = ("navigate", "pickup", "put", "clean", "cool", "heat", "open", "toggle_on", "slice")
-_MIDDLE = {"pick_clean_then_place": ("clean", "clean the {o} in the sink"),
-           "pick_cool_then_place": ("cool", "cool the {o} in the fridge"),
-           "pick_heat_then_place": ("heat", "heat the {o} in the microwave")}  # fmt: skip
+_MIDDLE = {
+    "pick_clean_then_place": ("clean", "clean the {o} in the sink"),
+    "pick_cool_then_place": ("cool", "cool the {o} in the fridge"),
+    "pick_heat_then_place": ("heat", "heat the {o} in the microwave"),
+}
 
 
 class TaskFileError(InputError):
@@ -100,5 +103,14 @@ def _task(path: Path, i: int, e: dict) -> Task:
     instruction = e.get("instruction") or ", then ".join(s["instruction"] for s in subs)
     targets = sorted({words(obj), *([words(receptacle)] if receptacle else [])})
     spec = {"scene": need("scene"), "type": kind, "object": obj, "receptacle": receptacle, "subtasks": subs}
-    return Task(str(need("id")), e.get("split", "train"), "ai2thor", spec["scene"], instruction,
-                [s["instruction"] for s in subs], kind, targets, json.dumps(spec, sort_keys=True))  # fmt: skip
+    return Task(
+        str(need("id")),
+        e.get("split", "train"),
+        "ai2thor",
+        spec["scene"],
+        instruction,
+        [s["instruction"] for s in subs],
+        kind,
+        targets,
+        json.dumps(spec, sort_keys=True),
+    )

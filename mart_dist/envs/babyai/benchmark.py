@@ -6,6 +6,7 @@ drawn from a small vocabulary, so the same text ("go to the red ball") occurs in
 exactly where text similarity misleads a retriever. The target of a task is unique in its scene,
 so BabyAI's verifier and the instruction agree on what counts.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .settings import BenchmarkConfig
 from ...errors import InputError
 from ...records import Task
+from .settings import BenchmarkConfig
 
 COLORS = ("red", "green", "blue", "purple", "yellow", "grey")
 OBJECT_TYPES = ("ball", "box", "key")
@@ -81,10 +82,10 @@ def _try_layout(rng: np.random.Generator, cfg: BenchmarkConfig) -> dict:
         off = int(rng.integers(1, rs - 1))
         pos = (x0 + rs - 1, y0 + off) if d == 0 else (x0 + off, y0 + rs - 1)
         doors.append({"room": [i, j], "dir": d, "pos": list(pos), "color": str(door_colors[n % len(COLORS)])})
-    near_door = {(p[0] + dx, p[1] + dy) for p in (tuple(d["pos"]) for d in doors) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))}
-    cells = [
-        c for j in range(rows) for i in range(cols) for c in _interior(i, j, rs) if c not in near_door
-    ]
+    near_door = {
+        (p[0] + dx, p[1] + dy) for p in (tuple(d["pos"]) for d in doors) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+    }
+    cells = [c for j in range(rows) for i in range(cols) for c in _interior(i, j, rs) if c not in near_door]
     if len(cells) < cfg.objects_per_scene:
         raise InputError(f"benchmark.objects_per_scene={cfg.objects_per_scene} does not fit {len(cells)} free cells")
     objects = [
@@ -147,8 +148,7 @@ class _TaskSampler:
 
     def _pick_obj(self, start_room, other_room: bool, exclude=()) -> dict | None:
         pool = [
-            o for o in self.unique
-            if (room_of(tuple(o["pos"]), self.rs) != start_room) == other_room and _name(o) not in exclude
+            o for o in self.unique if (room_of(tuple(o["pos"]), self.rs) != start_room) == other_room and _name(o) not in exclude
         ]
         pool = pool or [o for o in self.unique if _name(o) not in exclude]
         return pool[int(self.rng.integers(len(pool)))] if pool else None

@@ -1,4 +1,5 @@
 """The babyai backend's capabilities (no minigrid import)."""
+
 from __future__ import annotations
 
 import re

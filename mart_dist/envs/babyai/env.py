@@ -4,6 +4,7 @@ Scenes and tasks come from :mod:`.benchmark` (the task's ``spec``); success and 
 success come from BabyAI's own verifier classes (``GoToInstr``, ``PickupInstr``, ``OpenInstr``,
 ``PutNextInstr``), one per sub-task, checked after every primitive action.
 """
+
 from __future__ import annotations
 
 import re
@@ -109,7 +110,9 @@ class BabyAIEnv:
 
     name = "babyai"
 
-    def __init__(self, tile_size: int = 8, first_observation: str = "panorama", view_size: int = 7, announce_subtasks: bool = True):
+    def __init__(
+        self, tile_size: int = 8, first_observation: str = "panorama", view_size: int = 7, announce_subtasks: bool = True
+    ):
         self.tile_size = tile_size
         self.announce_subtasks = announce_subtasks
         self.view_size = view_size
@@ -140,7 +143,9 @@ class BabyAIEnv:
             return self._result(index, False, False, "the task is already complete")
         parsed = parse_action(action)
         if parsed is None:
-            return self._result(index, False, False, f"cannot parse action {action!r}; valid forms: {', '.join(ACTION_TEMPLATES)}")
+            return self._result(
+                index, False, False, f"cannot parse action {action!r}; valid forms: {', '.join(ACTION_TEMPLATES)}"
+            )
         primitive, error = self._translate(*parsed)
         if error:
             return self._result(index, False, False, error)
@@ -233,11 +238,7 @@ class BabyAIEnv:
     # -- observations -----------------------------------------------------------------------
     def _assign_ids(self) -> dict:
         """Numeric IDs per colour+type in scene order: stable within (and across) episodes of a scene."""
-        objs = [
-            self.level.grid.get(x, y)
-            for y in range(self.level.grid.height)
-            for x in range(self.level.grid.width)
-        ]
+        objs = [self.level.grid.get(x, y) for y in range(self.level.grid.height) for x in range(self.level.grid.width)]
         objs = [o for o in objs if o is not None and o.type in ("ball", "box", "key", "door")]
         counts: dict[str, int] = {}
         ids = {}

@@ -3,14 +3,15 @@
 The bot plans one sub-task at a time (BabyAI's grammar nests at most two clauses); its
 primitive actions are recorded as the text actions the agent would have to say.
 """
+
 from __future__ import annotations
 
 from minigrid.utils.baby_ai_bot import BabyAIBot
 
-from .env import BabyAIEnv
 from ...errors import PlannerGaveUp
-from ..base import Observation
 from ...records import Task
+from ..base import Observation
+from .env import BabyAIEnv
 
 SOURCE = "babyai_bot"
 

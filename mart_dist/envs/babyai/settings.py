@@ -1,4 +1,5 @@
 """Settings of the embedded BabyAI benchmark (no simulator import: job configs compose them)."""
+
 from __future__ import annotations
 
 from typing import Literal
@@ -6,6 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from ...strict import Strict
+
 
 class FamilyWeights(Strict):
     """Relative frequency of each task family in the generated benchmark."""
@@ -17,7 +19,7 @@ class FamilyWeights(Strict):
     sequence: float = Field(1.0, ge=0)
 
     @model_validator(mode="after")
-    def _some_positive(self) -> "FamilyWeights":
+    def _some_positive(self) -> FamilyWeights:
         if sum(self.model_dump().values()) <= 0:
             raise ValueError("at least one family weight must be positive")
         return self
@@ -40,14 +42,13 @@ class BenchmarkConfig(Strict):
     view_size: int = Field(7, ge=3, le=11)  # the agent sees view_size x view_size cells ahead
 
     @model_validator(mode="after")
-    def _odd_view(self) -> "BenchmarkConfig":
+    def _odd_view(self) -> BenchmarkConfig:
         if self.view_size % 2 == 0:
             raise ValueError(f"view_size must be odd (minigrid's egocentric view), got {self.view_size}")
         return self
+
     first_observation: Literal["panorama", "egocentric"] = "panorama"
     # a benchmark change for realism, not a method change: each room's floor has a colour fixed by
     # the scene seed, as AI2-THOR homes differ in their floors and walls (grey BabyAI rooms look
     # alike across scenes); every method, RAP included, sees the same renders
     room_colours: bool = False
-
-
