@@ -70,3 +70,11 @@ def episode_record(task_id, reference_id, success, status=None, steps=0, subtask
         0.0,
         "w",
     )
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test that starts Ray (the session's local Ray, hence every memory, collection,
+    training or pipeline) is ``slow``; ``pytest -m "not slow"`` is the quick subset."""
+    for item in items:
+        if "ray_local" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)

@@ -96,6 +96,7 @@ def test_explorer_is_seeded():
     assert runs[0] == runs[1] and runs[0] != runs[2]
 
 
+@pytest.mark.slow
 def test_reference_changes_success_the_right_way():
     """Same-scene reference that saw the target > no reference > similar text from another scene,
     in mean steps (failures counted at the limit) over a fixed sample of test tasks."""

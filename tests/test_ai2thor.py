@@ -335,6 +335,7 @@ def test_live_planner_solves_an_example_task():
     assert success, actions
 
 
+@pytest.mark.slow
 def test_build_memory_without_a_build_stops_with_the_message(tmp_path):
     """The whole job, not just the backend: no per-task 'dropped' noise, exit status 1."""
     pytest.importorskip("ai2thor")

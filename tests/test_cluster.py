@@ -13,6 +13,7 @@ import urllib.request
 from pathlib import Path
 
 import jsonschema
+import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,6 +43,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ray_job_submit_runs_a_job_on_a_local_cluster(tmp_path):
     """`ray start --head --block` owns its cluster: terminating it stops that cluster only."""
     bin_dir = str(Path(sys.executable).parent)

@@ -105,6 +105,7 @@ def test_mllm_episode_on_rollout_actors_and_endpoint_outage_is_infra(small_memor
     finally:
         down.close()
     assert rows[0].status == "infra_error" and "MllmUnavailable" in rows[0].error  # never a task failure
+    assert rows[0].attempts == 1  # an endpoint failure is not retried on a restarted simulator
 
 
 def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import yaml
 
 from mart_dist.config import ConfigError, load_config
@@ -19,6 +20,7 @@ def _run(args, cwd):
     )
 
 
+@pytest.mark.slow
 def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     import pathlib
 
@@ -90,7 +92,7 @@ def test_fresh_refuses_a_folder_the_pipeline_did_not_make(tmp_path):
 def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
     """The stage runners are replaced by recorders (the orchestration is under test, not the stages):
     a new benchmark seed must rerun collect, train and evaluate and remove their stale outputs."""
-    from mart_dist import pipeline
+    from mart_dist.jobs import pipeline
 
     calls = []
 
@@ -135,7 +137,7 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
 
 
 def test_a_pretrain_section_adds_the_stage_and_fine_tunes_from_it(tmp_path):
-    from mart_dist import pipeline
+    from mart_dist.jobs import pipeline
 
     cfg = PipelineConfig.model_validate(
         {"output_dir": str(tmp_path / "run"), "pretrain": {"optim": {"epochs": 1}}, "train": {"model": {"template": "fused"}}}
@@ -148,7 +150,7 @@ def test_a_pretrain_section_adds_the_stage_and_fine_tunes_from_it(tmp_path):
 
 
 def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_path):
-    from mart_dist import pipeline
+    from mart_dist.jobs import pipeline
 
     out = tmp_path / "run"
     stages = pipeline.stage_configs(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 2, "round_epochs": 3}))

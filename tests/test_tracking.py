@@ -1,0 +1,33 @@
+"""MLflow runs: one way to make them, and secret keys dropped by name, not by substring."""
+
+from __future__ import annotations
+
+from mart_dist.config import CollectConfig, MlflowConfig
+from mart_dist.tracking import create_run, flatten, is_secret, mlflow_run
+
+
+def test_secret_filter_matches_key_names_not_substrings():
+    assert not any(map(is_secret, ["mllm.max_tokens", "mllm.tokens_per_image", "mllm.api_key_env", "plan.seed"]))
+    assert all(map(is_secret, ["api_key", "mllm.api_key", "hf_token", "s3.secret", "db.password", "openai_api_key"]))
+
+
+def test_max_tokens_is_logged_and_an_api_key_is_not(tmp_path):
+    import mlflow
+
+    params = CollectConfig(memory_dir="m", output_dir="o").model_dump(mode="json")
+    params["mllm"]["api_key"] = "sk-should-never-be-logged"  # as if a config had carried one
+    cfg = MlflowConfig(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", experiment="t")
+    with mlflow_run(cfg, tmp_path, params, "collect") as run:
+        run_id = run.info.run_id
+    logged = mlflow.MlflowClient(cfg.tracking_uri).get_run(run_id).data.params
+    assert logged["mllm.max_tokens"] == "512" and logged["mllm.tokens_per_image"] == "255"
+    assert "mllm.api_key" not in logged and "sk-should-never-be-logged" not in str(logged)
+    assert logged == flatten(params)
+
+
+def test_a_rerun_reopens_the_run_its_file_names(tmp_path):
+    cfg = MlflowConfig(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", experiment="t")
+    first = create_run(cfg, tmp_path, {"a": 1}, "train", resume_file=tmp_path / "run_id.txt")
+    again = create_run(cfg, tmp_path, {"a": 1}, "train", resume_file=tmp_path / "run_id.txt")
+    assert first == again and (tmp_path / "run_id.txt").read_text() == first.run_id
+    assert create_run(MlflowConfig(enabled=False), tmp_path, {}, "x") is None
