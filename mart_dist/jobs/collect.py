@@ -64,14 +64,9 @@ class CollectSummary:
 
 
 def rollout_spec(cfg: CollectConfig) -> RolloutSpec:
-    return RolloutSpec(
-        memory_dir=cfg.memory_dir,
-        split=cfg.split,
-        agent=cfg.agent_settings(),
-        episode=cfg.episode,
-        faults=cfg.faults,
+    return RolloutSpec.of_job(
+        cfg,
         fault_injection=cfg.fault_injection,
-        ray=cfg.ray,
         store_images=cfg.store_images,
         shard_episodes=cfg.shard_episodes,
         max_in_flight_per_actor=cfg.max_in_flight_per_actor,

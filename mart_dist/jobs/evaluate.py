@@ -78,14 +78,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
 
 
 def rollout_spec(cfg: EvaluateConfig) -> RolloutSpec:
-    return RolloutSpec(
-        memory_dir=cfg.memory_dir,
-        split=cfg.split,
-        agent=cfg.agent_settings(),
-        episode=cfg.episode,
-        faults=cfg.faults,
-        ray=cfg.ray,
-    )
+    return RolloutSpec.of_job(cfg)
 
 
 def mart_differences(episodes: dict[str, list[EpisodeRecord]], horizon: int) -> dict[str, dict]:

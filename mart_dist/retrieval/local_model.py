@@ -99,30 +99,23 @@ def build_local_model(out_dir: str | Path, texts: Iterable[str], cfg: LocalModel
     crop = {"height": cfg.image_size, "width": cfg.image_size}
     if backbone == "llava":
         model = LlavaForConditionalGeneration(LlavaConfig(image_seq_length=patches, **common))
-        image_processor = CLIPImageProcessor(size=size, crop_size=crop)
-        processor = LlavaProcessor(
-            image_processor=image_processor,
-            tokenizer=tok,
-            patch_size=cfg.patch_size,
-            vision_feature_select_strategy="default",
-            image_token=IMAGE_TOKEN,
-            num_additional_image_tokens=1,
-        )
+        image_processor, processor_cls = CLIPImageProcessor(size=size, crop_size=crop), LlavaProcessor
     elif backbone == "llava_next":
         s = cfg.image_size
         pinpoints = [[s, s], [s, 2 * s], [2 * s, s]]
         model = LlavaNextForConditionalGeneration(LlavaNextConfig(image_grid_pinpoints=pinpoints, **common))
         image_processor = LlavaNextImageProcessor(size=size, crop_size=crop, image_grid_pinpoints=pinpoints)
-        processor = LlavaNextProcessor(
-            image_processor=image_processor,
-            tokenizer=tok,
-            patch_size=cfg.patch_size,
-            vision_feature_select_strategy="default",
-            image_token=IMAGE_TOKEN,
-            num_additional_image_tokens=1,
-        )
+        processor_cls = LlavaNextProcessor
     else:
         raise ValueError(f"unknown local backbone '{backbone}' (llava | llava_next)")
+    processor = processor_cls(
+        image_processor=image_processor,
+        tokenizer=tok,
+        patch_size=cfg.patch_size,
+        vision_feature_select_strategy="default",
+        image_token=IMAGE_TOKEN,
+        num_additional_image_tokens=1,
+    )
     processor.chat_template = CHAT_TEMPLATE
     model.save_pretrained(out)
     processor.save_pretrained(out)

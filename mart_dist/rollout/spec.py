@@ -30,6 +30,13 @@ class RolloutSpec(_Strict):
     shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
     max_in_flight_per_actor: int = Field(2, ge=1, le=64)
 
+    @classmethod
+    def of_job(cls, cfg, **more) -> RolloutSpec:
+        """The spec of a job config that has the agent settings, ``memory_dir``, ``split``,
+        ``episode``, ``faults`` and ``ray`` (collection, evaluation); ``more`` sets the rest."""
+        fields = {k: getattr(cfg, k) for k in ("memory_dir", "split", "episode", "faults", "ray")}
+        return cls(agent=cfg.agent_settings(), **fields, **more)
+
     def identity(self) -> dict:
         """What shapes an episode's outcome: episodes on disk are reused only under the same one.
         Explorer plans keep the identity they always had; MLLM budgets and retries may change."""
