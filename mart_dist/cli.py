@@ -1,14 +1,26 @@
-"""``mart <job> --config configs/<job>.yaml``: every job validates its config before any work.
+"""mart: MART (MLLM as ReTriever) at cluster scale.
 
-``mart pipeline`` runs every stage (``--preset smoke`` reads configs/pipeline_smoke.yaml,
-``--fresh`` starts over); ``mart ui`` serves the MLflow UI of a run folder on 127.0.0.1.
+Every job reads one YAML config (configs/<job>.yaml) and validates it before any work; dotted
+key=value arguments override its fields (plan.repeats=2), validated exactly like the file.
+
+  mart pipeline --preset smoke           every stage on a tiny benchmark (about 2 minutes)
+  mart pipeline train.optim.epochs=4     the default pipeline, with an override
+  mart ui --root runs/pipeline           review the runs in the MLflow UI
+  mart config pipeline                   every field of a job's config: type, default, meaning
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from .config import (
@@ -22,6 +34,7 @@ from .config import (
     load_config,
 )
 from .errors import InputError, JobFailed
+from .tracking import run_context
 
 
 def _build_memory(cfg: BuildMemoryConfig) -> None:
@@ -96,22 +109,47 @@ def _pipeline(cfg, fresh: bool = False) -> None:
     print("\nstage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in summary["timings"].items()))
     _print_evaluation(summary["evaluation_dir"])
     root = Path(cfg.output_dir)
-    print(f"MLflow runs (one per stage) in {root / 'mlflow.db'}; open the UI with: mart ui --root {root}")
+    print(f"MLflow: one pipeline run, a nested run per stage, in {root / 'mlflow.db'}; open the UI with: mart ui --root {root}")
 
 
-def ui(root: Path, port: int) -> int:
-    """The MLflow UI on 127.0.0.1 against ``root``'s tracking store (sqlite + artifact folder)."""
+def ui(root: Path, port: int, host: str = "127.0.0.1") -> int:
+    """The MLflow UI against ``root``'s tracking store, opening on the runs. The server runs in
+    its own process group; SIGINT or SIGTERM stops that whole group (uvicorn workers included)."""
+    from .tracking import mark_experiments_for_training, runs_url
+
     store = root / "mlflow.db"
     if not store.exists():
         print(f"error: {store}: no MLflow store here (run a job with mlflow enabled first)", file=sys.stderr)
         return 2
     uri = f"sqlite:///{store.resolve()}"
-    print(f"MLflow UI: http://127.0.0.1:{port}  (store {uri}; Ctrl-C stops it)", flush=True)
-    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)]
+    experiment = mark_experiments_for_training(uri)
+    print(f"MLflow UI: {runs_url(host, port, experiment)}  (store {uri}; Ctrl-C stops it)", flush=True)
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    server = subprocess.Popen(cmd, start_new_session=True)
+    stopping: list[int] = []
+
+    def stop(signum, frame):  # the signal handler only signals; the loop below waits
+        stopping.append(signum)
+        _signal_group(server.pid, signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    deadline = float("inf")
+    while server.poll() is None:
+        if stopping and deadline == float("inf"):
+            deadline = time.monotonic() + 10.0
+        if time.monotonic() > deadline:  # it did not stop on SIGTERM
+            _signal_group(server.pid, signal.SIGKILL)
+        time.sleep(0.2)
+    _signal_group(server.pid, signal.SIGKILL)  # workers that outlived the server
+    return 0 if stopping else server.returncode
+
+
+def _signal_group(pgid: int, sig: int) -> None:
     try:
-        return subprocess.call(cmd)
-    except KeyboardInterrupt:
-        return 0
+        os.killpg(pgid, sig)
+    except ProcessLookupError:
+        pass
 
 
 def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
@@ -121,53 +159,116 @@ def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
     print((evaluation_dry_run if isinstance(cfg, EvaluateConfig) else collection_dry_run)(cfg))
 
 
+@dataclass(frozen=True)
+class Job:
+    config: type
+    run: Callable
+    dry_run: bool = False  # takes --dry-run (an MLLM agent's cost, nothing sent)
+
+
 JOBS = {
-    "sweep-retriever": (SweepConfig, _sweep_retriever),
-    "pretrain-retriever": (PretrainConfig, _pretrain_retriever),
-    "train-retriever": (TrainRetrieverConfig, _train_retriever),
-    "collect-preferences": (CollectConfig, _collect_preferences),
-    "build-memory": (BuildMemoryConfig, _build_memory),
-    "reference-effect": (ReferenceEffectConfig, _reference_effect),
-    "evaluate": (EvaluateConfig, _evaluate),
+    "build-memory": Job(BuildMemoryConfig, _build_memory),
+    "collect-preferences": Job(CollectConfig, _collect_preferences, dry_run=True),
+    "pretrain-retriever": Job(PretrainConfig, _pretrain_retriever),
+    "train-retriever": Job(TrainRetrieverConfig, _train_retriever),
+    "sweep-retriever": Job(SweepConfig, _sweep_retriever),
+    "reference-effect": Job(ReferenceEffectConfig, _reference_effect),
+    "evaluate": Job(EvaluateConfig, _evaluate, dry_run=True),
 }
+
+
+def plain(doc: str | None) -> str:
+    """A docstring as help text: dedented, without reStructuredText markup."""
+    return inspect.cleandoc(doc or "").replace("``", "").replace(":class:", "").replace("`", "")
+
+
+def summary(doc: str | None) -> str:
+    """The first sentence of a job config's docstring, without its 'Job <name>:' prefix."""
+    first = " ".join(plain(doc).split("\n\n")[0].split())
+    first = re.sub(r"^Job [\w-]+: ", "", first)
+    return first.split(". ")[0].rstrip(".")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .jobs.pipeline import PipelineConfig
+
+    parser = argparse.ArgumentParser(
+        prog="mart", description=plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--version", action="version", version=f"mart-dist {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="<command>")
+    overrides = {
+        "nargs": "*",
+        "metavar": "key=value",
+        "help": "override a config field (dotted path, YAML value): plan.repeats=2",
+    }
+    for name, job in JOBS.items():
+        p = sub.add_parser(
+            name,
+            help=summary(job.config.__doc__),
+            description=plain(job.config.__doc__),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        p.add_argument(
+            "--config", required=True, type=Path, help=f"the job's YAML config (configs/{name.replace('-', '_')}.yaml)"
+        )
+        p.add_argument("overrides", **overrides)
+        if job.dry_run:
+            p.add_argument(
+                "--dry-run", action="store_true", help="print the MLLM requests, images and tokens it would need; send nothing"
+            )
+    p = sub.add_parser(
+        "pipeline",
+        help="every stage: memory, collection, training, evaluation (skips what is done)",
+        description=plain(PipelineConfig.__doc__),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--config", type=Path, help="the pipeline's YAML config (default configs/pipeline.yaml)")
+    which.add_argument("--preset", help="configs/pipeline_<preset>.yaml, e.g. smoke")
+    p.add_argument("--fresh", action="store_true", help="delete the output folder (one this pipeline made) and start over")
+    p.add_argument("overrides", **overrides)
+    p = sub.add_parser("ui", help="the MLflow UI of a run folder, on the runs", description=plain(ui.__doc__))
+    p.add_argument(
+        "--root", type=Path, default=Path("runs/pipeline"), help="the run folder holding mlflow.db (default runs/pipeline)"
+    )
+    p.add_argument("--port", type=int, default=5000, help="port (default 5000)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
+    p = sub.add_parser(
+        "config",
+        help="every field of a job's config: type, default and meaning",
+        description="Print the configuration reference of a job (generated from its pydantic model).",
+    )
+    p.add_argument("job", choices=[*JOBS, "pipeline", "all"], help="a job, or all (docs/configuration.md, in Markdown)")
+    p.add_argument("--markdown", action="store_true", help="as the Markdown table docs/configuration.md holds")
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from .jobs.pipeline import PipelineConfig
 
-    parser = argparse.ArgumentParser(prog="mart", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("job", choices=sorted([*JOBS, "pipeline", "ui"]))
-    parser.add_argument("--config", help="YAML config of the job (pipeline: default configs/pipeline.yaml)")
-    parser.add_argument("--preset", help="pipeline: configs/pipeline_<preset>.yaml")
-    parser.add_argument("--fresh", action="store_true", help="pipeline: delete its output folder and start over")
-    parser.add_argument(
-        "--dry-run",
-        action="store_true",
-        help="collect-preferences, evaluate with an MLLM agent: print the requests, images and tokens they would "
-        "need, send nothing",
-    )
-    parser.add_argument("--root", type=Path, default=Path("runs/pipeline"), help="ui: the run folder holding mlflow.db")
-    parser.add_argument("--port", type=int, default=5000, help="ui: port on 127.0.0.1")
-    args = parser.parse_args(argv)
-    if args.job == "ui":
-        return ui(args.root, args.port)
-    if args.job == "pipeline":
+    args = build_parser().parse_args(argv)
+    if args.command == "ui":
+        return ui(args.root, args.port, args.host)
+    if args.command == "config":
+        from .config_reference import document, reference
+
+        configs = {"pipeline": PipelineConfig, **{name: job.config for name, job in JOBS.items()}}
+        print(document(configs) if args.job == "all" else reference(args.job, configs[args.job], markdown=args.markdown))
+        return 0
+    if args.command == "pipeline":
         cls, run = PipelineConfig, lambda c: _pipeline(c, args.fresh)
-        if args.preset and args.config:
-            parser.error("give --config or --preset, not both")
-        args.config = args.config or (f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
+        path = args.config or Path(f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
     else:
-        if not args.config:
-            parser.error(f"{args.job} needs --config")
-        cls, run = JOBS[args.job]
-        if args.dry_run:
-            if args.job not in ("collect-preferences", "evaluate"):
-                parser.error("--dry-run applies to collect-preferences and evaluate")
-            run = _dry_run
+        job = JOBS[args.command]
+        cls, run, path = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config
     # errors by kind (mart_dist.errors): bad config or input data -> 2; a job that failed -> 1 with
     # its message; anything else is a bug and leaves with its traceback (exit 1)
     try:
-        run(load_config(args.config, cls))
+        cfg = load_config(path, cls, args.overrides)
+        with run_context(tags={"mart.overrides": " ".join(args.overrides)} if args.overrides else {}):
+            run(cfg)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -399,8 +399,10 @@ class EvaluateConfig(AgentSettings):
 C = TypeVar("C", bound=BaseModel)
 
 
-def load_config(path: str | Path, cls: type[C]) -> C:
-    """Read ``path`` (YAML) into ``cls``; every failure is a :class:`ConfigError` naming the file."""
+def load_config(path: str | Path, cls: type[C], overrides: list[str] | tuple[str, ...] = ()) -> C:
+    """Read ``path`` (YAML) into ``cls``, after the dotted ``key=value`` ``overrides`` (values read
+    as YAML: ``plan.repeats=2``, ``ray.address=null``); every failure is a :class:`ConfigError`
+    naming the file, the field and the value."""
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())
@@ -412,10 +414,36 @@ def load_config(path: str | Path, cls: type[C]) -> C:
         raw = {}
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: top level must be a mapping, got {type(raw).__name__}")
+    where = f"{path} with {' '.join(overrides)}" if overrides else str(path)
+    for item in overrides:
+        apply_override(raw, item, where)
     try:
         return cls.model_validate(raw)
     except ValidationError as e:
-        raise ConfigError(f"{path}: invalid config\n{_describe(e)}") from None
+        raise ConfigError(f"{where}: invalid config\n{_describe(e)}") from None
+    except ConfigError as e:  # a nested check (the pipeline's stage sections) names the field
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def apply_override(raw: dict, item: str, where: str) -> None:
+    """Set ``raw[a][b][c] = value`` for ``a.b.c=value`` (sections are created as needed)."""
+    key, sep, text = item.partition("=")
+    parts = key.strip().split(".")
+    if not sep or not all(parts):
+        raise ConfigError(f"{where}: override {item!r} is not key=value (e.g. plan.repeats=2)")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{where}: override {item!r}: the value is not valid YAML ({e})") from None
+    node = raw
+    for i, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if child is None:
+            child = node[part] = {}
+        if not isinstance(child, dict):
+            raise ConfigError(f"{where}: override {item!r}: '{'.'.join(parts[: i + 1])}' is a value, not a section")
+        node = child
+    node[parts[-1]] = value
 
 
 def _describe(err: ValidationError) -> str:

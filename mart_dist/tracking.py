@@ -1,9 +1,12 @@
 """MLflow with a real backend store: sqlite by default, artifacts in an explicit folder.
 
 Every run is made by :func:`create_run` (the driver's jobs use it through :func:`mlflow_run`,
-Ray Train workers log into the run it made). Params are the whole job config, flattened
-(``plan.references_per_task``); a key whose *name* is a secret's (``api_key``, ``token``,
-``password``, ...) is dropped, and secrets never enter configs anyway (they come from env vars).
+Ray Train workers log into the run it made). Inside :func:`run_context` runs become children
+of a parent run (the pipeline's: its stages nest under it) and carry its tags (the CLI's
+overrides). Experiments are tagged as model-training ones, so the UI opens on their runs.
+Params are the whole job config, flattened (``plan.references_per_task``); a key whose *name*
+is a secret's (``api_key``, ``token``, ``password``, ...) is dropped, and secrets never enter
+configs anyway (they come from env vars).
 """
 
 from __future__ import annotations
@@ -11,12 +14,13 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .config import MlflowConfig
 
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")  # MLflow 3's classic training view
 SECRET_NAMES = frozenset({"api_key", "apikey", "token", "secret", "password", "passwd", "credentials"})
 SECRET_SUFFIXES = ("_api_key", "_token", "_secret", "_password")
 
@@ -53,6 +57,56 @@ class RunRef:
     run_id: str
 
 
+@dataclass
+class _Context:
+    parent: RunRef | None = None
+    tags: dict[str, str] = field(default_factory=dict)
+
+
+_CONTEXT = _Context()
+
+
+@contextmanager
+def run_context(parent: RunRef | None = None, tags: dict[str, str] | None = None) -> Iterator[None]:
+    """Runs created inside nest under ``parent`` (same store) and carry ``tags``."""
+    global _CONTEXT
+    saved = _CONTEXT
+    _CONTEXT = _Context(parent or saved.parent, {**saved.tags, **(tags or {})})
+    try:
+        yield
+    finally:
+        _CONTEXT = saved
+
+
+def _experiment(client, name: str, run_root: Path) -> str:
+    exp = client.get_experiment_by_name(name)
+    if exp is None:
+        artifacts = (Path(run_root) / "mlartifacts").resolve().as_uri()
+        return client.create_experiment(name, artifact_location=artifacts, tags=dict([EXPERIMENT_KIND]))
+    if EXPERIMENT_KIND[0] not in exp.tags:
+        client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
+    return exp.experiment_id
+
+
+def mark_experiments_for_training(uri: str) -> str | None:
+    """Tag every experiment of the store as a model-training one; the id of the newest run's experiment."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    experiments = client.search_experiments()
+    for exp in experiments:
+        if EXPERIMENT_KIND[0] not in exp.tags:
+            client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
+    ids = [e.experiment_id for e in experiments]
+    runs = client.search_runs(ids, max_results=1, order_by=["attributes.start_time DESC"]) if ids else []
+    return runs[0].info.experiment_id if runs else None
+
+
+def runs_url(host: str, port: int, experiment_id: str | None) -> str:
+    base = f"http://{host}:{port}"
+    return f"{base}/#/experiments/{experiment_id}/runs" if experiment_id else base
+
+
 def create_run(
     cfg: MlflowConfig, run_root: Path, params: dict[str, Any], default_name: str, resume_file: Path | None = None
 ) -> RunRef | None:
@@ -68,13 +122,11 @@ def create_run(
         return RunRef(uri, resume_file.read_text().strip())
     Path(run_root).mkdir(parents=True, exist_ok=True)
     client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(cfg.experiment)
-    exp_id = (
-        exp.experiment_id
-        if exp
-        else client.create_experiment(cfg.experiment, artifact_location=(Path(run_root) / "mlartifacts").resolve().as_uri())
-    )
-    run_id = client.create_run(exp_id, run_name=cfg.run_name or default_name).info.run_id
+    exp_id = _experiment(client, cfg.experiment, run_root)
+    tags = dict(_CONTEXT.tags)
+    if _CONTEXT.parent is not None and _CONTEXT.parent.uri == uri:
+        tags["mlflow.parentRunId"] = _CONTEXT.parent.run_id
+    run_id = client.create_run(exp_id, run_name=cfg.run_name or default_name, tags=tags).info.run_id
     items = [Param(k, v) for k, v in flatten(params).items()]
     for i in range(0, len(items), 100):  # log_batch takes at most 100 params
         client.log_batch(run_id, params=items[i : i + 100])

@@ -69,7 +69,7 @@ def test_every_shipped_config_is_valid():
     from mart_dist.envs.ai2thor.tasks import load_tasks
     from mart_dist.jobs.pipeline import PipelineConfig
 
-    by_prefix = {name.replace("-", "_"): cls for name, (cls, _) in JOBS.items()} | {"pipeline": PipelineConfig}
+    by_prefix = {name.replace("-", "_"): job.config for name, job in JOBS.items()} | {"pipeline": PipelineConfig}
     files = sorted(Path("configs").glob("*.yaml"))
     assert len(files) >= 5
     for f in files:
@@ -78,3 +78,30 @@ def test_every_shipped_config_is_valid():
             continue
         cls = next(c for prefix, c in by_prefix.items() if f.stem.startswith(prefix))
         load_config(f, cls)
+
+
+def test_overrides_are_typed_and_validated_like_the_file(tmp_path):
+    from mart_dist.config import CollectConfig
+
+    path = tmp_path / "c.yaml"
+    path.write_text("memory_dir: m\noutput_dir: o\nplan: {repeats: 4}\n")
+    cfg = load_config(path, CollectConfig, ["plan.repeats=2", "ray.address=null", "mllm.model=gpt-x", "faults.max_attempts=5"])
+    assert cfg.plan.repeats == 2 and cfg.ray.address is None and cfg.mllm.model == "gpt-x" and cfg.faults.max_attempts == 5
+    with pytest.raises(ConfigError, match=r"with plan.repetas=2: invalid config\n  field 'plan.repetas': Extra inputs"):
+        load_config(path, CollectConfig, ["plan.repetas=2"])
+    with pytest.raises(ConfigError, match=r"field 'plan.repeats': .* \(value: 'many'\)"):
+        load_config(path, CollectConfig, ["plan.repeats=many"])
+    with pytest.raises(ConfigError, match="override 'plan.repeats' is not key=value"):
+        load_config(path, CollectConfig, ["plan.repeats"])
+    with pytest.raises(ConfigError, match="'plan.repeats' is a value, not a section"):
+        load_config(path, CollectConfig, ["plan.repeats.x=1"])
+
+
+def test_pipeline_overrides_reach_the_stage_configs():
+    from mart_dist.jobs.pipeline import PipelineConfig, stage_configs
+
+    cfg = load_config("configs/pipeline_smoke.yaml", PipelineConfig, ["collect.plan.repeats=3", "train.optim.epochs=2"])
+    stages = stage_configs(cfg)
+    assert stages["collect"].plan.repeats == 3 and stages["train"].optim.epochs == 2
+    with pytest.raises(ConfigError, match=r"section 'collect':\n  field 'plan.repeatz'"):
+        load_config("configs/pipeline_smoke.yaml", PipelineConfig, ["collect.plan.repeatz=3"])

@@ -50,6 +50,11 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     assert "novel_task.MART.sr" in evaluation.data.metrics and "with_own.Sim_FTM.sr" in evaluation.data.metrics
     assert "novel_task.MART-RAP.diff" in evaluation.data.metrics
     assert {"results.md", "figure2.png", "sr_by_method.png"} <= {a.path for a in client.list_artifacts(evaluation.info.run_id)}
+    (parent,) = [r for r in runs if r.info.run_name.startswith("pipeline")]  # one run per pipeline, the stages nested
+    assert all(r.data.tags.get("mlflow.parentRunId") == parent.info.run_id for r in runs if r is not parent)
+    assert {"stage_seconds.memory", "stage_seconds.evaluate"} <= set(parent.data.metrics)
+    parent_artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
+    assert {"results_table.json", "results.md", "sr_by_method.png", "learning_curve.png"} <= parent_artifacts
     store = tmp_path / "store"
     assert json.loads((store / "evaluation" / "results.json").read_text()) == results
     assert list((store / "retriever" / "ray_train").rglob("checkpoint_*")), "Ray Train checkpoints go to the storage URI"

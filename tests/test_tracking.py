@@ -31,3 +31,20 @@ def test_a_rerun_reopens_the_run_its_file_names(tmp_path):
     again = create_run(cfg, tmp_path, {"a": 1}, "train", resume_file=tmp_path / "run_id.txt")
     assert first == again and (tmp_path / "run_id.txt").read_text() == first.run_id
     assert create_run(MlflowConfig(enabled=False), tmp_path, {}, "x") is None
+
+
+def test_runs_in_a_context_nest_under_the_parent_and_carry_its_tags(tmp_path):
+    import mlflow
+
+    from mart_dist.tracking import EXPERIMENT_KIND, run_context
+
+    cfg = MlflowConfig(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", experiment="t")
+    parent = create_run(cfg, tmp_path, {}, "pipeline")
+    with run_context(parent, tags={"mart.overrides": "plan.repeats=2"}):
+        child = create_run(cfg, tmp_path, {}, "collect")
+    outside = create_run(cfg, tmp_path, {}, "alone")
+    client = mlflow.MlflowClient(cfg.tracking_uri)
+    tags = client.get_run(child.run_id).data.tags
+    assert tags["mlflow.parentRunId"] == parent.run_id and tags["mart.overrides"] == "plan.repeats=2"
+    assert "mlflow.parentRunId" not in client.get_run(outside.run_id).data.tags
+    assert client.get_experiment_by_name("t").tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]

@@ -45,8 +45,10 @@ from ..config import (
     _Strict,
 )
 from ..errors import InputError
+from ..tracking import create_run, run_context
 
 MARKER = "pipeline.json"
+PARENT_RUN_FILE = "mlflow_run_id.txt"  # the pipeline's parent MLflow run
 STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
 DEPENDS = {
     "memory": (),
@@ -190,30 +192,64 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text(json.dumps({"config": cfg.model_dump(mode="json")}, indent=2))
     stages = stage_configs(cfg)
+    # one parent run per pipeline folder: every stage's run nests under it
+    parent = create_run(cfg.mlflow, out, cfg.model_dump(mode="json"), f"pipeline-{out.name}", resume_file=out / PARENT_RUN_FILE)
     timings: dict[str, float] = {}
     results = None
     idents: dict[str, str] = {}
-    for stage, stage_cfg in stages.items():
-        ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in depends(stage, stages)])
-        if _done(out, stage, ident):
-            log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
-            timings[stage] = 0.0
+    with run_context(parent):
+        for stage, stage_cfg in stages.items():
+            ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in depends(stage, stages)])
+            if _done(out, stage, ident):
+                log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
+                timings[stage] = 0.0
+                if stage == "evaluate":
+                    results = json.loads((Path(stage_cfg.output_dir) / "results.json").read_text())
+                continue
+            _start(out, stage, ident, log)
+            log(f"[{stage}] running")
+            t0 = time.monotonic()
+            value = RUNNERS[kind(stage)](stage_cfg)
+            timings[stage] = time.monotonic() - t0
+            _mark(out, stage, stage_cfg, ident, timings[stage])
+            log(f"[{stage}] done in {timings[stage]:.0f} s")
+            if cfg.storage_uri:
+                storage.upload(out, cfg.storage_uri)
+                log(f"[{stage}] synced to {cfg.storage_uri}")
             if stage == "evaluate":
-                results = json.loads((Path(stage_cfg.output_dir) / "results.json").read_text())
-            continue
-        _start(out, stage, ident, log)
-        log(f"[{stage}] running")
-        t0 = time.monotonic()
-        value = RUNNERS[kind(stage)](stage_cfg)
-        timings[stage] = time.monotonic() - t0
-        _mark(out, stage, stage_cfg, ident, timings[stage])
-        log(f"[{stage}] done in {timings[stage]:.0f} s")
-        if cfg.storage_uri:
-            storage.upload(out, cfg.storage_uri)
-            log(f"[{stage}] synced to {cfg.storage_uri}")
-        if stage == "evaluate":
-            results = value
+                results = value
+    if parent is not None:
+        _log_parent(parent, stages, timings)
     return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].output_dir}
+
+
+def _log_parent(parent, stages: dict[str, BaseModel], timings: dict[str, float]) -> None:
+    """The pipeline's run: stage times, the results table (rendered by the UI) and the plots."""
+    from mlflow import MlflowClient
+
+    from ..tracking import metric_batch
+
+    client = MlflowClient(parent.uri)
+    client.log_batch(parent.run_id, metrics=metric_batch({f"stage_seconds.{k}": v for k, v in timings.items()}, 0))
+    evaluation = Path(stages["evaluate"].output_dir)
+    last_train = [c for s, c in stages.items() if s == "train" or kind(s) == "round"][-1]
+    training = Path(getattr(last_train, "train", last_train).output_dir)
+    if (evaluation / "results.parquet").exists():
+        import pandas as pd
+
+        from .. import schemas
+
+        table = schemas.read_table("results", evaluation / "results.parquet").to_pandas()
+        client.log_table(parent.run_id, pd.DataFrame(table), "results_table.json")
+    for path in (
+        evaluation / "results.md",
+        evaluation / "sr_by_method.png",
+        evaluation / "figure2.png",
+        training / "learning_curve.png",
+    ):
+        if path.exists():
+            client.log_artifact(parent.run_id, str(path))
+    client.set_terminated(parent.run_id)
 
 
 def _remove(out: Path) -> None:
