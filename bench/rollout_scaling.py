@@ -1,7 +1,7 @@
 """Rollout throughput on this machine, as ratios measured in one run (machines are noisy).
 
-  1. aggregate env steps/s with 2 actors vs 1 actor            (goal >= 1.8x on 2 cores)
-  2. the Ray path (1 actor) vs a plain in-process loop            (goal >= 0.9x)
+  1. aggregate env steps/s with 2 actors vs 1 actor            (goal >= 1.85x on 2 cores)
+  2. the Ray path (1 actor) vs a plain in-process loop            (goal >= 0.95x)
 
 Usage: python bench/rollout_scaling.py [--memory runs/local] [--tasks 30]
 The memory must exist (mart build-memory); the same planned episodes run in every mode.
@@ -60,9 +60,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--tasks", type=int, default=30)
+    ap.add_argument("--episodes-per-call", type=int, default=RolloutSpec.model_fields["episodes_per_call"].default)
     args = ap.parse_args()
     spec = RolloutSpec(
-        memory_dir=args.memory, split="train", ray=RayConfig(num_cpus=2, actor_num_cpus=1.0, num_actors=2), shard_episodes=10_000
+        memory_dir=args.memory,
+        split="train",
+        ray=RayConfig(num_cpus=2, actor_num_cpus=1.0, num_actors=2),
+        shard_episodes=10_000,
+        episodes_per_call=args.episodes_per_call,
     )
     pool = RolloutPool(spec)
     plan = make_plan(pool.tasks, pool.memory, PlanConfig(references_per_task=4, repeats=2, max_tasks=args.tasks))
@@ -70,14 +75,14 @@ def main() -> None:
     plain, plain_s = in_process(pool, plan)
     one, one_s, one_util = on_ray(spec, plan, 1)
     two, two_s, two_util = on_ray(spec, plan, 2)
-    print(f"{n} episodes per mode")
+    print(f"{n} episodes per mode, {spec.episodes_per_call} per actor call")
     print(f"in-process loop : {plain:8.0f} env steps/s  ({plain_s:.1f} s)")
     print(f"Ray, 1 actor    : {one:8.0f} env steps/s  ({one_s:.1f} s, actors busy {one_util:.0%})")
     print(f"Ray, 2 actors   : {two:8.0f} env steps/s  ({two_s:.1f} s, actors busy {two_util:.0%})")
     r_scale, r_ray = two / one, one / plain
-    print(f"2 actors / 1 actor      = {r_scale:.2f}x  (goal >= 1.8x) {'OK' if r_scale >= 1.8 else 'MISSED'}")
-    print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.9x) {'OK' if r_ray >= 0.9 else 'MISSED'}")
-    if r_scale < 1.8 or r_ray < 0.9:
+    print(f"2 actors / 1 actor      = {r_scale:.2f}x  (goal >= 1.85x) {'OK' if r_scale >= 1.85 else 'MISSED'}")
+    print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.95x) {'OK' if r_ray >= 0.95 else 'MISSED'}")
+    if r_scale < 1.85 or r_ray < 0.95:
         print(
             "where time goes: 'actors busy' is the share of wall time the actors spent inside episodes; the rest "
             "is scheduling and result transfer. On 2 cores the driver, raylet and GCS share the CPUs with the "

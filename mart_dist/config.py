@@ -200,7 +200,8 @@ class CollectConfig(AgentSettings):
     # the interactive loop rolls out the current scorer's top-k); no no-reference episodes
     references_file: Path | None = None
     shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
-    max_in_flight_per_actor: int = Field(2, ge=1, le=64)
+    max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
+    episodes_per_call: int = Field(4, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
     store_images: bool = False
 
 

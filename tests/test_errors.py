@@ -44,13 +44,14 @@ def _first_ids(memory, n):
 def test_a_bug_in_an_episode_stops_the_job_and_keeps_what_was_done(small_memory, tmp_path, ray_local):
     plan_ids = _first_ids(small_memory, 6)
     out = tmp_path / "collect"
-    cfg = _cfg(small_memory, out, fault_injection={"bug_once": [plan_ids[3]]}, max_in_flight_per_actor=1)
+    one_at_a_time = {"max_in_flight_per_actor": 1, "episodes_per_call": 4}  # batches [0..3], [4, 5]
+    cfg = _cfg(small_memory, out, fault_injection={"bug_once": [plan_ids[5]]}, **one_at_a_time)
     with pytest.raises(RuntimeError, match="injected bug") as e:
         collect_preferences(cfg)
     assert "envs/faults.py" in str(e.value)  # the worker's own traceback comes with it
     kept = existing_episodes(out / "episodes")
-    assert 3 <= len(kept) < len(plan_ids) and plan_ids[3] not in {r.episode_id for r in kept}  # never recorded as data
-    s = collect_preferences(_cfg(small_memory, out, max_in_flight_per_actor=1))  # the rerun finishes the plan
+    assert {r.episode_id for r in kept} == set(plan_ids[:4])  # the batches done are kept; the bug is never data
+    s = collect_preferences(_cfg(small_memory, out, **one_at_a_time))  # the rerun finishes the plan
     assert s.skipped == len(kept) and s.infra_error_rate == 0.0
 
 

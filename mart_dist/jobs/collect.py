@@ -70,6 +70,7 @@ def rollout_spec(cfg: CollectConfig) -> RolloutSpec:
         store_images=cfg.store_images,
         shard_episodes=cfg.shard_episodes,
         max_in_flight_per_actor=cfg.max_in_flight_per_actor,
+        episodes_per_call=cfg.episodes_per_call,
     )
 
 

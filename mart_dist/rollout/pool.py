@@ -174,7 +174,12 @@ class RolloutPool:
         path.write_text(json.dumps(ident, indent=2))
 
     def _run(self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, desc: str) -> tuple[int, int, int, float]:
-        """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the actors were up)."""
+        """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the actors were up).
+
+        Each actor call runs a batch of up to ``episodes_per_call`` episodes (fewer driver
+        wake-ups and transfers), at most ``max_in_flight_per_actor`` batches per actor. A dead
+        actor costs every episode of its in-flight batches one death; they are rescheduled until
+        ``faults.max_actor_deaths``."""
         spec = self.spec
         init_ray(spec.ray)
         used = {e.task_id for e in todo}
@@ -190,68 +195,80 @@ class RolloutPool:
 
         actors = {i: (spawn(i), 0) for i in range(actor_count(spec.ray, len(todo)))}
         ray.get([a.ready.remote() for a, _ in actors.values()])
-        inflight: dict = {}  # ObjectRef -> (actor index, generation, episode)
+        inflight: dict = {}  # ObjectRef -> (actor index, generation, batch of episodes)
         queue: deque[PlannedEpisode] = deque(todo)
         deaths: Counter = Counter()
         writer = ShardWriter(out / "episodes", spec.shard_episodes)
-        replacements = ran = steps = successes = infra = valid = 0
-        bar = tqdm(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05)
-        t0 = time.monotonic()
+        progress = _Progress(tqdm(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05))
+        replacements = 0
         try:
             while queue or inflight:
                 for i, (actor, gen) in actors.items():
                     while queue and sum(1 for v in inflight.values() if v[0] == i) < spec.max_in_flight_per_actor:
-                        ep = queue.popleft()
-                        inflight[actor.run.remote(ep, deaths[ep.episode_id])] = (i, gen, ep)
+                        batch = [queue.popleft() for _ in range(min(spec.episodes_per_call, len(queue)))]
+                        inflight[actor.run_batch.remote(batch, [deaths[e.episode_id] for e in batch])] = (i, gen, batch)
                 ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
                 for ref in ready:
-                    i, gen, ep = inflight.pop(ref)
+                    i, gen, batch = inflight.pop(ref)
                     try:
-                        record = ray.get(ref)
+                        records = ray.get(ref)
                     except RayActorError as e:
-                        deaths[ep.episode_id] += 1
                         if actors[i][1] == gen:  # first news of this death: replace the actor once
                             ray.kill(actors[i][0], no_restart=True)
                             actors[i] = (spawn(i), gen + 1)
                             replacements += 1
-                        if deaths[ep.episode_id] < spec.faults.max_actor_deaths:
-                            queue.appendleft(ep)
-                            continue
-                        record = EpisodeRecord.no_outcome(
-                            ep.episode_id,
-                            ep.task_id,
-                            ep.reference_id,
-                            ep.repeat,
-                            ep.seed,
-                            n_sub[ep.task_id],
-                            f"actor died {deaths[ep.episode_id]} times: {type(e).__name__}",
-                            0,
-                            spec.agent.policy,
-                            self.env,
-                            "driver",
-                        )
+                        records = []
+                        for ep in reversed(batch):  # back to the front of the queue, in plan order
+                            deaths[ep.episode_id] += 1
+                            if deaths[ep.episode_id] < spec.faults.max_actor_deaths:
+                                queue.appendleft(ep)
+                            else:
+                                records.append(self._died(ep, n_sub[ep.task_id], deaths[ep.episode_id], e))
                     except RayTaskError as e:
                         if isinstance(e.cause, SimulatorUnavailable):  # a setup problem: say what to do, no traceback
                             raise type(e.cause)(f"{self.env}: {e.cause} (episodes so far are kept in {out})") from None
                         raise  # a bug in the worker or the agent: stop, with the worker's traceback
-                    writer.add(record)
-                    ran += 1
-                    steps += record.steps
-                    if record.valid:
-                        valid += 1
-                        successes += record.success
-                    else:
-                        infra += 1
-                    bar.update(1)
-                    bar.set_postfix(
-                        sr=f"{successes / max(valid, 1):.2f}",
-                        infra=infra,
-                        eps=f"{ran / (time.monotonic() - t0):.1f}/s",
-                        refresh=False,
-                    )
+                    for record in records:
+                        writer.add(record)
+                        progress.add(record)
         finally:
             writer.flush()  # whatever completed is kept, also on Ctrl-C or a bug
-            bar.close()
+            progress.bar.close()
             for actor, _ in actors.values():
                 ray.kill(actor, no_restart=True)
-        return ran, replacements, steps, time.monotonic() - t0
+        return progress.ran, replacements, progress.steps, time.monotonic() - progress.t0
+
+    def _died(self, ep: PlannedEpisode, n_subtasks: int, deaths: int, e: Exception) -> EpisodeRecord:
+        return EpisodeRecord.no_outcome(
+            ep.episode_id,
+            ep.task_id,
+            ep.reference_id,
+            ep.repeat,
+            ep.seed,
+            n_subtasks,
+            f"actor died {deaths} times: {type(e).__name__}",
+            0,
+            self.spec.agent.policy,
+            self.env,
+            "driver",
+        )
+
+
+class _Progress:
+    """The run's counters and its progress bar (SR so far, infra errors, episodes/s)."""
+
+    def __init__(self, bar):
+        self.bar, self.t0 = bar, time.monotonic()
+        self.ran = self.steps = self.successes = self.valid = self.infra = 0
+
+    def add(self, record: EpisodeRecord) -> None:
+        self.ran += 1
+        self.steps += record.steps
+        if record.valid:
+            self.valid += 1
+            self.successes += record.success
+        else:
+            self.infra += 1
+        self.bar.update(1)
+        rate = f"{self.ran / (time.monotonic() - self.t0):.1f}/s"
+        self.bar.set_postfix(sr=f"{self.successes / max(self.valid, 1):.2f}", infra=self.infra, eps=rate, refresh=False)

@@ -116,6 +116,10 @@ class RolloutWorker:
             self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.agent.reference_images)
         return self._abstractions[key]
 
+    def run_batch(self, episodes: list[PlannedEpisode], actor_deaths: list[int]) -> list[EpisodeRecord]:
+        """Several episodes in one call (one driver round trip for the batch)."""
+        return [self.run(ep, d) for ep, d in zip(episodes, actor_deaths)]
+
     def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> EpisodeRecord:
         task = self.tasks[ep.task_id]
         start, errors, usage = time.monotonic(), [], _UsageMeter(self.agent.client)
