@@ -33,6 +33,7 @@ from .config import (
     TrainRetrieverConfig,
     load_config,
 )
+from .console import quiet, say
 from .errors import InputError, JobFailed
 from .tracking import run_context
 
@@ -41,10 +42,10 @@ def _build_memory(cfg: BuildMemoryConfig) -> None:
     from .jobs.build_memory import build_memory, format_summary
 
     summaries = build_memory(cfg)
-    print(f"\nexpert memory written to {cfg.output_dir}")
-    print(format_summary(summaries))
+    say(f"\nexpert memory written to {cfg.output_dir}")
+    say(format_summary(summaries))
     test = next(s for s in summaries if s.split == "test")
-    print(f"abstraction on the test memory: {test.mean_steps:.2f} steps -> {test.mean_milestones:.2f} milestones")
+    say(f"abstraction on the test memory: {test.mean_steps:.2f} steps -> {test.mean_milestones:.2f} milestones")
 
 
 def _reference_effect(cfg: ReferenceEffectConfig) -> None:
@@ -52,17 +53,17 @@ def _reference_effect(cfg: ReferenceEffectConfig) -> None:
 
     results = run_reference_effect(cfg)
     plot = save_results(results, output_dir(cfg))
-    print(f"\nreference-following explorer on the {cfg.split} split, {cfg.repeats} repeats per task")
-    print(format_results(results))
-    print(f"plot and figures: {plot.parent}")
+    say(f"\nreference-following explorer on the {cfg.split} split, {cfg.repeats} repeats per task")
+    say(format_results(results))
+    say(f"plot and figures: {plot.parent}")
 
 
 def _collect_preferences(cfg: CollectConfig) -> None:
     from .jobs.collect import collect_preferences, format_summary
 
     summary = collect_preferences(cfg)
-    print(f"\npreference collection in {cfg.output_dir}")
-    print(format_summary(summary))
+    say(f"\npreference collection in {cfg.output_dir}")
+    say(format_summary(summary))
 
 
 def _pretrain_retriever(cfg: PretrainConfig) -> None:
@@ -70,22 +71,22 @@ def _pretrain_retriever(cfg: PretrainConfig) -> None:
     from .jobs.train import format_summary
 
     summary = pretrain_retriever(cfg)
-    print(f"\nscorer pretrained on generated scenes; fine-tune from it with model.init_from: {pretrained_scorer(cfg.output_dir)}")
-    print(format_summary(summary))
+    say(f"\nscorer pretrained on generated scenes; fine-tune from it with model.init_from: {pretrained_scorer(cfg.output_dir)}")
+    say(format_summary(summary))
 
 
 def _train_retriever(cfg: TrainRetrieverConfig) -> None:
     from .jobs.train import format_summary, train_retriever
 
     summary = train_retriever(cfg)
-    print(f"\nretriever trained; scorer saved in {cfg.output_dir / 'scorer'}")
-    print(format_summary(summary))
+    say(f"\nretriever trained; scorer saved in {cfg.output_dir / 'scorer'}")
+    say(format_summary(summary))
 
 
 def _sweep_retriever(cfg: SweepConfig) -> None:
     from .jobs.sweep import format_table, run_sweep
 
-    print(format_table(run_sweep(cfg)))
+    say(format_table(run_sweep(cfg)))
 
 
 def _evaluate(cfg: EvaluateConfig) -> None:
@@ -97,19 +98,19 @@ def _evaluate(cfg: EvaluateConfig) -> None:
 
 def _print_evaluation(out: Path) -> None:
     out = Path(out)
-    print(f"\nresults on unseen tasks ({out / 'results.json'}):")
-    print((out / "results.md").read_text())
-    print(f"plots: {out / 'sr_by_method.png'}, {out / 'figure2.png'}")
+    say(f"\nresults on unseen tasks ({out / 'results.json'}):")
+    say((out / "results.md").read_text())
+    say(f"plots: {out / 'sr_by_method.png'}, {out / 'figure2.png'}")
 
 
-def _pipeline(cfg, fresh: bool = False) -> None:
+def _pipeline(cfg) -> None:
     from .jobs.pipeline import run_pipeline
 
-    summary = run_pipeline(cfg, fresh=fresh)
-    print("\nstage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in summary["timings"].items()))
+    summary = run_pipeline(cfg, log=say)
+    say("\nstage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in summary["timings"].items()))
     _print_evaluation(summary["evaluation_dir"])
     root = Path(cfg.output_dir)
-    print(f"MLflow: one pipeline run, a nested run per stage, in {root / 'mlflow.db'}; open the UI with: mart ui --root {root}")
+    say(f"MLflow: one pipeline run, a nested run per stage, in {root / 'mlflow.db'}; open the UI with: mart ui --root {root}")
 
 
 def ui(root: Path, port: int, host: str = "127.0.0.1") -> int:
@@ -156,7 +157,7 @@ def _dry_run(cfg: CollectConfig | EvaluateConfig) -> None:
     from .jobs.collect import dry_run as collection_dry_run
     from .jobs.evaluate import dry_run as evaluation_dry_run
 
-    print((evaluation_dry_run if isinstance(cfg, EvaluateConfig) else collection_dry_run)(cfg))
+    say((evaluation_dry_run if isinstance(cfg, EvaluateConfig) else collection_dry_run)(cfg))
 
 
 @dataclass(frozen=True)
@@ -228,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--config", type=Path, help="the pipeline's YAML config (default configs/pipeline.yaml)")
     which.add_argument("--preset", help="configs/pipeline_<preset>.yaml, e.g. smoke")
     p.add_argument("--fresh", action="store_true", help="delete the output folder (one this pipeline made) and start over")
+    p.add_argument("--verbose", action="store_true", help="show Ray's and Ray Train's logs here, not only in <output_dir>/logs/")
     p.add_argument("overrides", **overrides)
     p = sub.add_parser("ui", help="the MLflow UI of a run folder, on the runs", description=plain(ui.__doc__))
     p.add_argument(
@@ -258,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         print(document(configs) if args.job == "all" else reference(args.job, configs[args.job], markdown=args.markdown))
         return 0
     if args.command == "pipeline":
-        cls, run = PipelineConfig, lambda c: _pipeline(c, args.fresh)
+        cls, run = PipelineConfig, _pipeline
         path = args.config or Path(f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
     else:
         job = JOBS[args.command]
@@ -267,7 +269,15 @@ def main(argv: list[str] | None = None) -> int:
     # its message; anything else is a bug and leaves with its traceback (exit 1)
     try:
         cfg = load_config(path, cls, args.overrides)
-        with run_context(tags={"mart.overrides": " ".join(args.overrides)} if args.overrides else {}):
+        if getattr(args, "fresh", False):
+            from .jobs.pipeline import remove_output
+
+            remove_output(cfg.output_dir)  # before the log file opens there
+        log_file = Path(getattr(cfg, "output_dir", None) or cfg.memory_dir) / "logs" / f"{args.command}.log"
+        tags = {"mart.overrides": " ".join(args.overrides)} if args.overrides else {}
+        with run_context(tags=tags), quiet(log_file, args.verbose):
+            if not args.verbose:
+                say(f"logs: {log_file} (--verbose shows them here)")
             run(cfg)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -33,6 +33,9 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     first = _run(["pipeline", "--config", str(path)], repo)
     assert first.returncode == 0, first.stderr[-3000:]
     assert first.stdout.count("| SR ↑ |") == 2 and "mart ui --root" in first.stdout and "stage times:" in first.stdout
+    # quiet by default: Ray Train's per-report lines are in the run's log, not on the console
+    assert "Reporting training result" not in first.stdout + first.stderr
+    assert "Reporting training result" in (tmp_path / "run" / "logs" / "pipeline.log").read_text()
     results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
     assert set(results) == {"with_own", "novel_task", "differences"}
     for protocol in ("with_own", "novel_task"):

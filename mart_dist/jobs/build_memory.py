@@ -15,11 +15,11 @@ from pathlib import Path
 
 import ray
 from ray.util import ActorPool
-from tqdm import tqdm
 
 from .. import schemas
 from ..abstraction import MilestoneAbstractor, compression
 from ..config import BenchmarkConfig, BuildMemoryConfig
+from ..console import progress
 from ..envs import make_env
 from ..envs.babyai.benchmark import generate_benchmark, instruction_overlap
 from ..envs.capabilities import expert_planner
@@ -141,7 +141,7 @@ def _collect(
     pool = ActorPool(workers)
     results: dict[str, Trajectory] = {}
     errors: dict[str, str] = {}
-    bar = tqdm(total=len(tasks), desc=f"expert memory ({split})", unit="task")
+    bar = progress(total=len(tasks), desc=f"expert memory ({split})", unit="task")
     try:
         for task_id, traj, err in pool.map_unordered(lambda w, t: w.collect.remote(t), tasks):
             if traj is None:

@@ -31,10 +31,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import schemas
 from ..config import EvaluateConfig
+from ..console import progress
 from ..methods import COMPARED, METHODS, PROPOSED
 from ..metrics import paired_difference, per_task, summarise
 from ..preferences import sr_table
@@ -174,7 +174,7 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
     retrievers = build_retrievers(cfg, needed, probe_sr, probe_steps)
     rankings: dict = {p: {m: {} for m in needed} for p in cfg.protocols}
     queries = [(t, r) for t in tasks for r in range(cfg.repeats)]
-    for task, repeat in tqdm(queries, desc="retrieval", unit="query"):
+    for task, repeat in progress(queries, desc="retrieval", unit="query"):
         start = starts.get((task.task_id, repeat))  # None: PA's episode was an infra error, no o_1
         query = Query(task, *start) if start else None
         for protocol in cfg.protocols:

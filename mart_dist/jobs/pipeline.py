@@ -185,7 +185,7 @@ def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, 
 def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print) -> dict:
     out = cfg.output_dir
     if fresh:
-        _remove(out)
+        remove_output(out)
     if cfg.storage_uri and not (out / MARKER).exists() and storage.exists(cfg.storage_uri, MARKER):
         log(f"restoring {out} from {cfg.storage_uri}")
         storage.download(cfg.storage_uri, out)
@@ -252,7 +252,8 @@ def _log_parent(parent, stages: dict[str, BaseModel], timings: dict[str, float])
     client.set_terminated(parent.run_id)
 
 
-def _remove(out: Path) -> None:
+def remove_output(out: Path) -> None:
+    """``--fresh``: delete ``out``, only a folder this pipeline made (or an empty one)."""
     if not out.exists():
         return
     if not (out / MARKER).exists() and any(out.iterdir()):

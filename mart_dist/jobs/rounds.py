@@ -47,8 +47,7 @@ def run_round(cfg: RoundConfig) -> dict:
 def top_k_references(cfg: RoundConfig) -> dict[str, list[str]]:
     """Per train task, the scorer's k best-ranked trajectories of the whole train memory that no
     earlier collection rolled out for that task."""
-    from tqdm import tqdm
-
+    from ..console import progress
     from ..retrieval.data import start_observations
     from ..retrieval.retrievers import MartRetriever, Query
 
@@ -63,7 +62,7 @@ def top_k_references(cfg: RoundConfig) -> dict[str, list[str]]:
     starts = start_observations(Path(cfg.train.collect_dir))
     mart = MartRetriever(cfg.scorer_dir)
     out = {}
-    for task in tqdm([t for t in tasks if t.task_id in starts], desc="round: retrieval over the train memory", unit="task"):
+    for task in progress([t for t in tasks if t.task_id in starts], desc="round: retrieval over the train memory", unit="task"):
         ranking = mart.rank(Query(task, *starts[task.task_id]), memory)
         out[task.task_id] = [i for i, _ in ranking if i not in done.get(task.task_id, set())][: cfg.top_k]
     return out

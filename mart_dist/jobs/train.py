@@ -13,20 +13,24 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 from ..config import TrainRetrieverConfig
+from ..console import progress
 from ..errors import InputError, JobFailed
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..retrieval.scorer import init_base
 from ..tracking import create_run, metric_batch
-from ..train.loop import NonFiniteLoss, evaluate, read_history
+from ..train.loop import HISTORY_FILE, NonFiniteLoss, evaluate, read_history
 
 RUN_ID_FILE = "mlflow_run_id.txt"
 DEPLOYMENT_KEYS = tuple(
     f"val_{p}_top1_{k}" for p in ("with_own", "novel_task") for k in ("same_scene", "saw_target", "probed_sr")
 )
+BAR_KEYS = ("train_loss", "val_decisive_acc", "val_novel_task_top1_same_scene")
 HISTORY_KEYS = (
     "train_loss",
     "val_bt_loss",
@@ -123,7 +127,8 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
     )
     try:
-        result = trainer.fit()
+        with _epoch_bar(Path(_checkpoint_storage(cfg)) / "train", cfg.optim.epochs):
+            result = trainer.fit()
     except TrainingFailedError as e:
         cause = worker_cause(e)
         if isinstance(cause, NonFiniteLoss):  # the training diverged: say so, with what was kept
@@ -157,6 +162,35 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         client.set_terminated(run["run_id"])
     summary["history"] = history
     return summary
+
+
+@contextmanager
+def _epoch_bar(storage: Path, epochs: int):
+    """A progress bar over epochs, fed by the history in each new checkpoint (a local storage path;
+    with s3:// or gs:// storage there is no bar)."""
+    if "://" in str(storage):
+        yield
+        return
+    bar = progress(total=epochs, desc="training", unit="epoch")
+    stop = threading.Event()
+
+    def poll():
+        seen = ""
+        while not stop.wait(2.0):
+            found = sorted(storage.glob("checkpoint_*/" + HISTORY_FILE), key=lambda p: p.stat().st_mtime)
+            if found and str(found[-1]) != seen:
+                seen, last = str(found[-1]), (read_history(found[-1].parent) or [{}])[-1]
+                bar.n = int(last.get("epoch", bar.n))
+                bar.set_postfix({k.removeprefix("val_"): f"{last[k]:.3f}" for k in BAR_KEYS if k in last}, refresh=True)
+
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        bar.close()
 
 
 def _checkpoint_storage(cfg: TrainRetrieverConfig) -> str:

@@ -24,9 +24,8 @@ from pathlib import Path
 
 import ray
 from ray.exceptions import RayActorError, RayTaskError
-from tqdm import tqdm
 
-from .. import schemas
+from .. import console, schemas
 from ..envs.capabilities import capabilities
 from ..errors import InputError, SimulatorUnavailable
 from ..ray_runtime import actor_count, actor_options, init_ray
@@ -199,7 +198,7 @@ class RolloutPool:
         queue: deque[PlannedEpisode] = deque(todo)
         deaths: Counter = Counter()
         writer = ShardWriter(out / "episodes", spec.shard_episodes)
-        progress = _Progress(tqdm(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05))
+        progress = _Progress(console.progress(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05))
         replacements = 0
         try:
             while queue or inflight:
