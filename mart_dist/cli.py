@@ -190,6 +190,9 @@ def summary(doc: str | None) -> str:
     return first.split(". ")[0].rstrip(".")
 
 
+VERBOSE = "show Ray's, Ray Train's and the libraries' logs here too (they always go to <output_dir>/logs/)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .jobs.pipeline import PipelineConfig
@@ -215,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
             "--config", required=True, type=Path, help=f"the job's YAML config (configs/{name.replace('-', '_')}.yaml)"
         )
         p.add_argument("overrides", **overrides)
+        p.add_argument("--verbose", action="store_true", help=VERBOSE)
         if job.dry_run:
             p.add_argument(
                 "--dry-run", action="store_true", help="print the MLLM requests, images and tokens it would need; send nothing"
@@ -229,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--config", type=Path, help="the pipeline's YAML config (default configs/pipeline.yaml)")
     which.add_argument("--preset", help="configs/pipeline_<preset>.yaml, e.g. smoke")
     p.add_argument("--fresh", action="store_true", help="delete the output folder (one this pipeline made) and start over")
-    p.add_argument("--verbose", action="store_true", help="show Ray's and Ray Train's logs here, not only in <output_dir>/logs/")
+    p.add_argument("--verbose", action="store_true", help=VERBOSE)
     p.add_argument("overrides", **overrides)
     p = sub.add_parser("ui", help="the MLflow UI of a run folder, on the runs", description=plain(ui.__doc__))
     p.add_argument(

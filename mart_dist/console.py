@@ -43,8 +43,7 @@ def quiet(log_file: Path | None, verbose: bool = False) -> Iterator[Path | None]
     if verbose or log_file is None:
         yield None
         return
-    log_file.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_file, "a", buffering=1) as f:
+    with _LazyFile(log_file) as f:
         saved = sys.stdout, sys.stderr
         handlers = _stream_handlers(saved)
         _TERMINAL.append(saved)
@@ -58,6 +57,40 @@ def quiet(log_file: Path | None, verbose: bool = False) -> Iterator[Path | None]
             for h in handlers:
                 h.setStream(saved[1])
             _TERMINAL.pop()
+
+
+class _LazyFile:
+    """A log file opened (with its folder) on the first write: a job that stops at its input
+    checks leaves no folder behind."""
+
+    def __init__(self, path: Path):
+        self.path, self._f = path, None
+
+    def _open(self):
+        if self._f is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "a", buffering=1)  # noqa: SIM115 - closed by __exit__
+        return self._f
+
+    def write(self, text: str) -> int:
+        return self._open().write(text) if text else 0
+
+    def flush(self) -> None:
+        if self._f is not None:
+            self._f.flush()
+
+    def fileno(self) -> int:
+        return self._open().fileno()
+
+    def isatty(self) -> bool:
+        return False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._f is not None:
+            self._f.close()
 
 
 def _stream_handlers(streams) -> list[logging.StreamHandler]:
