@@ -205,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     overrides = {
         "nargs": "*",
         "metavar": "key=value",
-        "help": "override a config field (dotted path, YAML value): plan.repeats=2",
+        "help": "override a config field (dotted path, YAML value), e.g. plan.repeats=2",
     }
     for name, job in JOBS.items():
         p = sub.add_parser(
@@ -234,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--preset", help="configs/pipeline_<preset>.yaml, e.g. smoke")
     p.add_argument("--fresh", action="store_true", help="delete the output folder (one this pipeline made) and start over")
     p.add_argument("--verbose", action="store_true", help=VERBOSE)
-    p.add_argument("overrides", **overrides)
+    p.add_argument("overrides", **{**overrides, "help": "override a field of the pipeline's config, e.g. collect.plan.repeats=2"})
     p = sub.add_parser("ui", help="the MLflow UI of a run folder, on the runs", description=plain(ui.__doc__))
     p.add_argument(
         "--root", type=Path, default=Path("runs/pipeline"), help="the run folder holding mlflow.db (default runs/pipeline)"

@@ -33,10 +33,10 @@ _Strict = Strict
 class RayConfig(_Strict):
     """Where Ray runs. ``address: null`` starts a local Ray with ``num_cpus`` unless RAY_ADDRESS is set."""
 
-    address: str | None = None
-    num_cpus: int = Field(2, ge=1)
-    num_actors: int = Field(2, ge=1, le=10_000)
-    actor_num_cpus: float = Field(0.5, gt=0)
+    address: str | None = None  # a cluster's address (ray://... or auto); null: RAY_ADDRESS, else a local Ray
+    num_cpus: int = Field(2, ge=1)  # CPUs of the local Ray (ignored on a cluster)
+    num_actors: int = Field(2, ge=1, le=10_000)  # simulator-holding actors (rollouts, planners)
+    actor_num_cpus: float = Field(0.5, gt=0)  # CPUs Ray reserves per actor
     actor_num_gpus: float = Field(0.0, ge=0)  # e.g. 0.25 for AI2-THOR CloudRendering actors
 
 
@@ -55,6 +55,8 @@ class ExplorerConfig(_Strict):
 
 
 class EpisodeConfig(_Strict):
+    """How long an episode may run."""
+
     horizon_per_subtask: int = Field(40, ge=1, le=10_000)  # the step limit H of one sub-task
 
 
@@ -171,25 +173,27 @@ class PlanConfig(_Strict):
 class FaultConfig(_Strict):
     """How simulator failures are contained; none of them is ever an agent's task failure."""
 
-    step_timeout_s: float = Field(30.0, gt=0)
-    episode_timeout_s: float = Field(600.0, gt=0)
+    step_timeout_s: float = Field(30.0, gt=0)  # one simulator call (a backend's start has its own timeout)
+    episode_timeout_s: float = Field(600.0, gt=0)  # one whole episode
     max_attempts: int = Field(3, ge=1, le=100)  # per episode, the simulator restarted in between
     max_actor_deaths: int = Field(3, ge=1, le=100)  # per episode, before it is an infra_error
 
 
 class MlflowConfig(_Strict):
-    enabled: bool = True
+    """Tracking: one MLflow run per job (nested under the pipeline's run in a pipeline)."""
+
+    enabled: bool = True  # false: no runs (curves and tables are still written to the output folders)
     tracking_uri: str | None = None  # default: sqlite:///<output_dir>/../mlflow.db
-    experiment: str = "mart-dist"
-    run_name: str | None = None
+    experiment: str = "mart-dist"  # the experiment the runs go to
+    run_name: str | None = None  # default: <job>-<folder name>
 
 
 class CollectConfig(AgentSettings):
     """Job ``collect-preferences``: K-reference rollouts -> episodes, SR table, preference pairs."""
 
-    memory_dir: Path
-    output_dir: Path
-    split: Literal["train", "test"] = "train"
+    memory_dir: Path  # build-memory's output_dir
+    output_dir: Path  # episodes/, sr.parquet, pairs.parquet, plan.json, logs/
+    split: Literal["train", "test"] = "train"  # the memory split whose tasks are rolled out
     plan: PlanConfig = PlanConfig()
     episode: EpisodeConfig = EpisodeConfig()
     ray: RayConfig = RayConfig()
@@ -367,14 +371,14 @@ class EvaluateConfig(AgentSettings):
     (task, reference) pairs: it gives the Oracle, figure 2's data and o_1 of every task.
     """
 
-    memory_dir: Path
+    memory_dir: Path  # build-memory's output_dir
     scorer_dir: Path  # a trained scorer (train-retriever's output_dir/scorer)
-    output_dir: Path
-    split: Literal["train", "test"] = "test"
-    methods: list[str] = Field(default_factory=lambda: list(METHODS), min_length=1)
-    repeats: int = Field(5, ge=1, le=1000)
-    seed: int = 0
-    max_tasks: int | None = Field(None, ge=1)
+    output_dir: Path  # probe/, retrievals.parquet, rollouts/, results.*, plots
+    split: Literal["train", "test"] = "test"  # the unseen tasks and their memory
+    methods: list[str] = Field(default_factory=lambda: list(METHODS), min_length=1)  # see mart_dist/methods.py
+    repeats: int = Field(5, ge=1, le=1000)  # R: episodes per task and method, each from its own start
+    seed: int = 0  # the evaluation's start seeds
+    max_tasks: int | None = Field(None, ge=1)  # a quick subset
     top_k: int = Field(8, ge=1)  # SL and Sim+FTM: candidates kept by similarity
     rap: RapConfig = RapConfig()
     protocols: list[Literal["with_own", "novel_task"]] = Field(default_factory=lambda: list(PROTOCOLS), min_length=1)

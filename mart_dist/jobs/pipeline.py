@@ -69,7 +69,10 @@ OUTPUTS = {
 
 
 class PipelineConfig(_Strict):
-    """Job ``pipeline``. Stage sections take the fields of that stage's job config, minus paths."""
+    """Job ``pipeline``: every stage under one output_dir (build-memory, collect-preferences,
+    train-retriever, evaluate; optionally pretrain-retriever and rounds of the interactive loop),
+    each skipped when it already ran with the same config and inputs. Stage sections take the
+    fields of that stage's job config, minus its paths."""
 
     output_dir: Path = Path("runs/pipeline")
     # mirror of output_dir on durable storage (s3://bucket/prefix, gs://..., file:///...): synced after
