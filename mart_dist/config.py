@@ -41,17 +41,17 @@ class RayConfig(_Strict):
 
 
 class PlannerConfig(_Strict):
-    max_steps: int = Field(256, ge=1, le=10_000)
+    max_steps: int = Field(256, ge=1, le=10_000)  # a planner rollout longer than this drops the task
 
 
 class ExplorerConfig(_Strict):
     """The reference-following explorer (the embedded default policy)."""
 
-    epsilon: float = Field(0.05, ge=0, le=1)
-    frontier_noise: float = Field(3.0, ge=0)
-    anchor_weight: float = Field(8.0, ge=0)
-    scan_steps: int = Field(3, ge=0, le=3)
-    follow_reference: bool = True
+    epsilon: float = Field(0.05, ge=0, le=1)  # chance of a random action per step
+    frontier_noise: float = Field(3.0, ge=0)  # random weight added to each frontier's cost (exploration spread)
+    anchor_weight: float = Field(8.0, ge=0)  # cost per cell of distance from the reference's anchors
+    scan_steps: int = Field(3, ge=0, le=3)  # turns to look around where a hint pointed
+    follow_reference: bool = True  # false: ignore the reference (the plain explorer)
 
 
 class EpisodeConfig(_Strict):
@@ -63,7 +63,7 @@ class EpisodeConfig(_Strict):
 class Ai2ThorConfig(ThorSettings):
     """The ai2thor backend: a task file and the Controller's settings (see mart_dist/envs/ai2thor/)."""
 
-    tasks_file: Path
+    tasks_file: Path  # the AI2-THOR task file (format: mart_dist/envs/ai2thor/tasks.py)
 
     def env_kwargs(self) -> dict:
         return self.model_dump(mode="json", exclude={"tasks_file"})
@@ -72,13 +72,13 @@ class Ai2ThorConfig(ThorSettings):
 class BuildMemoryConfig(_Strict):
     """Job ``build-memory``: the benchmark's task tables and the planner's expert memory per split."""
 
-    output_dir: Path
-    env: Literal["babyai", "ai2thor"] = "babyai"
+    output_dir: Path  # tasks/, memory/, manifest.json
+    env: Literal["babyai", "ai2thor"] = "babyai"  # the simulator backend
     benchmark: BenchmarkConfig = BenchmarkConfig()  # babyai: the generated benchmark
     ai2thor: Ai2ThorConfig | None = None  # ai2thor: the task file and controller settings
-    planner: PlannerConfig = PlannerConfig()
+    planner: PlannerConfig = PlannerConfig()  # the expert planner's limits
     ray: RayConfig = RayConfig()
-    store_images: bool = True
+    store_images: bool = True  # keep every observation's PNG in the memory (the MLLM and the scorer read them)
 
     @model_validator(mode="after")
     def _backend_settings(self):
@@ -91,20 +91,20 @@ class MllmConfig(_Strict):
     """The agent's MLLM: an OpenAI-compatible chat endpoint (``backend: api``: api.openai.com, or a
     vLLM server's /v1), or a LLaVA-family checkpoint run in the actor (``backend: local``)."""
 
-    backend: Literal["api", "local"] = "api"
+    backend: Literal["api", "local"] = "api"  # api: an OpenAI-compatible endpoint; local: an HF model in the actor
     model_path: Path | None = None  # backend local: an HF model directory (weights, processor with a chat template)
     device: str | None = None  # backend local: default cuda when Ray gave the actor a GPU, else cpu
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"  # auto: bfloat16 on GPU, float32 on CPU
-    base_url: str = "https://api.openai.com/v1"
-    model: str = "gpt-4o-2024-05-13"
+    base_url: str = "https://api.openai.com/v1"  # the endpoint (a vLLM server's /v1 works)
+    model: str = "gpt-4o-2024-05-13"  # the model name the endpoint serves
     api_key_env: str | None = "OPENAI_API_KEY"  # the variable holding the key; null for a keyless vLLM server
-    timeout_s: float = Field(60.0, gt=0)
-    max_retries: int = Field(5, ge=0, le=100)
-    backoff_base_s: float = Field(1.0, ge=0)
-    backoff_max_s: float = Field(30.0, ge=0)
+    timeout_s: float = Field(60.0, gt=0)  # per request
+    max_retries: int = Field(5, ge=0, le=100)  # retries of 429, 5xx, timeouts and connection errors
+    backoff_base_s: float = Field(1.0, ge=0)  # first backoff; doubles per retry, with full jitter
+    backoff_max_s: float = Field(30.0, ge=0)  # longest backoff
     max_requests: int | None = Field(None, ge=1)  # per client (per actor): stops runaway spending
-    temperature: float = Field(0.0, ge=0, le=2)
-    max_tokens: int = Field(512, ge=1)
+    temperature: float = Field(0.0, ge=0, le=2)  # 0: greedy
+    max_tokens: int = Field(512, ge=1)  # most tokens in one answer
     tokens_per_image: int = Field(255, ge=0)  # for the dry-run estimate (GPT-4o: 85 + 170 per 512-px tile)
     # most images in one request (a vLLM server's --limit-mm-per-prompt): beyond it, references and
     # trajectories to abstract send an evenly spaced subset of their images
@@ -148,13 +148,13 @@ class AgentSettings(_Strict):
 class ReferenceEffectConfig(_Strict):
     """Job ``reference-effect``: explorer SR/steps with no, a same-scene and a misleading reference."""
 
-    memory_dir: Path
+    memory_dir: Path  # build-memory's output_dir
     output_dir: Path | None = None  # default: <memory_dir>/reference_effect/<split>
-    split: Literal["train", "test"] = "test"
-    repeats: int = Field(5, ge=1, le=1000)
-    seed: int = 0
-    max_tasks: int | None = Field(None, ge=1)
-    episode: EpisodeConfig = EpisodeConfig()
+    split: Literal["train", "test"] = "test"  # whose tasks and memory
+    repeats: int = Field(5, ge=1, le=1000)  # episodes per task and condition
+    seed: int = 0  # the start seeds
+    max_tasks: int | None = Field(None, ge=1)  # a quick subset
+    episode: EpisodeConfig = EpisodeConfig()  # how long an episode may run
     explorer: ExplorerConfig = ExplorerConfig()
     ray: RayConfig = RayConfig()
 
@@ -164,10 +164,11 @@ class PlanConfig(_Strict):
 
     references_per_task: int = Field(8, ge=2, le=256)  # K
     repeats: int = Field(4, ge=1, le=1000)  # R
+    # how the K references are chosen (mart_dist/rollout/plan.py)
     strategy: Literal["uniform", "stratified", "stratified_similar", "retrieval", "coverage"] = "stratified"
     same_scene_fraction: float = Field(0.5, ge=0, le=1)  # stratified: share of same-scene references
-    seed: int = 0
-    max_tasks: int | None = Field(None, ge=1)
+    seed: int = 0  # reference choice and start seeds
+    max_tasks: int | None = Field(None, ge=1)  # a quick subset
 
 
 class FaultConfig(_Strict):
@@ -195,7 +196,7 @@ class CollectConfig(AgentSettings):
     output_dir: Path  # episodes/, sr.parquet, pairs.parquet, plan.json, logs/
     split: Literal["train", "test"] = "train"  # the memory split whose tasks are rolled out
     plan: PlanConfig = PlanConfig()
-    episode: EpisodeConfig = EpisodeConfig()
+    episode: EpisodeConfig = EpisodeConfig()  # how long an episode may run
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()
     fault_injection: FaultInjection | None = None
@@ -206,30 +207,30 @@ class CollectConfig(AgentSettings):
     shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
     max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
     episodes_per_call: int = Field(4, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
-    store_images: bool = False
+    store_images: bool = False  # keep every observation's PNG in the episode rows (o_1's is always kept)
 
 
 class LocalModelConfig(_Strict):
     """A tiny LLaVA built from configs in code (random init)."""
 
-    hidden: int = Field(64, ge=8)
-    intermediate: int = Field(128, ge=8)
-    layers: int = Field(2, ge=1)
-    heads: int = Field(4, ge=1)
-    max_positions: int = Field(2048, ge=64)
-    vision_hidden: int = Field(32, ge=8)
-    vision_layers: int = Field(1, ge=1)
-    vision_heads: int = Field(2, ge=1)
-    image_size: int = Field(32, ge=8)
-    patch_size: int = Field(8, ge=2)
-    seed: int = 0
+    hidden: int = Field(64, ge=8)  # language model width
+    intermediate: int = Field(128, ge=8)  # MLP width
+    layers: int = Field(2, ge=1)  # language model layers
+    heads: int = Field(4, ge=1)  # attention heads
+    max_positions: int = Field(2048, ge=64)  # longest sequence
+    vision_hidden: int = Field(32, ge=8)  # vision tower width
+    vision_layers: int = Field(1, ge=1)  # vision tower layers
+    vision_heads: int = Field(2, ge=1)  # vision attention heads
+    image_size: int = Field(32, ge=8)  # input image side in pixels
+    patch_size: int = Field(8, ge=2)  # vision patch side in pixels
+    seed: int = 0  # weight initialisation
 
 
 class LoraSettings(_Strict):
-    enabled: bool = True
-    r: int = Field(16, ge=1)
-    alpha: int = Field(32, ge=1)
-    dropout: float = Field(0.05, ge=0, lt=1)
+    enabled: bool = True  # false: full fine-tuning
+    r: int = Field(16, ge=1)  # LoRA rank
+    alpha: int = Field(32, ge=1)  # LoRA scaling numerator
+    dropout: float = Field(0.05, ge=0, lt=1)  # LoRA dropout
     # Only the language model's attention projections (a bare 'q_proj' would also hit CLIP).
     target_modules: str = r"language_model\..*\.(q_proj|k_proj|v_proj|o_proj)"
 
@@ -237,12 +238,12 @@ class LoraSettings(_Strict):
 class ScorerModelConfig(_Strict):
     """The retriever backbone. ``model_name_or_path: null`` builds the local tiny model."""
 
-    backbone: Literal["llava", "llava_next"] = "llava"
+    backbone: Literal["llava", "llava_next"] = "llava"  # LlavaForConditionalGeneration or LlavaNextForConditionalGeneration
     model_name_or_path: str | None = None  # e.g. llava-hf/llava-v1.6-mistral-7b-hf or a local dir
     local: LocalModelConfig = LocalModelConfig()
     template: str = "compact"  # a built-in name (compact | paper) or a path to a template file
-    max_milestone_images: int = Field(2, ge=0, le=64)
-    use_images: bool = True
+    max_milestone_images: int = Field(2, ge=0, le=64)  # milestone images in one prompt (after o_1)
+    use_images: bool = True  # false: text-only prompts
     # also score a "no reference" item, trained on the no-reference episodes' SR (abstention):
     # MART+Abstain hands the agent no reference when that item outscores every candidate
     no_reference_item: bool = True
@@ -251,50 +252,51 @@ class ScorerModelConfig(_Strict):
     init_from: Path | None = None
     # a LoRA scorer of an earlier round to continue from (its adapter, score head and base model)
     warm_start: Path | None = None
-    max_length: int = Field(1024, ge=16)
-    lora: LoraSettings = LoraSettings()
-    train_projector: bool = False
-    dtype: Literal["float32", "bfloat16"] = "float32"
-    gradient_checkpointing: bool = False
+    max_length: int = Field(1024, ge=16)  # longest prompt in tokens (a longer one is an input error)
+    lora: LoraSettings = LoraSettings()  # the adapter on the language model's attention
+    train_projector: bool = False  # also train the vision-language projector in full
+    dtype: Literal["float32", "bfloat16"] = "float32"  # bfloat16 on GPUs
+    gradient_checkpointing: bool = False  # trade compute for memory (large models)
 
 
 class OptimConfig(_Strict):
-    epochs: int = Field(8, ge=1, le=10_000)
-    lr: float = Field(5e-4, gt=0)
-    projector_lr: float | None = Field(None, gt=0)
-    weight_decay: float = Field(0.0, ge=0)
-    warmup_ratio: float = Field(0.05, ge=0, lt=1)
-    scheduler: Literal["cosine", "linear", "constant"] = "cosine"
+    epochs: int = Field(8, ge=1, le=10_000)  # passes over the training tasks
+    lr: float = Field(5e-4, gt=0)  # peak learning rate
+    projector_lr: float | None = Field(None, gt=0)  # the projector's (default: lr)
+    weight_decay: float = Field(0.0, ge=0)  # AdamW weight decay
+    warmup_ratio: float = Field(0.05, ge=0, lt=1)  # share of the steps spent warming up
+    scheduler: Literal["cosine", "linear", "constant"] = "cosine"  # learning-rate schedule after warm-up
     tasks_per_batch: int = Field(4, ge=1)  # per worker and step
+    # listwise: each reference of a task scored once; pairwise: per pair (the same loss)
     loss: Literal["listwise", "pairwise"] = "listwise"
-    center_rewards_coefficient: float = Field(0.0, ge=0)
+    center_rewards_coefficient: float = Field(0.0, ge=0)  # penalty on the squared mean score
     margin_scale: float = Field(0.0, ge=0)  # margin = scale * (SR_w - SR_l)
-    max_grad_norm: float = Field(1.0, gt=0)
+    max_grad_norm: float = Field(1.0, gt=0)  # gradient clipping
     max_train_tasks: int | None = Field(None, ge=1)  # a quick subset
     val_fraction: float = Field(0.2, gt=0, lt=1)  # of scenes, held out
-    decisive_margin: float = Field(0.5, gt=0, le=1)
-    seed: int = 0
+    decisive_margin: float = Field(0.5, gt=0, le=1)  # SR difference that makes a validation pair decisive
+    seed: int = 0  # data order and initialisation
 
 
 class DistributedConfig(_Strict):
-    num_workers: int = Field(2, ge=1)
-    use_gpu: bool = False
-    cpus_per_worker: float = Field(1.0, gt=0)
-    strategy: Literal["ddp", "deepspeed"] = "ddp"
+    num_workers: int = Field(2, ge=1)  # Ray Train workers
+    use_gpu: bool = False  # one GPU per worker (nccl); else gloo on CPU
+    cpus_per_worker: float = Field(1.0, gt=0)  # CPUs Ray reserves per worker
+    strategy: Literal["ddp", "deepspeed"] = "ddp"  # ddp, or DeepSpeed ZeRO (zero_stage)
     zero_stage: int = Field(2, ge=0, le=2)  # ZeRO-3 would need parameter gathering for rank-0 validation and checkpoints
 
 
 class TrainRetrieverConfig(_Strict):
     """Job ``train-retriever``: Bradley-Terry fine-tuning of the MLLM scorer with Ray Train."""
 
-    memory_dir: Path
-    collect_dir: Path
-    output_dir: Path
-    model: ScorerModelConfig = ScorerModelConfig()
-    optim: OptimConfig = OptimConfig()
-    distributed: DistributedConfig = DistributedConfig()
+    memory_dir: Path  # build-memory's output_dir
+    collect_dir: Path  # collect-preferences' output_dir
+    output_dir: Path  # scorer/, ray_train/, learning_curve.png, summary.json
+    model: ScorerModelConfig = ScorerModelConfig()  # the scorer
+    optim: OptimConfig = OptimConfig()  # the optimiser and the data split
+    distributed: DistributedConfig = DistributedConfig()  # Ray Train workers and strategy
     ray: RayConfig = RayConfig()
-    mlflow: MlflowConfig = MlflowConfig()
+    mlflow: MlflowConfig = MlflowConfig()  # tracking
     similarity_baseline: bool = True  # also score validation with MiniLM text cosine
     # collection: the measured SR pairs of collect_dir; generated: labels from the generator's facts
     # on memory_dir's train split (same scene and saw a target), for pretraining only
@@ -311,15 +313,19 @@ class PretrainConfig(_Strict):
     the benchmark's: another seed), labelled by the generator. It plays the role LLaVA's own
     pretraining plays in the paper; BT fine-tuning then starts from it (``model.init_from``)."""
 
-    output_dir: Path
-    benchmark: BenchmarkConfig = BenchmarkConfig(seed=1_000_003, train_scenes=400, test_scenes=1)
-    planner: PlannerConfig = PlannerConfig()
-    references_per_task: int = Field(8, ge=2, le=256)
-    model: ScorerModelConfig = ScorerModelConfig(lora=LoraSettings(enabled=False), no_reference_item=False)
-    optim: OptimConfig = OptimConfig(epochs=4, lr=1e-3, val_fraction=0.05)
-    distributed: DistributedConfig = DistributedConfig()
+    output_dir: Path  # pretrain_memory/ and pretrain_retriever/ go here
+    benchmark: BenchmarkConfig = BenchmarkConfig(
+        seed=1_000_003, train_scenes=400, test_scenes=1
+    )  # the generated scenes (another seed than the benchmark's)
+    planner: PlannerConfig = PlannerConfig()  # the expert planner's limits
+    references_per_task: int = Field(8, ge=2, le=256)  # candidates per task
+    model: ScorerModelConfig = ScorerModelConfig(
+        lora=LoraSettings(enabled=False), no_reference_item=False
+    )  # the local scorer, fully trained
+    optim: OptimConfig = OptimConfig(epochs=4, lr=1e-3, val_fraction=0.05)  # the optimiser
+    distributed: DistributedConfig = DistributedConfig()  # Ray Train workers
     ray: RayConfig = RayConfig()
-    mlflow: MlflowConfig = MlflowConfig()
+    mlflow: MlflowConfig = MlflowConfig()  # tracking
 
     @model_validator(mode="after")
     def _full_fine_tuning(self):
@@ -331,16 +337,16 @@ class PretrainConfig(_Strict):
 
 
 class Experiment(_Strict):
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
-    overrides: dict = {}
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")  # its folder name
+    overrides: dict = {}  # nested fields to change in the base config
 
 
 class SweepConfig(_Strict):
     """Job ``sweep-retriever``: one base train-retriever config, a list of named overrides."""
 
-    base: Path
-    output_dir: Path
-    experiments: list[Experiment] = Field(min_length=1)
+    base: Path  # a train-retriever config file
+    output_dir: Path  # one training per experiment under <output_dir>/<name>, and sweep.md
+    experiments: list[Experiment] = Field(min_length=1)  # named override sets
 
 
 METHODS = NAMES  # mart_dist.methods describes each
@@ -352,9 +358,9 @@ PROTOCOLS = ("with_own", "novel_task")
 class RapConfig(_Strict):
     """RAP's per-modality similarity: text_weight * text cosine + image_weight * image cosine."""
 
-    text_weight: float = Field(0.5, ge=0)
-    image_weight: float = Field(0.5, ge=0)
-    image_encoder: Literal["colour_histogram", "clip"] = "colour_histogram"
+    text_weight: float = Field(0.5, ge=0)  # weight of the MiniLM text cosine
+    image_weight: float = Field(0.5, ge=0)  # weight of the image cosine
+    image_encoder: Literal["colour_histogram", "clip"] = "colour_histogram"  # colour_histogram (local) or clip
     clip_model: str | None = None  # hub id or dir of a CLIP vision tower, for image_encoder: clip
 
     @model_validator(mode="after")
@@ -381,16 +387,17 @@ class EvaluateConfig(AgentSettings):
     max_tasks: int | None = Field(None, ge=1)  # a quick subset
     top_k: int = Field(8, ge=1)  # SL and Sim+FTM: candidates kept by similarity
     rap: RapConfig = RapConfig()
+    # with_own: the paper's memory; novel_task: without the task's own trajectory
     protocols: list[Literal["with_own", "novel_task"]] = Field(default_factory=lambda: list(PROTOCOLS), min_length=1)
     # coverage: every same-scene trajectory (the own one included), the other scenes' trajectories with
     # the task's instruction, random others: the candidates either protocol's Oracle must see
     probe: PlanConfig = PlanConfig(references_per_task=8, repeats=2, strategy="coverage", seed=1)
     batch_size: int = Field(32, ge=1)  # candidates per forward pass
-    prefix_cache: bool = True
-    episode: EpisodeConfig = EpisodeConfig()
+    prefix_cache: bool = True  # score candidates on the shared prefix's KV cache (same scores, faster)
+    episode: EpisodeConfig = EpisodeConfig()  # how long an episode may run
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()
-    mlflow: MlflowConfig = MlflowConfig()
+    mlflow: MlflowConfig = MlflowConfig()  # tracking
 
     @field_validator("methods")
     @classmethod

@@ -27,7 +27,7 @@ class FaultInjection(Strict):
     crash_once: list[str] = []  # episode ids whose first attempt raises mid-episode
     crash_always: list[str] = []  # episode ids whose every attempt raises
     hang_once: list[str] = []  # episode ids whose first attempt hangs in step()
-    hang_s: float = Field(3600.0, gt=0)
+    hang_s: float = Field(3600.0, gt=0)  # how long an injected hang lasts
     kill_actor_once: list[str] = []  # episode ids whose first attempt kills the actor process
     bug_once: list[str] = []  # episode ids whose first attempt raises a plain error: a bug, which stops the job
     slow_step_s: float = Field(0.0, ge=0)  # added to every step (to interrupt jobs mid-way)

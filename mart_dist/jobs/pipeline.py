@@ -74,7 +74,7 @@ class PipelineConfig(_Strict):
     each skipped when it already ran with the same config and inputs. Stage sections take the
     fields of that stage's job config, minus its paths."""
 
-    output_dir: Path = Path("runs/pipeline")
+    output_dir: Path = Path("runs/pipeline")  # every stage's folder, the MLflow store and the logs
     # mirror of output_dir on durable storage (s3://bucket/prefix, gs://..., file:///...): synced after
     # every stage, restored from when output_dir is empty; Ray Train checkpoints go there directly
     storage_uri: str | None = None
@@ -86,7 +86,7 @@ class PipelineConfig(_Strict):
     # rounds of the interactive loop after the first training: the scorer's top-k over the whole
     # train memory are rolled out, and training continues warm on all collections (rounds.py)
     rounds: int = Field(0, ge=0, le=20)
-    round_top_k: int = Field(2, ge=1, le=64)
+    round_top_k: int = Field(2, ge=1, le=64)  # references per train task a round rolls out
     round_epochs: int | None = Field(None, ge=1)  # default: the train section's epochs
     collect: dict[str, Any] = Field(default_factory=dict)
     train: dict[str, Any] = Field(default_factory=dict)
