@@ -261,7 +261,11 @@ def main(argv: list[str] | None = None) -> int:
         from .config_reference import document, reference
 
         configs = {"pipeline": PipelineConfig, **{name: job.config for name, job in JOBS.items()}}
-        print(document(configs) if args.job == "all" else reference(args.job, configs[args.job], markdown=args.markdown))
+        text = document(configs) if args.job == "all" else reference(args.job, configs[args.job], markdown=args.markdown)
+        try:
+            print(text, flush=True)
+        except BrokenPipeError:  # `mart config pipeline | head`
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if args.command == "pipeline":
         cls, run = PipelineConfig, _pipeline
