@@ -43,9 +43,9 @@ def train_tokenizer(texts: Iterable[str], min_frequency: int = 1) -> PreTrainedT
     tok = Tokenizer(models.WordLevel(unk_token="<unk>"))
     tok.normalizer = normalizers.Lowercase()  # the vocabulary is lower case: 'MoveAhead' must not become <unk>
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    tok.train_from_iterator(
-        (t.lower() for t in texts), trainers.WordLevelTrainer(special_tokens=SPECIALS, min_frequency=min_frequency)
-    )
+    # no progress bar: the Rust trainer writes to the terminal directly, past the quiet logs
+    trainer = trainers.WordLevelTrainer(special_tokens=SPECIALS, min_frequency=min_frequency, show_progress=False)
+    tok.train_from_iterator((t.lower() for t in texts), trainer)
     fast = PreTrainedTokenizerFast(
         tokenizer_object=tok,
         pad_token="<pad>",
