@@ -433,8 +433,6 @@ def load_config(path: str | Path, cls: type[C], overrides: list[str] | tuple[str
         return cls.model_validate(raw)
     except ValidationError as e:
         raise ConfigError(f"{where}: invalid config\n{_describe(e)}") from None
-    except ConfigError as e:  # a nested check (the pipeline's stage sections) names the field
-        raise ConfigError(f"{where}: {e}") from None
 
 
 def apply_override(raw: dict, item: str, where: str) -> None:

@@ -150,11 +150,7 @@ class EpisodeRecord:
     @classmethod
     def no_outcome(
         cls,
-        episode_id: str,
-        task_id: str,
-        reference_id: str | None,
-        repeat: int,
-        seed: int,
+        planned: Any,
         n_subtasks: int,
         error: str,
         attempts: int,
@@ -164,14 +160,16 @@ class EpisodeRecord:
         wall_time_s: float = 0.0,
         mllm: MllmUsage | None = None,
     ) -> EpisodeRecord:
-        """An ``infra_error`` episode: no steps, no success, the errors of its attempts."""
+        """An ``infra_error`` episode of ``planned`` (a planned episode: its id, task, reference,
+        repeat and seed): no steps, no success, the errors of its attempts."""
+        p = planned
         return cls(
-            episode_id,
-            task_id,
+            p.episode_id,
+            p.task_id,
             None,
-            reference_id,
-            repeat,
-            seed,
+            p.reference_id,
+            p.repeat,
+            p.seed,
             EpisodeStatus.INFRA_ERROR,
             False,
             [False] * n_subtasks,

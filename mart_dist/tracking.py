@@ -83,9 +83,13 @@ def _experiment(client, name: str, run_root: Path) -> str:
     if exp is None:
         artifacts = (Path(run_root) / "mlartifacts").resolve().as_uri()
         return client.create_experiment(name, artifact_location=artifacts, tags=dict([EXPERIMENT_KIND]))
+    _tag_for_training(client, exp)
+    return exp.experiment_id
+
+
+def _tag_for_training(client, exp) -> None:
     if EXPERIMENT_KIND[0] not in exp.tags:
         client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
-    return exp.experiment_id
 
 
 def mark_experiments_for_training(uri: str) -> str | None:
@@ -95,8 +99,7 @@ def mark_experiments_for_training(uri: str) -> str | None:
     client = MlflowClient(tracking_uri=uri)
     experiments = client.search_experiments()
     for exp in experiments:
-        if EXPERIMENT_KIND[0] not in exp.tags:
-            client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
+        _tag_for_training(client, exp)
     ids = [e.experiment_id for e in experiments]
     runs = client.search_runs(ids, max_results=1, order_by=["attributes.start_time DESC"]) if ids else []
     return runs[0].info.experiment_id if runs else None

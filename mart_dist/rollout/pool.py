@@ -238,19 +238,8 @@ class RolloutPool:
         return progress.ran, replacements, progress.steps, time.monotonic() - progress.t0
 
     def _died(self, ep: PlannedEpisode, n_subtasks: int, deaths: int, e: Exception) -> EpisodeRecord:
-        return EpisodeRecord.no_outcome(
-            ep.episode_id,
-            ep.task_id,
-            ep.reference_id,
-            ep.repeat,
-            ep.seed,
-            n_subtasks,
-            f"actor died {deaths} times: {type(e).__name__}",
-            0,
-            self.spec.agent.policy,
-            self.env,
-            "driver",
-        )
+        error = f"actor died {deaths} times: {type(e).__name__}"
+        return EpisodeRecord.no_outcome(ep, n_subtasks, error, 0, self.spec.agent.policy, self.env, "driver")
 
 
 class _Progress:

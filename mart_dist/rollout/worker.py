@@ -143,19 +143,16 @@ class RolloutWorker:
             return self._record(
                 ep, result, attempt, "; ".join(errors) or None, time.monotonic() - start, frames, usage.take(result)
             )
+        wall = time.monotonic() - start
         return EpisodeRecord.no_outcome(
-            ep.episode_id,
-            ep.task_id,
-            ep.reference_id,
-            ep.repeat,
-            ep.seed,
+            ep,
             len(task.subtasks),
             "; ".join(errors),
             len(errors),
             self.policy.name,
             self.env_name,
             self.worker_id,
-            time.monotonic() - start,
+            wall,
             usage.take(None),
         )
 
