@@ -1,7 +1,11 @@
 """Rollout throughput on this machine, as ratios measured in one run (machines are noisy).
 
   1. aggregate env steps/s with 2 actors vs 1 actor            (goal >= 1.85x on 2 cores)
-  2. the Ray path (1 actor) vs a plain in-process loop            (goal >= 0.95x)
+  2. the Ray path (1 actor) vs the same work in-process         (goal >= 0.95x)
+
+"The same work" is the rollout actor's own class (:class:`EpisodeRunner`: guarded simulator,
+fault handling, episode records with their PNG o_1) called in a plain loop, so ratio 2 is what
+Ray adds. A bare ``run_episode`` loop (no guard, no records) is printed beside it for scale.
 
 Usage: python bench/rollout_scaling.py [--memory runs/local] [--tasks 30]
 The memory must exist (mart build-memory); the same planned episodes run in every mode.
@@ -24,10 +28,11 @@ from mart_dist.episode import run_episode
 from mart_dist.rollout.plan import make_plan
 from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.spec import RolloutSpec
+from mart_dist.rollout.worker import EpisodeRunner
 
 
-def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
-    """The same episodes in a plain loop: one simulator, one explorer, no Ray."""
+def bare_loop(pool: RolloutPool, plan) -> tuple[float, float]:
+    """The plan's episodes in a bare loop: one simulator, one explorer, no guard, no records."""
     spec = pool.spec
     by_task, by_traj = {t.task_id: t for t in pool.tasks}, {t.traj_id: t for t in pool.memory}
     env = make_env(pool.env, **pool.manifest["env_kwargs"])
@@ -45,6 +50,15 @@ def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
         steps += r.steps
     elapsed = time.perf_counter() - start
     return steps / elapsed, elapsed
+
+
+def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
+    """The plan on one rollout actor's class, called in a plain loop (no Ray)."""
+    runner = EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.tasks, pool.memory, 0)
+    start = time.perf_counter()
+    records = runner.run_batch(plan, [0] * len(plan))
+    elapsed = time.perf_counter() - start
+    return sum(r.steps for r in records) / elapsed, elapsed
 
 
 def on_ray(spec: RolloutSpec, plan, actors: int) -> tuple[float, float, float]:
@@ -72,16 +86,19 @@ def main() -> None:
     pool = RolloutPool(spec)
     plan = make_plan(pool.tasks, pool.memory, PlanConfig(references_per_task=4, repeats=2, max_tasks=args.tasks))
     n = len(plan)
+    bare, bare_s = bare_loop(pool, plan)
     plain, plain_s = in_process(pool, plan)
     one, one_s, one_util = on_ray(spec, plan, 1)
     two, two_s, two_util = on_ray(spec, plan, 2)
     print(f"{n} episodes per mode, {spec.episodes_per_call} per actor call")
-    print(f"in-process loop : {plain:8.0f} env steps/s  ({plain_s:.1f} s)")
+    print(f"bare loop       : {bare:8.0f} env steps/s  ({bare_s:.1f} s; no guard, no records)")
+    print(f"in-process      : {plain:8.0f} env steps/s  ({plain_s:.1f} s; the actor's class, no Ray)")
     print(f"Ray, 1 actor    : {one:8.0f} env steps/s  ({one_s:.1f} s, actors busy {one_util:.0%})")
     print(f"Ray, 2 actors   : {two:8.0f} env steps/s  ({two_s:.1f} s, actors busy {two_util:.0%})")
     r_scale, r_ray = two / one, one / plain
-    print(f"2 actors / 1 actor      = {r_scale:.2f}x  (goal >= 1.85x) {'OK' if r_scale >= 1.85 else 'MISSED'}")
+    print(f"2 actors / 1 actor       = {r_scale:.2f}x  (goal >= 1.85x) {'OK' if r_scale >= 1.85 else 'MISSED'}")
     print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.95x) {'OK' if r_ray >= 0.95 else 'MISSED'}")
+    print(f"Ray 1 actor / bare loop  = {one / bare:.2f}x  (no goal: the bare loop skips the guard and the records)")
     if r_scale < 1.85 or r_ray < 0.95:
         print(
             "where time goes: 'actors busy' is the share of wall time the actors spent inside episodes; the rest "

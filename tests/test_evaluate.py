@@ -24,7 +24,7 @@ from mart_dist.retrieval.retrievers import (
     ranked,
 )
 from mart_dist.retrieval.scorer import build_scorer, save_scorer
-from mart_dist.retrieval.scoring import naive_scores
+from mart_dist.retrieval.scoring import image_key, naive_scores
 
 TINY = {"hidden": 32, "intermediate": 64, "layers": 1}
 TEXT = "task go to the red ball now <image> red_ball_1 ref go to the blue key m <image> start do MoveAhead x3 score"
@@ -84,6 +84,39 @@ def _traj(traj_id, scene, instruction, image=None):
 
 def _task(task_id="t0", scene="s0", instruction="go to the red ball"):
     return Task(task_id, "test", "babyai", scene, instruction, [instruction], "goto", ["red ball"], "{}")
+
+
+def test_image_keys_follow_content_and_read_only_keys_are_kept():
+    img = np.zeros((4, 4, 3), np.uint8)
+    before = image_key(img)
+    img[0, 0, 0] = 1
+    assert image_key(img) != before  # a writeable array is hashed on every call
+    frozen = img.copy()
+    frozen.setflags(write=False)
+    assert image_key(frozen) == image_key(img)  # the same content, the same key
+    assert image_key(frozen) is image_key(frozen)  # and a read-only array's key is kept
+
+
+def test_memoised_reference_parts_render_the_uncached_prompt(tmp_path):
+    """The reference part is rendered once per (task, reference); each query's own o_1 and
+    feedback must still reach its prompts."""
+    from mart_dist.abstraction import MilestoneAbstractor
+    from mart_dist.images import encode_png
+    from mart_dist.retrieval.data import reference_prompt
+
+    scorer_dir, _, _ = _scorer_dir(tmp_path)
+    mart = MartRetriever(scorer_dir)
+    rng = np.random.default_rng(2)
+    memory = [_traj(f"m{i}", "s0", "go to the red ball", encode_png(rng.integers(0, 255, (8, 8, 3), np.uint8))) for i in range(3)]
+    task = _task()
+    for feedback in ("You see a red ball 1.", "You see a grey key 1."):
+        o1 = rng.integers(0, 255, (8, 8, 3), np.uint8)
+        got = mart.prompts(Query(task, feedback, o1), memory)
+        want = [reference_prompt(mart.template, task, feedback, o1, t, MilestoneAbstractor(), mart.cfg) for t in memory]
+        assert [p.text for p in got] == [p.text for p in want]
+        assert all(len(a.images) == len(b.images) == 2 for a, b in zip(got, want))
+        assert all(np.array_equal(x, y) for a, b in zip(got, want) for x, y in zip(a.images, b.images))
+        assert all(a.images[0] is o1 for a in got)
 
 
 def test_rap_ranks_same_text_first_and_breaks_ties_by_image():

@@ -22,7 +22,7 @@ from ..envs.capabilities import capabilities
 from ..errors import InputError
 from ..images import decode_png
 from ..records import Task, Trajectory
-from .prompting import Prompt, load_template, render
+from .prompting import Prompt, ReferencePart, load_template, render, render_reference
 
 
 class DataError(InputError):
@@ -278,29 +278,28 @@ def start_observations(collect_dir: Path, per_repeat: bool = False) -> dict:
     for r in table.to_pylist():
         if r["reference_id"] is None and (per_repeat or r["repeat"] == 0) and r["feedback"]:
             key = (r["task_id"], r["repeat"]) if per_repeat else r["task_id"]
-            out[key] = (r["feedback"][0], decode_png(r["start_image"]) if r["start_image"] else None)
+            out[key] = (r["feedback"][0], read_only_image(r["start_image"]) if r["start_image"] else None)
     return out
 
 
-def reference_prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg) -> Prompt:
-    """The scorer's input for (current task, its o_1, one memory trajectory)."""
+def reference_part(template, task: Task, traj: Trajectory, abstractor, cfg) -> ReferencePart:
+    """The reference's side of the scorer's input for ``task`` (independent of the query's o_1)."""
     milestones = abstractor(traj, task)
     images: list = [None] * len(milestones)
     if cfg.use_images:  # decode only the images the prompt will show (the first max_milestone_images)
         slots = [i for i, m in enumerate(milestones) if traj.steps[m.step_index].image][: cfg.max_milestone_images]
         for i in slots:
             images[i] = _decoded(traj.steps[milestones[i].step_index].image)
-    return render(
-        template,
-        capabilities(task.env).vocabulary,
-        task.instruction,
-        feedback,
-        image if cfg.use_images else None,
-        traj.instruction,
-        milestones,
-        images,
-        cfg.max_milestone_images,
-    )
+    vocab = capabilities(task.env).vocabulary
+    return render_reference(template, vocab, traj.instruction, milestones, images, cfg.max_milestone_images)
+
+
+def reference_prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg, part=None) -> Prompt:
+    """The scorer's input for (current task, its o_1, one memory trajectory); ``part``: that
+    trajectory's :func:`reference_part` for this task, when the caller keeps them."""
+    part = part or reference_part(template, task, traj, abstractor, cfg)
+    vocab = capabilities(task.env).vocabulary
+    return render(template, vocab, task.instruction, feedback, image if cfg.use_images else None, part)
 
 
 NO_REFERENCE = "none"  # the reference task of the "no reference" item
@@ -309,15 +308,18 @@ NO_REFERENCE = "none"  # the reference task of the "no reference" item
 def no_reference_prompt(template, task: Task, feedback: str, image, cfg) -> Prompt:
     """The scorer's input for handing the agent no reference (abstention): no milestones."""
     vocab = capabilities(task.env).vocabulary
-    return render(template, vocab, task.instruction, feedback, image if cfg.use_images else None, NO_REFERENCE, [], [], 0)
+    none = render_reference(template, vocab, NO_REFERENCE, [], [], 0)
+    return render(template, vocab, task.instruction, feedback, image if cfg.use_images else None, none)
 
 
-@lru_cache(maxsize=4096)
-def _decoded(png: bytes) -> np.ndarray:
-    """Memory images are decoded once (read-only arrays: prompts share them)."""
+def read_only_image(png: bytes) -> np.ndarray:
+    """A decoded image that cannot change: prompts share it, and the scorer keys it once."""
     arr = decode_png(png)
     arr.setflags(write=False)
     return arr
+
+
+_decoded = lru_cache(maxsize=4096)(read_only_image)  # memory images are decoded once
 
 
 def encode(processor, prompts: list[Prompt], max_length: int):

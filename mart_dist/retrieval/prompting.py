@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,7 @@ def load_template(name_or_path: str) -> Template:
     return Template(path.stem, header.strip(), block.strip())
 
 
+@lru_cache(maxsize=65536)
 def fuse(instruction: str, vocab: Vocabulary) -> str:
     """'go to the red ball, then open the grey door' -> 'go to red_ball , then open grey_door'."""
     text = instruction.lower()
@@ -61,6 +62,7 @@ def fuse(instruction: str, vocab: Vocabulary) -> str:
     return text.replace(",", " ,")
 
 
+@lru_cache(maxsize=65536)
 def objects_in(feedback: str, vocab: Vocabulary, numbered: bool = True) -> str:
     """The object IDs named in a feedback text, in order, without repeats (``red_ball_1``, or
     ``red_ball`` when not ``numbered``)."""
@@ -74,21 +76,28 @@ class Prompt:
     images: list[np.ndarray]
 
 
-def render(
+@dataclass(frozen=True)
+class ReferencePart:
+    """What a prompt says about its reference: the reference task, the milestone blocks and the
+    milestone images they show. It does not depend on the query's o_1, so a retrieval renders it
+    once per (task, reference) and every repeat's query reuses it."""
+
+    ref_task: str
+    milestones: str
+    images: tuple[np.ndarray, ...]
+
+
+def render_reference(
     template: Template,
     vocab: Vocabulary,
-    task: str,
-    feedback: str,
-    image: np.ndarray | None,
     ref_task: str,
     milestones: list[Milestone],
     milestone_images: list[np.ndarray | None],
     max_milestone_images: int,
-) -> Prompt:
-    images = [image] if image is not None else []
-    blocks = []
+) -> ReferencePart:
+    images, blocks = [], []
     for i, (m, img) in enumerate(zip(milestones, milestone_images)):
-        use = img is not None and len(images) - (image is not None) < max_milestone_images
+        use = img is not None and len(images) < max_milestone_images
         if use:
             images.append(img)
         blocks.append(
@@ -103,15 +112,22 @@ def render(
                 image=IMAGE_TOKEN if use else "",
             )
         )
+    return ReferencePart(ref_task, "\n".join(blocks), tuple(images))
+
+
+def render(
+    template: Template, vocab: Vocabulary, task: str, feedback: str, image: np.ndarray | None, reference: ReferencePart
+) -> Prompt:
     text = template.header.format(
         task=task,
-        ref_task=ref_task,
+        ref_task=reference.ref_task,
         task_fused=fuse(task, vocab),
-        ref_task_fused=fuse(ref_task, vocab),
+        ref_task_fused=fuse(reference.ref_task, vocab),
         feedback=feedback,
         objects=objects_in(feedback, vocab),
         objects_plain=objects_in(feedback, vocab, numbered=False),
         image=IMAGE_TOKEN if image is not None else "",
-        milestones="\n".join(blocks),
+        milestones=reference.milestones,
     )
-    return Prompt(re.sub(r"[ \t]+", " ", text), images)
+    images = [image] if image is not None else []
+    return Prompt(re.sub(r"[ \t]+", " ", text), images + list(reference.images))

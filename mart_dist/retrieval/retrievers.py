@@ -27,8 +27,8 @@ from ..abstraction import MilestoneAbstractor
 from ..errors import InputError
 from ..images import decode_png
 from ..records import Task, Trajectory
-from .data import no_reference_prompt, reference_prompt
-from .prompting import PLAIN_QUESTION, Prompt, load_template
+from .data import no_reference_prompt, reference_part, reference_prompt
+from .prompting import PLAIN_QUESTION, Prompt, ReferencePart, load_template
 from .scoring import ScoringEngine, image_key
 
 Ranking = list[tuple[str, float]]
@@ -52,21 +52,7 @@ def ranked(ids: list[str], scores) -> Ranking:
     return sorted(pairs, key=lambda p: (-p[1], p[0]))
 
 
-_PROMPTS: dict[tuple, Prompt] = {}
-
-
-class _MemoAbstractor:
-    """A trajectory's milestones for a task do not depend on the query's o_1: one abstraction per
-    (trajectory, task) serves every repeat's query."""
-
-    def __init__(self, inner):
-        self.inner, self._cache = inner, {}
-
-    def __call__(self, traj: Trajectory, task: Task):
-        key = (traj.traj_id, task.task_id)
-        if key not in self._cache:
-            self._cache[key] = self.inner(traj, task)
-        return self._cache[key]
+_PARTS: dict[tuple, ReferencePart] = {}
 
 
 class _PromptScorer:
@@ -75,28 +61,19 @@ class _PromptScorer:
     def __init__(self, engine: ScoringEngine, model_cfg, suffix: str = ""):
         self.engine, self.cfg, self.suffix = engine, model_cfg, suffix
         self.template = load_template(model_cfg.template)
-        self.abstractor = _MemoAbstractor(MilestoneAbstractor())
+        self.abstractor = MilestoneAbstractor()
 
     def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
+        settings = (self.template, self.cfg.use_images, self.cfg.max_milestone_images, query.task.task_id)
         out = []
-        o1 = image_key(query.image) if query.image is not None else None
-        settings = (
-            self.template.name,
-            self.cfg.use_images,
-            self.cfg.max_milestone_images,
-            query.task.task_id,
-            query.feedback,
-            o1,
-        )
         for traj in memory:
             key = (*settings, traj.traj_id)
-            if key not in _PROMPTS:  # MART and LP render the same input: once
-                if len(_PROMPTS) > 200_000:
-                    _PROMPTS.clear()
-                _PROMPTS[key] = reference_prompt(
-                    self.template, query.task, query.feedback, query.image, traj, self.abstractor, self.cfg
-                )
-            p = _PROMPTS[key]
+            part = _PARTS.get(key)
+            if part is None:  # a reference's part does not depend on o_1: once per (task, reference), for MART and LP
+                if len(_PARTS) > 200_000:
+                    _PARTS.clear()
+                part = _PARTS[key] = reference_part(self.template, query.task, traj, self.abstractor, self.cfg)
+            p = reference_prompt(self.template, query.task, query.feedback, query.image, traj, None, self.cfg, part)
             out.append(Prompt(p.text + self.suffix, p.images) if self.suffix else p)
         return out
 

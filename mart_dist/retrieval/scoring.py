@@ -7,7 +7,12 @@ in the reference part. :class:`ScoringEngine` therefore
    features to the model through ``mm_encoder_outputs`` instead of pixels;
 2. runs the longest common token prefix of the candidates once and keeps its key/value cache;
 3. runs the candidates' suffixes in batches on top of a copy of that cache, with positions that
-   continue the prefix, and reads the last non-pad token of each.
+   continue the prefix, and reads the last non-pad token of each. Batches hold candidates of
+   like length (a memory's references run from a few to hundreds of tokens, and with batches in
+   memory order 44% of the tokens run were padding); the scores come back in prompt order.
+
+Tokenisation is one batched call per query, and an image's content key is computed once per
+array: hashing every candidate's images again on every query cost a tenth of the retrieval.
 
 ``naive_scores`` is the reference path (one candidate at a time, the training code's
 ``encode`` + forward); tests hold the two to 1e-4.
@@ -36,6 +41,22 @@ Head = Callable[[torch.Tensor], torch.Tensor]
 
 
 def image_key(image: np.ndarray) -> str:
+    """The content key of an image. A read-only array cannot change, so its key is kept (by
+    identity, holding the array so its id is not reused): prompts share their arrays."""
+    if image.flags.writeable:
+        return _content_key(image)
+    hit = _KEYS.get(id(image))
+    if hit is None or hit[0] is not image:
+        if len(_KEYS) > 100_000:
+            _KEYS.clear()
+        hit = _KEYS[id(image)] = (image, _content_key(image))
+    return hit[1]
+
+
+_KEYS: dict[int, tuple[np.ndarray, str]] = {}
+
+
+def _content_key(image: np.ndarray) -> str:
     return hashlib.blake2b(image.tobytes() + str(image.shape).encode(), digest_size=12).hexdigest()
 
 
@@ -78,17 +99,22 @@ class ScoringEngine:
         return [self._features[k] for k in keys]
 
     # -- tokens ---------------------------------------------------------------------------
-    def _ids(self, prompt: Prompt) -> tuple[list[int], list[torch.Tensor]]:
-        """Token ids with each <image> expanded to its feature length (what the processor does)."""
-        feats = self.features(prompt.images) if prompt.images else []
-        if prompt.text.count(IMAGE_TOKEN) != len(feats):
-            raise ValueError(f"prompt has {prompt.text.count(IMAGE_TOKEN)} image slots but {len(feats)} images")
-        parts = prompt.text.split(IMAGE_TOKEN)
-        text = parts[0] + "".join(IMAGE_TOKEN * f.shape[0] + p for f, p in zip(feats, parts[1:]))
-        ids = self.tokenizer(text, add_special_tokens=True)["input_ids"]
-        if len(ids) > self.max_length:
-            raise InputError(f"a prompt is {len(ids)} tokens, over model.max_length={self.max_length}")
-        return ids, feats
+    def _encode(self, prompts: list[Prompt]) -> list[tuple[list[int], list[torch.Tensor]]]:
+        """Token ids per prompt, each <image> expanded to its feature length (what the processor
+        does), with the prompt's image features; one tokenizer call for all of them."""
+        texts, feats = [], []
+        for prompt in prompts:
+            f = self.features(prompt.images) if prompt.images else []
+            if prompt.text.count(IMAGE_TOKEN) != len(f):
+                raise ValueError(f"prompt has {prompt.text.count(IMAGE_TOKEN)} image slots but {len(f)} images")
+            parts = prompt.text.split(IMAGE_TOKEN)
+            texts.append(parts[0] + "".join(IMAGE_TOKEN * x.shape[0] + p for x, p in zip(f, parts[1:])))
+            feats.append(f)
+        ids = self.tokenizer(texts, add_special_tokens=True)["input_ids"]
+        longest = max(len(i) for i in ids)
+        if longest > self.max_length:
+            raise InputError(f"a prompt is {longest} tokens, over model.max_length={self.max_length}")
+        return list(zip(ids, feats))
 
     def _signature(self, ids: list[int], keys: list[str]) -> list:
         """``ids`` with each image token tagged by its image: every image shares one token id, so
@@ -125,18 +151,16 @@ class ScoringEngine:
         """Scores of one query's candidates (prompts that share their query part)."""
         if not prompts:
             return np.zeros(0)
-        encoded, signatures = [], []
-        for prompt in prompts:
-            encoded.append(self._ids(prompt))
-            signatures.append(self._signature(encoded[-1][0], [image_key(i) for i in prompt.images]))
-        seqs = [ids for ids, _ in encoded]
+        encoded = self._encode(prompts)
+        signatures = [self._signature(ids, [image_key(i) for i in prompt.images]) for (ids, _), prompt in zip(encoded, prompts)]
         p = self._prefix_length(signatures)
-        prefix_cache = self._run_prefix(seqs[0][:p], encoded[0][1]) if p else None
-        out = []
-        for start in range(0, len(prompts), self.batch_size):
-            chunk = encoded[start : start + self.batch_size]
-            out.append(self._run_suffixes(chunk, p, prefix_cache))
-        return torch.cat(out).float().numpy()
+        prefix_cache = self._run_prefix(encoded[0][0][:p], encoded[0][1]) if p else None
+        by_length = sorted(range(len(encoded)), key=lambda i: len(encoded[i][0]))
+        out = torch.empty(len(encoded))
+        for start in range(0, len(by_length), self.batch_size):
+            batch = by_length[start : start + self.batch_size]
+            out[batch] = self._run_suffixes([encoded[i] for i in batch], p, prefix_cache).float()
+        return out.numpy()
 
     def _images_in(self, ids: list[int], feats: list[torch.Tensor]) -> list[torch.Tensor]:
         """The leading images whose tokens all lie in ``ids``."""

@@ -72,8 +72,10 @@ def make_agent(settings: AgentSettings, caps: Capabilities, action_templates: li
     return agent
 
 
-@ray.remote
-class RolloutWorker:
+class EpisodeRunner:
+    """What a rollout actor holds and does, as a plain class: :data:`RolloutWorker` is its Ray
+    actor, and ``bench/rollout_scaling.py`` runs it in-process to measure what Ray adds."""
+
     def __init__(
         self,
         spec: RolloutSpec,
@@ -190,6 +192,9 @@ class RolloutWorker:
             self.worker_id,
             mllm,
         )
+
+
+RolloutWorker = ray.remote(EpisodeRunner)
 
 
 class _UsageMeter:
