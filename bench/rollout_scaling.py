@@ -7,13 +7,20 @@
 fault handling, episode records with their PNG o_1) called in a plain loop, so ratio 2 is what
 Ray adds. A bare ``run_episode`` loop (no guard, no records) is printed beside it for scale.
 
-Usage: python bench/rollout_scaling.py [--memory runs/local] [--tasks 30]
+The modes take turns for ``--rounds`` rounds and each mode's median is used: this machine's
+speed drifts by 10-20% within a minute, which a single pass of one mode after another would
+read as a difference between modes. Ray is started before the first round, so every mode runs
+beside Ray's own processes. The driver's CPU time is printed for the Ray modes: on 2 cores it
+is taken from the actors.
+
+Usage: python bench/rollout_scaling.py [--memory runs/local] [--tasks 30] [--rounds 3]
 The memory must exist (mart build-memory); the same planned episodes run in every mode.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -25,6 +32,7 @@ from mart_dist.config import PlanConfig, RayConfig
 from mart_dist.envs import make_env
 from mart_dist.envs.capabilities import capabilities
 from mart_dist.episode import run_episode
+from mart_dist.ray_runtime import init_ray
 from mart_dist.rollout.plan import make_plan
 from mart_dist.rollout.pool import RolloutPool
 from mart_dist.rollout.spec import RolloutSpec
@@ -61,19 +69,22 @@ def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
     return sum(r.steps for r in records) / elapsed, elapsed
 
 
-def on_ray(spec: RolloutSpec, plan, actors: int) -> tuple[float, float, float]:
-    """(env steps/s, seconds, actors' busy share) of the plan on the rollout service."""
+def on_ray(spec: RolloutSpec, plan, actors: int) -> tuple[float, float, float, float]:
+    """(env steps/s, seconds, actors' busy share, driver CPU seconds) of the plan on the rollout service."""
     pool = RolloutPool(spec.model_copy(update={"ray": spec.ray.model_copy(update={"num_actors": actors})}))
     with tempfile.TemporaryDirectory() as d:
+        cpu = time.process_time()
         records, stats = pool.run(plan, Path(d) / "rollouts")
+        cpu = time.process_time() - cpu
     busy = sum(r.wall_time_s for r in records)
-    return stats.env_steps / stats.seconds, stats.seconds, busy / (stats.seconds * actors)
+    return stats.env_steps / stats.seconds, stats.seconds, busy / (stats.seconds * actors), cpu
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--tasks", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--episodes-per-call", type=int, default=RolloutSpec.model_fields["episodes_per_call"].default)
     args = ap.parse_args()
     spec = RolloutSpec(
@@ -85,20 +96,29 @@ def main() -> None:
     )
     pool = RolloutPool(spec)
     plan = make_plan(pool.tasks, pool.memory, PlanConfig(references_per_task=4, repeats=2, max_tasks=args.tasks))
-    n = len(plan)
-    bare, bare_s = bare_loop(pool, plan)
-    plain, plain_s = in_process(pool, plan)
-    one, one_s, one_util = on_ray(spec, plan, 1)
-    two, two_s, two_util = on_ray(spec, plan, 2)
-    print(f"{n} episodes per mode, {spec.episodes_per_call} per actor call")
-    print(f"bare loop       : {bare:8.0f} env steps/s  ({bare_s:.1f} s; no guard, no records)")
-    print(f"in-process      : {plain:8.0f} env steps/s  ({plain_s:.1f} s; the actor's class, no Ray)")
-    print(f"Ray, 1 actor    : {one:8.0f} env steps/s  ({one_s:.1f} s, actors busy {one_util:.0%})")
-    print(f"Ray, 2 actors   : {two:8.0f} env steps/s  ({two_s:.1f} s, actors busy {two_util:.0%})")
-    r_scale, r_ray = two / one, one / plain
+    init_ray(spec.ray)
+    modes = {
+        "bare loop": lambda: (*bare_loop(pool, plan), None, None),
+        "in-process": lambda: (*in_process(pool, plan), None, None),
+        "Ray, 1 actor": lambda: on_ray(spec, plan, 1),
+        "Ray, 2 actors": lambda: on_ray(spec, plan, 2),
+    }
+    runs: dict[str, list[tuple]] = {m: [] for m in modes}
+    for _ in range(args.rounds):
+        for name, run in modes.items():
+            runs[name].append(run())
+    rate = {m: statistics.median(r[0] for r in rs) for m, rs in runs.items()}
+    print(f"{len(plan)} episodes per mode and round, {args.rounds} rounds, {spec.episodes_per_call} episodes per actor call")
+    for name, rs in runs.items():
+        line = f"{name:14s}: median {rate[name]:6.0f} env steps/s  (rounds: {', '.join(f'{r[0]:.0f}' for r in rs)})"
+        if rs[0][2] is not None:
+            busy, cpu = statistics.median(r[2] for r in rs), statistics.median(r[3] / r[1] for r in rs)
+            line += f"; actors busy {busy:.0%}, driver CPU {cpu:.0%} of wall"
+        print(line)
+    r_scale, r_ray = rate["Ray, 2 actors"] / rate["Ray, 1 actor"], rate["Ray, 1 actor"] / rate["in-process"]
     print(f"2 actors / 1 actor       = {r_scale:.2f}x  (goal >= 1.85x) {'OK' if r_scale >= 1.85 else 'MISSED'}")
     print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.95x) {'OK' if r_ray >= 0.95 else 'MISSED'}")
-    print(f"Ray 1 actor / bare loop  = {one / bare:.2f}x  (no goal: the bare loop skips the guard and the records)")
+    print(f"Ray 1 actor / bare loop  = {rate['Ray, 1 actor'] / rate['bare loop']:.2f}x  (no goal: no guard, no records)")
     if r_scale < 1.85 or r_ray < 0.95:
         print(
             "where time goes: 'actors busy' is the share of wall time the actors spent inside episodes; the rest "

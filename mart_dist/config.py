@@ -206,7 +206,7 @@ class CollectConfig(AgentSettings):
     references_file: Path | None = None
     shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
     max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
-    episodes_per_call: int = Field(4, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
+    episodes_per_call: int = Field(8, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
     store_images: bool = False  # keep every observation's PNG in the episode rows (o_1's is always kept)
 
 
@@ -370,6 +370,14 @@ class RapConfig(_Strict):
         return self
 
 
+class RetrievalActorsConfig(_Strict):
+    """The evaluation's retrieval on Ray actors: each loads the retrievers once and ranks a share
+    of the tasks (all repeats of a task on one actor, which reuses the task's rendered references)."""
+
+    num_actors: int = Field(2, ge=1, le=1024)  # retrieval actors (fewer when there are fewer tasks)
+    num_cpus: float = Field(1.0, gt=0)  # CPUs Ray reserves per actor; torch runs that many threads (at least 1)
+
+
 class EvaluateConfig(AgentSettings):
     """Job ``evaluate``: every method on the unseen (test) tasks, R repeats, on the rollout actors.
 
@@ -394,6 +402,7 @@ class EvaluateConfig(AgentSettings):
     probe: PlanConfig = PlanConfig(references_per_task=8, repeats=2, strategy="coverage", seed=1)
     batch_size: int = Field(32, ge=1)  # candidates per forward pass
     prefix_cache: bool = True  # score candidates on the shared prefix's KV cache (same scores, faster)
+    retrieval: RetrievalActorsConfig = RetrievalActorsConfig()  # the Ray actors that rank the queries
     episode: EpisodeConfig = EpisodeConfig()  # how long an episode may run
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()

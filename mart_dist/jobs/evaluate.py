@@ -34,11 +34,11 @@ import numpy as np
 
 from .. import schemas
 from ..config import EvaluateConfig
-from ..console import progress
 from ..methods import COMPARED, METHODS, PROPOSED
 from ..metrics import paired_difference, per_task, summarise
 from ..preferences import sr_table
 from ..records import EpisodeRecord, Task, Trajectory
+from ..retrieval.actors import TaskQueries, rank_all
 from ..retrieval.data import start_observations
 from ..retrieval.retrievers import Query
 from ..rollout.plan import PlannedEpisode, episode_id, make_plan
@@ -167,20 +167,10 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
     }
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
         return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
-    from ..retrieval.factory import build_retrievers
-
     memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
-    starts = start_observations(out / "probe", per_repeat=True)
-    retrievers = build_retrievers(cfg, needed, probe_sr, probe_steps)
-    rankings: dict = {p: {m: {} for m in needed} for p in cfg.protocols}
-    queries = [(t, r) for t in tasks for r in range(cfg.repeats)]
-    for task, repeat in progress(queries, desc="retrieval", unit="query"):
-        start = starts.get((task.task_id, repeat))  # None: PA's episode was an infra error, no o_1
-        query = Query(task, *start) if start else None
-        for protocol in cfg.protocols:
-            candidates = protocol_candidates(protocol, task, memory)
-            for m in needed:
-                rankings[protocol][m][(task.task_id, repeat)] = retrievers[m].rank(query, candidates) if query else []
+    starts = start_observations(out / "probe", per_repeat=True)  # a repeat without o_1: its PA episode was an infra error
+    items = [TaskQueries(t, [_query(t, starts.get((t.task_id, r))) for r in range(cfg.repeats)]) for t in tasks]
+    rankings = rank_all(cfg, needed, probe_sr, probe_steps, memory, items)
     rows = [
         {"protocol": p, "method": m, "task_id": t, "repeat": rep, "reference_id": ref, "rank": i, "score": s}
         for p, by_m in rankings.items()
@@ -193,10 +183,8 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
     return rankings
 
 
-def protocol_candidates(protocol: str, task: Task, memory: list[Trajectory]) -> list[Trajectory]:
-    if protocol == "novel_task":
-        return [t for t in memory if t.task_id != task.task_id]
-    return memory
+def _query(task: Task, start: tuple | None) -> Query | None:
+    return Query(task, *start) if start else None
 
 
 def _mtime(path: Path) -> float:

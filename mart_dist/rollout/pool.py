@@ -176,7 +176,8 @@ class RolloutPool:
         """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the actors were up).
 
         Each actor call runs a batch of up to ``episodes_per_call`` episodes (fewer driver
-        wake-ups and transfers), at most ``max_in_flight_per_actor`` batches per actor. A dead
+        wake-ups and transfers; smaller batches near the end), at most ``max_in_flight_per_actor``
+        batches per actor. A dead
         actor costs every episode of its in-flight batches one death; they are rescheduled until
         ``faults.max_actor_deaths``."""
         spec = self.spec
@@ -204,7 +205,7 @@ class RolloutPool:
             while queue or inflight:
                 for i, (actor, gen) in actors.items():
                     while queue and sum(1 for v in inflight.values() if v[0] == i) < spec.max_in_flight_per_actor:
-                        batch = [queue.popleft() for _ in range(min(spec.episodes_per_call, len(queue)))]
+                        batch = [queue.popleft() for _ in range(self._batch_size(len(queue), len(actors)))]
                         inflight[actor.run_batch.remote(batch, [deaths[e.episode_id] for e in batch])] = (i, gen, batch)
                 ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
                 for ref in ready:
@@ -236,6 +237,12 @@ class RolloutPool:
             for actor, _ in actors.values():
                 ray.kill(actor, no_restart=True)
         return progress.ran, replacements, progress.steps, time.monotonic() - progress.t0
+
+    def _batch_size(self, queued: int, actors: int) -> int:
+        """``episodes_per_call``, shrinking towards the end of the queue (a share of what is left per
+        call slot) so that the actors finish together instead of one idling through another's last batch."""
+        slots = actors * self.spec.max_in_flight_per_actor
+        return max(1, min(self.spec.episodes_per_call, -(-queued // slots)))
 
     def _died(self, ep: PlannedEpisode, n_subtasks: int, deaths: int, e: Exception) -> EpisodeRecord:
         error = f"actor died {deaths} times: {type(e).__name__}"

@@ -29,7 +29,7 @@ class RolloutSpec(_Strict):
     store_images: bool = False  # every observation's PNG in the episode rows (the first one is always kept)
     shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
     max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
-    episodes_per_call: int = Field(4, ge=1, le=256)  # episodes in one actor call
+    episodes_per_call: int = Field(8, ge=1, le=256)  # episodes in one actor call
 
     @classmethod
     def of_job(cls, cfg, **more) -> RolloutSpec:
