@@ -305,6 +305,37 @@ def test_each_repeat_retrieves_from_its_own_first_observation(small_memory, tmp_
         assert ran[(t, eval_seed(cfg, t, rep))] == ref
 
 
+def test_retrieval_actors_rank_as_one_process_and_pass_config_errors_on(small_memory, tmp_path, ray_local):
+    """Two actors, tasks in any order of completion: the rankings one process gives, in task
+    order; a config error inside an actor reaches the caller as itself (exit 2), not a traceback."""
+    from mart_dist.errors import InputError
+    from mart_dist.retrieval.actors import TaskQueries, protocol_candidates, rank_all
+    from mart_dist.retrieval.factory import build_retrievers
+
+    cfg = _eval_cfg(small_memory, _untrained_scorer(small_memory, tmp_path), tmp_path / "eval", max_tasks=None)
+    memory = schemas.read_records("memory", small_memory / "memory" / "test.parquet", Trajectory)
+    tasks = schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)
+    items = [TaskQueries(t, [Query(t, f"You see a red ball {r}.", None) for r in range(2)] + [None]) for t in tasks]
+    methods = ["LP", "MART", "RAP", "SL"]
+    got = rank_all(cfg, methods, [], {}, memory, items)
+    local = build_retrievers(cfg, methods, [], {})
+    for protocol in cfg.protocols:
+        for m in methods:
+            assert list(got[protocol][m]) == [(t.task_id, r) for t in tasks for r in range(3)]  # task order
+            for item in items:
+                for r, query in enumerate(item.queries):
+                    mine = got[protocol][m][(item.task.task_id, r)]
+                    if query is None:
+                        assert mine == []  # no o_1: nothing to rank
+                        continue
+                    want = local[m].rank(query, protocol_candidates(protocol, item.task, memory))
+                    assert [i for i, _ in mine] == [i for i, _ in want]
+                    np.testing.assert_allclose([s for _, s in mine], [s for _, s in want], atol=1e-5)
+    with_images = cfg.model_copy(update={"rap": cfg.rap.model_copy(update={"image_weight": 0.5})})
+    with pytest.raises(InputError, match="RAP with image_weight > 0"):  # the memory holds no images
+        rank_all(with_images, ["RAP"], [], {}, memory, items[:1])
+
+
 def test_unknown_method_is_a_config_error(tmp_path):
     from mart_dist.config import ConfigError, load_config
 
