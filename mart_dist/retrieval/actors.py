@@ -45,10 +45,14 @@ def protocol_candidates(protocol: str, task: Task, memory: list[Trajectory]) -> 
 class RankingWorker:
     def __init__(self, cfg: EvaluateConfig, methods, probe_sr, probe_steps, memory: list[Trajectory]):
         import torch
+        from transformers.utils import logging as hf_logging
 
         from .factory import build_retrievers
 
         torch.set_num_threads(max(1, int(cfg.retrieval.num_cpus)))
+        # Ray forwards an actor's stderr to the driver seconds late, past the job's quiet logs:
+        # the loading bars of its models would land under the results table
+        hf_logging.disable_progress_bar()
         self.protocols, self.memory = cfg.protocols, memory
         self.retrievers = build_retrievers(cfg, methods, probe_sr, probe_steps)
 
