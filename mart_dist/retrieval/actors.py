@@ -3,9 +3,9 @@
 Each :class:`RankingWorker` builds the evaluation's retrievers once (the scorer models, RAP's
 encoders) and ranks every (task, repeat) query it is handed, under every memory protocol. A
 task's repeats go to one actor together: their prompts share the task's rendered references.
-With ``num_cpus`` per actor torch runs that many threads: on a small machine several
-single-threaded actors use the cores better than one process whose tiny matrix products leave
-the second thread idle half the time.
+With ``num_cpus`` per actor torch runs that many threads. On 2 cores the local scorer's small
+matrix products gain only 1.4x from a second thread, and two one-thread actors ranked about 10%
+more queries per second than one two-thread process (measured on the default pipeline's memory).
 
 Rankings do not depend on which actor scored a query, nor in what order; scores agree with a
 single process to float32 rounding (thread count and batch shapes change summation order).
