@@ -7,6 +7,9 @@
 fault handling, episode records with their PNG o_1) called in a plain loop, so ratio 2 is what
 Ray adds. A bare ``run_episode`` loop (no guard, no records) is printed beside it for scale.
 
+"2 processes" runs half the plan in each of two plain processes (no Ray): the scaling this
+machine's two cores allow, the ceiling for the 2-actor ratio.
+
 The modes take turns for ``--rounds`` rounds and each mode's median is used: this machine's
 speed drifts by 10-20% within a minute, which a single pass of one mode after another would
 read as a difference between modes. Ray is started before the first round, so every mode runs
@@ -20,6 +23,7 @@ The memory must exist (mart build-memory); the same planned episodes run in ever
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import statistics
 import tempfile
 import time
@@ -69,6 +73,28 @@ def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
     return sum(r.steps for r in records) / elapsed, elapsed
 
 
+def _process_half(pool: RolloutPool, plan, barrier, results) -> None:
+    runner = EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.tasks, pool.memory, 0)
+    barrier.wait()  # both processes start their clocks together, after their setup
+    start = time.perf_counter()
+    records = runner.run_batch(plan, [0] * len(plan))
+    results.put((sum(r.steps for r in records), time.perf_counter() - start))
+
+
+def two_processes(pool: RolloutPool, plan) -> tuple[float, float]:
+    """Half the plan each in two plain processes, no Ray: what this machine's two cores give."""
+    ctx = multiprocessing.get_context("spawn")  # not fork: the parent holds Ray's threads
+    barrier, results = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_process_half, args=(pool, plan[i::2], barrier, results)) for i in range(2)]
+    for proc in procs:
+        proc.start()
+    done = [results.get() for _ in procs]
+    for proc in procs:
+        proc.join()
+    elapsed = max(t for _, t in done)
+    return sum(s for s, _ in done) / elapsed, elapsed
+
+
 def on_ray(spec: RolloutSpec, plan, actors: int) -> tuple[float, float, float, float]:
     """(env steps/s, seconds, actors' busy share, driver CPU seconds) of the plan on the rollout service."""
     pool = RolloutPool(spec.model_copy(update={"ray": spec.ray.model_copy(update={"num_actors": actors})}))
@@ -102,6 +128,7 @@ def main() -> None:
         "in-process": lambda: (*in_process(pool, plan), None, None),
         "Ray, 1 actor": lambda: on_ray(spec, plan, 1),
         "Ray, 2 actors": lambda: on_ray(spec, plan, 2),
+        "2 processes": lambda: (*two_processes(pool, plan), None, None),
     }
     runs: dict[str, list[tuple]] = {m: [] for m in modes}
     for _ in range(args.rounds):
@@ -119,6 +146,10 @@ def main() -> None:
     print(f"2 actors / 1 actor       = {r_scale:.2f}x  (goal >= 1.85x) {'OK' if r_scale >= 1.85 else 'MISSED'}")
     print(f"Ray 1 actor / in-process = {r_ray:.2f}x  (goal >= 0.95x) {'OK' if r_ray >= 0.95 else 'MISSED'}")
     print(f"Ray 1 actor / bare loop  = {rate['Ray, 1 actor'] / rate['bare loop']:.2f}x  (no goal: no guard, no records)")
+    print(
+        f"2 processes / in-process = {rate['2 processes'] / rate['in-process']:.2f}x  "
+        "(no goal: this machine's own two-core scaling, no Ray)"
+    )
     if r_scale < 1.85 or r_ray < 0.95:
         print(
             "where time goes: 'actors busy' is the share of wall time the actors spent inside episodes; the rest "
