@@ -117,6 +117,8 @@ def test_memoised_reference_parts_render_the_uncached_prompt(tmp_path):
         assert all(len(a.images) == len(b.images) == 2 for a, b in zip(got, want))
         assert all(np.array_equal(x, y) for a, b in zip(got, want) for x, y in zip(a.images, b.images))
         assert all(a.images[0] is o1 for a in got)
+    other = [_traj(t.traj_id, "s0", "open the grey door", t.steps[0].image) for t in memory]  # same ids, other content
+    assert all("open the grey door" in p.text for p in mart.prompts(Query(task, "You see a red ball 1.", o1), other))
 
 
 def test_rap_ranks_same_text_first_and_breaks_ties_by_image():

@@ -52,7 +52,7 @@ def ranked(ids: list[str], scores) -> Ranking:
     return sorted(pairs, key=lambda p: (-p[1], p[0]))
 
 
-_PARTS: dict[tuple, ReferencePart] = {}
+_PARTS: dict[tuple, tuple[Task, Trajectory, ReferencePart]] = {}
 
 
 class _PromptScorer:
@@ -64,16 +64,20 @@ class _PromptScorer:
         self.abstractor = MilestoneAbstractor()
 
     def prompts(self, query: Query, memory: list[Trajectory]) -> list[Prompt]:
-        settings = (self.template, self.cfg.use_images, self.cfg.max_milestone_images, query.task.task_id)
+        task = query.task
+        settings = (self.template, self.cfg.use_images, self.cfg.max_milestone_images, id(task))
         out = []
         for traj in memory:
-            key = (*settings, traj.traj_id)
-            part = _PARTS.get(key)
-            if part is None:  # a reference's part does not depend on o_1: once per (task, reference), for MART and LP
+            # a reference's part does not depend on o_1: once per (task, reference), for MART and LP.
+            # Keyed by the objects themselves (held, so their ids stay theirs): another memory
+            # may reuse the same task and trajectory ids for other content
+            key = (*settings, id(traj))
+            hit = _PARTS.get(key)
+            if hit is None or hit[0] is not task or hit[1] is not traj:
                 if len(_PARTS) > 200_000:
                     _PARTS.clear()
-                part = _PARTS[key] = reference_part(self.template, query.task, traj, self.abstractor, self.cfg)
-            p = reference_prompt(self.template, query.task, query.feedback, query.image, traj, None, self.cfg, part)
+                hit = _PARTS[key] = (task, traj, reference_part(self.template, task, traj, self.abstractor, self.cfg))
+            p = reference_prompt(self.template, task, query.feedback, query.image, traj, None, self.cfg, hit[2])
             out.append(Prompt(p.text + self.suffix, p.images) if self.suffix else p)
         return out
 
