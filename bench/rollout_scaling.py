@@ -64,9 +64,13 @@ def bare_loop(pool: RolloutPool, plan) -> tuple[float, float]:
     return steps / elapsed, elapsed
 
 
+def _runner(pool: RolloutPool) -> EpisodeRunner:
+    return EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.tasks, pool.memory, 0)
+
+
 def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
     """The plan on one rollout actor's class, called in a plain loop (no Ray)."""
-    runner = EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.tasks, pool.memory, 0)
+    runner = _runner(pool)
     start = time.perf_counter()
     records = runner.run_batch(plan, [0] * len(plan))
     elapsed = time.perf_counter() - start
@@ -74,7 +78,7 @@ def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
 
 
 def _process_half(pool: RolloutPool, plan, barrier, results) -> None:
-    runner = EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.tasks, pool.memory, 0)
+    runner = _runner(pool)
     barrier.wait()  # both processes start their clocks together, after their setup
     start = time.perf_counter()
     records = runner.run_batch(plan, [0] * len(plan))

@@ -294,10 +294,13 @@ def reference_part(template, task: Task, traj: Trajectory, abstractor, cfg) -> R
     return render_reference(template, vocab, traj.instruction, milestones, images, cfg.max_milestone_images)
 
 
-def reference_prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg, part=None) -> Prompt:
-    """The scorer's input for (current task, its o_1, one memory trajectory); ``part``: that
-    trajectory's :func:`reference_part` for this task, when the caller keeps them."""
-    part = part or reference_part(template, task, traj, abstractor, cfg)
+def reference_prompt(template, task: Task, feedback: str, image, traj: Trajectory, abstractor, cfg) -> Prompt:
+    """The scorer's input for (current task, its o_1, one memory trajectory)."""
+    return query_prompt(template, task, feedback, image, reference_part(template, task, traj, abstractor, cfg), cfg)
+
+
+def query_prompt(template, task: Task, feedback: str, image, part: ReferencePart, cfg) -> Prompt:
+    """The scorer's input for (current task, its o_1) with a rendered reference part."""
     vocab = capabilities(task.env).vocabulary
     return render(template, vocab, task.instruction, feedback, image if cfg.use_images else None, part)
 
@@ -307,9 +310,8 @@ NO_REFERENCE = "none"  # the reference task of the "no reference" item
 
 def no_reference_prompt(template, task: Task, feedback: str, image, cfg) -> Prompt:
     """The scorer's input for handing the agent no reference (abstention): no milestones."""
-    vocab = capabilities(task.env).vocabulary
-    none = render_reference(template, vocab, NO_REFERENCE, [], [], 0)
-    return render(template, vocab, task.instruction, feedback, image if cfg.use_images else None, none)
+    none = render_reference(template, capabilities(task.env).vocabulary, NO_REFERENCE, [], [], 0)
+    return query_prompt(template, task, feedback, image, none, cfg)
 
 
 def read_only_image(png: bytes) -> np.ndarray:

@@ -27,7 +27,7 @@ from ..abstraction import MilestoneAbstractor
 from ..errors import InputError
 from ..images import decode_png
 from ..records import Task, Trajectory
-from .data import no_reference_prompt, reference_part, reference_prompt
+from .data import no_reference_prompt, query_prompt, reference_part
 from .prompting import PLAIN_QUESTION, Prompt, ReferencePart, load_template
 from .scoring import ScoringEngine, image_key
 
@@ -77,7 +77,7 @@ class _PromptScorer:
                 if len(_PARTS) > 200_000:
                     _PARTS.clear()
                 hit = _PARTS[key] = (task, traj, reference_part(self.template, task, traj, self.abstractor, self.cfg))
-            p = reference_prompt(self.template, task, query.feedback, query.image, traj, None, self.cfg, hit[2])
+            p = query_prompt(self.template, task, query.feedback, query.image, hit[2], self.cfg)
             out.append(Prompt(p.text + self.suffix, p.images) if self.suffix else p)
         return out
 

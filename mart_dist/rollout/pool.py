@@ -177,9 +177,8 @@ class RolloutPool:
 
         Each actor call runs a batch of up to ``episodes_per_call`` episodes (fewer driver
         wake-ups and transfers; smaller batches near the end), at most ``max_in_flight_per_actor``
-        batches per actor. A dead
-        actor costs every episode of its in-flight batches one death; they are rescheduled until
-        ``faults.max_actor_deaths``."""
+        batches per actor. A dead actor costs every episode of its in-flight batches one death;
+        they are rescheduled until ``faults.max_actor_deaths``."""
         spec = self.spec
         init_ray(spec.ray)
         used = {e.task_id for e in todo}
