@@ -1,12 +1,16 @@
-# The main job (README's first command): build memory -> collect -> train -> evaluate, in Ray local
-# mode on 2 cores. Each section takes the fields of that stage's job config (configs/<job>.yaml)
-# except the paths, which derive from output_dir. Rerun: finished stages are skipped.
+# The main job (README's first command): build memory -> scene encoder (stage 1, cached) ->
+# collect -> train -> evaluate, in Ray local mode on 2 cores. Each section takes the fields of
+# that stage's job config (configs/<job>.yaml) except the paths, which derive from output_dir.
+# Rerun: finished stages are skipped. Homes have coloured floors (benchmark.room_colours, the
+# default); configs/pipeline_grey.yaml is the same on the grey benchmark.
 output_dir: runs/pipeline
 ray: {num_cpus: 2, num_actors: 2}
 build_memory:
-  benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4}
+  benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: true}
+scene_encoder: {seed: 0, steps: 600, batch_scenes: 32, images: milestones}
 collect:
-  plan: {references_per_task: 8, repeats: 4, strategy: retrieval, seed: 0}
+  # stage 1's top-6 over the train memory plus 2 random others: the re-ranker's candidate sets
+  plan: {references_per_task: 8, random_references: 2, repeats: 4, strategy: stage1, seed: 0}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
 train:
   model: {backbone: llava, template: compact, max_milestone_images: 2, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}}
@@ -15,5 +19,6 @@ train:
 evaluate:
   repeats: 5
   top_k: 8
+  rerank_k: 8
   probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}

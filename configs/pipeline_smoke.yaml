@@ -3,10 +3,12 @@ output_dir: runs/pipeline_smoke
 ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 0.5}
 rounds: 1  # one round of the interactive loop (the scorer's top-2 rolled out, training continued warm)
 build_memory:
-  benchmark: {seed: 0, train_scenes: 6, test_scenes: 2, tasks_per_scene: 3}
+  benchmark: {seed: 0, train_scenes: 6, test_scenes: 2, tasks_per_scene: 3, room_colours: true}
   store_images: true
+# a short pretraining on a small stream (cached: trained once, then reused)
+scene_encoder: {steps: 40, batch_scenes: 8, window_chunks: 4, eval_every: 20, eval_scenes: 8, benchmark: {train_scenes: 8}}
 collect:
-  plan: {references_per_task: 4, repeats: 2, strategy: retrieval, seed: 0}
+  plan: {references_per_task: 4, random_references: 1, repeats: 2, strategy: stage1, seed: 0}
 train:
   model:
     local: {hidden: 32, intermediate: 64, layers: 1}
@@ -16,4 +18,5 @@ train:
 evaluate:
   repeats: 2
   top_k: 3
+  rerank_k: 3
   probe: {references_per_task: 3, repeats: 1, strategy: coverage, seed: 1}

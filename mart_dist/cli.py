@@ -29,6 +29,7 @@ from .config import (
     EvaluateConfig,
     PretrainConfig,
     ReferenceEffectConfig,
+    SceneEncoderConfig,
     SweepConfig,
     TrainRetrieverConfig,
     load_config,
@@ -73,6 +74,19 @@ def _pretrain_retriever(cfg: PretrainConfig) -> None:
     summary = pretrain_retriever(cfg)
     say(f"\nscorer pretrained on generated scenes; fine-tune from it with model.init_from: {pretrained_scorer(cfg.output_dir)}")
     say(format_summary(summary))
+
+
+def _pretrain_scene_encoder(cfg: SceneEncoderConfig) -> None:
+    import json
+
+    from .jobs.scene_encoder import pretrain_scene_encoder
+    from .retrieval.scene_encoder import META_FILE
+
+    path = pretrain_scene_encoder(cfg)
+    history = json.loads((path / META_FILE).read_text())["history"]
+    say(f"\nscene encoder in {path} (evaluate/collect: scene_encoder: {path})")
+    for point in (history[0], history[-1]):
+        say("  step {:>5}: ".format(point["step"]) + ", ".join(f"{k} {v:.3f}" for k, v in point.items() if "." in k))
 
 
 def _train_retriever(cfg: TrainRetrieverConfig) -> None:
@@ -171,6 +185,7 @@ JOBS = {
     "build-memory": Job(BuildMemoryConfig, _build_memory),
     "collect-preferences": Job(CollectConfig, _collect_preferences, dry_run=True),
     "pretrain-retriever": Job(PretrainConfig, _pretrain_retriever),
+    "pretrain-scene-encoder": Job(SceneEncoderConfig, _pretrain_scene_encoder),
     "train-retriever": Job(TrainRetrieverConfig, _train_retriever),
     "sweep-retriever": Job(SweepConfig, _sweep_retriever),
     "reference-effect": Job(ReferenceEffectConfig, _reference_effect),

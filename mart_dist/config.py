@@ -165,8 +165,11 @@ class PlanConfig(_Strict):
     references_per_task: int = Field(8, ge=2, le=256)  # K
     repeats: int = Field(4, ge=1, le=1000)  # R
     # how the K references are chosen (mart_dist/rollout/plan.py)
-    strategy: Literal["uniform", "stratified", "stratified_similar", "retrieval", "coverage"] = "stratified"
+    # stage1: the scene encoder's top-(K - random_references) over the memory plus random others
+    # (the collection's scene_encoder); the task's own trajectory is a candidate for half of the tasks
+    strategy: Literal["uniform", "stratified", "stratified_similar", "retrieval", "coverage", "stage1"] = "stratified"
     same_scene_fraction: float = Field(0.5, ge=0, le=1)  # stratified: share of same-scene references
+    random_references: int = Field(2, ge=0, le=256)  # stage1: of the K, drawn uniformly from the rest of the memory
     seed: int = 0  # reference choice and start seeds
     max_tasks: int | None = Field(None, ge=1)  # a quick subset
 
@@ -208,6 +211,13 @@ class CollectConfig(AgentSettings):
     max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
     episodes_per_call: int = Field(8, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
     store_images: bool = False  # keep every observation's PNG in the episode rows (o_1's is always kept)
+    scene_encoder: Path | None = None  # plan.strategy stage1: the stage-1 encoder that picks the candidates
+
+    @model_validator(mode="after")
+    def _stage1_plan_needs_encoder(self):
+        if self.plan.strategy == "stage1" and self.scene_encoder is None and self.references_file is None:
+            raise ValueError("plan.strategy 'stage1' needs scene_encoder (pretrain-scene-encoder's output)")
+        return self
 
 
 class LocalModelConfig(_Strict):
@@ -336,6 +346,42 @@ class PretrainConfig(_Strict):
         return self
 
 
+class SceneEncoderConfig(_Strict):
+    """Job ``pretrain-scene-encoder``: stage 1 of retrieval, a small image encoder trained
+    contrastively on a stream of generated homes (other seeds than any benchmark's, so disjoint
+    from every split). Its identity is this config minus the paths, Ray and MLflow settings: the
+    trained encoder lands in ``<cache_dir>/<config hash>/`` and is reused by every run with the
+    same config."""
+
+    cache_dir: Path = Path("runs/scene_encoders")  # trained encoders, one folder per config hash
+    seed: int = 0  # the stream's homes, the initialisation and the batch order
+    # one chunk of the stream: its homes' layout and rendering (the chunk's seed replaces seed);
+    # the rendering must match the benchmark's (room_colours, tile_size, first_observation)
+    benchmark: BenchmarkConfig = BenchmarkConfig(train_scenes=32, test_scenes=1)
+    planner: PlannerConfig = PlannerConfig()  # the expert planner's limits
+    window_chunks: int = Field(12, ge=1, le=1000)  # recent chunks a batch is drawn from (older ones are dropped)
+    steps: int = Field(600, ge=1, le=1_000_000)  # optimiser steps
+    batch_scenes: int = Field(32, ge=2, le=1024)  # homes per batch (one query and one positive each)
+    hard_negatives: int = Field(16, ge=0, le=1024)  # extra references of other homes with a query's instruction
+    lr: float = Field(1e-3, gt=0)  # peak learning rate (one-cycle)
+    tau: float = Field(0.05, gt=0)  # InfoNCE temperature
+    # the images of a reference stage 1 sees: first | milestones2 | milestones (the start and every
+    # milestone) | all (every step)
+    images: Literal["first", "milestones2", "milestones", "all"] = "milestones"
+    dim: int = Field(64, ge=4, le=4096)  # embedding size per view
+    channels: list[int] = Field(default_factory=lambda: [32, 64, 128], min_length=3, max_length=3)  # conv widths
+    eval_every: int = Field(100, ge=1)  # steps between the curves' points
+    eval_scenes: int = Field(40, ge=2, le=10_000)  # held-out generated homes for the curves
+    # a benchmark memory (build-memory's output_dir) whose train split is also scored at every
+    # curve point: a curve only, never training data, not part of the identity
+    eval_memory_dir: Path | None = None
+    ray: RayConfig = RayConfig()
+    mlflow: MlflowConfig = MlflowConfig()
+
+    def identity(self) -> dict:
+        return self.model_dump(mode="json", exclude={"cache_dir", "eval_memory_dir", "ray", "mlflow"})
+
+
 class Experiment(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")  # its folder name
     overrides: dict = {}  # nested fields to change in the base config
@@ -353,6 +399,7 @@ METHODS = NAMES  # mart_dist.methods describes each
 # with_own: the paper's protocol, the test memory holds each test task's own expert trajectory;
 # novel_task: it does not (the scene's other tasks and other scenes' tasks remain)
 PROTOCOLS = ("with_own", "novel_task")
+STAGE1_METHODS = ("Scene encoder", "MART", "MART+Abstain", "MART w/o Abstraction")
 
 
 class RapConfig(_Strict):
@@ -394,6 +441,15 @@ class EvaluateConfig(AgentSettings):
     seed: int = 0  # the evaluation's start seeds
     max_tasks: int | None = Field(None, ge=1)  # a quick subset
     top_k: int = Field(8, ge=1)  # SL and Sim+FTM: candidates kept by similarity
+    # stage 1 (pretrain-scene-encoder's output): the Scene encoder method, and the candidates of
+    # two-stage MART and MART+Abstain; null: those methods cannot run
+    scene_encoder: Path | None = None
+    stage1_images: Literal["first", "milestones2", "milestones", "all"] | None = None  # default: the encoder's own
+    rerank_k: int = Field(8, ge=1)  # MART: stage 1's top-k the scorer re-ranks (a training candidate set's size)
+    # MART+Abstain: its threshold on stage 1's top-1 score is calibrated on this collection (the
+    # train tasks' SR with stage 1's top-1 against no reference); null: the scorer's own
+    # "no reference" item decides
+    abstain_calibration_dir: Path | None = None
     rap: RapConfig = RapConfig()
     # with_own: the paper's memory; novel_task: without the task's own trajectory
     protocols: list[Literal["with_own", "novel_task"]] = Field(default_factory=lambda: list(PROTOCOLS), min_length=1)
@@ -415,6 +471,13 @@ class EvaluateConfig(AgentSettings):
         if unknown:
             raise ValueError(f"unknown method(s) {unknown}; known: {list(METHODS)}")
         return list(dict.fromkeys(v))
+
+    @model_validator(mode="after")
+    def _stage1_needs_encoder(self):
+        staged = [m for m in self.methods if m in STAGE1_METHODS]
+        if staged and self.scene_encoder is None:
+            raise ValueError(f"methods {staged} rank with stage 1: set scene_encoder (pretrain-scene-encoder's output)")
+        return self
 
 
 C = TypeVar("C", bound=BaseModel)

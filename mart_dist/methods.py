@@ -18,6 +18,9 @@ class Method:
     reference_form: Literal["abstraction", "full"] = "abstraction"  # full: the raw trajectory (the ablation)
     lm_head: bool = False  # scores with the base model's own LM head: untrained when the base is the local one
     role: Literal["ours", "baseline", "bound"] = "baseline"  # MART and its variants, baselines, PA/Oracle
+    label: str | None = None  # the name tables and plots print (default: name)
+    # the same episodes as another method by construction, for the agent at hand (a note in the table)
+    identical_to: str | None = None
 
 
 METHODS: dict[str, Method] = {
@@ -27,13 +30,19 @@ METHODS: dict[str, Method] = {
         Method("LP", "LP", lm_head=True),
         Method("SL", "SL", lm_head=True),
         Method("RAP", "RAP"),
+        # stage 1 alone: the scene encoder's top-1 (learned similarity, no interaction data)
+        Method("Scene encoder", "Scene encoder", role="ours"),
+        # two-stage: the scene encoder's top-k re-ranked by the Bradley-Terry scorer
         Method("MART", "MART", role="ours"),
+        Method("MART one-stage", "MART one-stage", role="ours"),  # the paper's: the scorer over the whole memory
         Method("MART+Abstain", "MART+Abstain", role="ours"),
         Method("Sim+FTM", "Sim+FTM", role="ours"),
-        Method("MART w/o Abstraction", "MART", reference_form="full", role="ours"),
+        # the explorer follows a reference's milestones whatever else it is handed: the same
+        # episodes as MART by construction for it; an MLLM agent reads the full trajectory
+        Method("MART w/o Abstraction", "MART", reference_form="full", role="ours", identical_to="MART"),
         Method("Oracle", "Oracle", role="bound"),
     )
 }
 NAMES = tuple(METHODS)
 PROPOSED = "MART"
-COMPARED = ("RAP", "PA", "Oracle")  # MART - X, paired over tasks, in results.json's differences
+COMPARED = ("RAP", "PA", "Scene encoder", "Oracle")  # MART - X, paired over tasks, in results.json's differences

@@ -36,8 +36,7 @@ def env_kwargs(bench: BenchmarkConfig) -> dict:
     return {"tile_size": bench.tile_size, "first_observation": bench.first_observation, "view_size": bench.view_size}
 
 
-@ray.remote
-class PlannerWorker:
+class ExpertRunner:
     """Holds one simulator and rolls the expert planner out on the tasks it is given."""
 
     def __init__(self, env_name: str, kwargs: dict, max_steps: int, store_images: bool):
@@ -74,6 +73,9 @@ class PlannerWorker:
         )
         traj.abstraction = self.abstractor(traj, task)
         return task.task_id, traj, None
+
+
+PlannerWorker = ray.remote(ExpertRunner)  # the same, as a Ray actor
 
 
 @dataclass

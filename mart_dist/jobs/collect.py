@@ -77,7 +77,31 @@ def rollout_spec(cfg: CollectConfig) -> RolloutSpec:
 def dry_run(cfg: CollectConfig) -> str:
     """What an MLLM collection would cost (requests, images, tokens); runs nothing."""
     pool = RolloutPool(rollout_spec(cfg))
-    return pool.estimate(make_plan(pool.tasks, pool.memory, cfg.plan, _references(cfg))).format(cfg.mllm.model)
+    return pool.estimate(plan_of(cfg, pool)).format(cfg.mllm.model)
+
+
+def plan_of(cfg: CollectConfig, pool: RolloutPool):
+    if cfg.references_file is not None:
+        return make_plan(pool.tasks, pool.memory, cfg.plan, _references(cfg))
+    if cfg.plan.strategy == "stage1":
+        return make_plan(pool.tasks, pool.memory, cfg.plan, stage1_candidates(cfg, pool), with_no_reference=True)
+    return make_plan(pool.tasks, pool.memory, cfg.plan)
+
+
+def stage1_candidates(cfg: CollectConfig, pool: RolloutPool) -> dict[str, list[str]]:
+    """Stage 1's candidates per task. The query image is the start panorama of the task's own
+    expert trajectory (the start room, as o_1 shows it): the plan is made before any rollout."""
+    from ..images import decode_png
+    from ..records import Trajectory
+    from ..rollout.plan import stage1_references
+    from .scene_encoder import load_stage1
+
+    embedder = load_stage1(cfg.scene_encoder)
+    # the pool's memory has no images (the explorer reads none): stage 1 reads them from the table
+    memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
+    own = {t.task_id: t for t in memory}
+    scores = lambda task, trajs: embedder.scores(decode_png(own[task.task_id].steps[0].image), trajs)  # noqa: E731
+    return {t.task_id: stage1_references(t, memory, cfg.plan, scores) for t in pool.tasks if t.task_id in own}
 
 
 def _references(cfg: CollectConfig) -> dict[str, list[str]] | None:
@@ -95,7 +119,7 @@ def _references(cfg: CollectConfig) -> dict[str, list[str]] | None:
 
 def collect_preferences(cfg: CollectConfig) -> CollectSummary:
     pool = RolloutPool(rollout_spec(cfg))
-    plan = make_plan(pool.tasks, pool.memory, cfg.plan, _references(cfg))
+    plan = plan_of(cfg, pool)
     out = Path(cfg.output_dir)
     with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.parent.name}") as run:
         records, stats = pool.run(plan, out)

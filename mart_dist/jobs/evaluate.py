@@ -68,13 +68,35 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         results = {p: {m: summarise(eps, horizon) for m, eps in by_m.items()} for p, by_m in episodes.items()}
         differences = {p: mart_differences(by_m, horizon) for p, by_m in episodes.items()}
         corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
-        save_results(results, differences, corr, out, untrained_base(cfg))
+        quality = retrieval_quality(cfg, tasks, rankings)
+        save_results(results, differences, corr, out, untrained_base(cfg), quality)
         usage = usage_totals([*probe_rows, *rows])
         if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
             (out / "mllm_usage.json").write_text(json.dumps(usage, indent=2))
         if run is not None:
-            _log_to_mlflow(results, differences, corr, out, usage)
+            _log_to_mlflow(results, differences, corr, out, usage, quality)
     return results
+
+
+def retrieval_quality(cfg: EvaluateConfig, tasks: list[Task], rankings) -> dict:
+    """protocol -> method -> {top1_same_scene, recall_at_8, abstain_rate}: for every method
+    that ranks the whole memory (the Oracle ranks only what the probe measured)."""
+    from ..retrieval.quality import same_scene_quality
+
+    memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
+    scene_of_traj = {t.traj_id: t.scene_id for t in memory}
+    scene_of_task = {t.task_id: t.scene_id for t in tasks}
+    out: dict = {}
+    for protocol in cfg.protocols:
+        for m in cfg.methods:
+            method = METHODS[m]
+            if method.ranking is None or method.role == "bound" or method.identical_to:
+                continue
+            by_q = rankings[protocol][method.ranking]
+            q = same_scene_quality(by_q, scene_of_task, scene_of_traj, k=8)
+            q["abstain_rate"] = float(np.mean([bool(r) and r[0][0] is None for r in by_q.values()])) if by_q else 0.0
+            out.setdefault(protocol, {})[m] = q
+    return out
 
 
 def rollout_spec(cfg: EvaluateConfig) -> RolloutSpec:
@@ -164,6 +186,11 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
         "top_k": cfg.top_k,
         "rap": cfg.rap.model_dump(mode="json"),
         "probe": cfg.probe.model_dump(mode="json"),
+        "scene_encoder": str(Path(cfg.scene_encoder).resolve()) if cfg.scene_encoder else None,
+        "scene_encoder_mtime": _mtime(cfg.scene_encoder) if cfg.scene_encoder else None,
+        "stage1_images": cfg.stage1_images,
+        "rerank_k": cfg.rerank_k,
+        "abstain_calibration": str(cfg.abstain_calibration_dir) if cfg.abstain_calibration_dir else None,
     }
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
         return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
@@ -263,7 +290,12 @@ def figure2(probe_sr: list[dict], rankings, path: Path) -> dict[str, float]:
 
 
 def save_results(
-    results: dict[str, dict[str, dict]], differences: dict, corr: dict[str, float], out: Path, untrained: bool = False
+    results: dict[str, dict[str, dict]],
+    differences: dict,
+    corr: dict[str, float],
+    out: Path,
+    untrained: bool = False,
+    quality: dict | None = None,
 ) -> None:
     rows = [{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]
     schemas.write_table("results", rows, out / "results.parquet")
@@ -281,21 +313,44 @@ def save_results(
         for p, by_m in results.items()
     }
     compact["differences"] = differences
+    compact["retrieval"] = quality or {}
     (out / "results.json").write_text(json.dumps(compact, indent=2))
     tables = [
-        f"### memory protocol: {p}\n\n" + format_results(by_m, differences.get(p), untrained) for p, by_m in results.items()
+        f"### memory protocol: {p}\n\n"
+        + format_results(by_m, differences.get(p), untrained)
+        + format_quality((quality or {}).get(p, {}), untrained)
+        for p, by_m in results.items()
     ]
     (out / "results.md").write_text(
         "\n\n".join(tables)
         + ("\n\nfigure 2, Pearson r of SR with: " + ", ".join(f"{m} {v:.3f}" for m, v in corr.items()) if corr else "")
         + "\n"
     )
-    _plot_sr(results, out / "sr_by_method.png")
+    _plot_sr(results, out / "sr_by_method.png", untrained)
 
 
 def method_label(method: str, untrained: bool) -> str:
-    """LP and SL read the base model's LM head: say so where that base is the random local one."""
-    return f"{method} (untrained base)" if untrained and METHODS[method].lm_head else method
+    """LP and SL read the base model's LM head: say so where that base is the random local one;
+    a method identical to another by construction says so too."""
+    m = METHODS[method]
+    if untrained and m.lm_head:
+        return f"{method} (untrained base)"
+    return f"{method} (= {m.identical_to} for the explorer)" if m.identical_to else method
+
+
+def format_quality(quality: dict[str, dict], untrained: bool = False) -> str:
+    """Retrieval quality of the methods that rank the memory (no rollouts needed)."""
+    if not quality:
+        return ""
+    lines = [
+        "",
+        "",
+        "| retrieval | " + " | ".join(method_label(m, untrained) for m in quality) + " |",
+        "|---|" + "---|" * len(quality),
+    ]
+    for key, label in (("top1_same_scene", "top-1 same home ↑"), ("recall_at_8", "same home in top 8 ↑"), ("abstain_rate", "abstains")):
+        lines.append(f"| {label} | " + " | ".join(f"{q[key]:.3f}" for q in quality.values()) + " |")
+    return "\n".join(lines)
 
 
 def format_results(results: dict[str, dict], differences: dict | None = None, untrained: bool = False) -> str:
@@ -323,24 +378,25 @@ def format_results(results: dict[str, dict], differences: dict | None = None, un
     return "\n".join(lines)
 
 
-def _plot_sr(results: dict[str, dict[str, dict]], path: Path) -> None:
+def _plot_sr(results: dict[str, dict[str, dict]], path: Path, untrained: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     protocols = list(results)
-    fig, axes = plt.subplots(1, len(protocols), figsize=(6.5 * len(protocols), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(protocols), figsize=(7.5 * len(protocols), 4.2), squeeze=False)
     for ax, protocol in zip(axes[0], protocols):
         by_m = results[protocol]
         methods = [m for m in METHODS if m in by_m]
         sr = np.array([by_m[m]["sr"] for m in methods])
         err = np.array([[by_m[m]["sr"] - by_m[m]["sr_lo"] for m in methods], [by_m[m]["sr_hi"] - by_m[m]["sr"] for m in methods]])
         colours = [{"ours": "tab:green", "bound": "tab:grey", "baseline": "tab:blue"}[METHODS[m].role] for m in methods]
-        ax.bar(methods, np.nan_to_num(sr), yerr=np.nan_to_num(err), capsize=4, color=colours)
-        ax.set_ylabel("SR (95% task bootstrap)")
-        ax.set_ylim(0, 1)
-        ax.tick_params(axis="x", labelsize=8, rotation=25)
+        ax.barh(range(len(methods)), np.nan_to_num(sr), xerr=np.nan_to_num(err), capsize=3, color=colours)
+        ax.set_yticks(range(len(methods)), [method_label(m, untrained) for m in methods], fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel("SR (95% task bootstrap)")
+        ax.set_xlim(0, 1)
         ax.set_title(f"Success rate on unseen tasks: {protocol}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -352,7 +408,9 @@ def metric_key(method: str) -> str:
     return "".join(c if c.isalnum() or c in "_-./" else "_" for c in method)
 
 
-def _log_to_mlflow(results: dict, differences: dict, corr: dict[str, float], out: Path, usage: dict[str, int]) -> None:
+def _log_to_mlflow(
+    results: dict, differences: dict, corr: dict[str, float], out: Path, usage: dict[str, int], quality: dict
+) -> None:
     import mlflow
     import pandas as pd
 
@@ -373,6 +431,15 @@ def _log_to_mlflow(results: dict, differences: dict, corr: dict[str, float], out
         }
     )
     metrics.update({f"figure2_r_{metric_key(m)}": v for m, v in corr.items() if np.isfinite(v)})
+    metrics.update(
+        {
+            f"{p}.{metric_key(m)}.retrieval.{k}": float(v)
+            for p, by_m in quality.items()
+            for m, q in by_m.items()
+            for k, v in q.items()
+            if k != "n_queries" and np.isfinite(v)
+        }
+    )
     if usage["mllm_requests"]:
         metrics.update({f"mllm.{k}": float(v) for k, v in usage.items()})
     mlflow.log_metrics(metrics)

@@ -40,6 +40,7 @@ from ..config import (
     MlflowConfig,
     PretrainConfig,
     RayConfig,
+    SceneEncoderConfig,
     TrainRetrieverConfig,
     _describe,
     _Strict,
@@ -48,19 +49,22 @@ from ..errors import InputError
 from ..tracking import create_run, run_context
 
 MARKER = "pipeline.json"
+ENCODER = "scene_encoder"  # stage 1's encoder, copied from the encoder cache
 PARENT_RUN_FILE = "mlflow_run_id.txt"  # the pipeline's parent MLflow run
-STAGES = ("memory", "pretrain", "collect", "train", "evaluate")
+STAGES = ("memory", "encoder", "pretrain", "collect", "train", "evaluate")
 DEPENDS = {
     "memory": (),
+    "encoder": (),  # its identity is its own config: trained once per config, cached across runs
     "pretrain": (),
-    "collect": ("memory",),
+    "collect": ("memory", "encoder"),
     "train": ("memory", "collect", "pretrain"),
-    "evaluate": ("memory", "train"),
+    "evaluate": ("memory", "train", "encoder"),
 }
 # evaluate also reads the last round when there are rounds: see depends()
 # what each stage writes under output_dir: deleted when a run with another identity left it
 OUTPUTS = {
     "memory": ("manifest.json", "memory", "tasks"),
+    "encoder": (ENCODER,),
     "pretrain": ("pretrain_memory", "pretrain_retriever"),
     "collect": ("collect",),
     "train": ("retriever",),
@@ -81,6 +85,11 @@ class PipelineConfig(_Strict):
     ray: RayConfig = RayConfig()  # for every stage that does not set its own
     mlflow: MlflowConfig = MlflowConfig()
     build_memory: dict[str, Any] = Field(default_factory=dict)
+    # pretrain-scene-encoder's fields (stage 1 of retrieval); its benchmark takes the rendering of
+    # build_memory's (room colours, tiles, layout) and its own stream seeds; cache_dir defaults to
+    # <output_dir>/../scene_encoders, shared by the pipelines there. null: no stage 1 (the plan
+    # strategy stage1 and the two-stage methods then cannot run)
+    scene_encoder: dict[str, Any] | None = Field(default_factory=dict)
     # pretrain-retriever's fields minus output_dir; null: no pretraining (train starts from the random local model)
     pretrain: dict[str, Any] | None = None
     # rounds of the interactive loop after the first training: the scorer's top-k over the whole
@@ -107,10 +116,15 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         from .pretrain import pretrained_scorer
 
         pretrained = {"model": {**cfg.train.get("model", {}), "init_from": str(pretrained_scorer(out))}}
+    stage1 = {}
+    if cfg.scene_encoder is not None:
+        stage1 = {"scene_encoder": out / ENCODER}
+    evaluate_paths = {**stage1, "abstain_calibration_dir": out / "collect"} if stage1 else {}
     specs: dict[str, tuple[type[BaseModel], str, dict]] = {
         "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
+        "encoder": (SceneEncoderConfig, "scene_encoder", encoder_paths(cfg, shared, tracked)),
         "pretrain": (PretrainConfig, "pretrain", {"output_dir": out, **shared, **tracked}),
-        "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **shared, **tracked}),
+        "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **stage1, **shared, **tracked}),
         "train": (
             TrainRetrieverConfig,
             "train",
@@ -130,6 +144,7 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
                 "memory_dir": out,
                 "scorer_dir": out / "retriever" / "scorer",
                 "output_dir": out / "evaluation",
+                **evaluate_paths,
                 **shared,
                 **tracked,
             },
@@ -142,7 +157,9 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
             continue  # an optional stage that is off
         if stage == "train":
             given = {**given, **pretrained}
-        clash = sorted(set(given) & {k for k in paths if k.endswith("_dir")})
+        if stage == "encoder":
+            given = {**given, "benchmark": paths.pop("benchmark")}
+        clash = sorted(set(given) & {k for k in paths if k.endswith("_dir") and k != "cache_dir"})
         if clash:
             raise ConfigError(f"{section}: {clash} derive from output_dir and cannot be set here")
         try:
@@ -150,6 +167,22 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         except ValidationError as e:
             raise ConfigError(f"section '{section}':\n{_describe(e)}") from None
     return _with_rounds(cfg, built)
+
+
+def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
+    """The encoder stage's defaults: the cache beside output_dir, the benchmark memory as a curve,
+    and a stream benchmark rendered like build_memory's (its own chunk size and seeds)."""
+    out = cfg.output_dir
+    section = cfg.scene_encoder or {}
+    rendering = BuildMemoryConfig.model_validate({"output_dir": out, **cfg.build_memory}).benchmark.model_dump(mode="json")
+    stream = {"train_scenes": 32, "test_scenes": 1, **section.get("benchmark", {})}
+    return {
+        "cache_dir": out.parent / "scene_encoders",
+        "eval_memory_dir": out,
+        "benchmark": {**rendering, **stream},
+        **shared,
+        **tracked,
+    }
 
 
 def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, BaseModel]:
@@ -276,7 +309,7 @@ def depends(stage: str, stages) -> tuple[str, ...]:
         return ("memory", "collect", "train" if r == 1 else f"round{r - 1}")
     rounds = [s for s in stages if kind(s) == "round"]
     if stage == "evaluate" and rounds:
-        return ("memory", rounds[-1])
+        return ("memory", rounds[-1], "encoder")
     return DEPENDS[stage]
 
 
@@ -321,6 +354,16 @@ def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> 
     path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
 
 
+def _encoder(cfg):
+    from .scene_encoder import pretrain_scene_encoder
+
+    trained = pretrain_scene_encoder(cfg)
+    target = Path(cfg.eval_memory_dir) / ENCODER
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(trained, target)
+    return target
+
+
 def _round(cfg):
     from .rounds import run_round
 
@@ -357,4 +400,4 @@ def _evaluate(cfg: EvaluateConfig):
     return evaluate(cfg)
 
 
-RUNNERS = {"memory": _memory, "pretrain": _pretrain, "collect": _collect, "train": _train, "round": _round, "evaluate": _evaluate}
+RUNNERS = {"memory": _memory, "encoder": _encoder, "pretrain": _pretrain, "collect": _collect, "train": _train, "round": _round, "evaluate": _evaluate}

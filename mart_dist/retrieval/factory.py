@@ -10,6 +10,7 @@ from ..errors import InputError
 from .retrievers import (
     Abstaining,
     ClipImageEncoder,
+    ConfidenceAbstaining,
     ColourHistogram,
     MartRetriever,
     OracleRetriever,
@@ -19,6 +20,7 @@ from .retrievers import (
     ScoreMemo,
     SimilarityRetriever,
 )
+from .scene_encoder import SceneEncoderRetriever
 from .scorer import SCORER_FILE
 
 
@@ -44,15 +46,41 @@ def build_retrievers(
     return {m: get(m) for m in methods}
 
 
+def stage1_embedder(cfg: EvaluateConfig):
+    from ..jobs.scene_encoder import load_stage1
+
+    return load_stage1(cfg.scene_encoder, cfg.stage1_images)
+
+
+def abstention(cfg: EvaluateConfig, embedder) -> dict:
+    """MART+Abstain's calibrated threshold on stage 1's top-1 score (:mod:`.abstention`)."""
+    from .. import schemas
+    from ..records import Trajectory
+    from .abstention import calibrate_threshold
+
+    memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / "train.parquet", Trajectory)
+    sr_rows = schemas.read_table("sr", Path(cfg.abstain_calibration_dir) / "sr.parquet").to_pylist()
+    return calibrate_threshold(embedder.scores, memory, sr_rows)
+
+
 def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get) -> Retriever:
     # MART, LP and RAP score each candidate on its own: memoised per query (protocols, re-rankers)
-    if name == "MART":
+    if name == "MART scorer":
         return ScoreMemo(MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache))
+    if name == "MART one-stage":
+        return get("MART scorer")
+    if name == "Scene encoder":
+        return ScoreMemo(SceneEncoderRetriever(stage1_embedder(cfg)))
+    if name == "MART":
+        return Rerank("MART", get("Scene encoder"), get("MART scorer"), cfg.rerank_k)
     if name == "MART+Abstain":
+        if cfg.abstain_calibration_dir is not None:
+            threshold = abstention(cfg, get("Scene encoder").inner.embedder)["threshold"]
+            return ConfidenceAbstaining(get("MART"), get("Scene encoder"), threshold)
         _, model_cfg = scorer_meta(cfg.scorer_dir)
         if not model_cfg.no_reference_item:
             raise InputError(f"{cfg.scorer_dir}: MART+Abstain needs a scorer trained with model.no_reference_item: true")
-        return Abstaining(get("MART"), get("MART").inner)
+        return Abstaining(get("MART"), get("MART scorer").inner)
     if name == "LP":
         base, model_cfg = scorer_meta(cfg.scorer_dir)  # LP sees the same input as MART, from the same base model
         return ScoreMemo(PlainRetriever(base, model_cfg, cfg.batch_size, cfg.prefix_cache))
@@ -62,7 +90,7 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get
     if name == "SL":
         return Rerank("SL", get("RAP"), get("LP"), cfg.top_k)
     if name == "Sim+FTM":
-        return Rerank("Sim+FTM", get("RAP"), get("MART"), cfg.top_k)
+        return Rerank("Sim+FTM", get("RAP"), get("MART scorer"), cfg.top_k)
     if name == "Oracle":
         return OracleRetriever(probe_sr, probe_steps)
     raise KeyError(f"no retriever named '{name}' (mart_dist.methods names the retrievers)")

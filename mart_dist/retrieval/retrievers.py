@@ -244,6 +244,21 @@ class Abstaining:
         return [(None, none), *ranking] if not ranking or none > ranking[0][1] else ranking
 
 
+class ConfidenceAbstaining:
+    """Two-stage MART with abstention: no reference (a ``None`` at rank 0) when stage 1's best
+    score is below a threshold calibrated on the train tasks (:mod:`.abstention`)."""
+
+    name = "MART+Abstain"
+
+    def __init__(self, mart: Retriever, stage1: Retriever, threshold: float):
+        self.mart, self.stage1, self.threshold = mart, stage1, threshold
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        ranking = self.mart.rank(query, memory)
+        best = self.stage1.rank(query, memory)[:1]
+        return [(None, self.threshold), *ranking] if best and best[0][1] < self.threshold else ranking
+
+
 class Rerank:
     """Top-k by ``first``, re-ordered by ``second``; the rest keep ``first``'s order below them."""
 

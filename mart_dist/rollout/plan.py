@@ -53,6 +53,8 @@ def choose_references(task: Task, memory: list[Trajectory], cfg: PlanConfig) -> 
     trajectories with the identical or most similar instruction, random others up to K; it
     covers the candidates that matter under either memory protocol.
     """
+    if cfg.strategy == "stage1":
+        raise ValueError("strategy stage1 picks references with a stage-1 encoder: use stage1_references")
     k = min(cfg.references_per_task, len(memory))
     rng = np.random.default_rng(stable_seed(cfg.seed, "references", task.task_id))
     ids = sorted(t.traj_id for t in memory)
@@ -97,16 +99,37 @@ def _retrieval_shaped(task: Task, memory: list[Trajectory], k: int, rng, strateg
     return sorted(picked)
 
 
+def stage1_references(task: Task, memory: list[Trajectory], cfg: PlanConfig, scores) -> list[str]:
+    """Strategy stage1: the candidates retrieval's first stage would hand the re-ranker.
+    ``scores(task, trajectories)`` is stage 1's score of each trajectory for the task; its top
+    K - random_references, plus random_references drawn from the rest. The task's own trajectory
+    is a candidate for half of the tasks (the with_own and novel_task protocols)."""
+    k = min(cfg.references_per_task, len(memory))
+    rng = np.random.default_rng(stable_seed(cfg.seed, "references", task.task_id))
+    own = {t.traj_id for t in memory if t.task_id == task.task_id}
+    pool = memory if rng.random() < 0.5 else [t for t in memory if t.traj_id not in own]
+    s = np.asarray(scores(task, pool), dtype=float)
+    order = [pool[i].traj_id for i in sorted(range(len(pool)), key=lambda i: (-s[i], pool[i].traj_id))]
+    top = order[: max(0, k - cfg.random_references)]
+    rest = sorted({t.traj_id for t in memory} - set(top) - own)
+    n_rest = min(k - len(top), len(rest))
+    return sorted(top + (rng.choice(rest, size=n_rest, replace=False).tolist() if n_rest else []))
+
+
 def make_plan(
-    tasks: list[Task], memory: list[Trajectory], cfg: PlanConfig, references: dict[str, list[str]] | None = None
+    tasks: list[Task],
+    memory: list[Trajectory],
+    cfg: PlanConfig,
+    references: dict[str, list[str]] | None = None,
+    with_no_reference: bool = False,
 ) -> list[PlannedEpisode]:
-    """The plan; with ``references`` (task -> reference ids, e.g. a scorer's top-k in a round of
-    the interactive loop) exactly those, without no-reference episodes (the main collection has
-    them, under the same episode ids)."""
+    """The plan; with ``references`` (task -> reference ids: a scorer's top-k in a round of the
+    interactive loop, stage 1's candidates) exactly those, and no-reference episodes only when
+    ``with_no_reference`` (a round's collection shares them with the main one, same ids)."""
     plan = []
     for task in tasks[: cfg.max_tasks]:
         if references is not None:
-            refs: list[str | None] = list(references.get(task.task_id, []))
+            refs: list[str | None] = [None] * with_no_reference + list(references.get(task.task_id, []))
         else:
             refs = [None, *choose_references(task, memory, cfg)]
         for repeat in range(cfg.repeats):

@@ -49,7 +49,8 @@ class BenchmarkConfig(Strict):
 
     # panorama: o_1 shows the start room from four headings; egocentric: one view
     first_observation: Literal["panorama", "egocentric"] = "panorama"
-    # a benchmark change for realism, not a method change: each room's floor has a colour fixed by
-    # the scene seed, as AI2-THOR homes differ in their floors and walls (grey BabyAI rooms look
-    # alike across scenes); every method, RAP included, sees the same renders
-    room_colours: bool = False
+    # homes with a visual identity (the default since issue 20): each room's floor has a colour
+    # fixed by the scene seed, as AI2-THOR homes differ in their floors and walls; false: the grey
+    # BabyAI rooms, alike across scenes (configs/pipeline_grey.yaml). A benchmark change, not a
+    # method change: every method, RAP included, sees the same renders
+    room_colours: bool = True

@@ -1,13 +1,14 @@
-# configs/pipeline_room_colours.yaml plus one round of the interactive loop (the scorer's top-2 over
-# the whole train memory rolled out, training continued warm on all collections). Same output_dir:
-# memory, collection and first training are reused; the round and the evaluation run.
-output_dir: runs/pipeline_colours
+# configs/pipeline.yaml plus one round of the interactive loop (the scorer's top-2 over the whole
+# train memory rolled out, training continued warm on all collections). Same output_dir: memory,
+# encoder, collection and first training are reused; the round and the evaluation run.
+output_dir: runs/pipeline
 ray: {num_cpus: 2, num_actors: 2}
 rounds: 1
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: true}
+scene_encoder: {seed: 0, steps: 600, batch_scenes: 32, images: milestones}
 collect:
-  plan: {references_per_task: 8, repeats: 4, strategy: retrieval, seed: 0}
+  plan: {references_per_task: 8, random_references: 2, repeats: 4, strategy: stage1, seed: 0}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
 train:
   model: {backbone: llava, template: compact, max_milestone_images: 2, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}}
@@ -16,6 +17,7 @@ train:
 evaluate:
   repeats: 5
   top_k: 8
-  methods: [PA, RAP, MART, MART+Abstain, Oracle]  # the ablation: what the round changes
+  rerank_k: 8
+  methods: [PA, RAP, Scene encoder, MART, MART+Abstain, Oracle]  # the ablation: what the round changes
   probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}

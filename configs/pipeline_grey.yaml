@@ -1,0 +1,22 @@
+# configs/pipeline.yaml on the grey benchmark (benchmark.room_colours: false): BabyAI rooms that
+# look alike across homes. Kept to report every method on both variants of the benchmark; the
+# scene encoder is pretrained on grey homes too (its stream takes this benchmark's rendering).
+output_dir: runs/pipeline_grey
+ray: {num_cpus: 2, num_actors: 2}
+build_memory:
+  benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: false}
+scene_encoder: {seed: 0, steps: 600, batch_scenes: 32, images: milestones}
+collect:
+  # stage 1's top-6 over the train memory plus 2 random others: the re-ranker's candidate sets
+  plan: {references_per_task: 8, random_references: 2, repeats: 4, strategy: stage1, seed: 0}
+  ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
+train:
+  model: {backbone: llava, template: compact, max_milestone_images: 2, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}}
+  optim: {epochs: 16, lr: 5.0e-4, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 4, loss: listwise}
+  distributed: {num_workers: 2, strategy: ddp}
+evaluate:
+  repeats: 5
+  top_k: 8
+  rerank_k: 8
+  probe: {references_per_task: 8, repeats: 2, strategy: coverage, seed: 1}
+  ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}

@@ -1,0 +1,10 @@
+# Stage 1's scene encoder, pretrained on a stream of generated coloured homes (seeds of its own:
+# disjoint from every benchmark split). Trained once per config: the result lands in
+# <cache_dir>/<config hash>/ and is reused (the default config's encoder ships with the package).
+cache_dir: runs/scene_encoders
+seed: 0
+benchmark: {train_scenes: 32, test_scenes: 1, tasks_per_scene: 4, room_colours: true}
+steps: 600
+batch_scenes: 32
+images: milestones
+eval_memory_dir: null

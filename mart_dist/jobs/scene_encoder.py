@@ -1,0 +1,191 @@
+"""Job ``pretrain-scene-encoder``: stage 1's encoder, trained once per config and cached.
+
+The stream: chunk n is a generated benchmark (``benchmark`` with the seed
+``stable_seed(seed, "scene-encoder", n)``) whose homes the expert planner solves in a Ray task
+while the driver trains on the chunks already there. A held-out chunk (its own seed) gives the
+curves; ``eval_memory_dir`` adds a benchmark memory's train split as a second curve.
+
+The encoder lands in ``<cache_dir>/<config hash>/`` (weights, config, history, curves). A run
+with the same config finds it there, or in the encoders shipped with the package
+(``mart_dist/assets/scene_encoders/<hash>/``, reproduced by this command: a test checks the
+hash), and trains nothing.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import ray
+
+from .. import schemas
+from ..config import SceneEncoderConfig
+from ..console import progress
+from ..records import Task, Trajectory
+from ..retrieval.scene_encoder import (
+    META_FILE,
+    EncoderShape,
+    SceneEmbedder,
+    ViewEncoder,
+    config_hash,
+    load_encoder,
+    save_encoder,
+)
+from ..seeds import stable_seed
+from ..tracking import mlflow_run
+
+SHIPPED = Path(__file__).resolve().parent.parent / "assets" / "scene_encoders"
+CURVES_FILE = "pretraining_curves.png"
+
+
+def chunk_config(cfg: SceneEncoderConfig, index: int | str):
+    """The generated benchmark of one chunk (``index`` 'heldout': the curves' homes)."""
+    bench = cfg.benchmark
+    size = cfg.eval_scenes if index == "heldout" else bench.train_scenes
+    return bench.model_copy(update={"seed": stable_seed(cfg.seed, "scene-encoder", index), "train_scenes": size})
+
+
+@ray.remote(num_cpus=1)
+def expert_chunk(cfg: SceneEncoderConfig, index: int | str) -> tuple[list[Trajectory], dict[str, list[str]]]:
+    """One chunk's expert trajectories (train split of its generated benchmark) and their targets."""
+    from ..envs.babyai.benchmark import generate_benchmark
+    from .build_memory import ExpertRunner, env_kwargs
+
+    bench = chunk_config(cfg, index)
+    tasks: list[Task] = generate_benchmark(bench)["train"]
+    runner = ExpertRunner("babyai", env_kwargs(bench), cfg.planner.max_steps, True)
+    trajs = [traj for traj in (runner.collect(t)[1] for t in tasks) if traj is not None]
+    return trajs, {t.task_id: t.targets for t in tasks}
+
+
+def encoder_dir(cfg: SceneEncoderConfig) -> Path:
+    return Path(cfg.cache_dir) / config_hash(cfg.identity())
+
+
+def cached_encoder(cfg: SceneEncoderConfig) -> Path | None:
+    """The trained encoder of this config: the cache's, else a shipped one (copied to the cache)."""
+    target = encoder_dir(cfg)
+    if (target / META_FILE).exists():
+        return target
+    shipped = SHIPPED / target.name
+    if (shipped / META_FILE).exists():
+        shutil.copytree(shipped, target, dirs_exist_ok=True)
+        return target
+    return None
+
+
+def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
+    found = cached_encoder(cfg)
+    if found is not None:
+        return found
+    from ..ray_runtime import init_ray
+    from ..train.scene_encoder import TrainSettings, Window, memory_quality, samples, train_scene_encoder
+
+    target = encoder_dir(cfg)
+    init_ray(cfg.ray)
+    heldout_ref = expert_chunk.remote(cfg, "heldout")
+    stream = _stream(cfg)
+    model = ViewEncoder(EncoderShape(view_px=7 * cfg.benchmark.tile_size, channels=tuple(cfg.channels), dim=cfg.dim))
+    heldout, _ = ray.get(heldout_ref)
+    bench_memory = _benchmark_memory(cfg.eval_memory_dir)
+
+    def evaluate(step: int) -> dict[str, float]:
+        embedder = SceneEmbedder(model, cfg.images)
+        points = {f"heldout.{k}": v for k, v in memory_quality(embedder, heldout).items() if k != "n_queries"}
+        if bench_memory:
+            points.update({f"benchmark.{k}": v for k, v in memory_quality(embedder, bench_memory).items() if k != "n_queries"})
+        return points
+
+    settings = TrainSettings(cfg.steps, cfg.batch_scenes, cfg.hard_negatives, cfg.lr, cfg.tau, cfg.eval_every, cfg.seed)
+    params = cfg.model_dump(mode="json")
+    with mlflow_run(cfg.mlflow, Path(cfg.cache_dir), params, default_name="pretrain-scene-encoder") as run:
+
+        def log(step: int, point: dict) -> None:
+            if run is not None:
+                import mlflow
+
+                mlflow.log_metrics({k: float(v) for k, v in point.items() if k != "step"}, step=step)
+
+        untrained = {"step": 0, **evaluate(0)}
+        log(0, untrained)
+        bar = progress(total=cfg.steps, desc="scene encoder", unit="step")
+        try:
+            history = train_scene_encoder(model, stream, Window(cfg.window_chunks), settings, evaluate, log, bar)
+        finally:
+            bar.close()
+        history = [untrained, *history]
+        tmp = target.with_name(target.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        save_encoder(model, tmp, cfg.identity(), history)
+        plot_curves(history, tmp / CURVES_FILE)
+        shutil.rmtree(target, ignore_errors=True)
+        tmp.replace(target)
+        if run is not None:
+            import mlflow
+
+            mlflow.log_artifact(str(target / CURVES_FILE))
+            mlflow.log_artifact(str(target / META_FILE))
+    return target
+
+
+def _stream(cfg: SceneEncoderConfig) -> Iterator[list | None]:
+    """Chunks as the planner finishes them, one chunk in flight: the driver trains meanwhile."""
+    from ..train.scene_encoder import samples
+
+    view_px = 7 * cfg.benchmark.tile_size
+    index, pending = 0, expert_chunk.remote(cfg, 0)
+    blocking = 2  # the first chunks are waited for; later ones are taken when ready
+    while True:
+        ready, _ = ray.wait([pending], timeout=None if blocking else 0)
+        if not ready:
+            yield None
+            continue
+        trajs, targets = ray.get(pending)
+        chunk = samples(trajs, targets, cfg.images, view_px)
+        for s in chunk:  # every chunk names its homes train-scene0000...: keep them apart
+            s.scene_id = f"chunk{index}/{s.scene_id}"
+        index += 1
+        pending = expert_chunk.remote(cfg, index)
+        blocking = max(0, blocking - 1)
+        yield chunk
+
+
+def _benchmark_memory(memory_dir: Path | None) -> list[Trajectory]:
+    if memory_dir is None:
+        return []
+    return schemas.read_records("memory", Path(memory_dir) / "memory" / "train.parquet", Trajectory)
+
+
+def plot_curves(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [h["step"] for h in history]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    trained = [h for h in history if "loss" in h]
+    ax1.plot([h["step"] for h in trained], [h["loss"] for h in trained], marker="o")
+    ax1.set_xlabel("step")
+    ax1.set_ylabel("InfoNCE loss (train batches)")
+    for key, label in (
+        ("heldout.top1_same_scene", "held-out homes: top-1 same home"),
+        ("heldout.recall_at_8", "held-out homes: recall@8"),
+        ("benchmark.top1_same_scene", "benchmark train memory: top-1 same home"),
+        ("benchmark.recall_at_8", "benchmark train memory: recall@8"),
+    ):
+        if key in history[0]:
+            ax2.plot(steps, [h[key] for h in history], marker="o", label=label)
+    ax2.set_xlabel("step")
+    ax2.set_ylim(0, 1)
+    ax2.legend(fontsize=7)
+    ax2.set_title("scene encoder pretraining (novel_task queries)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def load_stage1(path: Path, images: str | None = None) -> SceneEmbedder:
+    model, meta = load_encoder(path)
+    return SceneEmbedder(model, images or meta["config"]["images"])

@@ -1,0 +1,214 @@
+"""Stage 1 of retrieval: a small learned image encoder that tells which home the agent is in.
+
+Every image is cut into views of ``view_px`` pixels (a panorama of four headings gives four
+views; an egocentric frame is one view), and each view becomes one L2-normalised vector. A
+query is the set of its o_1 views; a memory trajectory is the set of views of the images it
+holds (``images``: its start panorama and every milestone by default). A query scores a
+trajectory by late interaction over views::
+
+    s(q, r) = 1/|q| * sum_{a in q} max_{b in r} <e_a, e_b>
+
+so the score is high when every heading of the start room is seen somewhere in the reference.
+The memory is embedded once; a query then costs one small matrix product per trajectory.
+
+Pretraining (:func:`info_nce`) is contrastive over a whole batch of generated homes: each query
+is scored against every reference in the batch, the same-scene one is the positive, the rest
+(other homes, hard negatives included) are negatives. That is what a within-task
+Bradley-Terry loss never does, and why a candidate-only prior (a hub) cannot win here.
+
+Learned from pixels only: no colour, object or layout features are computed by hand.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import InputError
+from ..images import decode_png
+from ..records import Trajectory
+
+WEIGHTS_FILE, META_FILE = "scene_encoder.safetensors", "scene_encoder.json"
+
+
+@dataclass(frozen=True)
+class EncoderShape:
+    """The network's shape (part of the config hash that names a trained encoder)."""
+
+    view_px: int = 56
+    patch: int = 4  # the first convolution's kernel and stride: half a grid tile at 8 px per tile
+    channels: tuple[int, ...] = (32, 64, 128)
+    dim: int = 64
+
+
+class ViewEncoder(nn.Module):
+    """Patchify convolution, two 3x3 convolutions (the last with stride 2), then mean- and
+    max-pooling over positions, a linear map and L2 normalisation: one vector per view."""
+
+    def __init__(self, shape: EncoderShape = EncoderShape()):
+        super().__init__()
+        c1, c2, c3 = shape.channels
+        self.shape = shape
+        # batch norm keeps views apart from the first step: without it most views look alike
+        # (grey walls, black unseen cells) and the embeddings start, and stay, collapsed
+        self.convs = nn.Sequential(
+            nn.Conv2d(3, c1, shape.patch, stride=shape.patch),
+            nn.BatchNorm2d(c1),
+            nn.GELU(),
+            nn.Conv2d(c1, c2, 3, padding=1),
+            nn.BatchNorm2d(c2),
+            nn.GELU(),
+            nn.Conv2d(c2, c3, 3, stride=2, padding=1),
+            nn.BatchNorm2d(c3),
+            nn.GELU(),
+        )
+        self.norm = nn.BatchNorm1d(2 * c3)
+        self.proj = nn.Linear(2 * c3, shape.dim, bias=False)  # a bias can outgrow the features: one vector for every view
+
+    def forward(self, views: torch.Tensor) -> torch.Tensor:
+        """uint8 (N, H, W, 3) -> float (N, dim), unit norm."""
+        x = views.permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
+        h = self.convs(x).flatten(2)
+        pooled = torch.cat([h.mean(-1), h.amax(-1)], dim=-1)
+        return F.normalize(self.proj(self.norm(pooled)), dim=-1)
+
+
+def split_views(image: np.ndarray, view_px: int) -> list[np.ndarray]:
+    """An image whose sides are multiples of ``view_px`` -> its tiles, row by row."""
+    h, w = image.shape[:2]
+    if h % view_px or w % view_px:
+        raise InputError(f"scene encoder: an image of {w}x{h} px is not made of {view_px}-px views (encoder.view_px)")
+    return [image[y : y + view_px, x : x + view_px] for y in range(0, h, view_px) for x in range(0, w, view_px)]
+
+
+IMAGE_SETS = ("first", "milestones2", "milestones", "all")
+
+
+def image_indices(traj: Trajectory, images: str) -> list[int]:
+    """Which of a trajectory's step images stage 1 sees. first: the start image (what RAP compares);
+    milestones2: the start and the first 2 milestone images after it (what MART's prompt holds);
+    milestones: the start and every milestone; all: every step."""
+    if images == "first":
+        return [0]
+    if images == "all":
+        return list(range(len(traj.steps)))
+    kept = sorted({0, *(m.step_index for m in traj.abstraction)})
+    return kept[:3] if images == "milestones2" else kept
+
+
+def trajectory_views(traj: Trajectory, images: str, view_px: int) -> np.ndarray:
+    out = []
+    for i in image_indices(traj, images):
+        if traj.steps[i].image is None:
+            raise InputError(f"scene encoder: trajectory {traj.traj_id} step {i} has no image (build-memory store_images: true)")
+        out.extend(split_views(decode_png(traj.steps[i].image), view_px))
+    return np.stack(out)
+
+
+def pad_sets(sets: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Variable-size view sets (n_i, D) -> (B, max n, D) and a boolean mask of real views."""
+    n = max(s.shape[0] for s in sets)
+    out = sets[0].new_zeros(len(sets), n, sets[0].shape[1])
+    mask = torch.zeros(len(sets), n, dtype=torch.bool)
+    for i, s in enumerate(sets):
+        out[i, : s.shape[0]], mask[i, : s.shape[0]] = s, True
+    return out, mask
+
+
+def late_interaction(q: torch.Tensor, qmask: torch.Tensor, r: torch.Tensor, rmask: torch.Tensor) -> torch.Tensor:
+    """(Bq, nq, D), (Br, nr, D) with masks -> (Bq, Br): mean over query views of the best match."""
+    sim = torch.einsum("ard,bsd->abrs", q, r)
+    sim = sim.masked_fill(~rmask[None, :, None, :], -2.0).amax(-1)
+    w = qmask.float()[:, None, :]
+    return (sim * w).sum(-1) / w.sum(-1).clamp(min=1.0)
+
+
+def info_nce(scores: torch.Tensor, tau: float) -> torch.Tensor:
+    """Cross-entropy of query i against all references of the batch, reference i the positive:
+    -1/B * sum_i log softmax_j(s_ij / tau)_i. Columns beyond B are extra (hard) negatives."""
+    return F.cross_entropy(scores / tau, torch.arange(scores.shape[0]))
+
+
+def config_hash(config: dict) -> str:
+    """The identity of a trained encoder: its pretraining config (seed included)."""
+    return hashlib.blake2b(json.dumps(config, sort_keys=True).encode(), digest_size=8).hexdigest()
+
+
+def save_encoder(model: ViewEncoder, path: Path, config: dict, history: list[dict]) -> None:
+    from safetensors.torch import save_file
+
+    path.mkdir(parents=True, exist_ok=True)
+    tmp = path / (WEIGHTS_FILE + ".tmp")
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp))
+    tmp.replace(path / WEIGHTS_FILE)
+    meta = {"config_hash": config_hash(config), "config": config, "shape": model.shape.__dict__, "history": history}
+    (path / META_FILE).write_text(json.dumps(meta, indent=2, default=list))
+
+
+def load_encoder(path: Path) -> tuple[ViewEncoder, dict]:
+    from safetensors.torch import load_file
+
+    meta_path = Path(path) / META_FILE
+    if not meta_path.exists():
+        raise InputError(f"{meta_path}: no trained scene encoder here (run `mart pretrain-scene-encoder`)")
+    meta = json.loads(meta_path.read_text())
+    shape = EncoderShape(**{**meta["shape"], "channels": tuple(meta["shape"]["channels"])})
+    model = ViewEncoder(shape)
+    model.load_state_dict(load_file(str(Path(path) / WEIGHTS_FILE)))
+    return model.eval(), meta
+
+
+class SceneEmbedder:
+    """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
+    memory's view sets by trajectory object, so a memory is embedded once."""
+
+    def __init__(self, model: ViewEncoder, images: str = "milestones", batch: int = 256):
+        if images not in IMAGE_SETS:
+            raise InputError(f"scene encoder: images must be one of {IMAGE_SETS}, got {images!r}")
+        self.model, self.images, self.batch = model.eval(), images, batch
+        self._memory: dict[int, tuple[Trajectory, torch.Tensor]] = {}
+
+    @torch.no_grad()
+    def embed(self, views: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(np.ascontiguousarray(views))
+        return torch.cat([self.model(t[i : i + self.batch]) for i in range(0, len(t), self.batch)])
+
+    def query(self, image: np.ndarray) -> torch.Tensor:
+        return self.embed(np.stack(split_views(image, self.model.shape.view_px)))
+
+    def memory(self, memory: list[Trajectory]) -> list[torch.Tensor]:
+        todo = [t for t in memory if self._memory.get(id(t), (None,))[0] is not t]
+        if todo:
+            views = [trajectory_views(t, self.images, self.model.shape.view_px) for t in todo]
+            emb = self.embed(np.concatenate(views)).split([len(v) for v in views])
+            self._memory.update({id(t): (t, e) for t, e in zip(todo, emb)})
+        return [self._memory[id(t)][1] for t in memory]
+
+    def scores(self, image: np.ndarray, memory: list[Trajectory]) -> np.ndarray:
+        q = self.query(image)[None]
+        r, rmask = pad_sets(self.memory(memory))
+        return late_interaction(q, torch.ones(q.shape[:2], dtype=torch.bool), r, rmask)[0].double().numpy()
+
+
+class SceneEncoderRetriever:
+    """Stage 1 alone ("Scene encoder" in the tables): the memory ranked by late interaction
+    between o_1's views and each trajectory's views; no interaction data."""
+
+    name = "Scene encoder"
+
+    def __init__(self, embedder: SceneEmbedder):
+        self.embedder = embedder
+
+    def rank(self, query, memory: list[Trajectory]):
+        from .retrievers import ranked
+
+        if query.image is None:
+            raise InputError("the scene encoder needs the query's o_1 image")
+        return ranked([t.traj_id for t in memory], self.embedder.scores(query.image, memory))

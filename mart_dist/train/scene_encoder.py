@@ -1,0 +1,205 @@
+"""Pretraining of the scene encoder on a stream of generated homes (see retrieval/scene_encoder.py).
+
+A step draws ``batch_scenes`` homes from a sliding window of the most recent chunks of the
+stream. For each home one trajectory is the query (its start panorama, as o_1 is) and another
+trajectory of the same home is the positive (preferably one that saw the query's target). Every
+other reference in the batch is a negative; ``hard_negatives`` more are added from other homes
+with the same instruction where the window holds them. Loss: InfoNCE over the batch
+(:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
+
+Chunks keep arriving during training (the window drops the oldest), so the encoder sees far more
+homes than it could memorise.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..abstraction import mentions
+from ..records import Trajectory
+from ..retrieval.quality import same_scene_quality
+from ..retrieval.scene_encoder import (
+    SceneEmbedder,
+    ViewEncoder,
+    image_indices,
+    info_nce,
+    late_interaction,
+    pad_sets,
+    split_views,
+    trajectory_views,
+)
+
+
+@dataclass
+class Sample:
+    scene_id: str
+    instruction: str
+    targets: list[str]
+    query: np.ndarray  # the start panorama's views (what o_1 shows)
+    views: np.ndarray  # the views stage 1 sees of this trajectory as a reference
+    feedback: str  # all its steps' feedback (did it see a target?)
+    start_room: tuple = ()  # generator facts, for choosing positives only: the room o_1 shows
+    rooms: frozenset = frozenset()  # the rooms of the images stage 1 sees of it
+
+
+def samples(trajs: list[Trajectory], targets: dict[str, list[str]], images: str, view_px: int) -> list[Sample]:
+    from ..images import decode_png
+
+    return [
+        Sample(
+            t.scene_id,
+            t.instruction,
+            targets[t.task_id],
+            np.stack(split_views(decode_png(t.steps[0].image), view_px)),
+            trajectory_views(t, images, view_px),
+            "\n".join(s.feedback for s in t.steps),
+            _room(t, 0),
+            frozenset(_room(t, i) for i in image_indices(t, images)),
+        )
+        for t in trajs
+    ]
+
+
+def _room(t: Trajectory, i: int) -> tuple:
+    return tuple(t.steps[i].meta.get("room") or ())
+
+
+class Window:
+    """The most recent ``size`` chunks of the stream, grouped by home."""
+
+    def __init__(self, size: int):
+        self.chunks: deque[list[Sample]] = deque(maxlen=size)
+        self.homes_seen = 0
+
+    def add(self, chunk: list[Sample]) -> None:
+        self.chunks.append(chunk)
+        self.homes_seen += len({s.scene_id for s in chunk})
+
+    def batch(self, rng: np.random.Generator, n: int, hard: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        by_scene: dict[str, list[Sample]] = {}
+        for chunk in self.chunks:
+            for s in chunk:
+                by_scene.setdefault(s.scene_id, []).append(s)
+        scenes = sorted(k for k, v in by_scene.items() if len(v) >= 2)
+        picked = [scenes[i] for i in rng.choice(len(scenes), size=min(n, len(scenes)), replace=False)]
+        queries, refs, hard_refs = [], [], []
+        by_instruction: dict[str, list[Sample]] = {}
+        for group in by_scene.values():
+            for s in group:
+                by_instruction.setdefault(s.instruction, []).append(s)
+        for scene in picked:
+            group = by_scene[scene]
+            q = group[int(rng.integers(len(group)))]
+            pos = _positive(q, [s for s in group if s is not q], rng)
+            queries.append(q.query)
+            refs.append(pos.views)
+            traps = [s for s in by_instruction[q.instruction] if s.scene_id not in picked]
+            if traps and len(hard_refs) < hard:
+                hard_refs.append(traps[int(rng.integers(len(traps)))].views)
+        return queries, refs + hard_refs
+
+
+def _positive(q: Sample, others: list[Sample], rng: np.random.Generator) -> Sample:
+    """A same-home reference that shows o_1's room and saw a target of the query, else the best
+    of those two it can have: a sibling that never entered the start room shares nothing visible
+    with o_1, a label no encoder can learn."""
+    seen = lambda s: any(mentions(s.feedback, t) for t in q.targets)  # noqa: E731
+    for keep in (lambda s: q.start_room in s.rooms and seen(s), lambda s: q.start_room in s.rooms, seen, lambda s: True):
+        pool = [s for s in others if keep(s)]
+        if pool:
+            return pool[int(rng.integers(len(pool)))]
+    raise ValueError("a home with one trajectory has no positive")
+
+
+def embed_sets(model: ViewEncoder, sets: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    flat = torch.from_numpy(np.concatenate(sets))
+    return pad_sets(list(model(flat).split([len(s) for s in sets])))
+
+
+def memory_quality(embedder: SceneEmbedder, memory: list[Trajectory], k: int = 8) -> dict:
+    """Top-1 same-scene and recall@k over ``memory``: each trajectory's start panorama is the
+    query, every other trajectory a candidate (the novel_task protocol)."""
+    r, rmask = pad_sets(embedder.memory(memory))
+    q, qmask = pad_sets([embedder.query(_first_image(t)) for t in memory])
+    scores = late_interaction(q, qmask, r, rmask)
+    scores.fill_diagonal_(-float("inf"))
+    order = scores.argsort(dim=1, descending=True)[:, :-1].tolist()  # the last: the query's own
+    ids = [t.traj_id for t in memory]
+    rankings = {(t.task_id, 0): [(ids[j], 0.0) for j in row] for t, row in zip(memory, order)}
+    scene_of_task = {t.task_id: t.scene_id for t in memory}
+    return same_scene_quality(rankings, scene_of_task, {t.traj_id: t.scene_id for t in memory}, k)
+
+
+def _first_image(t: Trajectory) -> np.ndarray:
+    from ..images import decode_png
+
+    return decode_png(t.steps[0].image)
+
+
+@dataclass
+class TrainSettings:
+    steps: int
+    batch_scenes: int
+    hard_negatives: int
+    lr: float
+    tau: float
+    eval_every: int
+    seed: int
+    min_chunks: int = 2  # chunks in the window before the first step
+
+
+def train_scene_encoder(
+    model: ViewEncoder,
+    stream: Iterator[list[Sample] | None],
+    window: Window,
+    settings: TrainSettings,
+    evaluate: Callable[[int], dict[str, float]],
+    log: Callable[[int, dict[str, float]], None],
+    progress=None,
+) -> list[dict]:
+    """``stream`` yields a chunk when one is ready, else None (it never blocks once the window
+    holds ``min_chunks``). ``evaluate(step)`` returns the curves' points; ``log`` records them."""
+    torch.manual_seed(settings.seed)
+    rng = np.random.default_rng(settings.seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, settings.lr, total_steps=settings.steps, pct_start=0.05)
+    while len(window.chunks) < settings.min_chunks:
+        chunk = next(stream)
+        if chunk is not None:
+            window.add(chunk)
+    history, losses, t0 = [], [], time.monotonic()
+    for step in range(1, settings.steps + 1):
+        chunk = next(stream)
+        if chunk is not None:
+            window.add(chunk)
+        model.train()
+        queries, refs = window.batch(rng, settings.batch_scenes, settings.hard_negatives)
+        q, qmask = embed_sets(model, queries)
+        r, rmask = embed_sets(model, refs)
+        loss = info_nce(late_interaction(q, qmask, r, rmask), settings.tau)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}", homes=window.homes_seen, refresh=False)
+        if step % settings.eval_every == 0 or step == settings.steps:
+            model.eval()
+            point = {
+                "step": step,
+                "loss": float(np.mean(losses[-settings.eval_every :])),
+                "homes_seen": window.homes_seen,
+                "seconds": time.monotonic() - t0,
+                **evaluate(step),
+            }
+            history.append(point)
+            log(step, point)
+    return history
