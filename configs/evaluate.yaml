@@ -1,7 +1,10 @@
-# Every method on the unseen test tasks of runs/local (after build-memory, collect-preferences and
-# train-retriever there), 5 repeats per task, on 2 rollout actors.
+# Every method on the unseen test tasks of runs/local (after build-memory, pretrain-scene-encoder,
+# collect-preferences and train-retriever there), 5 repeats per task, on 2 rollout actors.
 memory_dir: runs/local
 scorer_dir: runs/local/retriever/scorer
+scene_encoder: runs/local/scene_encoder   # stage 1: the Scene encoder method and two-stage MART's candidates
+abstain_calibration_dir: runs/local/collect   # MART+Abstain's threshold, from the train tasks' SR
+rerank_k: 8
 output_dir: runs/local/evaluation
 repeats: 5
 top_k: 8

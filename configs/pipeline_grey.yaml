@@ -5,7 +5,7 @@ output_dir: runs/pipeline_grey
 ray: {num_cpus: 2, num_actors: 2}
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: false}
-scene_encoder: {seed: 0, steps: 600, batch_scenes: 32, images: milestones}
+scene_encoder: {seed: 0, steps: 300, batch_scenes: 48, images: all}
 collect:
   # stage 1's top-6 over the train memory plus 2 random others: the re-ranker's candidate sets
   plan: {references_per_task: 8, random_references: 2, repeats: 4, strategy: stage1, seed: 0}

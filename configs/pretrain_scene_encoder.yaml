@@ -4,7 +4,8 @@
 cache_dir: runs/scene_encoders
 seed: 0
 benchmark: {train_scenes: 32, test_scenes: 1, tasks_per_scene: 4, room_colours: true}
-steps: 600
-batch_scenes: 32
-images: milestones
+steps: 300
+batch_scenes: 48
+images: all
 eval_memory_dir: null
+export_dir: runs/local/scene_encoder  # collect-preferences and evaluate read it from here

@@ -354,20 +354,24 @@ class SceneEncoderConfig(_Strict):
     same config."""
 
     cache_dir: Path = Path("runs/scene_encoders")  # trained encoders, one folder per config hash
+    # a copy of the trained encoder goes here too (e.g. runs/local/scene_encoder, the path that
+    # collect-preferences and evaluate take as scene_encoder); null: only the cache
+    export_dir: Path | None = None
     seed: int = 0  # the stream's homes, the initialisation and the batch order
     # one chunk of the stream: its homes' layout and rendering (the chunk's seed replaces seed);
     # the rendering must match the benchmark's (room_colours, tile_size, first_observation)
     benchmark: BenchmarkConfig = BenchmarkConfig(train_scenes=32, test_scenes=1)
     planner: PlannerConfig = PlannerConfig()  # the expert planner's limits
     window_chunks: int = Field(12, ge=1, le=1000)  # recent chunks a batch is drawn from (older ones are dropped)
-    steps: int = Field(600, ge=1, le=1_000_000)  # optimiser steps
-    batch_scenes: int = Field(32, ge=2, le=1024)  # homes per batch (one query and one positive each)
+    steps: int = Field(300, ge=1, le=1_000_000)  # optimiser steps
+    batch_scenes: int = Field(48, ge=2, le=1024)  # homes per batch (one query and one positive each)
     hard_negatives: int = Field(16, ge=0, le=1024)  # extra references of other homes with a query's instruction
     lr: float = Field(1e-3, gt=0)  # peak learning rate (one-cycle)
     tau: float = Field(0.05, gt=0)  # InfoNCE temperature
     # the images of a reference stage 1 sees: first | milestones2 | milestones (the start and every
-    # milestone) | all (every step)
-    images: Literal["first", "milestones2", "milestones", "all"] = "milestones"
+    # milestone) | all (every step: measured best, 0.74 against 0.58 for milestones with one encoder)
+    images: Literal["first", "milestones2", "milestones", "all"] = "all"
+    train_views: int = Field(16, ge=0, le=4096)  # views per reference in a training batch, drawn at random (0: all)
     dim: int = Field(64, ge=4, le=4096)  # embedding size per view
     channels: list[int] = Field(default_factory=lambda: [32, 64, 128], min_length=3, max_length=3)  # conv widths
     eval_every: int = Field(100, ge=1)  # steps between the curves' points
@@ -379,7 +383,7 @@ class SceneEncoderConfig(_Strict):
     mlflow: MlflowConfig = MlflowConfig()
 
     def identity(self) -> dict:
-        return self.model_dump(mode="json", exclude={"cache_dir", "eval_memory_dir", "ray", "mlflow"})
+        return self.model_dump(mode="json", exclude={"cache_dir", "export_dir", "eval_memory_dir", "ray", "mlflow"})
 
 
 class Experiment(_Strict):
@@ -436,7 +440,8 @@ class EvaluateConfig(AgentSettings):
     scorer_dir: Path  # a trained scorer (train-retriever's output_dir/scorer)
     output_dir: Path  # probe/, retrievals.parquet, rollouts/, results.*, plots
     split: Literal["train", "test"] = "test"  # the unseen tasks and their memory
-    methods: list[str] = Field(default_factory=lambda: list(METHODS), min_length=1)  # see mart_dist/methods.py
+    # see mart_dist/methods.py; default: every method (those of stage 1 only with a scene_encoder)
+    methods: list[str] = Field(default_factory=lambda: list(METHODS), min_length=1)
     repeats: int = Field(5, ge=1, le=1000)  # R: episodes per task and method, each from its own start
     seed: int = 0  # the evaluation's start seeds
     max_tasks: int | None = Field(None, ge=1)  # a quick subset
@@ -471,6 +476,14 @@ class EvaluateConfig(AgentSettings):
         if unknown:
             raise ValueError(f"unknown method(s) {unknown}; known: {list(METHODS)}")
         return list(dict.fromkeys(v))
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_methods(cls, data):
+        if isinstance(data, dict) and data.get("methods") is None:
+            with_stage1 = data.get("scene_encoder") is not None
+            data = {**data, "methods": [m for m in METHODS if with_stage1 or m not in STAGE1_METHODS]}
+        return data
 
     @model_validator(mode="after")
     def _stage1_needs_encoder(self):

@@ -137,15 +137,16 @@ def test_ids_are_stable_within_a_scene(env, smoke_benchmark):
 
 
 def test_room_colours_tint_the_floor_and_leave_the_layout_alone():
-    """The realism variant of the benchmark: each room's floor colour is fixed by the scene seed."""
+    """Homes with a visual identity (the default): each room's floor colour is fixed by the scene
+    seed; the grey variant (room_colours: false) has the same layouts."""
     import json
 
     from mart_dist.config import BenchmarkConfig
     from mart_dist.envs.babyai.benchmark import generate_benchmark
     from mart_dist.envs.babyai.env import BabyAIEnv
 
-    coloured = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=True))["train"]
-    grey = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1))["train"]
+    coloured = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1))["train"]
+    grey = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=False))["train"]
     for a, b in zip(coloured, grey):
         spec_a, spec_b = json.loads(a.spec), json.loads(b.spec)
         assert {k: v for k, v in spec_a.items() if k != "floors"} == spec_b and "floors" not in spec_b

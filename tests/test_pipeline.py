@@ -37,12 +37,14 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     assert "Reporting training result" not in first.stdout + first.stderr
     assert "Reporting training result" in (tmp_path / "run" / "logs" / "pipeline.log").read_text()
     results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
-    assert set(results) == {"with_own", "novel_task", "differences"}
+    assert set(results) == {"with_own", "novel_task", "differences", "retrieval"}
+    ranked = {"LP", "SL", "RAP", "Scene encoder", "MART", "MART one-stage", "MART+Abstain", "Sim+FTM"}
     for protocol in ("with_own", "novel_task"):
-        assert {"PA", "MART", "MART+Abstain", "RAP", "LP", "SL", "Sim+FTM", "Oracle", "MART w/o Abstraction"} == set(
-            results[protocol]
-        )
+        assert ranked | {"PA", "Oracle", "MART w/o Abstraction"} == set(results[protocol])
         assert all(r["n_episodes"] > 0 for r in results[protocol].values())
+        assert set(results["retrieval"][protocol]) == ranked  # the ranking methods' retrieval quality
+        assert all(0 <= q["top1_same_scene"] <= q["recall_at_8"] <= 1 for q in results["retrieval"][protocol].values())
+        assert "MART-Scene encoder" in results["differences"][protocol]
     import mlflow
 
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'run' / 'mlflow.db'}")
@@ -66,7 +68,7 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     shutil.rmtree(tmp_path / "run")  # a new head node: nothing local
     again = _run(["pipeline", "--config", str(path)], repo)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 5  # incl. round1
+    assert "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 6  # incl. encoder and round1
     assert json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text()) == results
 
 
@@ -131,13 +133,13 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
     quiet = lambda _msg: None  # noqa: E731
     every = ["memory", "collect", "train", "evaluate"]  # no pretrain section: that stage is off
     pipeline.run_pipeline(cfg(0), log=quiet)
-    assert calls == every
+    assert calls == ["memory", "encoder", *every[1:]]
     (tmp_path / "run" / "collect" / "old_pairs.parquet").write_text("stale")
     calls.clear()
     pipeline.run_pipeline(cfg(0), log=quiet)
     assert calls == []  # nothing changed: every stage skipped
     pipeline.run_pipeline(cfg(1), log=quiet)
-    assert calls == every  # the seed feeds every stage below the memory
+    assert calls == every  # the seed feeds every stage below the memory, but not the encoder (its own config)
     assert not (tmp_path / "run" / "collect" / "old_pairs.parquet").exists()
     calls.clear()
     pipeline.run_pipeline(cfg(1, repeats=3), log=quiet)
@@ -162,7 +164,7 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
 
     out = tmp_path / "run"
     stages = pipeline.stage_configs(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 2, "round_epochs": 3}))
-    assert list(stages) == ["memory", "collect", "train", "round1", "round2", "evaluate"]
+    assert list(stages) == ["memory", "encoder", "collect", "train", "round1", "round2", "evaluate"]
     r1, r2 = stages["round1"], stages["round2"]
     assert r1.scorer_dir == out / "retriever" / "scorer" and r2.scorer_dir == out / "retriever_round1" / "scorer"
     assert r2.train.model.warm_start == r2.scorer_dir and r2.train.optim.epochs == 3
@@ -173,4 +175,4 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
     )
     assert stored["round1"].train.checkpoint_storage == "s3://b/p/retriever_round1/ray_train"  # not the first training's run
     assert stages["evaluate"].scorer_dir == out / "retriever_round2" / "scorer"
-    assert pipeline.depends("evaluate", stages) == ("memory", "round2")
+    assert pipeline.depends("evaluate", stages) == ("memory", "round2", "encoder")

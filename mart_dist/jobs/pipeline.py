@@ -175,9 +175,12 @@ def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
     out = cfg.output_dir
     section = cfg.scene_encoder or {}
     rendering = BuildMemoryConfig.model_validate({"output_dir": out, **cfg.build_memory}).benchmark.model_dump(mode="json")
-    stream = {"train_scenes": 32, "test_scenes": 1, **section.get("benchmark", {})}
+    # the benchmark's seed and split sizes say nothing about the stream: another benchmark seed
+    # must find the same cached encoder
+    stream = {"seed": 0, "train_scenes": 32, "test_scenes": 1, **section.get("benchmark", {})}
     return {
         "cache_dir": out.parent / "scene_encoders",
+        "export_dir": out / ENCODER,
         "eval_memory_dir": out,
         "benchmark": {**rendering, **stream},
         **shared,
@@ -354,14 +357,10 @@ def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> 
     path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
 
 
-def _encoder(cfg):
+def _encoder(cfg: SceneEncoderConfig):
     from .scene_encoder import pretrain_scene_encoder
 
-    trained = pretrain_scene_encoder(cfg)
-    target = Path(cfg.eval_memory_dir) / ENCODER
-    shutil.rmtree(target, ignore_errors=True)
-    shutil.copytree(trained, target)
-    return target
+    return pretrain_scene_encoder(cfg)
 
 
 def _round(cfg):

@@ -76,9 +76,17 @@ def cached_encoder(cfg: SceneEncoderConfig) -> Path | None:
 
 
 def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
-    found = cached_encoder(cfg)
-    if found is not None:
-        return found
+    """The trained encoder's folder (the cache's; ``export_dir`` when set, a copy)."""
+    path = cached_encoder(cfg) or _train(cfg)
+    if cfg.export_dir is None:
+        return path
+    target = Path(cfg.export_dir)
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(path, target)
+    return target
+
+
+def _train(cfg: SceneEncoderConfig) -> Path:
     from ..ray_runtime import init_ray
     from ..train.scene_encoder import TrainSettings, Window, memory_quality, samples, train_scene_encoder
 
@@ -97,7 +105,9 @@ def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
             points.update({f"benchmark.{k}": v for k, v in memory_quality(embedder, bench_memory).items() if k != "n_queries"})
         return points
 
-    settings = TrainSettings(cfg.steps, cfg.batch_scenes, cfg.hard_negatives, cfg.lr, cfg.tau, cfg.eval_every, cfg.seed)
+    settings = TrainSettings(
+        cfg.steps, cfg.batch_scenes, cfg.hard_negatives, cfg.lr, cfg.tau, cfg.eval_every, cfg.seed, cfg.train_views
+    )
     params = cfg.model_dump(mode="json")
     with mlflow_run(cfg.mlflow, Path(cfg.cache_dir), params, default_name="pretrain-scene-encoder") as run:
 

@@ -81,7 +81,11 @@ class Window:
         self.chunks.append(chunk)
         self.homes_seen += len({s.scene_id for s in chunk})
 
-    def batch(self, rng: np.random.Generator, n: int, hard: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    def batch(
+        self, rng: np.random.Generator, n: int, hard: int, views: int = 0
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Query view sets and reference view sets (positives first, then hard negatives); with
+        ``views`` each reference keeps a random subset of that many views (all: 0)."""
         by_scene: dict[str, list[Sample]] = {}
         for chunk in self.chunks:
             for s in chunk:
@@ -102,7 +106,13 @@ class Window:
             traps = [s for s in by_instruction[q.instruction] if s.scene_id not in picked]
             if traps and len(hard_refs) < hard:
                 hard_refs.append(traps[int(rng.integers(len(traps)))].views)
-        return queries, refs + hard_refs
+        return queries, [_subset(r, views, rng) for r in refs + hard_refs]
+
+
+def _subset(views: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if not n or len(views) <= n:
+        return views
+    return views[np.sort(rng.choice(len(views), size=n, replace=False))]
 
 
 def _positive(q: Sample, others: list[Sample], rng: np.random.Generator) -> Sample:
@@ -151,6 +161,7 @@ class TrainSettings:
     tau: float
     eval_every: int
     seed: int
+    train_views: int = 0  # views per reference in a batch (a random subset; 0: all)
     min_chunks: int = 2  # chunks in the window before the first step
 
 
@@ -179,7 +190,7 @@ def train_scene_encoder(
         if chunk is not None:
             window.add(chunk)
         model.train()
-        queries, refs = window.batch(rng, settings.batch_scenes, settings.hard_negatives)
+        queries, refs = window.batch(rng, settings.batch_scenes, settings.hard_negatives, settings.train_views)
         q, qmask = embed_sets(model, queries)
         r, rmask = embed_sets(model, refs)
         loss = info_nce(late_interaction(q, qmask, r, rmask), settings.tau)

@@ -1,0 +1,246 @@
+"""Stage 1 of retrieval: the scene encoder, its pretraining stream, two-stage ranking, abstention."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mart_dist.config import BenchmarkConfig, PlanConfig, SceneEncoderConfig
+from mart_dist.envs.babyai.benchmark import generate_benchmark
+from mart_dist.retrieval.abstention import calibrate_threshold
+from mart_dist.retrieval.quality import same_scene_quality
+from mart_dist.retrieval.scene_encoder import (
+    META_FILE,
+    SceneEmbedder,
+    SceneEncoderRetriever,
+    ViewEncoder,
+    config_hash,
+    info_nce,
+    late_interaction,
+    pad_sets,
+    split_views,
+)
+
+
+def _layouts(tasks) -> set[str]:
+    return {json.dumps({k: v for k, v in t.spec_dict.items() if k not in ("start_room", "subtasks")}, sort_keys=True) for t in tasks}
+
+
+@pytest.mark.parametrize("benchmark_seed", [0, 1])
+def test_pretraining_homes_share_no_layout_with_any_benchmark_split(benchmark_seed):
+    """The encoder's stream (its first chunks and the held-out curve homes) is disjoint from the
+    benchmark's train and test homes, at the default seed and at another."""
+    from mart_dist.jobs.scene_encoder import chunk_config
+
+    cfg = SceneEncoderConfig(benchmark=BenchmarkConfig(train_scenes=8, test_scenes=1), eval_scenes=8)
+    bench = generate_benchmark(BenchmarkConfig(seed=benchmark_seed))
+    benchmark_layouts = _layouts(bench["train"]) | _layouts(bench["test"])
+    stream_layouts = set()
+    for index in (0, 1, 2, "heldout"):
+        stream_layouts |= _layouts(generate_benchmark(chunk_config(cfg, index))["train"])
+    assert len(stream_layouts) >= 30 and len(benchmark_layouts) >= 80
+    assert not stream_layouts & benchmark_layouts
+    # and the stream's chunks are disjoint from each other and from the held-out homes
+    first = _layouts(generate_benchmark(chunk_config(cfg, 0))["train"])
+    heldout = _layouts(generate_benchmark(chunk_config(cfg, "heldout"))["train"])
+    assert not first & heldout
+
+
+def test_late_interaction_is_the_mean_of_best_matches():
+    g = torch.Generator().manual_seed(0)
+    q = [torch.nn.functional.normalize(torch.randn(n, 5, generator=g), dim=-1) for n in (4, 2)]
+    r = [torch.nn.functional.normalize(torch.randn(n, 5, generator=g), dim=-1) for n in (3, 7, 1)]
+    (qp, qm), (rp, rm) = pad_sets(q), pad_sets(r)
+    got = late_interaction(qp, qm, rp, rm)
+    for a, qa in enumerate(q):
+        for b, rb in enumerate(r):
+            want = float(np.mean([max(float(v @ w) for w in rb) for v in qa]))
+            assert got[a, b].item() == pytest.approx(want, abs=1e-6)
+
+
+def test_info_nce_is_cross_entropy_with_the_diagonal_positive():
+    s = torch.tensor([[0.9, 0.1, 0.3], [0.2, 0.8, -0.1]])  # 2 queries, 2 positives + 1 hard negative
+    tau = 0.1
+    rows = s.tolist()
+    want = -np.mean([math.log(math.exp(rows[i][i] / tau) / sum(math.exp(v / tau) for v in rows[i])) for i in range(2)])
+    assert info_nce(s, tau).item() == pytest.approx(want, rel=1e-4)
+
+
+def test_split_views_cuts_a_panorama_into_its_headings_and_rejects_odd_sizes():
+    pano = np.arange(112 * 112 * 3, dtype=np.int64).reshape(112, 112, 3).astype(np.uint8)
+    views = split_views(pano, 56)
+    assert len(views) == 4 and all(v.shape == (56, 56, 3) for v in views)
+    assert (views[1] == pano[:56, 56:]).all() and (views[2] == pano[56:, :56]).all()
+    from mart_dist.errors import InputError
+
+    with pytest.raises(InputError, match="60x56"):
+        split_views(np.zeros((56, 60, 3), np.uint8), 56)
+
+
+def test_same_scene_quality_counts_top1_and_recall_and_skips_queries_with_nothing_to_find():
+    scene_of_traj = {"a": "s1", "b": "s1", "c": "s2", "d": "s3"}
+    scene_of_task = {"t1": "s1", "t2": "s2", "t3": "s9"}
+    rankings = {
+        ("t1", 0): [("c", 1.0), ("b", 0.5)],  # miss at 1, hit within 8
+        ("t2", 0): [("c", 1.0)],  # hit
+        ("t1", 1): [(None, 0.0), ("a", 0.2)],  # an abstention: a miss at rank 1, "a" found for recall
+        ("t3", 0): [("a", 1.0)],  # nothing of s9 among the candidates: left out
+    }
+    q = same_scene_quality(rankings, scene_of_task, scene_of_traj, k=1)
+    assert q == {"top1_same_scene": pytest.approx(1 / 3), "recall_at_1": pytest.approx(2 / 3), "n_queries": 3}
+
+
+def test_calibrated_threshold_abstains_exactly_where_references_hurt():
+    """Stage 1's confidence ranks the references; the threshold drops the harmful low ones."""
+    from mart_dist.images import encode_png
+    from mart_dist.records import Step, Trajectory
+
+    def traj(i):
+        img = encode_png(np.full((56, 56, 3), i, np.uint8))
+        return Trajectory(f"r{i}", f"t{i}", "train", f"s{i}", "go", "bot", [Step(0, "", "", "{}", img)])
+
+    memory = [traj(i) for i in range(6)]
+    # stage 1's score of each candidate: the query's own index / 10 for every candidate
+    scores_of = lambda image, trajs: np.array([image[0, 0, 0] / 10 + (0.01 if t.traj_id == "r0" else 0) for t in trajs])  # noqa: E731
+    sr = [{"task_id": f"t{i}", "reference_id": None, "sr": 0.5} for i in range(6)]
+    top = {i: ("r0" if i else "r1") for i in range(6)}  # r0 wins everywhere except for t0 itself
+    gains = {0: -0.5, 1: -0.5, 2: -0.25, 3: 0.25, 4: 0.5, 5: 0.5}
+    sr += [{"task_id": f"t{i}", "reference_id": top[i], "sr": 0.5 + g} for i, g in gains.items()]
+    out = calibrate_threshold(scores_of, memory, sr)
+    assert out["n_tasks"] == 6 and out["abstain_rate"] == pytest.approx(0.5)
+    assert 0.2 < out["threshold"] < 0.3  # between the confidences of t2 and t3
+    assert out["gain"] == pytest.approx((0.25 + 0.5 + 0.5) / 6)
+    never = calibrate_threshold(scores_of, memory, [r if r["reference_id"] is None else {**r, "sr": 1.0} for r in sr])
+    assert never["threshold"] == float("-inf") and never["abstain_rate"] == 0.0
+
+
+def _encoder_memory(small_images_memory):
+    from mart_dist import schemas
+    from mart_dist.records import Trajectory
+
+    return schemas.read_records("memory", Path(small_images_memory) / "memory" / "test.parquet", Trajectory)
+
+
+@pytest.fixture(scope="module")
+def small_images_memory(tmp_path_factory, ray_local):
+    from mart_dist.config import BuildMemoryConfig, RayConfig
+    from mart_dist.jobs.build_memory import build_memory
+
+    out = tmp_path_factory.mktemp("memory_images")
+    build_memory(
+        BuildMemoryConfig(
+            output_dir=out,
+            benchmark=BenchmarkConfig(train_scenes=2, test_scenes=3, tasks_per_scene=3),
+            ray=RayConfig(num_actors=2, actor_num_cpus=0.5),
+        )
+    )
+    return out
+
+
+@pytest.mark.slow
+def test_two_stage_ranking_is_stage1_order_when_the_reranker_is_off(small_images_memory):
+    """Rerank with k = 0 (the re-ranker off) keeps stage 1's order; with k > 0 only the top k
+    are re-ordered, by the re-ranker, and the rest keep stage 1's order below them."""
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.retrievers import Query, Rerank
+
+    memory = _encoder_memory(small_images_memory)
+    stage1 = SceneEncoderRetriever(SceneEmbedder(ViewEncoder(), "all"))
+
+    class Reverse:  # a re-ranker that reverses whatever it is given
+        name = "reverse"
+
+        def rank(self, query, trajs):
+            return [(t.traj_id, float(n)) for n, t in enumerate(trajs)][::-1]
+
+    task = next(iter({t.task_id: t for t in memory}.values()))
+    query = Query(_task_of(task), "", decode_png(task.steps[0].image))
+    first = stage1.rank(query, memory)
+    off = Rerank("MART", stage1, Reverse(), 0).rank(query, memory)
+    assert [i for i, _ in off] == [i for i, _ in first]
+    on = Rerank("MART", stage1, Reverse(), 3).rank(query, memory)
+    assert [i for i, _ in on[:3]] == [i for i, _ in first[:3]][::-1]
+    assert [i for i, _ in on[3:]] == [i for i, _ in first[3:]]
+
+
+def _task_of(traj):
+    from mart_dist.records import Task
+
+    return Task(traj.task_id, traj.split, "babyai", traj.scene_id, traj.instruction, [traj.instruction], "goto", [], "{}")
+
+
+@pytest.mark.slow
+def test_stage1_plan_takes_the_encoders_top_and_random_others(small_images_memory):
+    from mart_dist.rollout.plan import stage1_references
+
+    memory = _encoder_memory(small_images_memory)
+    cfg = PlanConfig(references_per_task=5, random_references=2, strategy="stage1", seed=0)
+    score = {t.traj_id: float(n) for n, t in enumerate(memory)}  # a fixed score: the last trajectories first
+    scores = lambda task, trajs: [score[t.traj_id] for t in trajs]  # noqa: E731
+    kept_own = 0
+    for traj in memory:
+        refs = stage1_references(_task_of(traj), memory, cfg, scores)
+        assert len(refs) == len(set(refs)) == 5
+        pool = [t for t in memory if t.traj_id in refs or t.task_id != traj.task_id]
+        own = traj.traj_id in refs
+        kept_own += own
+        ranked_pool = sorted((t for t in memory if own or t.task_id != traj.task_id), key=lambda t: -score[t.traj_id])
+        assert {t.traj_id for t in ranked_pool[:3]} <= set(refs)  # the top K - random
+        assert pool
+    assert 0 < kept_own < len(memory)  # the own trajectory is a candidate for some tasks, not all
+
+
+@pytest.mark.slow
+def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_path, small_images_memory):
+    """A short pretraining: it writes weights, curves and history under the config's hash; a second
+    call with the same config trains nothing; the trained encoder ranks better than chance."""
+    from mart_dist.jobs.scene_encoder import CURVES_FILE, cached_encoder, encoder_dir, pretrain_scene_encoder
+
+    cfg = SceneEncoderConfig(
+        cache_dir=tmp_path / "cache",
+        benchmark=BenchmarkConfig(train_scenes=6, test_scenes=1, tasks_per_scene=3),
+        steps=24,
+        batch_scenes=6,
+        hard_negatives=2,
+        window_chunks=3,
+        eval_every=12,
+        eval_scenes=6,
+        eval_memory_dir=small_images_memory,
+        mlflow={"enabled": True},
+    )
+    assert cached_encoder(cfg) is None
+    path = pretrain_scene_encoder(cfg)
+    assert path == encoder_dir(cfg) and path.name == config_hash(cfg.identity())
+    meta = json.loads((path / META_FILE).read_text())
+    assert meta["config_hash"] == path.name and (path / CURVES_FILE).exists()
+    steps = [h["step"] for h in meta["history"]]
+    assert steps == [0, 12, 24]
+    assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
+    assert meta["history"][-1]["homes_seen"] > 6  # more than the first chunk: the stream went on
+    mtime = (path / META_FILE).stat().st_mtime
+    assert pretrain_scene_encoder(cfg.model_copy(update={"eval_memory_dir": None})) == path  # same identity: cached
+    assert (path / META_FILE).stat().st_mtime == mtime
+    assert cached_encoder(cfg.model_copy(update={"seed": 1})) is None  # another seed is another encoder
+
+
+def test_shipped_encoders_match_their_config_hash_and_the_default_pipeline_uses_one():
+    """Every encoder shipped in the package is named by the hash of the config it holds (so
+    `mart pretrain-scene-encoder` with that config reproduces it), and the default pipeline's
+    encoder is among them (a fresh clone's pipeline starts warm)."""
+    from mart_dist.config import load_config
+    from mart_dist.jobs.pipeline import PipelineConfig, stage_configs
+    from mart_dist.jobs.scene_encoder import SHIPPED
+
+    shipped = sorted(p for p in SHIPPED.iterdir() if (p / META_FILE).exists())
+    assert shipped
+    for path in shipped:
+        meta = json.loads((path / META_FILE).read_text())
+        assert path.name == meta["config_hash"] == config_hash(meta["config"])
+        assert SceneEncoderConfig.model_validate(meta["config"]).identity() == meta["config"]
+    root = Path(__file__).resolve().parent.parent / "configs"
+    for name in ("pipeline.yaml", "pipeline_smoke.yaml"):
+        encoder = stage_configs(load_config(root / name, PipelineConfig))["encoder"]
+        assert config_hash(encoder.identity()) in {p.name for p in shipped}, name
