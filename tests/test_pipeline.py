@@ -68,7 +68,9 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     shutil.rmtree(tmp_path / "run")  # a new head node: nothing local
     again = _run(["pipeline", "--config", str(path)], repo)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 6  # incl. encoder and round1
+    assert (
+        "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 6
+    )  # incl. encoder and round1
     assert json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text()) == results
 
 

@@ -26,7 +26,9 @@ from mart_dist.retrieval.scene_encoder import (
 
 
 def _layouts(tasks) -> set[str]:
-    return {json.dumps({k: v for k, v in t.spec_dict.items() if k not in ("start_room", "subtasks")}, sort_keys=True) for t in tasks}
+    return {
+        json.dumps({k: v for k, v in t.spec_dict.items() if k not in ("start_room", "subtasks")}, sort_keys=True) for t in tasks
+    }
 
 
 @pytest.mark.parametrize("benchmark_seed", [0, 1])

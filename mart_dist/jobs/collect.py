@@ -93,8 +93,8 @@ def stage1_candidates(cfg: CollectConfig, pool: RolloutPool) -> dict[str, list[s
     expert trajectory (the start room, as o_1 shows it): the plan is made before any rollout."""
     from ..images import decode_png
     from ..records import Trajectory
+    from ..retrieval.scene_encoder import load_stage1
     from ..rollout.plan import stage1_references
-    from .scene_encoder import load_stage1
 
     embedder = load_stage1(cfg.scene_encoder)
     # the pool's memory has no images (the explorer reads none): stage 1 reads them from the table

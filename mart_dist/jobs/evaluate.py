@@ -348,7 +348,11 @@ def format_quality(quality: dict[str, dict], untrained: bool = False) -> str:
         "| retrieval | " + " | ".join(method_label(m, untrained) for m in quality) + " |",
         "|---|" + "---|" * len(quality),
     ]
-    for key, label in (("top1_same_scene", "top-1 same home ↑"), ("recall_at_8", "same home in top 8 ↑"), ("abstain_rate", "abstains")):
+    for key, label in (
+        ("top1_same_scene", "top-1 same home ↑"),
+        ("recall_at_8", "same home in top 8 ↑"),
+        ("abstain_rate", "abstains"),
+    ):
         lines.append(f"| {label} | " + " | ".join(f"{q[key]:.3f}" for q in quality.values()) + " |")
     return "\n".join(lines)
 

@@ -399,4 +399,12 @@ def _evaluate(cfg: EvaluateConfig):
     return evaluate(cfg)
 
 
-RUNNERS = {"memory": _memory, "encoder": _encoder, "pretrain": _pretrain, "collect": _collect, "train": _train, "round": _round, "evaluate": _evaluate}
+RUNNERS = {
+    "memory": _memory,
+    "encoder": _encoder,
+    "pretrain": _pretrain,
+    "collect": _collect,
+    "train": _train,
+    "round": _round,
+    "evaluate": _evaluate,
+}

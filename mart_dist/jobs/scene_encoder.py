@@ -13,6 +13,7 @@ hash), and trains nothing.
 
 from __future__ import annotations
 
+import json
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,7 +30,7 @@ from ..retrieval.scene_encoder import (
     SceneEmbedder,
     ViewEncoder,
     config_hash,
-    load_encoder,
+    load_stage1,
     save_encoder,
 )
 from ..seeds import stable_seed
@@ -76,8 +77,23 @@ def cached_encoder(cfg: SceneEncoderConfig) -> Path | None:
 
 
 def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
-    """The trained encoder's folder (the cache's; ``export_dir`` when set, a copy)."""
-    path = cached_encoder(cfg) or _train(cfg)
+    """The trained encoder's folder (the cache's; ``export_dir`` when set, a copy). One MLflow run
+    either way (in the store beside ``export_dir``, else the cache's): the pretraining curves,
+    logged as they are measured or, for a cached encoder, from its history."""
+    root = Path(cfg.export_dir).parent if cfg.export_dir else Path(cfg.cache_dir)
+    with mlflow_run(cfg.mlflow, root, cfg.model_dump(mode="json"), default_name="pretrain-scene-encoder") as run:
+        log = _metric_logger(run)
+        path = cached_encoder(cfg)
+        if path is None:
+            path = _train(cfg, log)
+        else:
+            _replay(path, cfg, log)
+        if run is not None:
+            import mlflow
+
+            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({'trained now' if _trained_now(path) else 'cached'})")
+            mlflow.log_artifact(str(path / CURVES_FILE))
+            mlflow.log_artifact(str(path / META_FILE))
     if cfg.export_dir is None:
         return path
     target = Path(cfg.export_dir)
@@ -86,9 +102,40 @@ def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
     return target
 
 
-def _train(cfg: SceneEncoderConfig) -> Path:
+def _metric_logger(run):
+    def log(step: int, point: dict) -> None:
+        if run is not None:
+            import mlflow
+
+            mlflow.log_metrics({k: float(v) for k, v in point.items() if k != "step"}, step=step)
+
+    return log
+
+
+_TRAINED: set[str] = set()  # encoders this process trained (the rest came from the cache)
+
+
+def _trained_now(path: Path) -> bool:
+    return str(path) in _TRAINED
+
+
+def _replay(path: Path, cfg: SceneEncoderConfig, log) -> None:
+    """A cached encoder's curves, and its quality on this run's benchmark memory (``current.*``)."""
+    from ..retrieval.scene_encoder import META_FILE as META
+    from ..train.scene_encoder import memory_quality
+
+    history = json.loads((path / META).read_text())["history"]
+    for point in history:
+        log(point["step"], point)
+    memory = _benchmark_memory(cfg.eval_memory_dir)
+    if memory:
+        quality = memory_quality(load_stage1(path, cfg.images), memory)
+        log(history[-1]["step"], {f"current.{k}": v for k, v in quality.items() if k != "n_queries"})
+
+
+def _train(cfg: SceneEncoderConfig, log) -> Path:
     from ..ray_runtime import init_ray
-    from ..train.scene_encoder import TrainSettings, Window, memory_quality, samples, train_scene_encoder
+    from ..train.scene_encoder import TrainSettings, Window, memory_quality, train_scene_encoder
 
     target = encoder_dir(cfg)
     init_ray(cfg.ray)
@@ -108,34 +155,21 @@ def _train(cfg: SceneEncoderConfig) -> Path:
     settings = TrainSettings(
         cfg.steps, cfg.batch_scenes, cfg.hard_negatives, cfg.lr, cfg.tau, cfg.eval_every, cfg.seed, cfg.train_views
     )
-    params = cfg.model_dump(mode="json")
-    with mlflow_run(cfg.mlflow, Path(cfg.cache_dir), params, default_name="pretrain-scene-encoder") as run:
-
-        def log(step: int, point: dict) -> None:
-            if run is not None:
-                import mlflow
-
-                mlflow.log_metrics({k: float(v) for k, v in point.items() if k != "step"}, step=step)
-
-        untrained = {"step": 0, **evaluate(0)}
-        log(0, untrained)
-        bar = progress(total=cfg.steps, desc="scene encoder", unit="step")
-        try:
-            history = train_scene_encoder(model, stream, Window(cfg.window_chunks), settings, evaluate, log, bar)
-        finally:
-            bar.close()
-        history = [untrained, *history]
-        tmp = target.with_name(target.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        save_encoder(model, tmp, cfg.identity(), history)
-        plot_curves(history, tmp / CURVES_FILE)
-        shutil.rmtree(target, ignore_errors=True)
-        tmp.replace(target)
-        if run is not None:
-            import mlflow
-
-            mlflow.log_artifact(str(target / CURVES_FILE))
-            mlflow.log_artifact(str(target / META_FILE))
+    untrained = {"step": 0, **evaluate(0)}
+    log(0, untrained)
+    bar = progress(total=cfg.steps, desc="scene encoder", unit="step")
+    try:
+        history = train_scene_encoder(model, stream, Window(cfg.window_chunks), settings, evaluate, log, bar)
+    finally:
+        bar.close()
+    history = [untrained, *history]
+    tmp = target.with_name(target.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_encoder(model, tmp, cfg.identity(), history)
+    plot_curves(history, tmp / CURVES_FILE)
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.replace(target)
+    _TRAINED.add(str(target))
     return target
 
 
@@ -194,8 +228,3 @@ def plot_curves(history: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def load_stage1(path: Path, images: str | None = None) -> SceneEmbedder:
-    model, meta = load_encoder(path)
-    return SceneEmbedder(model, images or meta["config"]["images"])

@@ -10,8 +10,8 @@ from ..errors import InputError
 from .retrievers import (
     Abstaining,
     ClipImageEncoder,
-    ConfidenceAbstaining,
     ColourHistogram,
+    ConfidenceAbstaining,
     MartRetriever,
     OracleRetriever,
     PlainRetriever,
@@ -47,7 +47,7 @@ def build_retrievers(
 
 
 def stage1_embedder(cfg: EvaluateConfig):
-    from ..jobs.scene_encoder import load_stage1
+    from .scene_encoder import load_stage1
 
     return load_stage1(cfg.scene_encoder, cfg.stage1_images)
 

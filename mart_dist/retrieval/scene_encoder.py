@@ -165,6 +165,12 @@ def load_encoder(path: Path) -> tuple[ViewEncoder, dict]:
     return model.eval(), meta
 
 
+def load_stage1(path: Path, images: str | None = None) -> SceneEmbedder:
+    """A trained encoder's embedder, seeing the images it was trained with unless told otherwise."""
+    model, meta = load_encoder(path)
+    return SceneEmbedder(model, images or meta["config"]["images"])
+
+
 class SceneEmbedder:
     """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
     memory's view sets by trajectory object, so a memory is embedded once."""

@@ -81,9 +81,7 @@ class Window:
         self.chunks.append(chunk)
         self.homes_seen += len({s.scene_id for s in chunk})
 
-    def batch(
-        self, rng: np.random.Generator, n: int, hard: int, views: int = 0
-    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    def batch(self, rng: np.random.Generator, n: int, hard: int, views: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Query view sets and reference view sets (positives first, then hard negatives); with
         ``views`` each reference keeps a random subset of that many views (all: 0)."""
         by_scene: dict[str, list[Sample]] = {}
