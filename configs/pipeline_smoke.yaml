@@ -6,7 +6,7 @@ build_memory:
   benchmark: {seed: 0, train_scenes: 6, test_scenes: 2, tasks_per_scene: 3, room_colours: true}
   store_images: true
 # a short pretraining on a small stream (cached: trained once, then reused)
-scene_encoder: {steps: 40, batch_scenes: 8, window_chunks: 4, eval_every: 20, eval_scenes: 8, benchmark: {train_scenes: 8}}
+scene_encoder: {steps: 40, batch_scenes: 8, window_chunks: 4, steps_per_chunk: 10, eval_every: 20, eval_scenes: 8, benchmark: {train_scenes: 8}}
 collect:
   plan: {references_per_task: 4, random_references: 1, repeats: 2, strategy: stage1, seed: 0}
 train:

@@ -363,6 +363,9 @@ class SceneEncoderConfig(_Strict):
     benchmark: BenchmarkConfig = BenchmarkConfig(train_scenes=32, test_scenes=1)
     planner: PlannerConfig = PlannerConfig()  # the expert planner's limits
     window_chunks: int = Field(12, ge=1, le=1000)  # recent chunks a batch is drawn from (older ones are dropped)
+    # a new chunk of homes enters the window every this many steps (the trainer waits for it if the
+    # planner is behind): the schedule, and so the encoder, does not depend on the machine's speed
+    steps_per_chunk: int = Field(15, ge=1, le=100_000)
     steps: int = Field(300, ge=1, le=1_000_000)  # optimiser steps
     batch_scenes: int = Field(48, ge=2, le=1024)  # homes per batch (one query and one positive each)
     hard_negatives: int = Field(16, ge=0, le=1024)  # extra references of other homes with a query's instruction

@@ -208,6 +208,7 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
         batch_scenes=6,
         hard_negatives=2,
         window_chunks=3,
+        steps_per_chunk=8,
         eval_every=12,
         eval_scenes=6,
         eval_memory_dir=small_images_memory,
@@ -221,7 +222,7 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
     steps = [h["step"] for h in meta["history"]]
     assert steps == [0, 12, 24]
     assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
-    assert meta["history"][-1]["homes_seen"] > 6  # more than the first chunk: the stream went on
+    assert meta["history"][-1]["homes_seen"] == 6 * (2 + 24 // 8)  # 2 chunks to start, then one every 8 steps
     mtime = (path / META_FILE).stat().st_mtime
     assert pretrain_scene_encoder(cfg.model_copy(update={"eval_memory_dir": None})) == path  # same identity: cached
     assert (path / META_FILE).stat().st_mtime == mtime

@@ -153,7 +153,15 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
         return points
 
     settings = TrainSettings(
-        cfg.steps, cfg.batch_scenes, cfg.hard_negatives, cfg.lr, cfg.tau, cfg.eval_every, cfg.seed, cfg.train_views
+        cfg.steps,
+        cfg.batch_scenes,
+        cfg.hard_negatives,
+        cfg.lr,
+        cfg.tau,
+        cfg.eval_every,
+        cfg.seed,
+        cfg.train_views,
+        cfg.steps_per_chunk,
     )
     untrained = {"step": 0, **evaluate(0)}
     log(0, untrained)
@@ -173,25 +181,19 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     return target
 
 
-def _stream(cfg: SceneEncoderConfig) -> Iterator[list | None]:
-    """Chunks as the planner finishes them, one chunk in flight: the driver trains meanwhile."""
+def _stream(cfg: SceneEncoderConfig) -> Iterator[list]:
+    """Chunk after chunk, the next one always in flight while the driver trains on the last."""
     from ..train.scene_encoder import samples
 
     view_px = 7 * cfg.benchmark.tile_size
     index, pending = 0, expert_chunk.remote(cfg, 0)
-    blocking = 2  # the first chunks are waited for; later ones are taken when ready
     while True:
-        ready, _ = ray.wait([pending], timeout=None if blocking else 0)
-        if not ready:
-            yield None
-            continue
         trajs, targets = ray.get(pending)
+        pending = expert_chunk.remote(cfg, index + 1)
         chunk = samples(trajs, targets, cfg.images, view_px)
         for s in chunk:  # every chunk names its homes train-scene0000...: keep them apart
             s.scene_id = f"chunk{index}/{s.scene_id}"
         index += 1
-        pending = expert_chunk.remote(cfg, index)
-        blocking = max(0, blocking - 1)
         yield chunk
 
 

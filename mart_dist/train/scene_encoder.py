@@ -7,8 +7,9 @@ other reference in the batch is a negative; ``hard_negatives`` more are added fr
 with the same instruction where the window holds them. Loss: InfoNCE over the batch
 (:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
 
-Chunks keep arriving during training (the window drops the oldest), so the encoder sees far more
-homes than it could memorise.
+Chunks keep arriving during training (one every ``steps_per_chunk`` steps; the window drops the
+oldest), so the encoder sees far more homes than it could memorise, and the schedule does not
+depend on how fast the planner runs: a config always trains the same encoder.
 """
 
 from __future__ import annotations
@@ -160,33 +161,32 @@ class TrainSettings:
     eval_every: int
     seed: int
     train_views: int = 0  # views per reference in a batch (a random subset; 0: all)
+    steps_per_chunk: int = 15  # a new chunk enters the window every this many steps
     min_chunks: int = 2  # chunks in the window before the first step
 
 
 def train_scene_encoder(
     model: ViewEncoder,
-    stream: Iterator[list[Sample] | None],
+    stream: Iterator[list[Sample]],
     window: Window,
     settings: TrainSettings,
     evaluate: Callable[[int], dict[str, float]],
     log: Callable[[int, dict[str, float]], None],
     progress=None,
 ) -> list[dict]:
-    """``stream`` yields a chunk when one is ready, else None (it never blocks once the window
-    holds ``min_chunks``). ``evaluate(step)`` returns the curves' points; ``log`` records them."""
+    """``stream`` yields the chunks in order; one enters the window every ``steps_per_chunk``
+    steps, whatever the machine's speed, so a config trains the same encoder everywhere.
+    ``evaluate(step)`` returns the curves' points; ``log`` records them."""
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
     opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, settings.lr, total_steps=settings.steps, pct_start=0.05)
-    while len(window.chunks) < settings.min_chunks:
-        chunk = next(stream)
-        if chunk is not None:
-            window.add(chunk)
+    for _ in range(settings.min_chunks):
+        window.add(next(stream))
     history, losses, t0 = [], [], time.monotonic()
     for step in range(1, settings.steps + 1):
-        chunk = next(stream)
-        if chunk is not None:
-            window.add(chunk)
+        if step % settings.steps_per_chunk == 0:
+            window.add(next(stream))
         model.train()
         queries, refs = window.batch(rng, settings.batch_scenes, settings.hard_negatives, settings.train_views)
         q, qmask = embed_sets(model, queries)
