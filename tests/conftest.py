@@ -23,22 +23,26 @@ def smoke_benchmark():
     return generate_benchmark(BenchmarkConfig(train_scenes=4, test_scenes=3, tasks_per_scene=3))
 
 
-@pytest.fixture(scope="session")
-def small_memory(tmp_path_factory, ray_local):
-    """A built memory (3 train scenes x 3 tasks, 2 test scenes x 3) through the real job."""
+def build_small_memory(out, train_scenes: int, test_scenes: int, store_images: bool):
+    """A memory of 3-task scenes built through the real job (on the session's Ray)."""
     from mart_dist.config import BenchmarkConfig, BuildMemoryConfig, RayConfig
     from mart_dist.jobs.build_memory import build_memory
 
-    out = tmp_path_factory.mktemp("memory")
     build_memory(
         BuildMemoryConfig(
             output_dir=out,
-            benchmark=BenchmarkConfig(train_scenes=3, test_scenes=2, tasks_per_scene=3),
+            benchmark=BenchmarkConfig(train_scenes=train_scenes, test_scenes=test_scenes, tasks_per_scene=3),
             ray=RayConfig(num_actors=2, actor_num_cpus=0.5),
-            store_images=False,
+            store_images=store_images,
         )
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def small_memory(tmp_path_factory, ray_local):
+    """A built memory (3 train scenes x 3 tasks, 2 test scenes x 3) without images."""
+    return build_small_memory(tmp_path_factory.mktemp("memory"), 3, 2, store_images=False)
 
 
 def episode_record(task_id, reference_id, success, status=None, steps=0, subtask_successes=None, subtask_steps=None, repeat=0):

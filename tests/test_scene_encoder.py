@@ -128,18 +128,9 @@ def _encoder_memory(small_images_memory):
 
 @pytest.fixture(scope="module")
 def small_images_memory(tmp_path_factory, ray_local):
-    from mart_dist.config import BuildMemoryConfig, RayConfig
-    from mart_dist.jobs.build_memory import build_memory
+    from conftest import build_small_memory
 
-    out = tmp_path_factory.mktemp("memory_images")
-    build_memory(
-        BuildMemoryConfig(
-            output_dir=out,
-            benchmark=BenchmarkConfig(train_scenes=2, test_scenes=3, tasks_per_scene=3),
-            ray=RayConfig(num_actors=2, actor_num_cpus=0.5),
-        )
-    )
-    return out
+    return build_small_memory(tmp_path_factory.mktemp("memory_images"), 2, 3, store_images=True)
 
 
 @pytest.mark.slow
@@ -198,7 +189,7 @@ def test_stage1_plan_takes_the_encoders_top_and_random_others(small_images_memor
 @pytest.mark.slow
 def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_path, small_images_memory):
     """A short pretraining: it writes weights, curves and history under the config's hash; a second
-    call with the same config trains nothing; the trained encoder ranks better than chance."""
+    call with the same config trains nothing; the loss falls below chance's."""
     from mart_dist.jobs.scene_encoder import CURVES_FILE, cached_encoder, encoder_dir, pretrain_scene_encoder
 
     cfg = SceneEncoderConfig(
@@ -223,6 +214,7 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
     assert steps == [0, 12, 24]
     assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
     assert meta["history"][-1]["homes_seen"] == 6 * (2 + 24 // 8)  # 2 chunks to start, then one every 8 steps
+    assert meta["history"][-1]["loss"] < math.log(6 + 2)  # below a uniform guess over the batch's references
     mtime = (path / META_FILE).stat().st_mtime
     assert pretrain_scene_encoder(cfg.model_copy(update={"eval_memory_dir": None})) == path  # same identity: cached
     assert (path / META_FILE).stat().st_mtime == mtime

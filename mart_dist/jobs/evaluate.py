@@ -69,6 +69,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         differences = {p: mart_differences(by_m, horizon) for p, by_m in episodes.items()}
         corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
         quality = retrieval_quality(cfg, tasks, rankings)
+        _save_calibration(cfg, out)
         save_results(results, differences, corr, out, untrained_base(cfg), quality)
         usage = usage_totals([*probe_rows, *rows])
         if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
@@ -76,6 +77,14 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         if run is not None:
             _log_to_mlflow(results, differences, corr, out, usage, quality)
     return results
+
+
+def _save_calibration(cfg: EvaluateConfig, out: Path) -> None:
+    """MART+Abstain's threshold and what it was chosen on (the actors compute the same)."""
+    if "MART+Abstain" in cfg.methods and cfg.abstain_calibration_dir is not None:
+        from ..retrieval.factory import abstention, stage1_embedder
+
+        (out / "abstention.json").write_text(json.dumps(abstention(cfg, stage1_embedder(cfg)), indent=2))
 
 
 def retrieval_quality(cfg: EvaluateConfig, tasks: list[Task], rankings) -> dict:
@@ -459,6 +468,7 @@ def _log_to_mlflow(
         "figure2.png",
         "retrievals.parquet",
         "mllm_usage.json",
+        "abstention.json",
     ):
         if (out / name).exists():
             mlflow.log_artifact(str(out / name))
