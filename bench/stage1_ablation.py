@@ -63,14 +63,51 @@ def run_variant(cfg, probe: Path) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
+def memory_table(run: Path, encoder: Path) -> str:
+    """Stage 1 against RAP's ranking and the untrained encoder on the run's train (validation)
+    and test memories, no rollouts: each trajectory's start panorama is the query, every other
+    trajectory a candidate (novel_task)."""
+    from mart_dist import schemas
+    from mart_dist.images import decode_png
+    from mart_dist.records import Task, Trajectory
+    from mart_dist.retrieval.quality import same_scene_quality
+    from mart_dist.retrieval.retrievers import Query, SimilarityRetriever
+    from mart_dist.retrieval.scene_encoder import load_stage1
+    from mart_dist.train.scene_encoder import memory_quality
+
+    lines = ["| memory | ranker | top-1 same home | recall@8 |", "|---|---|---|---|"]
+    untrained = untrained_encoder(encoder, run / "ablations" / "untrained" / "untrained_encoder")
+    for split in ("train", "test"):
+        memory = schemas.read_records("memory", run / "memory" / f"{split}.parquet", Trajectory)
+        tasks = {t.task_id: t for t in schemas.read_records("tasks", run / "tasks" / f"{split}.parquet", Task)}
+        rap, rankings = SimilarityRetriever(), {}
+        for traj in memory:
+            query = Query(tasks[traj.task_id], traj.steps[0].feedback, decode_png(traj.steps[0].image))
+            ranking = rap.rank(query, [t for t in memory if t is not traj])
+            rankings[(traj.task_id, 0)] = ranking
+        scenes = ({t: tasks[t].scene_id for t in tasks}, {t.traj_id: t.scene_id for t in memory})
+        rows = {
+            "RAP (text + colour histogram)": same_scene_quality(rankings, *scenes),
+            "scene encoder, untrained": memory_quality(load_stage1(untrained), memory),
+            "scene encoder, pretrained": memory_quality(load_stage1(encoder), memory),
+        }
+        for name, q in rows.items():
+            lines.append(f"| {split} | {name} | {q['top1_same_scene']:.3f} | {q['recall_at_8']:.3f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     from mart_dist.config import EvaluateConfig
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", type=Path, default=Path("runs/pipeline"))
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
     args = p.parse_args()
     base = EvaluateConfig.model_validate(json.loads((args.run / "stages" / "evaluate.json").read_text())["config"])
+    (args.run / "ablations").mkdir(parents=True, exist_ok=True)
+    quality = memory_table(args.run, Path(base.scene_encoder))
+    print(quality, flush=True)
+    (args.run / "ablations" / "stage1_memories.md").write_text(quality + "\n")
     rows = []
     for name in args.variants:
         results = run_variant(variant_config(base, name, args.run), Path(base.output_dir) / "probe")
@@ -88,8 +125,9 @@ def main() -> None:
                 }
             )
         print(format_table(rows), flush=True)
-    (args.run / "ablations" / "ablation.md").write_text(format_table(rows) + "\n")
-    plot(rows, args.run / "ablations" / "ablation.png")
+    if rows:
+        (args.run / "ablations" / "ablation.md").write_text(format_table(rows) + "\n")
+        plot(rows, args.run / "ablations" / "ablation.png")
 
 
 def format_table(rows: list[dict]) -> str:
