@@ -18,9 +18,6 @@ class Method:
     reference_form: Literal["abstraction", "full"] = "abstraction"  # full: the raw trajectory (the ablation)
     lm_head: bool = False  # scores with the base model's own LM head: untrained when the base is the local one
     role: Literal["ours", "baseline", "bound"] = "baseline"  # MART and its variants, baselines, PA/Oracle
-    label: str | None = None  # the name tables and plots print (default: name)
-    # the same episodes as another method by construction, for the agent at hand (a note in the table)
-    identical_to: str | None = None
 
 
 METHODS: dict[str, Method] = {
@@ -37,9 +34,8 @@ METHODS: dict[str, Method] = {
         Method("MART one-stage", "MART one-stage", role="ours"),  # the paper's: the scorer over the whole memory
         Method("MART+Abstain", "MART+Abstain", role="ours"),
         Method("Sim+FTM", "Sim+FTM", role="ours"),
-        # the explorer follows a reference's milestones whatever else it is handed: the same
-        # episodes as MART by construction for it; an MLLM agent reads the full trajectory
-        Method("MART w/o Abstraction", "MART", reference_form="full", role="ours", identical_to="MART"),
+        # MART's pick handed over as the whole trajectory (the explorer anchors on every step of it)
+        Method("MART w/o Abstraction", "MART", reference_form="full", role="ours"),
         Method("Oracle", "Oracle", role="bound"),
     )
 }

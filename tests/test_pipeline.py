@@ -59,7 +59,15 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
     assert all(r.data.tags.get("mlflow.parentRunId") == parent.info.run_id for r in runs if r is not parent)
     assert {"stage_seconds.memory", "stage_seconds.evaluate"} <= set(parent.data.metrics)
     parent_artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
-    assert {"results_table.json", "results.md", "sr_by_method.png", "learning_curve.png"} <= parent_artifacts
+    assert {
+        "results_table.json",
+        "results.md",
+        "sr_by_method.png",
+        "learning_curve.png",
+        "pretraining_curves.png",
+    } <= parent_artifacts
+    (encoder,) = [r for r in runs if r.info.run_name == "pretrain-scene-encoder"]  # cached or trained: one run, its curves
+    assert "heldout.top1_same_scene" in encoder.data.metrics and "current.top1_same_scene" in encoder.data.metrics
     store = tmp_path / "store"
     assert json.loads((store / "evaluation" / "results.json").read_text()) == results
     assert list((store / "retriever" / "ray_train").rglob("checkpoint_*")), "Ray Train checkpoints go to the storage URI"

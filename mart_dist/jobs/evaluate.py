@@ -99,7 +99,7 @@ def retrieval_quality(cfg: EvaluateConfig, tasks: list[Task], rankings) -> dict:
     for protocol in cfg.protocols:
         for m in cfg.methods:
             method = METHODS[m]
-            if method.ranking is None or method.role == "bound" or method.identical_to:
+            if method.ranking is None or method.role == "bound" or method.reference_form != "abstraction":
                 continue
             by_q = rankings[protocol][method.ranking]
             q = same_scene_quality(by_q, scene_of_task, scene_of_traj, k=8)
@@ -339,12 +339,8 @@ def save_results(
 
 
 def method_label(method: str, untrained: bool) -> str:
-    """LP and SL read the base model's LM head: say so where that base is the random local one;
-    a method identical to another by construction says so too."""
-    m = METHODS[method]
-    if untrained and m.lm_head:
-        return f"{method} (untrained base)"
-    return f"{method} (= {m.identical_to} for the explorer)" if m.identical_to else method
+    """LP and SL read the base model's LM head: say so where that base is the random local one."""
+    return f"{method} (untrained base)" if untrained and METHODS[method].lm_head else method
 
 
 def format_quality(quality: dict[str, dict], untrained: bool = False) -> str:

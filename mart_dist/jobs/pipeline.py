@@ -280,12 +280,10 @@ def _log_parent(parent, stages: dict[str, BaseModel], timings: dict[str, float])
 
         table = schemas.read_table("results", evaluation / "results.parquet").to_pandas()
         client.log_table(parent.run_id, pd.DataFrame(table), "results_table.json")
-    for path in (
-        evaluation / "results.md",
-        evaluation / "sr_by_method.png",
-        evaluation / "figure2.png",
-        training / "learning_curve.png",
-    ):
+    plots = [evaluation / n for n in ("results.md", "sr_by_method.png", "figure2.png")] + [training / "learning_curve.png"]
+    if "encoder" in stages:
+        plots.append(Path(stages["encoder"].export_dir) / "pretraining_curves.png")
+    for path in plots:
         if path.exists():
             client.log_artifact(parent.run_id, str(path))
     client.set_terminated(parent.run_id)
