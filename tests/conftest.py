@@ -45,6 +45,20 @@ def small_memory(tmp_path_factory, ray_local):
     return build_small_memory(tmp_path_factory.mktemp("memory"), 3, 2, store_images=False)
 
 
+@pytest.fixture(scope="session")
+def small_memory_images(tmp_path_factory, ray_local):
+    """small_memory's benchmark with every observation's image (stage 1 reads them)."""
+    return build_small_memory(tmp_path_factory.mktemp("memory_images"), 3, 2, store_images=True)
+
+
+def untrained_scene_encoder(path):
+    """A stage-1 encoder with its initial weights (a real encoder, not trained: for plumbing tests)."""
+    from mart_dist.retrieval.scene_encoder import ViewEncoder, save_encoder
+
+    save_encoder(ViewEncoder(), path, {"images": "all", "seed": 0}, [])
+    return path
+
+
 def episode_record(task_id, reference_id, success, status=None, steps=0, subtask_successes=None, subtask_steps=None, repeat=0):
     """An episode record as the rollout service writes it (for the math tests)."""
     from mart_dist.records import EpisodeRecord, EpisodeStatus

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import episode_record
+from conftest import episode_record, untrained_scene_encoder
 
 from mart_dist import schemas
 from mart_dist.config import EvaluateConfig, LocalModelConfig, ScorerModelConfig
@@ -228,10 +228,12 @@ def _untrained_scorer(small_memory, tmp_path, template="compact"):
     return save_scorer(scorer, processor, tmp_path / "scorer", str(base), cfg_m)
 
 
-def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_local):
+def test_evaluation_runs_every_method_and_resumes(small_memory_images, tmp_path, ray_local):
+    small_memory = small_memory_images  # stage 1 reads the memory's images
     scorer_dir = _untrained_scorer(small_memory, tmp_path)
     out = tmp_path / "eval"
-    cfg = _eval_cfg(small_memory, scorer_dir, out)
+    cfg = _eval_cfg(small_memory, scorer_dir, out, scene_encoder=str(untrained_scene_encoder(tmp_path / "encoder")))
+    assert {"Scene encoder", "MART", "MART one-stage", "MART+Abstain"} <= set(cfg.methods)  # every method
     first = evaluate(cfg)
     assert set(first) == {"with_own", "novel_task"}
     for protocol, by_method in first.items():
@@ -261,8 +263,10 @@ def test_evaluation_runs_every_method_and_resumes(small_memory, tmp_path, ray_lo
     assert diff["lo"] <= diff["diff"] <= diff["hi"] and set(saved["differences"]["with_own"]) == {
         "MART-RAP",
         "MART-PA",
+        "MART-Scene encoder",
         "MART-Oracle",
     }
+    assert set(saved["retrieval"]["novel_task"]) == {m for m in cfg.methods if m not in ("PA", "Oracle", "MART w/o Abstraction")}
     assert (out / "figure2.png").exists() and (out / "sr_by_method.png").exists()
     md = (out / "results.md").read_text()
     assert md.count("| SR ↑ |") == 2 and "memory protocol: novel_task" in md and "LP (untrained base)" in md
@@ -286,7 +290,7 @@ def test_each_repeat_retrieves_from_its_own_first_observation(small_memory, tmp_
 
     out = tmp_path / "eval"
     scorer = _untrained_scorer(small_memory, tmp_path, template="paper")  # its prompt holds o_1's whole feedback
-    cfg = _eval_cfg(small_memory, scorer, out, methods=["PA", "MART"], protocols=["with_own"])
+    cfg = _eval_cfg(small_memory, scorer, out, methods=["PA", "MART one-stage"], protocols=["with_own"])
     evaluate(cfg)
     starts = start_observations(out / "probe", per_repeat=True)
     tasks = sorted({t for t, _ in starts})
@@ -318,7 +322,7 @@ def test_retrieval_actors_rank_as_one_process_and_pass_config_errors_on(small_me
     memory = schemas.read_records("memory", small_memory / "memory" / "test.parquet", Trajectory)
     tasks = schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)
     items = [TaskQueries(t, [Query(t, f"You see a red ball {r}.", None) for r in range(2)] + [None]) for t in tasks]
-    methods = ["LP", "MART", "RAP", "SL"]
+    methods = ["LP", "MART one-stage", "RAP", "SL"]
     got = rank_all(cfg, methods, [], {}, memory, items)
     local = build_retrievers(cfg, methods, [], {})
     for protocol in cfg.protocols:
@@ -347,7 +351,7 @@ def test_unknown_method_is_a_config_error(tmp_path):
         load_config(path, EvaluateConfig)
 
 
-def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memory, tmp_path, ray_local):
+def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memory_images, tmp_path, ray_local):
     """The MLLM agent (FAKE endpoint, tests/fake_openai.py: no LLM) with its judge and the MLLM
     abstraction: MART hands over the model's milestones, MART w/o Abstraction every step."""
     from fake_openai import FakeEndpoint
@@ -361,12 +365,13 @@ def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memo
     ep = FakeEndpoint(responder=answer)
     try:
         cfg = _eval_cfg(
-            small_memory,
-            _untrained_scorer(small_memory, tmp_path),
+            small_memory_images,
+            _untrained_scorer(small_memory_images, tmp_path),
             tmp_path / "eval",
             repeats=1,
             max_tasks=2,
             methods=["PA", "MART", "MART w/o Abstraction"],
+            scene_encoder=str(untrained_scene_encoder(tmp_path / "encoder")),
             policy="mllm",
             abstraction="mllm",
             mllm={"base_url": ep.url, "model": "fake-vlm", "api_key_env": None, "success_detection": "mllm"},
@@ -380,8 +385,9 @@ def test_mllm_agent_evaluation_gives_the_ablation_the_full_trajectory(small_memo
     assert usage["mllm_requests"] == len(ep.requests) and usage["judge_calls"] > 0
     planning = [r["body"]["messages"][0]["content"][0]["text"] for r in ep.requests]
     planning = [t for t in planning if t.startswith("[planning]") and "No reference trajectory" not in t]
-    assert any("1. Start; feedback:" in t and "2. Step" not in t for t in planning)  # MART: the MLLM's one milestone
-    assert any("2. Step 1; feedback:" in t for t in planning)  # the ablation: every step of the reference
+    assert any("1. Start (image); feedback:" in t and "2. Step" not in t for t in planning)  # MART: the MLLM's one milestone
+    # the ablation: every step of the reference (images for an evenly spaced subset: mllm.max_images)
+    assert any("2. Step 1" in t and "; feedback:" in t for t in planning)
 
 
 def test_abstaining_hands_no_reference_when_the_none_item_wins():

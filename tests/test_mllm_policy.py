@@ -156,7 +156,7 @@ def test_evaluation_dry_run_counts_probe_and_method_rollouts(small_memory, tmp_p
             "policy": "mllm",
             "mllm": {"api_key_env": None},
             "repeats": 2,
-            "methods": ["PA", "RAP", "MART"],
+            "methods": ["PA", "RAP", "MART one-stage"],
         }
     )
     text = dry_run(cfg)

@@ -119,28 +119,21 @@ def test_calibrated_threshold_abstains_exactly_where_references_hurt():
     assert never["threshold"] == float("-inf") and never["abstain_rate"] == 0.0
 
 
-def _encoder_memory(small_images_memory):
+def _encoder_memory(small_memory_images):
     from mart_dist import schemas
     from mart_dist.records import Trajectory
 
-    return schemas.read_records("memory", Path(small_images_memory) / "memory" / "test.parquet", Trajectory)
-
-
-@pytest.fixture(scope="module")
-def small_images_memory(tmp_path_factory, ray_local):
-    from conftest import build_small_memory
-
-    return build_small_memory(tmp_path_factory.mktemp("memory_images"), 2, 3, store_images=True)
+    return schemas.read_records("memory", Path(small_memory_images) / "memory" / "test.parquet", Trajectory)
 
 
 @pytest.mark.slow
-def test_two_stage_ranking_is_stage1_order_when_the_reranker_is_off(small_images_memory):
+def test_two_stage_ranking_is_stage1_order_when_the_reranker_is_off(small_memory_images):
     """Rerank with k = 0 (the re-ranker off) keeps stage 1's order; with k > 0 only the top k
     are re-ordered, by the re-ranker, and the rest keep stage 1's order below them."""
     from mart_dist.images import decode_png
     from mart_dist.retrieval.retrievers import Query, Rerank
 
-    memory = _encoder_memory(small_images_memory)
+    memory = _encoder_memory(small_memory_images)
     stage1 = SceneEncoderRetriever(SceneEmbedder(ViewEncoder(), "all"))
 
     class Reverse:  # a re-ranker that reverses whatever it is given
@@ -166,10 +159,10 @@ def _task_of(traj):
 
 
 @pytest.mark.slow
-def test_stage1_plan_takes_the_encoders_top_and_random_others(small_images_memory):
+def test_stage1_plan_takes_the_encoders_top_and_random_others(small_memory_images):
     from mart_dist.rollout.plan import stage1_references
 
-    memory = _encoder_memory(small_images_memory)
+    memory = _encoder_memory(small_memory_images)
     cfg = PlanConfig(references_per_task=5, random_references=2, strategy="stage1", seed=0)
     score = {t.traj_id: float(n) for n, t in enumerate(memory)}  # a fixed score: the last trajectories first
     scores = lambda task, trajs: [score[t.traj_id] for t in trajs]  # noqa: E731
@@ -187,7 +180,7 @@ def test_stage1_plan_takes_the_encoders_top_and_random_others(small_images_memor
 
 
 @pytest.mark.slow
-def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_path, small_images_memory):
+def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_path, small_memory_images):
     """A short pretraining: it writes weights, curves and history under the config's hash; a second
     call with the same config trains nothing; the loss falls below chance's."""
     from mart_dist.jobs.scene_encoder import CURVES_FILE, cached_encoder, encoder_dir, pretrain_scene_encoder
@@ -202,7 +195,7 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
         steps_per_chunk=8,
         eval_every=12,
         eval_scenes=6,
-        eval_memory_dir=small_images_memory,
+        eval_memory_dir=small_memory_images,
         mlflow={"enabled": True},
     )
     assert cached_encoder(cfg) is None
