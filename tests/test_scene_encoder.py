@@ -229,6 +229,6 @@ def test_shipped_encoders_match_their_config_hash_and_the_default_pipeline_uses_
         assert path.name == meta["config_hash"] == config_hash(meta["config"])
         assert SceneEncoderConfig.model_validate(meta["config"]).identity() == meta["config"]
     root = Path(__file__).resolve().parent.parent / "configs"
-    for name in ("pipeline.yaml", "pipeline_smoke.yaml"):
+    for name in ("pipeline.yaml", "pipeline_grey.yaml", "pipeline_smoke.yaml"):
         encoder = stage_configs(load_config(root / name, PipelineConfig))["encoder"]
         assert config_hash(encoder.identity()) in {p.name for p in shipped}, name
