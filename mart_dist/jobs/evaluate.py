@@ -68,7 +68,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         results = {p: {m: summarise(eps, horizon) for m, eps in by_m.items()} for p, by_m in episodes.items()}
         differences = {p: mart_differences(by_m, horizon) for p, by_m in episodes.items()}
         corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
-        quality = retrieval_quality(cfg, tasks, rankings)
+        quality = retrieval_quality(cfg, tasks, pool.memory, rankings)
         _save_calibration(cfg, out)
         save_results(results, differences, corr, out, untrained_base(cfg), quality)
         usage = usage_totals([*probe_rows, *rows])
@@ -87,12 +87,11 @@ def _save_calibration(cfg: EvaluateConfig, out: Path) -> None:
         (out / "abstention.json").write_text(json.dumps(abstention(cfg, stage1_embedder(cfg)), indent=2))
 
 
-def retrieval_quality(cfg: EvaluateConfig, tasks: list[Task], rankings) -> dict:
+def retrieval_quality(cfg: EvaluateConfig, tasks: list[Task], memory: list[Trajectory], rankings) -> dict:
     """protocol -> method -> {top1_same_scene, recall_at_8, abstain_rate}: for every method
     that ranks the whole memory (the Oracle ranks only what the probe measured)."""
     from ..retrieval.quality import same_scene_quality
 
-    memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
     scene_of_traj = {t.traj_id: t.scene_id for t in memory}
     scene_of_task = {t.task_id: t.scene_id for t in tasks}
     out: dict = {}

@@ -83,15 +83,16 @@ def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
     root = Path(cfg.export_dir).parent if cfg.export_dir else Path(cfg.cache_dir)
     with mlflow_run(cfg.mlflow, root, cfg.model_dump(mode="json"), default_name="pretrain-scene-encoder") as run:
         log = _metric_logger(run)
-        path = cached_encoder(cfg)
-        if path is None:
+        cached = cached_encoder(cfg)
+        if cached is None:
             path = _train(cfg, log)
         else:
+            path = cached
             _replay(path, cfg, log)
         if run is not None:
             import mlflow
 
-            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({'trained now' if _trained_now(path) else 'cached'})")
+            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({'cached' if cached else 'trained now'})")
             mlflow.log_artifact(str(path / CURVES_FILE))
             mlflow.log_artifact(str(path / META_FILE))
     if cfg.export_dir is None:
@@ -110,13 +111,6 @@ def _metric_logger(run):
             mlflow.log_metrics({k: float(v) for k, v in point.items() if k != "step"}, step=step)
 
     return log
-
-
-_TRAINED: set[str] = set()  # encoders this process trained (the rest came from the cache)
-
-
-def _trained_now(path: Path) -> bool:
-    return str(path) in _TRAINED
 
 
 def _replay(path: Path, cfg: SceneEncoderConfig, log) -> None:
@@ -177,7 +171,6 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     plot_curves(history, tmp / CURVES_FILE)
     shutil.rmtree(target, ignore_errors=True)
     tmp.replace(target)
-    _TRAINED.add(str(target))
     return target
 
 
