@@ -181,6 +181,9 @@ class FaultConfig(_Strict):
     episode_timeout_s: float = Field(600.0, gt=0)  # one whole episode
     max_attempts: int = Field(3, ge=1, le=100)  # per episode, the simulator restarted in between
     max_actor_deaths: int = Field(3, ge=1, le=100)  # per episode, before it is an infra_error
+    # with no live actor left (every node lost), how long to wait for a replacement to be placed
+    # before the job stops (exit 1, episodes kept; a rerun resumes)
+    no_capacity_timeout_s: float = Field(600.0, gt=0)
 
 
 class MlflowConfig(_Strict):

@@ -10,7 +10,7 @@ def ray_local():
     """One local Ray for the whole session (starting Ray costs ~5 s)."""
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False)
     yield ray
     ray.shutdown()
 

@@ -9,6 +9,7 @@ import time
 import pytest
 import yaml
 from conftest import episode_record
+from node_loss import run_drill
 
 from mart_dist import schemas
 from mart_dist.config import CollectConfig, FaultInjection, PlanConfig
@@ -182,6 +183,33 @@ def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_
     rows = _episodes(out)
     assert s.skipped == len(partial) and s.ran == total - len(partial)
     assert len(rows) == total and len({r.episode_id for r in rows}) == total
+
+
+@pytest.mark.parametrize("node_returns", [False, True], ids=["no-capacity-returns", "a-node-returns"])
+def test_a_lost_node_costs_speed_never_completion(small_memory, tmp_path, clean, node_returns):
+    """A worker node (and its actor) removed mid-collection on a 2-node cluster of 1 CPU each: the
+    replacement actor cannot be placed while the survivor holds the head's CPU, so the survivor
+    finishes the queue; when a node returns, the replacement joins. Same episodes either way."""
+    out = tmp_path / "collect"
+    cfg = _cfg(
+        small_memory,
+        out,
+        ray={"num_actors": 2, "actor_num_cpus": 1.0},
+        fault_injection={"slow_step_s": 0.02},
+        shard_episodes=2,
+        episodes_per_call=1,  # so that the lost actor has an episode in flight
+    )
+    # 2 s after the first shard: both actors have run episodes, and most of the plan is left
+    drill = run_drill("collect-preferences", cfg.model_dump(mode="json"), "episodes/part-*.parquet+2", tmp_path, node_returns)
+    rows = _episodes(out)
+    assert drill["removed_at_s"] < drill["seconds"]
+    assert sorted(r.episode_id for r in rows) == sorted(clean)  # every episode, once
+    assert {r.episode_id: (r.success, r.actions) for r in rows} == {k: (v.success, v.actions) for k, v in clean.items()}
+    assert all(r.valid for r in rows)  # a lost node is never an episode's failure
+    strip = lambda rs: sorted((r["task_id"], r["reference_id"] or "", r["episodes"], r["sr"]) for r in rs)  # noqa: E731
+    assert strip(schemas.read_table("sr", out / "sr.parquet").to_pylist()) == strip(sr_table(list(clean.values())))
+    workers = {r.worker_id for r in rows}
+    assert len(workers) == (3 if node_returns else 2)  # the replacement ran episodes only when it could be placed
 
 
 @pytest.mark.parametrize("in_thread", [False, True])

@@ -28,7 +28,7 @@ from ray.exceptions import RayActorError, RayTaskError
 from .. import console, schemas
 from ..envs.capabilities import capabilities
 from ..errors import InputError, SimulatorUnavailable
-from ..ray_runtime import actor_count, actor_options, init_ray
+from ..ray_runtime import ActorSlots, actor_count, actor_options, init_ray
 from ..records import EpisodeRecord, MllmUsage, Task, Trajectory
 from .plan import PlannedEpisode
 from .spec import RolloutSpec
@@ -173,12 +173,15 @@ class RolloutPool:
         path.write_text(json.dumps(ident, indent=2))
 
     def _run(self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, desc: str) -> tuple[int, int, int, float]:
-        """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the actors were up).
+        """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the first actor was up).
 
         Each actor call runs a batch of up to ``episodes_per_call`` episodes (fewer driver
         wake-ups and transfers; smaller batches near the end), at most ``max_in_flight_per_actor``
-        batches per actor. A dead actor costs every episode of its in-flight batches one death;
-        they are rescheduled until ``faults.max_actor_deaths``."""
+        batches per actor, and only on actors that are up. A dead actor (its process or its node
+        lost) costs every episode of its in-flight batches one death; they go back to the front of
+        the queue that every live actor draws from, until ``faults.max_actor_deaths``. Its
+        replacement is asked for but never waited on: when no capacity returns (a lost node), the
+        survivors finish the queue; when it does, the replacement joins."""
         spec = self.spec
         init_ray(spec.ray)
         used = {e.task_id for e in todo}
@@ -192,30 +195,35 @@ class RolloutPool:
                 spec, self.env, self.manifest["env_kwargs"], tasks_ref, memory_ref, i, cache_dir
             )
 
-        actors = {i: (spawn(i), 0) for i in range(actor_count(spec.ray, len(todo)))}
-        ray.get([a.ready.remote() for a, _ in actors.values()])
+        f = spec.faults
+        slots = ActorSlots(spawn, actor_count(spec.ray, len(todo)), f.max_actor_deaths, f.no_capacity_timeout_s)
         inflight: dict = {}  # ObjectRef -> (actor index, generation, batch of episodes)
         queue: deque[PlannedEpisode] = deque(todo)
         deaths: Counter = Counter()
         writer = ShardWriter(out / "episodes", spec.shard_episodes)
         progress = _Progress(console.progress(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05))
-        replacements = 0
         try:
             while queue or inflight:
-                for i, (actor, gen) in actors.items():
+                live = slots.live()
+                if queue and not live and not inflight:
+                    slots.check_capacity(f"{len(queue)} episodes left; those done are in {out / 'episodes'}: rerun to resume")
+                for i in live:
+                    actor, gen = slots.actors[i]
                     while queue and sum(1 for v in inflight.values() if v[0] == i) < spec.max_in_flight_per_actor:
-                        batch = [queue.popleft() for _ in range(self._batch_size(len(queue), len(actors)))]
+                        batch = [queue.popleft() for _ in range(self._batch_size(len(queue), len(live)))]
                         inflight[actor.run_batch.remote(batch, [deaths[e.episode_id] for e in batch])] = (i, gen, batch)
-                ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
+                ready, _ = ray.wait(list(inflight) + slots.starting(), num_returns=1, timeout=1.0)
                 for ref in ready:
+                    if ref not in inflight:
+                        slots.started(ref)
+                        if not progress.ran:  # episodes/s counts from the actors being up
+                            progress.t0 = time.monotonic()
+                        continue
                     i, gen, batch = inflight.pop(ref)
                     try:
                         records = ray.get(ref)
                     except RayActorError as e:
-                        if actors[i][1] == gen:  # first news of this death: replace the actor once
-                            ray.kill(actors[i][0], no_restart=True)
-                            actors[i] = (spawn(i), gen + 1)
-                            replacements += 1
+                        slots.died(i, gen)
                         records = []
                         for ep in reversed(batch):  # back to the front of the queue, in plan order
                             deaths[ep.episode_id] += 1
@@ -233,9 +241,8 @@ class RolloutPool:
         finally:
             writer.flush()  # whatever completed is kept, also on Ctrl-C or a bug
             progress.bar.close()
-            for actor, _ in actors.values():
-                ray.kill(actor, no_restart=True)
-        return progress.ran, replacements, progress.steps, time.monotonic() - progress.t0
+            slots.kill_all()
+        return progress.ran, slots.replacements, progress.steps, time.monotonic() - progress.t0
 
     def _batch_size(self, queued: int, actors: int) -> int:
         """``episodes_per_call``, shrinking towards the end of the queue (a share of what is left per
