@@ -297,6 +297,9 @@ class DistributedConfig(_Strict):
     cpus_per_worker: float = Field(1.0, gt=0)  # CPUs Ray reserves per worker
     strategy: Literal["ddp", "deepspeed"] = "ddp"  # ddp, or DeepSpeed ZeRO (zero_stage)
     zero_stage: int = Field(2, ge=0, le=2)  # ZeRO-3 would need parameter gathering for rank-0 validation and checkpoints
+    # restarts of the worker group after a worker or node failure, each from the latest checkpoint
+    # (Ray Train's FailureConfig; -1: unlimited). A non-finite loss or bad data is never retried.
+    max_failures: int = Field(3, ge=-1, le=1000)
 
 
 class TrainRetrieverConfig(_Strict):

@@ -169,3 +169,13 @@ def metric_batch(metrics: dict[str, Any], step: int) -> list:
 
     now = int(time.time() * 1000)
     return [Metric(k, float(v), now, step) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)]
+
+
+def log_once(client, run_id: str, metrics: dict[str, Any], step: int) -> bool:
+    """Log ``metrics`` at ``step`` unless the run has them there already: a job resumed after a
+    crash redoes the step it had logged but not yet checkpointed. False when skipped."""
+    batch = metric_batch(metrics, step)
+    if not batch or any(m.step == step for m in client.get_metric_history(run_id, batch[0].key)):
+        return False
+    client.log_batch(run_id, metrics=batch)
+    return True

@@ -341,3 +341,36 @@ def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, sma
     ]
     assert not moved  # LoRA adapts the pretrained backbone, which stays as pretrained
     assert s["final"]["epoch"] == 1 and bench
+
+
+def test_a_lost_node_restarts_training_from_its_checkpoint(ray_local, small_memory, collected, tmp_path):
+    """2 Ray Train workers on a 2-node cluster; the worker node is lost after a checkpoint and
+    another joins: the group restarts from that checkpoint (every rank's RNG included) and ends
+    where an uninterrupted training ends, with each epoch once in MLflow."""
+    import mlflow
+    from node_loss import run_drill
+
+    over = {"model": {"lora": {"dropout": 0.1}}, "optim": {"epochs": 3}}
+    clean = train_retriever(_train_cfg(small_memory, collected, tmp_path / "clean", **over))
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cfg = _train_cfg(
+        small_memory,
+        collected,
+        tmp_path / "retriever",
+        **over,
+        distributed={"num_workers": 2, "cpus_per_worker": 1.0, "max_failures": 2},
+        mlflow={"enabled": True, "tracking_uri": uri, "experiment": "r"},
+    )
+    # Ray Train writes its snapshot once a reported checkpoint is registered: resumable from then on
+    trigger = "ray_train/train/checkpoint_manager_snapshot.json+0.3"
+    drill = run_drill("train-retriever", cfg.model_dump(mode="json"), trigger, tmp_path, True)
+    s = json.loads((tmp_path / "retriever" / "summary.json").read_text())
+    assert "removed_at_s" in drill and len(s["resumed_from_epochs"]) == 1  # the restart, on record
+    assert s["resumed_from_epochs"][0] in (1, 2)  # from a checkpoint, not from scratch
+    assert s["final"]["epoch"] == 3 and s["final"]["step"] == clean["final"]["step"]
+    for k in ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc"):
+        assert s["final"][k] == pytest.approx(clean["final"][k], rel=1e-5, abs=1e-6), k
+    client = mlflow.MlflowClient(uri)
+    run_id = (tmp_path / "retriever" / "mlflow_run_id.txt").read_text()
+    assert [m.step for m in client.get_metric_history(run_id, "val_bt_loss")] == [0, 1, 2, 3]  # no step twice
+    assert [m.step for m in client.get_metric_history(run_id, "train_loss")] == [1, 2, 3]

@@ -3,7 +3,8 @@
 Layout of ``output_dir``::
 
     base_model/          the local tiny LLaVA (when model.model_name_or_path is null)
-    ray_train/           Ray Train's run (checkpoints); a rerun resumes from the latest
+    ray_train/           Ray Train's run (checkpoints); a restart after a lost worker or node
+                         (distributed.max_failures) and a rerun resume from the latest
     scorer/              the final adapter + score head + processor (load with load_scorer)
     mlflow_run_id.txt    the MLflow run of this training (also in scorer/)
     learning_curve.png   validation metrics per epoch, with the baselines
@@ -23,8 +24,8 @@ from ..errors import InputError, JobFailed
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..retrieval.scorer import init_base
-from ..tracking import create_run, metric_batch
-from ..train.loop import HISTORY_FILE, NonFiniteLoss, evaluate, read_history
+from ..tracking import create_run, log_once
+from ..train.loop import FAILURE_FILE, HISTORY_FILE, evaluate, read_history, read_resumes
 
 RUN_ID_FILE = "mlflow_run_id.txt"
 DEPLOYMENT_KEYS = tuple(
@@ -80,7 +81,7 @@ def similarity_baseline(val, deploy, decisive_margin: float) -> dict[str, float]
 
 
 def train_retriever(cfg: TrainRetrieverConfig) -> dict:
-    from ray.train import CheckpointConfig, RunConfig, ScalingConfig, TrainingFailedError
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig, TrainingFailedError
     from ray.train.torch import TorchConfig, TorchTrainer
 
     # workers run elsewhere (another cwd, another node): give them absolute paths
@@ -108,9 +109,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     if run and baseline:
         from mlflow import MlflowClient
 
-        MlflowClient(run["uri"]).log_batch(
-            run["run_id"], metrics=metric_batch({f"text_sim_{k}": v for k, v in baseline.items()}, 0)
-        )
+        log_once(MlflowClient(run["uri"]), run["run_id"], {f"text_sim_{k}": v for k, v in baseline.items()}, 0)
     from ..ray_runtime import init_ray
 
     init_ray(cfg.ray)
@@ -122,21 +121,28 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
             num_workers=d.num_workers, use_gpu=d.use_gpu, resources_per_worker={"CPU": d.cpus_per_worker}
         ),
         run_config=RunConfig(
-            name="train", storage_path=_checkpoint_storage(cfg), checkpoint_config=CheckpointConfig(num_to_keep=2)
+            name="train",
+            storage_path=_checkpoint_storage(cfg),
+            checkpoint_config=CheckpointConfig(num_to_keep=2),
+            failure_config=FailureConfig(max_failures=d.max_failures),
         ),
         torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
     )
+    failure = out / FAILURE_FILE
+    failure.unlink(missing_ok=True)
     try:
         with _epoch_bar(Path(_checkpoint_storage(cfg)) / "train", cfg.optim.epochs):
             result = trainer.fit()
+        _raise_recorded_failure(failure, cfg)
     except TrainingFailedError as e:
+        from ray.exceptions import RayActorError
+
         cause = worker_cause(e)
-        if isinstance(cause, NonFiniteLoss):  # the training diverged: say so, with what was kept
+        if isinstance(cause, RayActorError):  # workers or nodes kept being lost: infrastructure, not a bug
             raise TrainingFailed(
-                f"training failed: {type(cause).__name__}: {cause} (checkpoints kept in {_checkpoint_storage(cfg)})"
+                f"training failed after {d.max_failures} restarts (distributed.max_failures): {type(cause).__name__}: "
+                f"{cause} (checkpoints kept in {_checkpoint_storage(cfg)}; a rerun resumes)"
             ) from None
-        if isinstance(cause, InputError):
-            raise cause from None
         raise  # a bug: Ray's error carries the worker's traceback
     final = out / "scorer"
     if final.exists():
@@ -144,9 +150,11 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     with result.checkpoint.as_directory() as ckpt:
         shutil.copytree(Path(ckpt) / "scorer", final)
         epochs = read_history(Path(ckpt))  # rank 0's metrics of every epoch, carried across resumes
+        resumes = read_resumes(Path(ckpt))
     history = {k: [(int(e["epoch"]), e[k]) for e in epochs if k in e] for k in HISTORY_KEYS}
     last = {**(result.metrics or {}), **(epochs[-1] if epochs else {})}
     summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": last, "text_similarity": baseline}
+    summary["resumed_from_epochs"] = resumes  # restarts after a lost worker or node, and reruns
     if run:
         (final / RUN_ID_FILE).write_text(run["run_id"])
         summary["mlflow_run_id"] = run["run_id"]
@@ -162,6 +170,17 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         client.set_terminated(run["run_id"])
     summary["history"] = history
     return summary
+
+
+def _raise_recorded_failure(path: Path, cfg: TrainRetrieverConfig) -> None:
+    """The failure the workers recorded instead of raising (Ray Train would restart them into it)."""
+    if not path.exists():
+        return
+    failure = json.loads(path.read_text())
+    path.unlink()
+    if failure["kind"] == "input":
+        raise InputError(failure["error"])
+    raise TrainingFailed(f"training failed: {failure['error']} (checkpoints kept in {_checkpoint_storage(cfg)})")
 
 
 @contextmanager

@@ -5,6 +5,13 @@ padded to the same number of steps so that DDP/DeepSpeed collectives stay in loc
 evaluates the validation scenes after every epoch (and once before training: the untrained
 scorer), logs to MLflow, and reports metrics plus a checkpoint to Ray Train (once per epoch:
 each report costs ~2 s here).
+
+Failures: Ray Train restarts the worker group after a worker or node failure
+(``distributed.max_failures``), and every rank resumes from the latest checkpoint, including its
+own torch RNG state, so a restarted training equals an uninterrupted one. An epoch redone after a
+restart is not logged to MLflow twice. A failure that a restart would only repeat (a non-finite
+loss, bad input data) is not raised to Ray Train: rank 0 writes it to ``FAILURE_FILE`` in the
+output dir, the workers end, and the driver raises it.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from .losses import bt_loss, gather_pairs
 
 STATE_FILE = "train_state.pt"
 HISTORY_FILE = "history.json"  # in every checkpoint: rank 0's metrics of each epoch so far (epoch 0 = untrained)
+RESUMES_FILE = "resumes.json"  # in every checkpoint: the epochs this training resumed from (a restart, a rerun)
+FAILURE_FILE = "training_failed.json"  # in output_dir: a failure that restarting would repeat
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -158,6 +167,20 @@ def deepspeed_config(cfg: TrainRetrieverConfig) -> dict[str, Any]:
 def train_loop(config: dict[str, Any]) -> None:
     import ray.train
 
+    from ..errors import InputError
+
+    try:
+        _train(config)
+    except (NonFiniteLoss, InputError) as e:  # on every rank at once (all-reduced check, the same data)
+        if ray.train.get_context().get_world_rank() == 0:
+            kind = "input" if isinstance(e, InputError) else "diverged"
+            failure = {"kind": kind, "error": f"{type(e).__name__}: {e}"}
+            (Path(config["cfg"]["output_dir"]) / FAILURE_FILE).write_text(json.dumps(failure))
+
+
+def _train(config: dict[str, Any]) -> None:
+    import ray.train
+
     cfg = TrainRetrieverConfig.model_validate(config["cfg"])
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
@@ -177,7 +200,7 @@ def train_loop(config: dict[str, Any]) -> None:
         num_warmup_steps=math.ceil(cfg.optim.warmup_ratio * total),
         num_training_steps=total,
     )
-    start_epoch, step, history = _restore(model, optimizer, scheduler, cfg)
+    start_epoch, step, history, resumes = _restore(model, optimizer, scheduler, cfg, rank)
     engine = None
     if cfg.distributed.strategy == "deepspeed":
         import deepspeed
@@ -229,7 +252,7 @@ def train_loop(config: dict[str, Any]) -> None:
             "lr": float(scheduler.get_last_lr()[0]),
             "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
         }
-        state = (optimizer, scheduler, engine, config)
+        state = (optimizer, scheduler, engine, config, resumes)
         _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history)
 
 
@@ -265,7 +288,8 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
     if state is None:
         ray.train.report(metrics)
         return
-    optimizer, scheduler, engine, config = state
+    optimizer, scheduler, engine, config, resumes = state
+    rng = _gather_rng_states()
     with tempfile.TemporaryDirectory() as d:
         if rank == 0:
             torch.save(
@@ -275,27 +299,43 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
                     "trainable": _trainable(model),
                     "optimizer": optimizer.state_dict() if engine is None else None,
                     "scheduler": scheduler.state_dict() if engine is None else None,
+                    "rng": rng,  # every rank's torch RNG (LoRA dropout), by rank
                 },
                 Path(d) / STATE_FILE,
             )
             save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model)
             (Path(d) / HISTORY_FILE).write_text(json.dumps(history))
+            (Path(d) / RESUMES_FILE).write_text(json.dumps(resumes))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d))
         else:
             ray.train.report(metrics)
 
 
-def _restore(model, optimizer, scheduler, cfg) -> tuple[int, int, list[dict]]:
-    """Resume from Ray Train's latest checkpoint, if this run has one: (epoch, step, history).
-    (With DeepSpeed only the weights come back; optimizer moments restart.)"""
+def _gather_rng_states() -> list[torch.Tensor]:
+    """Every rank's torch RNG state, by rank (a collective: every rank calls it)."""
+    state = torch.get_rng_state()
+    if not torch.distributed.is_initialized() or torch.distributed.get_world_size() == 1:
+        return [state]
+    states: list = [None] * torch.distributed.get_world_size()
+    torch.distributed.all_gather_object(states, state)
+    return states
+
+
+def _restore(model, optimizer, scheduler, cfg, rank: int) -> tuple[int, int, list[dict], list[int]]:
+    """Resume from Ray Train's latest checkpoint, if this run has one: (epoch, step, history, the
+    epochs resumed from). (With DeepSpeed only the weights come back; optimizer moments restart.)"""
     import ray.train
 
     ckpt = ray.train.get_checkpoint()
     if ckpt is None:
-        return 0, 0, []
+        return 0, 0, [], []
     with ckpt.as_directory() as d:
         state = torch.load(Path(d) / STATE_FILE, weights_only=False)
         history = read_history(Path(d))
+        resumes = read_resumes(Path(d)) + [int(state["epoch"])]
+    rng = state.get("rng") or []
+    if rank < len(rng):  # the same world size: this rank's dropout masks go on as if never stopped
+        torch.set_rng_state(rng[rank])
     params = dict(model.named_parameters())
     with torch.no_grad():
         for name, value in state["trainable"].items():
@@ -303,11 +343,16 @@ def _restore(model, optimizer, scheduler, cfg) -> tuple[int, int, list[dict]]:
     if state["optimizer"] is not None and cfg.distributed.strategy == "ddp":
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-    return int(state["epoch"]), int(state["step"]), history
+    return int(state["epoch"]), int(state["step"]), history, resumes
 
 
 def read_history(checkpoint_dir: Path) -> list[dict]:
     path = Path(checkpoint_dir) / HISTORY_FILE
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def read_resumes(checkpoint_dir: Path) -> list[int]:
+    path = Path(checkpoint_dir) / RESUMES_FILE
     return json.loads(path.read_text()) if path.exists() else []
 
 
@@ -324,6 +369,6 @@ class _MlflowLogger:
     def log(self, metrics: dict[str, float], step: int) -> None:
         if self.client is None:
             return
-        from ..tracking import metric_batch
+        from ..tracking import log_once
 
-        self.client.log_batch(self.run_id, metrics=metric_batch(metrics, step))
+        log_once(self.client, self.run_id, metrics, step)  # an epoch redone after a restart is logged once
