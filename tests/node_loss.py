@@ -4,12 +4,13 @@
 
 It starts Ray's own multi-node harness (``ray.cluster_utils.Cluster``): a head node with 1 CPU,
 where this driver runs, and a worker node with 1 CPU, each with its own raylet. It runs ``mart
-JOB --config CONFIG.yaml`` (the CLI, in this process, on that cluster), and when ``TRIGGER`` (a
-glob under the config's ``output_dir``, optionally ``+SECONDS`` after it first matches) is met it
+JOB --config CONFIG.yaml`` (the CLI, in this process, on that cluster), and when ``TRIGGER`` is
+met (a glob under the config's ``output_dir`` matches, or ``busy:Class.method``: a call of that
+actor method runs on the worker node; optionally ``+SECONDS`` after that) it
 removes the worker node: every actor and Ray Train worker on it dies with its raylet. With
 ``--node-returns`` a fresh worker node joins 2 s later, as an autoscaler replaces a preempted
 instance; without it the job must finish on what is left. RESULT.json gets the exit status, when
-the node went, and how long the job took.
+the node went and which of the job's processes went with it, and how long the job took.
 
 The tests run it as a subprocess: its cluster must not meet the test session's local Ray.
 """
@@ -26,32 +27,52 @@ from pathlib import Path
 import yaml
 
 
-def _lose(cluster, node) -> None:
+def _lose(cluster, node) -> list[str]:
     """The node's machine is gone: its raylet and every worker process it started (actors, Ray
     Train workers). ``remove_node`` alone kills the raylet, and its actors would keep answering
-    the driver over their direct connections until the GCS declared the node dead."""
+    the driver over their direct connections until the GCS declared the node dead. Returns the
+    lost processes' names (``ray::Class.method`` while a call runs, ``ray::Class`` when idle)."""
     import psutil
-    from ray._private import ray_constants
 
-    raylet = node.all_processes[ray_constants.PROCESS_TYPE_RAYLET][0].process.pid
-    workers = psutil.Process(raylet).children(recursive=True)
+    workers = _node_processes(node)
     cluster.remove_node(node, allow_graceful=False)
+    names = []
     for w in workers:
         try:
+            names.append(w.name())
             w.kill()
         except psutil.NoSuchProcess:
             pass
+    return names
+
+
+def _node_processes(node) -> list:
+    import psutil
+    from ray._private import ray_constants
+
+    return psutil.Process(node.all_processes[ray_constants.PROCESS_TYPE_RAYLET][0].process.pid).children(recursive=True)
+
+
+def _met(condition: str, root: Path, node) -> bool:
+    if condition.startswith("busy:"):  # a call of that actor method runs on the node
+        import psutil
+
+        try:
+            return any(p.name() == f"ray::{condition[5:]}" for p in _node_processes(node))
+        except psutil.NoSuchProcess:
+            return False
+    return any(root.glob(condition))
 
 
 def _watch(cluster, node, root: Path, trigger: str, returns: bool, events: dict, job: threading.Thread) -> None:
-    pattern, _, delay = trigger.partition("+")
-    while not any(root.glob(pattern)):
+    condition, _, delay = trigger.partition("+")
+    while not _met(condition, root, node):
         if not job.is_alive():
             return  # the job ended before the trigger: RESULT.json has no removed_at_s
         time.sleep(0.05)
     time.sleep(float(delay or 0))
     events["removed_at_s"] = time.monotonic() - events["t0"]
-    _lose(cluster, node)
+    events["lost"] = _lose(cluster, node)
     if returns:
         time.sleep(2.0)
         cluster.add_node(num_cpus=1)
@@ -67,6 +88,7 @@ def run_drill(job: str, cfg: dict, trigger: str, tmp_path: Path, node_returns: b
     argv = [sys.executable, __file__, job, str(config), trigger, str(result)] + (["--node-returns"] if node_returns else [])
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout)
+    (tmp_path / f"{job}-drill.log").write_text(proc.stdout + proc.stderr)  # the job's terminal, for a post-mortem
     assert proc.returncode == 0 and result.exists(), proc.stdout[-3000:] + proc.stderr[-5000:]
     return json.loads(result.read_text())
 

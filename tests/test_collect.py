@@ -202,7 +202,7 @@ def test_a_lost_node_costs_speed_never_completion(small_memory, tmp_path, clean,
     # 2 s after the first shard: both actors have run episodes, and most of the plan is left
     drill = run_drill("collect-preferences", cfg.model_dump(mode="json"), "episodes/part-*.parquet+2", tmp_path, node_returns)
     rows = _episodes(out)
-    assert drill["removed_at_s"] < drill["seconds"]
+    assert "ray::EpisodeRunner.run_batch" in drill["lost"]  # an actor went with the node, mid-episode
     assert sorted(r.episode_id for r in rows) == sorted(clean)  # every episode, once
     assert {r.episode_id: (r.success, r.actions) for r in rows} == {k: (v.success, v.actions) for k, v in clean.items()}
     assert all(r.valid for r in rows)  # a lost node is never an episode's failure

@@ -365,7 +365,7 @@ def test_a_lost_node_restarts_training_from_its_checkpoint(ray_local, small_memo
     trigger = "ray_train/train/checkpoint_manager_snapshot.json+0.3"
     drill = run_drill("train-retriever", cfg.model_dump(mode="json"), trigger, tmp_path, True)
     s = json.loads((tmp_path / "retriever" / "summary.json").read_text())
-    assert "removed_at_s" in drill and len(s["resumed_from_epochs"]) == 1  # the restart, on record
+    assert any("RayTrainWorker" in name for name in drill["lost"]) and len(s["resumed_from_epochs"]) == 1  # the restart
     assert s["resumed_from_epochs"][0] in (1, 2)  # from a checkpoint, not from scratch
     assert s["final"]["epoch"] == 3 and s["final"]["step"] == clean["final"]["step"]
     for k in ("train_loss", "val_bt_loss", "val_pair_acc", "val_decisive_acc"):

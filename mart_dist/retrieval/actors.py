@@ -13,15 +13,16 @@ single process to float32 rounding (thread count and batch shapes change summati
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 
 import ray
-from ray.exceptions import RayTaskError
+from ray.exceptions import RayActorError, RayTaskError
 
 from ..config import EvaluateConfig
 from ..console import progress
-from ..errors import InputError
-from ..ray_runtime import init_ray
+from ..errors import InputError, JobFailed
+from ..ray_runtime import ActorSlots, init_ray
 from ..records import Task, Trajectory
 from .retrievers import Query, Ranking
 
@@ -56,6 +57,9 @@ class RankingWorker:
         self.protocols, self.memory = cfg.protocols, memory
         self.retrievers = build_retrievers(cfg, methods, probe_sr, probe_steps)
 
+    def ready(self) -> bool:
+        return True
+
     def rank(self, item: TaskQueries) -> dict[tuple[str, str, int], Ranking]:
         """(protocol, method, repeat) -> ranking of ``item``'s task."""
         out = {}
@@ -68,34 +72,56 @@ class RankingWorker:
 
 
 def rank_all(cfg: EvaluateConfig, methods: list[str], probe_sr, probe_steps, memory, items: list[TaskQueries]) -> dict:
-    """protocol -> method -> (task, repeat) -> ranking, over Ray actors (a progress bar per query)."""
+    """protocol -> method -> (task, repeat) -> ranking, over Ray actors (a progress bar per query).
+
+    A task whose actor died (its process or its node lost) goes back to the queue; the actor's
+    replacement is asked for, not waited on (:class:`~mart_dist.ray_runtime.ActorSlots`)."""
     init_ray(cfg.ray)
     memory_ref = ray.put(memory)
-    n = max(1, min(cfg.retrieval.num_actors, len(items)))
     options = {"num_cpus": cfg.retrieval.num_cpus}
-    actors = [RankingWorker.options(**options).remote(cfg, methods, probe_sr, probe_steps, memory_ref) for _ in range(n)]
+
+    def spawn(_: int):
+        return RankingWorker.options(**options).remote(cfg, methods, probe_sr, probe_steps, memory_ref)
+
+    n = max(1, min(cfg.retrieval.num_actors, len(items)))
+    slots = ActorSlots(spawn, n, cfg.faults.max_actor_deaths, cfg.faults.no_capacity_timeout_s)
     done: dict[int, dict] = {}
-    todo, inflight = list(reversed(range(len(items)))), {}
+    deaths: Counter = Counter()
+    todo, inflight = list(reversed(range(len(items)))), {}  # ObjectRef -> (slot, generation, item)
     bar = progress(total=sum(len(i.queries) for i in items), desc="retrieval", unit="query")
     try:
         while todo or inflight:
-            for a in actors:  # two tasks queued per actor: it never waits for the driver
-                while todo and sum(1 for v in inflight.values() if v[0] is a) < 2:
+            live = slots.live()
+            if todo and not live and not inflight:
+                slots.check_capacity(f"{len(todo)} of {len(items)} tasks were not ranked; nothing was written")
+            for s in live:  # two tasks queued per actor: it never waits for the driver
+                actor, gen = slots.actors[s]
+                while todo and sum(1 for v in inflight.values() if v[0] == s) < 2:
                     i = todo.pop()
-                    inflight[a.rank.remote(items[i])] = (a, i)
-            ready, _ = ray.wait(list(inflight), num_returns=1)
-            _, i = inflight.pop(ready[0])
-            try:
-                done[i] = ray.get(ready[0])
-            except RayTaskError as e:
-                if isinstance(e.cause, InputError):  # a config problem (e.g. RAP without images): exit 2, no traceback
-                    raise e.cause from None
-                raise
-            bar.update(len(items[i].queries))
+                    inflight[actor.rank.remote(items[i])] = (s, gen, i)
+            ready, _ = ray.wait(list(inflight) + slots.starting(), num_returns=1, timeout=1.0)
+            for ref in ready:
+                if ref not in inflight:
+                    slots.started(ref)
+                    continue
+                s, gen, i = inflight.pop(ref)
+                try:
+                    done[i] = ray.get(ref)
+                except RayActorError as e:
+                    slots.died(s, gen)
+                    deaths[i] += 1
+                    if deaths[i] >= cfg.faults.max_actor_deaths:  # e.g. out of memory on this task, every time
+                        raise JobFailed(f"ranking task {items[i].task.task_id} lost its actor {deaths[i]} times: {e}") from None
+                    todo.append(i)
+                    continue
+                except RayTaskError as e:
+                    if isinstance(e.cause, InputError):  # a config problem (e.g. RAP without images): exit 2, no traceback
+                        raise e.cause from None
+                    raise
+                bar.update(len(items[i].queries))
     finally:
         bar.close()
-        for a in actors:
-            ray.kill(a, no_restart=True)
+        slots.kill_all()
     rankings: dict = {p: {m: {} for m in methods} for p in cfg.protocols}
     for i, item in enumerate(items):  # in task order, whichever actor finished first
         for (protocol, name, repeat), ranking in done[i].items():
