@@ -102,7 +102,9 @@ class MllmConfig(_Strict):
     max_retries: int = Field(5, ge=0, le=100)  # retries of 429, 5xx, timeouts and connection errors
     backoff_base_s: float = Field(1.0, ge=0)  # first backoff; doubles per retry, with full jitter
     backoff_max_s: float = Field(30.0, ge=0)  # longest backoff
-    max_requests: int | None = Field(None, ge=1)  # per client (per actor): stops runaway spending
+    # job-wide, shared by every rollout actor (each attempt counts, retries included): stops runaway spending
+    max_requests: int | None = Field(None, ge=1)
+    requests_per_s: float | None = Field(None, gt=0)  # job-wide rate limit over every actor (the endpoint's quota)
     temperature: float = Field(0.0, ge=0, le=2)  # 0: greedy
     max_tokens: int = Field(512, ge=1)  # most tokens in one answer
     tokens_per_image: int = Field(255, ge=0)  # for the dry-run estimate (GPT-4o: 85 + 170 per 512-px tile)

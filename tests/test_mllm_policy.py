@@ -131,6 +131,11 @@ def test_dry_run_counts_requests_without_sending_any(small_memory, tmp_path):
     assert f"episodes            {len(plan):,}" in text and f".. {most:,}" in text.splitlines()[2]
     with pytest.raises(ValueError, match="policy is 'explorer'"):
         dry_run(cfg.model_copy(update={"policy": "explorer"}))
+    lo = int(text.splitlines()[2].split()[1].replace(",", ""))
+    limited = cfg.model_copy(update={"mllm": cfg.mllm.model_copy(update={"max_requests": lo - 1, "requests_per_s": 5.0})})
+    lines = dry_run(limited).splitlines()
+    assert f"job-wide budget     {lo - 1:,} requests" in lines[6] and "below the lower bound" in lines[6]
+    assert lines[8] == f"at the rate limit   >= {lo / 5:,.0f} .. {most / 5:,.0f} s (5 requests/s, job-wide)"
 
     judged = cfg.model_copy(update={"abstraction": "mllm", "mllm": cfg.mllm.model_copy(update={"success_detection": "mllm"})})
     pairs = {(e.reference_id, e.task_id) for e in plan if e.reference_id}

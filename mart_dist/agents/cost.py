@@ -11,6 +11,10 @@ sub-task's first; with ``success_detection: mllm`` one judge request per step (o
 stored images. Input tokens: rendered prompts at ~4 characters per token plus
 ``tokens_per_image`` per image; output tokens are bounded by ``max_tokens`` per request.
 Milestone counts come from the deterministic abstraction.
+
+The budget is accounted as the job spends it (:mod:`mart_dist.agents.mllm.budget`): the whole
+job's requests against ``mllm.max_requests``, with every retry counted, and at most
+``mllm.requests_per_s`` of them a second.
 """
 
 from __future__ import annotations
@@ -36,18 +40,31 @@ class Estimate:
     input_tokens: tuple[int, int]
     max_output_tokens: int
 
-    def format(self, model: str) -> str:
+    def format(self, mllm) -> str:
         lo_hi = lambda p: f"{p[0]:,} .. {p[1]:,}"  # noqa: E731
-        return "\n".join(
-            [
-                f"dry run for model {model}: nothing was sent",
-                f"episodes            {self.episodes:,}",
-                f"requests            {lo_hi(self.requests)}",
-                f"images              {lo_hi(self.images)}",
-                f"input tokens        {lo_hi(self.input_tokens)}",
-                f"output tokens       <= {self.max_output_tokens:,}",
-            ]
-        )
+        lines = [
+            f"dry run for model {mllm.model}: nothing was sent",
+            f"episodes            {self.episodes:,}",
+            f"requests            {lo_hi(self.requests)}",
+            f"images              {lo_hi(self.images)}",
+            f"input tokens        {lo_hi(self.input_tokens)}",
+            f"output tokens       <= {self.max_output_tokens:,}",
+        ]
+        if mllm.max_requests is not None:
+            lo, hi = self.requests
+            verdict = (
+                "covers the upper bound"
+                if mllm.max_requests >= hi
+                else "below the lower bound: the last episodes will be infra errors (budget spent)"
+                if mllm.max_requests < lo
+                else "between the bounds: the last episodes may be infra errors (budget spent)"
+            )
+            lines.append(f"job-wide budget     {mllm.max_requests:,} requests (mllm.max_requests): {verdict}")
+            lines.append(f"                    (the bounds are first attempts; each retry, up to {mllm.max_retries}, counts too)")
+        if mllm.requests_per_s is not None:
+            lo, hi = (n / mllm.requests_per_s for n in self.requests)
+            lines.append(f"at the rate limit   >= {lo:,.0f} .. {hi:,.0f} s ({mllm.requests_per_s:g} requests/s, job-wide)")
+        return "\n".join(lines)
 
 
 class _Tally:

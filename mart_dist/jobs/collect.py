@@ -77,7 +77,7 @@ def rollout_spec(cfg: CollectConfig) -> RolloutSpec:
 def dry_run(cfg: CollectConfig) -> str:
     """What an MLLM collection would cost (requests, images, tokens); runs nothing."""
     pool = RolloutPool(rollout_spec(cfg))
-    return pool.estimate(plan_of(cfg, pool)).format(cfg.mllm.model)
+    return pool.estimate(plan_of(cfg, pool)).format(cfg.mllm)
 
 
 def plan_of(cfg: CollectConfig, pool: RolloutPool):

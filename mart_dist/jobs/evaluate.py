@@ -150,7 +150,7 @@ def dry_run(cfg: EvaluateConfig) -> str:
         for t in tasks
         for r in range(cfg.repeats)
     ]
-    return pool.estimate(probe_plan(cfg, tasks, pool.memory) + proxy).format(cfg.mllm.model)
+    return pool.estimate(probe_plan(cfg, tasks, pool.memory) + proxy).format(cfg.mllm)
 
 
 def eval_seed(cfg: EvaluateConfig, task_id: str, repeat: int) -> int:

@@ -117,6 +117,7 @@ class RolloutPool:
         self.spec = spec
         self.manifest, self.tasks, self.memory = load_inputs(spec.memory_dir, spec.split, spec.agent.uses_mllm())
         self.env = self.manifest["env"]
+        self.budget = None  # the job's MLLM BudgetActor, made at the first run that needs it
         capabilities(self.env).check_policy(spec.agent.policy, f"{Path(spec.memory_dir) / 'manifest.json'} (env '{self.env}')")
 
     def action_templates(self) -> list[str]:
@@ -189,10 +190,11 @@ class RolloutPool:
         n_sub = {t.task_id: len(t.subtasks) for t in tasks}
         tasks_ref, memory_ref = ray.put(tasks), ray.put(self.memory)
         cache_dir = out / "abstractions"
+        budget = self._budget(out)
 
         def spawn(i: int):
             return RolloutWorker.options(**actor_options(spec.ray)).remote(
-                spec, self.env, self.manifest["env_kwargs"], tasks_ref, memory_ref, i, cache_dir
+                spec, self.env, self.manifest["env_kwargs"], tasks_ref, memory_ref, i, cache_dir, budget
             )
 
         f = spec.faults
@@ -243,6 +245,19 @@ class RolloutPool:
             progress.bar.close()
             slots.kill_all()
         return progress.ran, slots.replacements, progress.steps, time.monotonic() - progress.t0
+
+    def _budget(self, out: Path):
+        """The job's one MLLM budget and rate limit (every run of this pool, every actor), charged
+        with what the episodes already on disk in ``out`` spent; None when the agent asks no model."""
+        m = self.spec.agent.mllm
+        if not self.spec.agent.uses_mllm() or (m.max_requests is None and m.requests_per_s is None):
+            return None
+        from ..agents.mllm.budget import BudgetActor
+
+        if self.budget is None:
+            self.budget = BudgetActor.remote(m.max_requests, m.requests_per_s)
+        self.budget.add_spent.remote(usage_totals(existing_episodes(out / "episodes"))["mllm_requests"])
+        return self.budget
 
     def _batch_size(self, queued: int, actors: int) -> int:
         """``episodes_per_call``, shrinking towards the end of the queue (a share of what is left per

@@ -8,7 +8,8 @@ client's retries, or the budget is spent) records ``infra_error`` at once: a res
 help. Anything else is a bug and propagates: the job stops with its traceback. The memory and
 tasks are shipped once per actor (object store), and abstractions are cached per (reference,
 task). With an MLLM agent each record's ``mllm`` holds that episode's share of the actor's
-requests and tokens, and its judge's disagreements with the verifier.
+requests and tokens, and its judge's disagreements with the verifier. Every actor of a job draws its MLLM requests
+from the job's one budget and rate limit (:mod:`mart_dist.agents.mllm.budget`).
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ class Agent:
     reference_images: int | None = None  # milestone images handed over with a reference (None: all)
 
 
-def make_agent(settings: AgentSettings, caps: Capabilities, action_templates: list[str], cache_dir: Path | None = None) -> Agent:
+def make_agent(
+    settings: AgentSettings, caps: Capabilities, action_templates: list[str], cache_dir: Path | None = None, budget=None
+) -> Agent:
     explorer = lambda: ReferenceFollowingExplorer(settings.explorer, caps)  # noqa: E731
     if not settings.uses_mllm():
         return Agent(explorer())
@@ -60,7 +63,7 @@ def make_agent(settings: AgentSettings, caps: Capabilities, action_templates: li
     from ..agents.mllm_policy import MllmPolicy, reference_image_limit
     from ..agents.success import MllmSuccessDetector
 
-    client = make_client(settings.mllm)
+    client = make_client(settings.mllm, budget)
     policy = MllmPolicy(client, action_templates) if settings.policy == "mllm" else explorer()
     agent = Agent(policy, client=client, reference_images=reference_image_limit(settings.mllm.max_images))
     if settings.mllm.success_detection == "mllm":
@@ -85,6 +88,7 @@ class EpisodeRunner:
         memory: list[Trajectory],
         index: int,
         cache_dir: Path | None = None,
+        budget=None,  # the job's BudgetActor: one MLLM request budget and rate limit for every actor
     ):
         self.spec = spec
         self.env_name = env_name
@@ -102,12 +106,16 @@ class EpisodeRunner:
 
         f = spec.faults
         self.env = GuardedEnv(factory, f.step_timeout_s, f.episode_timeout_s, caps.start_timeout_s(env_kwargs))
-        self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir)
+        self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir, budget)
         self.policy = self.agent.policy
         self._abstractions: dict[tuple[str, str, str], Reference] = {}
 
     def ready(self) -> str:
         return self.worker_id
+
+    def mllm_usage(self):
+        """This actor's MLLM client usage so far (None for a policy that asks no model)."""
+        return self.agent.client.usage if self.agent.client is not None else None
 
     def _reference(self, traj_id: str | None, task: Task, form: str) -> Reference | None:
         if traj_id is None:

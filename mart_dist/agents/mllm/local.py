@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from ...errors import InputError
-from .protocol import MllmUnavailable, Usage, charge
+from .budget import Limiter
+from .protocol import MllmUnavailable, Usage
 
 
 def hf_conversation(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list]:
@@ -43,14 +44,14 @@ def hf_conversation(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]
 
 
 class LocalVlmClient:
-    def __init__(self, cfg):
+    def __init__(self, cfg, limiter: Limiter | None = None):
         import torch
         from transformers import AutoModelForImageTextToText, AutoProcessor
 
         path = Path(cfg.model_path)
         if not (path / "config.json").exists():
             raise InputError(f"mllm.model_path {str(path)!r}: no HF model directory there (config.json missing)")
-        self.cfg, self.usage = cfg, Usage()
+        self.cfg, self.usage, self.limiter = cfg, Usage(), limiter or Limiter.local(cfg)
         self.device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
         dtype = (
             getattr(torch, cfg.dtype)
@@ -64,7 +65,8 @@ class LocalVlmClient:
         self._torch = torch
 
     def chat(self, messages: list[dict[str, Any]]) -> str:
-        charge(self.usage, self.cfg)
+        self.limiter.acquire()
+        self.usage.requests += 1
         conversation, images = hf_conversation(messages)
         start = time.monotonic()
         try:
@@ -79,6 +81,7 @@ class LocalVlmClient:
             raise MllmUnavailable(f"local model {self.cfg.model_path}: {type(e).__name__}: {e}") from None
         finally:
             self.usage.latency_s += time.monotonic() - start
+            self.usage.call_latencies_s.append(time.monotonic() - start)
         prompt_len = inputs["input_ids"].shape[1]
         new = out[0, prompt_len:]
         self.usage.prompt_tokens += int(prompt_len)

@@ -2,7 +2,8 @@
 
 A client takes OpenAI-format messages (text parts and images as data URLs, built with
 :mod:`.messages`) and returns the assistant's text. It counts its requests and tokens in
-``usage`` and charges each request against ``mllm.max_requests``. A failure that survives its
+``usage`` and asks its :class:`~mart_dist.agents.mllm.budget.Limiter` for a slot before each
+request (the job-wide ``mllm.max_requests`` and ``mllm.requests_per_s``). A failure that survives its
 own retries is an :class:`MllmUnavailable`: an infrastructure error of the episode
 (:class:`~mart_dist.errors.EndpointError`), never the agent's task failure.
 """
@@ -20,7 +21,7 @@ class MllmUnavailable(EndpointError):
 
 
 class BudgetExhausted(MllmUnavailable):
-    """The run's request budget is spent."""
+    """The job's request budget is spent."""
 
 
 @dataclass
@@ -31,13 +32,8 @@ class Usage:
     completion_tokens: int = 0
     latency_s: float = 0.0
     errors: list[str] = field(default_factory=list)
-
-
-def charge(usage: Usage, cfg) -> None:
-    """Count one request against the budget (``mllm.max_requests``), or refuse it."""
-    if cfg.max_requests is not None and usage.requests >= cfg.max_requests:
-        raise BudgetExhausted(f"request budget of {cfg.max_requests} spent (mllm.max_requests)")
-    usage.requests += 1
+    # per chat() call: seconds from asking to the answer (slot waits, retries and backoff included)
+    call_latencies_s: list[float] = field(default_factory=list)
 
 
 class ChatClient(Protocol):
