@@ -246,7 +246,11 @@ def read_table(name: str, path: str | Path) -> pa.Table:
 
 
 def read_records(name: str, path: str | Path, cls: type) -> list[Any]:
-    return [from_row(cls, row) for row in read_table(name, path).to_pylist()]
+    rows = read_table(name, path).to_pylist()
+    try:
+        return [from_row(cls, row) for row in rows]
+    except (TypeError, ValueError, KeyError) as e:  # e.g. a status no episode can have
+        raise SchemaError(f"{path}: a '{name}' row holds a value no {cls.__name__} can have: {type(e).__name__}: {e}") from None
 
 
 def _read_one(name: str, path: Path) -> pa.Table:
@@ -254,10 +258,11 @@ def _read_one(name: str, path: Path) -> pa.Table:
         raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
     try:
         table = pq.read_table(path)
-    except (pa.ArrowInvalid, OSError) as e:
-        raise SchemaError(f"{path}: not a readable Parquet file ({e})") from None
-    table = _upgrade(name, table)
+        table = _upgrade(name, table)
+    except (pa.ArrowException, OSError, ValueError) as e:  # truncated, corrupt, or its metadata garbled
+        raise SchemaError(f"{path}: not a readable Parquet file ({type(e).__name__}: {e})") from None
     _check_schema(name, table.schema, str(path))
+    _check_nulls(name, table, str(path))
     return table
 
 
@@ -282,11 +287,12 @@ def _check_schema(name: str, schema: pa.Schema, where: str) -> None:
     s = spec(name)
     meta = schema.metadata or {}
     found = meta.get(_META_TABLE)
-    if found is not None and found.decode() != name:
-        raise SchemaError(f"{where}: holds table '{found.decode()}', expected '{name}'")
+    if found is not None and found != name.encode():
+        raise SchemaError(f"{where}: holds table {found.decode(errors='replace')!r}, expected '{name}'")
     version = meta.get(_META_VERSION)
-    if version is not None and int(version) != s.version:
-        raise SchemaError(f"{where}: table '{name}' has schema version {int(version)}, this code reads v{s.version}")
+    if version is not None and version != str(s.version).encode():
+        shown = version.decode(errors="replace")
+        raise SchemaError(f"{where}: table '{name}' has schema version {shown!r}, this code reads v{s.version}")
     if found is None and version is None and not _same_fields(schema, s.schema):
         raise SchemaError(f"{where}: not a mart-dist '{name}' table (no mart_dist metadata)")
     if not _same_fields(schema, s.schema):
@@ -298,6 +304,30 @@ def _check_schema(name: str, schema: pa.Schema, where: str) -> None:
             if expected.get(k) != got.get(k)
         }
         raise SchemaError(f"{where}: fields differ from '{name}' v{s.version} (expected, found): {diff}")
+
+
+def _check_nulls(name: str, table: pa.Table, where: str) -> None:
+    """Nulls only where the schema allows them (Parquet keeps them wherever they were written)."""
+    for f in spec(name).schema:
+        for chunk in table.column(f.name).chunks:
+            bad = _null_path(f, chunk)
+            if bad:
+                raise SchemaError(f"{where}: '{name}' column {bad} holds nulls, which its schema does not allow")
+
+
+def _null_path(f: pa.Field, array: pa.Array) -> str | None:
+    if not f.nullable and array.null_count:
+        return f.name
+    if pa.types.is_struct(f.type):
+        for i, child in enumerate(f.type):
+            bad = _null_path(child, array.field(i).filter(array.is_valid()))
+            if bad:
+                return f"{f.name}.{bad}"
+    if pa.types.is_list(f.type) or pa.types.is_large_list(f.type):
+        bad = _null_path(f.type.value_field, array.flatten())
+        if bad:
+            return f"{f.name}[].{bad.split('.', 1)[-1] if '.' in bad else bad}"
+    return None
 
 
 def _same_fields(a: pa.Schema, b: pa.Schema) -> bool:

@@ -31,9 +31,12 @@ class FakeEndpoint:
                 if status == "sleep":
                     time.sleep(payload)
                     status, payload = 200, "late"
-                data = json.dumps(
-                    _completion(payload) if status == 200 else {"error": {"message": payload, "type": "x"}}
-                ).encode()
+                if isinstance(payload, bytes):  # a raw body, as a broken server or proxy sends it
+                    data = payload
+                else:
+                    data = json.dumps(
+                        _completion(payload) if status == 200 else {"error": {"message": payload, "type": "x"}}
+                    ).encode()
                 self.send_response(status)
                 for k, v in (extra[0] if extra else {}).items():
                     self.send_header(k, v)

@@ -90,10 +90,22 @@ class OpenAIChatClient:
                 continue
             except o.APIError as e:  # 400/401/404...: retrying cannot help, and it is not the agent's doing
                 raise MllmUnavailable(f"{self.cfg.base_url}: {type(e).__name__}: {e}") from None
+            except ValueError as e:  # a body that is not JSON, or not UTF-8 (a broken proxy or server)
+                raise MllmUnavailable(f"{self.cfg.base_url}: the reply is not a chat completion: {type(e).__name__}") from None
             finally:
                 self.usage.latency_s += time.monotonic() - start
-            if reply.usage is not None:
-                self.usage.prompt_tokens += reply.usage.prompt_tokens or 0
-                self.usage.completion_tokens += reply.usage.completion_tokens or 0
-            return reply.choices[0].message.content or ""
+            return self._text(reply)
         raise AssertionError("unreachable")
+
+    def _text(self, reply) -> str:
+        """The answer's text; a reply of another shape is the endpoint's fault, not the agent's."""
+        try:
+            usage, content = reply.usage, reply.choices[0].message.content
+            if usage is not None:
+                self.usage.prompt_tokens += int(usage.prompt_tokens or 0)
+                self.usage.completion_tokens += int(usage.completion_tokens or 0)
+        except (AttributeError, IndexError, KeyError, TypeError, ValueError) as e:
+            raise MllmUnavailable(f"{self.cfg.base_url}: the reply is not a chat completion: {type(e).__name__}: {e}") from None
+        if content is not None and not isinstance(content, str):
+            raise MllmUnavailable(f"{self.cfg.base_url}: the reply's content is a {type(content).__name__}, not text")
+        return content or ""
