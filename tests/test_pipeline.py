@@ -1,9 +1,13 @@
-"""The main job end to end: `mart pipeline --preset smoke` in a fresh process, then a rerun that skips."""
+"""The main job end to end: `mart pipeline --preset smoke` in a fresh process, then a rerun that skips,
+and the same pipeline killed at 10 points over every stage."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -20,17 +24,29 @@ def _run(args, cwd):
     )
 
 
-@pytest.mark.slow
-def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
-    import pathlib
+REPO = Path(__file__).resolve().parents[1]
 
-    repo = pathlib.Path(__file__).resolve().parents[1]
-    cfg = yaml.safe_load((repo / "configs" / "pipeline_smoke.yaml").read_text())
-    cfg["output_dir"] = str(tmp_path / "run")
-    cfg["storage_uri"] = (tmp_path / "store").as_uri()  # durable storage through pyarrow's filesystem layer
+
+def _smoke_config(tmp_path: Path, **more) -> Path:
+    cfg = yaml.safe_load((REPO / "configs" / "pipeline_smoke.yaml").read_text())
+    cfg.update(output_dir=str(tmp_path / "run"), **more)
     path = tmp_path / "pipeline.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    first = _run(["pipeline", "--config", str(path)], repo)
+    return path
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One uninterrupted `mart pipeline --preset smoke` (with a storage URI): (its folder, config, process)."""
+    tmp_path = tmp_path_factory.mktemp("smoke")
+    path = _smoke_config(tmp_path, storage_uri=(tmp_path / "store").as_uri())  # durable storage through pyarrow
+    return tmp_path, path, _run(["pipeline", "--config", str(path)], REPO)
+
+
+@pytest.mark.slow
+def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
+    tmp_path, path, first = smoke
+    repo = REPO
     assert first.returncode == 0, first.stderr[-3000:]
     assert first.stdout.count("| SR ↑ |") == 2 and "mart ui --root" in first.stdout and "stage times:" in first.stdout
     # quiet by default: Ray Train's per-report lines are in the run's log, not on the console
@@ -80,6 +96,66 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(tmp_path):
         "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 6
     )  # incl. encoder and round1
     assert json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text()) == results
+
+
+# (where, a path under output_dir whose first appearance in a run triggers the kill, then seconds)
+KILL_POINTS = [
+    ("build-memory, between the splits", "tasks/train.parquet", 0.0),
+    ("the scene-encoder stage", "stages/encoder.started.json", 0.0),
+    ("collection, episodes running", "collect/plan.json", 0.5),
+    ("training, after its first checkpoint", "retriever/ray_train/train/checkpoint_*", 0.3),
+    ("round 1, its collection", "collect_round1/plan.json", 0.5),
+    ("round 1, its training starting", "retriever_round1/ray_train/train/.validate_storage_marker", 1.0),
+    ("evaluation, the probe rollouts", "evaluation/probe/plan.json", 0.5),
+    ("evaluation, retrieval", "evaluation/probe/sr.parquet", 1.0),
+    ("evaluation, the method rollouts", "evaluation/rollouts/plan.json", 0.3),
+    ("evaluation, writing the results", "evaluation/figure2.png", 0.0),
+]
+
+
+def _kill_at(path: Path, out: Path, pattern: str, delay: float) -> dict:
+    """Run the pipeline; when ``pattern`` first matches a new path under ``out``, SIGKILL its process group."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    before = set(out.glob(pattern))
+    started = time.monotonic()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mart_dist", "pipeline", "--config", str(path)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its own process group: the driver and the Ray it started
+    )
+    while proc.poll() is None and not set(out.glob(pattern)) - before:
+        time.sleep(0.05)
+    time.sleep(delay)
+    running = sorted(p.name.removesuffix(".started.json") for p in (out / "stages").glob("*.started.json"))
+    inside = [s for s in running if not (out / "stages" / f"{s}.json").exists()]
+    killed = proc.poll() is None
+    if killed:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return {"killed": killed, "stage": inside[0] if inside else "-", "after_s": round(time.monotonic() - started, 1)}
+
+
+@pytest.mark.slow
+def test_the_driver_killed_anywhere_reruns_to_the_same_results(smoke, tmp_path):
+    """SIGKILL of the pipeline's process group at 10 points over every stage, a rerun after
+    each: the final results.json equals the uninterrupted run's, and no table holds an episode twice."""
+    from mart_dist.rollout.pool import existing_episodes
+
+    reference = json.loads((smoke[0] / "run" / "evaluation" / "results.json").read_text())
+    path, out = _smoke_config(tmp_path), tmp_path / "run"
+    report = [{"where": where, **_kill_at(path, out, pattern, delay)} for where, pattern, delay in KILL_POINTS]
+    (tmp_path / "kill_points.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
+    assert sum(r["killed"] for r in report) >= 8, report
+    final = _run(["pipeline", "--config", str(path)], REPO)
+    assert final.returncode == 0, final.stderr[-3000:]
+    assert json.loads((out / "evaluation" / "results.json").read_text()) == reference
+    for table in ("collect", "collect_round1", "evaluation/probe", "evaluation/rollouts"):
+        ids = [r.episode_id for r in existing_episodes(out / table / "episodes")]
+        assert len(ids) == len(set(ids)), table
 
 
 def test_pipeline_config_errors_name_the_section_and_field(tmp_path):
