@@ -262,3 +262,16 @@ def test_a_malformed_reply_is_an_invalid_step_or_an_infra_error(small_memory, fa
     assert result.actions  # the episode ran
     if isinstance(reply[1], str) and action_from_answer(reply[1]) is None:
         assert result.invalid_actions == len(result.actions)  # no action in an answer: an invalid step each time
+
+
+def test_a_job_over_a_corrupt_table_exits_2_and_writes_nothing(small_memory, tmp_path, capsys):
+    memory = tmp_path / "memory"
+    shutil.copytree(small_memory, memory)
+    table = memory / "memory" / "train.parquet"
+    table.write_bytes(table.read_bytes()[:-100])  # truncated, as by a full disk or a killed copy
+    config = tmp_path / "collect.yaml"
+    out = tmp_path / "collect"
+    config.write_text(yaml.safe_dump({"memory_dir": str(memory), "output_dir": str(out), "mlflow": {"enabled": False}}))
+    assert main(["collect-preferences", "--config", str(config)]) == 2
+    assert f"error: {table}: not a readable Parquet file" in capsys.readouterr().err
+    assert not out.exists() or not any(p for p in out.rglob("*") if "logs" not in p.parts)  # nothing but its log

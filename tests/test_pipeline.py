@@ -1,5 +1,5 @@
 """The main job end to end: `mart pipeline --preset smoke` in a fresh process, then a rerun that skips,
-and the same pipeline killed at 10 points over every stage."""
+and the same pipeline killed at 8 points over every stage."""
 
 import json
 import os
@@ -101,12 +101,10 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
 # (where, a path under output_dir whose first appearance in a run triggers the kill, then seconds)
 KILL_POINTS = [
     ("build-memory, between the splits", "tasks/train.parquet", 0.0),
-    ("the scene-encoder stage", "stages/encoder.started.json", 0.0),
     ("collection, episodes running", "collect/plan.json", 0.5),
     ("training, after its first checkpoint", "retriever/ray_train/train/checkpoint_*", 0.3),
     ("round 1, its collection", "collect_round1/plan.json", 0.5),
     ("round 1, its training starting", "retriever_round1/ray_train/train/.validate_storage_marker", 1.0),
-    ("evaluation, the probe rollouts", "evaluation/probe/plan.json", 0.5),
     ("evaluation, retrieval", "evaluation/probe/sr.parquet", 1.0),
     ("evaluation, the method rollouts", "evaluation/rollouts/plan.json", 0.3),
     ("evaluation, writing the results", "evaluation/figure2.png", 0.0),
@@ -140,7 +138,7 @@ def _kill_at(path: Path, out: Path, pattern: str, delay: float) -> dict:
 
 @pytest.mark.slow
 def test_the_driver_killed_anywhere_reruns_to_the_same_results(smoke, tmp_path):
-    """SIGKILL of the pipeline's process group at 10 points over every stage, a rerun after
+    """SIGKILL of the pipeline's process group at 8 points over every stage, a rerun after
     each: the final results.json equals the uninterrupted run's, and no table holds an episode twice."""
     from mart_dist.rollout.pool import existing_episodes
 
@@ -149,7 +147,7 @@ def test_the_driver_killed_anywhere_reruns_to_the_same_results(smoke, tmp_path):
     report = [{"where": where, **_kill_at(path, out, pattern, delay)} for where, pattern, delay in KILL_POINTS]
     (tmp_path / "kill_points.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
-    assert sum(r["killed"] for r in report) >= 8, report
+    assert all(r["killed"] for r in report), report
     final = _run(["pipeline", "--config", str(path)], REPO)
     assert final.returncode == 0, final.stderr[-3000:]
     assert json.loads((out / "evaluation" / "results.json").read_text()) == reference

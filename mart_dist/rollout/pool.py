@@ -252,10 +252,13 @@ class RolloutPool:
         m = self.spec.agent.mllm
         if not self.spec.agent.uses_mllm() or (m.max_requests is None and m.requests_per_s is None):
             return None
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
         from ..agents.mllm.budget import BudgetActor
 
-        if self.budget is None:
-            self.budget = BudgetActor.remote(m.max_requests, m.requests_per_s)
+        if self.budget is None:  # on the driver's node: a lost worker node must not take the account with it
+            here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+            self.budget = BudgetActor.options(scheduling_strategy=here).remote(m.max_requests, m.requests_per_s)
         self.budget.add_spent.remote(usage_totals(existing_episodes(out / "episodes"))["mllm_requests"])
         return self.budget
 

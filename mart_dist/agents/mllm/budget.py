@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import ray
 
-from .protocol import BudgetExhausted
+from .protocol import BudgetExhausted, MllmUnavailable
 
 
 class RequestBudget:
@@ -70,7 +70,10 @@ class Limiter:
         return cls(RequestBudget(cfg.max_requests, cfg.requests_per_s), cfg.max_requests, sleep)
 
     def acquire(self) -> None:
-        wait = ray.get(self.budget.acquire.remote()) if self.remote else self.budget.acquire()
+        try:
+            wait = ray.get(self.budget.acquire.remote()) if self.remote else self.budget.acquire()
+        except ray.exceptions.RayActorError as e:  # the job's account went with its node: nothing may be sent
+            raise MllmUnavailable(f"the job's MLLM budget actor is gone ({type(e).__name__})") from None
         if wait is None:
             raise BudgetExhausted(f"request budget of {self.max_requests} spent (mllm.max_requests, shared by the whole job)")
         if wait > 0:
