@@ -185,15 +185,27 @@ def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_
     assert len(rows) == total and len({r.episode_id for r in rows}) == total
 
 
+LONG_PLAN = {**PLAN, "repeats": 4}  # enough work left after the loss for a replacement to start and join
+
+
+@pytest.fixture(scope="module")
+def clean_long(small_memory, tmp_path_factory):
+    out = tmp_path_factory.mktemp("clean_long") / "collect"
+    collect_preferences(_cfg(small_memory, out, plan=LONG_PLAN))
+    return {r.episode_id: r for r in _episodes(out)}
+
+
 @pytest.mark.parametrize("node_returns", [False, True], ids=["no-capacity-returns", "a-node-returns"])
-def test_a_lost_node_costs_speed_never_completion(small_memory, tmp_path, clean, node_returns):
+def test_a_lost_node_costs_speed_never_completion(small_memory, tmp_path, clean, clean_long, node_returns):
     """A worker node (and its actor) removed mid-collection on a 2-node cluster of 1 CPU each: the
     replacement actor cannot be placed while the survivor holds the head's CPU, so the survivor
     finishes the queue; when a node returns, the replacement joins. Same episodes either way."""
-    out = tmp_path / "collect"
+    out, plan = tmp_path / "collect", LONG_PLAN if node_returns else PLAN
+    clean = clean_long if node_returns else clean
     cfg = _cfg(
         small_memory,
         out,
+        plan=plan,
         ray={"num_actors": 2, "actor_num_cpus": 1.0},
         fault_injection={"slow_step_s": 0.02},
         shard_episodes=2,
