@@ -258,6 +258,7 @@ def _read_one(name: str, path: Path) -> pa.Table:
         raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
     try:
         table = pq.read_table(path)
+        table.validate(full=True)  # e.g. a string that is not UTF-8 after a flipped byte
         table = _upgrade(name, table)
     except (pa.ArrowException, OSError, ValueError) as e:  # truncated, corrupt, or its metadata garbled
         raise SchemaError(f"{path}: not a readable Parquet file ({type(e).__name__}: {e})") from None

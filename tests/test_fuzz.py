@@ -39,7 +39,15 @@ from mart_dist.jobs.pipeline import PipelineConfig
 from mart_dist.records import EpisodeRecord, Task, Trajectory
 
 REPO = Path(__file__).resolve().parents[1]
-CASES = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# CI runs the same 200 cases a kind every time (derandomized); a campaign draws new ones:
+# MART_FUZZ_CASES=1500 pytest tests/test_fuzz.py --hypothesis-show-statistics
+CAMPAIGN = os.environ.get("MART_FUZZ_CASES")
+CASES = settings(
+    max_examples=int(CAMPAIGN or 200),
+    derandomize=CAMPAIGN is None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 JOB_OF = {  # configs/<prefix>*.yaml -> its job
     "build_memory": "build-memory",
     "collect_preferences": "collect-preferences",

@@ -115,7 +115,7 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
     if cfg.pretrain is not None:  # fine-tuning starts from the pretrained scorer
         from .pretrain import pretrained_scorer
 
-        pretrained = {"model": {**cfg.train.get("model", {}), "init_from": str(pretrained_scorer(out))}}
+        pretrained = {"model": {**_mapping(cfg.train, "model", "train"), "init_from": str(pretrained_scorer(out))}}
     stage1 = {}
     if cfg.scene_encoder is not None:
         stage1 = {"scene_encoder": out / ENCODER}
@@ -174,10 +174,13 @@ def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
     and a stream benchmark rendered like build_memory's (its own chunk size and seeds)."""
     out = cfg.output_dir
     section = cfg.scene_encoder or {}
-    rendering = BuildMemoryConfig.model_validate({"output_dir": out, **cfg.build_memory}).benchmark.model_dump(mode="json")
+    try:
+        rendering = BuildMemoryConfig.model_validate({"output_dir": out, **cfg.build_memory}).benchmark.model_dump(mode="json")
+    except ValidationError as e:
+        raise ConfigError(f"section 'build_memory':\n{_describe(e)}") from None
     # the benchmark's seed and split sizes say nothing about the stream: another benchmark seed
     # must find the same cached encoder
-    stream = {"seed": 0, "train_scenes": 32, "test_scenes": 1, **section.get("benchmark", {})}
+    stream = {"seed": 0, "train_scenes": 32, "test_scenes": 1, **_mapping(section, "benchmark", "scene_encoder")}
     return {
         "cache_dir": out.parent / "scene_encoders",
         "export_dir": out / ENCODER,
@@ -186,6 +189,14 @@ def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
         **shared,
         **tracked,
     }
+
+
+def _mapping(section: dict, key: str, where: str) -> dict:
+    """``section[key]`` where a mapping must be (absent: empty)."""
+    value = section.get(key) or {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"section '{where}': field '{key}' must be a mapping, got {type(value).__name__} {value!r}")
+    return value
 
 
 def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, BaseModel]:
