@@ -325,9 +325,7 @@ def _null_path(f: pa.Field, array: pa.Array) -> str | None:
             if bad:
                 return f"{f.name}.{bad}"
     if pa.types.is_list(f.type) or pa.types.is_large_list(f.type):
-        bad = _null_path(f.type.value_field, array.flatten())
-        if bad:
-            return f"{f.name}[].{bad.split('.', 1)[-1] if '.' in bad else bad}"
+        return _null_path(f.type.value_field.with_name(f"{f.name}[]"), array.flatten())
     return None
 
 

@@ -145,12 +145,16 @@ class RolloutPool:
         """Run the episodes of ``plan`` not yet in ``output_dir``; returns (every record on disk, stats)."""
         out = Path(output_dir)
         self._check_plan(out, plan)
-        done_ids = {r.episode_id for r in existing_episodes(out / "episodes")}
+        done = existing_episodes(out / "episodes")
+        done_ids = {r.episode_id for r in done}
         strangers = done_ids - {e.episode_id for e in plan}
         if strangers:
             raise PlanMismatch(f"{out / 'episodes'}: {len(strangers)} episodes are not in this plan (another config wrote here)")
         todo = [e for e in plan if e.episode_id not in done_ids]
-        ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), desc) if todo else (0, 0, 0, 0.0)
+        spent = usage_totals(done)["mllm_requests"]  # what this output_dir's episodes already asked the MLLM
+        ran, replacements, steps, seconds = (0, 0, 0, 0.0)
+        if todo:
+            ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), spent, desc)
         return existing_episodes(out / "episodes"), RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
 
     def _check_plan(self, out: Path, plan: list[PlannedEpisode]) -> None:
@@ -173,7 +177,9 @@ class RolloutPool:
         out.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(ident, indent=2))
 
-    def _run(self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, desc: str) -> tuple[int, int, int, float]:
+    def _run(
+        self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, spent: int, desc: str
+    ) -> tuple[int, int, int, float]:
         """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the first actor was up).
 
         Each actor call runs a batch of up to ``episodes_per_call`` episodes (fewer driver
@@ -190,7 +196,7 @@ class RolloutPool:
         n_sub = {t.task_id: len(t.subtasks) for t in tasks}
         tasks_ref, memory_ref = ray.put(tasks), ray.put(self.memory)
         cache_dir = out / "abstractions"
-        budget = self._budget(out)
+        budget = self._budget(spent)
 
         def spawn(i: int):
             return RolloutWorker.options(**actor_options(spec.ray)).remote(
@@ -246,9 +252,9 @@ class RolloutPool:
             slots.kill_all()
         return progress.ran, slots.replacements, progress.steps, time.monotonic() - progress.t0
 
-    def _budget(self, out: Path):
+    def _budget(self, spent: int):
         """The job's one MLLM budget and rate limit (every run of this pool, every actor), charged
-        with what the episodes already on disk in ``out`` spent; None when the agent asks no model."""
+        with the ``spent`` requests of the episodes already on disk; None when the agent asks no model."""
         m = self.spec.agent.mllm
         if not self.spec.agent.uses_mllm() or (m.max_requests is None and m.requests_per_s is None):
             return None
@@ -259,7 +265,7 @@ class RolloutPool:
         if self.budget is None:  # on the driver's node: a lost worker node must not take the account with it
             here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
             self.budget = BudgetActor.options(scheduling_strategy=here).remote(m.max_requests, m.requests_per_s)
-        self.budget.add_spent.remote(usage_totals(existing_episodes(out / "episodes"))["mllm_requests"])
+        self.budget.add_spent.remote(spent)
         return self.budget
 
     def _batch_size(self, queued: int, actors: int) -> int:
