@@ -98,7 +98,10 @@ def main(job: str, config: str, trigger: str, result: str, returns: bool) -> int
     from ray.cluster_utils import Cluster
 
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    cluster = Cluster(initialize_head=True, connect=True, head_node_args={"num_cpus": 1})
+    # the GCS declares a silent node dead after 3 missed 1-s health checks (Ray's default is about
+    # 15 s): a replacement actor is asked for that much sooner, as on a cluster tuned for spot nodes
+    health = {"health_check_period_ms": 1000, "health_check_failure_threshold": 3}
+    cluster = Cluster(initialize_head=True, connect=True, head_node_args={"num_cpus": 1, "_system_config": health})
     worker = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
     root = Path(yaml.safe_load(Path(config).read_text())["output_dir"])
