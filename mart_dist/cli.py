@@ -27,6 +27,7 @@ from .config import (
     BuildMemoryConfig,
     CollectConfig,
     EvaluateConfig,
+    IndexMemoryConfig,
     PretrainConfig,
     ReferenceEffectConfig,
     SceneEncoderConfig,
@@ -87,6 +88,16 @@ def _pretrain_scene_encoder(cfg: SceneEncoderConfig) -> None:
     say(f"\nscene encoder in {path} (evaluate/collect: scene_encoder: {path})")
     for point in (history[0], history[-1]):
         say("  step {:>5}: ".format(point["step"]) + ", ".join(f"{k} {v:.3f}" for k, v in point.items() if "." in k))
+
+
+def _index_memory(cfg: IndexMemoryConfig) -> None:
+    from .jobs.index_memory import index_memory
+
+    for r in index_memory(cfg):
+        say(
+            f"index of {r['split']}: {r['trajectories']} trajectories ({r['mode']}), {r['added']} added, "
+            f"{r['removed']} removed, {r['seconds']} s -> {r['path']}"
+        )
 
 
 def _train_retriever(cfg: TrainRetrieverConfig) -> None:
@@ -186,6 +197,7 @@ JOBS = {
     "collect-preferences": Job(CollectConfig, _collect_preferences, dry_run=True),
     "pretrain-retriever": Job(PretrainConfig, _pretrain_retriever),
     "pretrain-scene-encoder": Job(SceneEncoderConfig, _pretrain_scene_encoder),
+    "index-memory": Job(IndexMemoryConfig, _index_memory),
     "train-retriever": Job(TrainRetrieverConfig, _train_retriever),
     "sweep-retriever": Job(SweepConfig, _sweep_retriever),
     "reference-effect": Job(ReferenceEffectConfig, _reference_effect),

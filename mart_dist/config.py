@@ -217,6 +217,10 @@ class CollectConfig(AgentSettings):
     episodes_per_call: int = Field(8, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
     store_images: bool = False  # keep every observation's PNG in the episode rows (o_1's is always kept)
     scene_encoder: Path | None = None  # plan.strategy stage1: the stage-1 encoder that picks the candidates
+    # index-memory's index of this split (<memory_dir>/index/<split>): stage 1 scores only its
+    # stage1_candidates best trajectories when the memory holds more; null: the whole memory
+    memory_index: Path | None = None
+    stage1_candidates: int = Field(256, ge=1)
 
     @model_validator(mode="after")
     def _stage1_plan_needs_encoder(self):
@@ -397,6 +401,39 @@ class SceneEncoderConfig(_Strict):
         return self.model_dump(mode="json", exclude={"cache_dir", "export_dir", "eval_memory_dir", "ray", "mlflow"})
 
 
+class IndexConfig(_Strict):
+    """Stage 1's memory index (:mod:`mart_dist.retrieval.index`): a few k-means centroids of each
+    trajectory's views, scanned exactly below ``exact_below`` trajectories, in FAISS above."""
+
+    per_trajectory: int = Field(4, ge=1, le=64)  # centroids kept per trajectory
+    exact_below: int = Field(50_000, ge=0)  # trajectories: below this, exact search
+    factory: str = "IVF{nlist},SQ6"  # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 6-bit codes: 224 B/trajectory
+    nprobe: int = Field(32, ge=1)  # inverted lists a query visits
+    fanout: int = Field(512, ge=1)  # centroids each query view asks FAISS for
+
+    def settings(self):
+        from .retrieval.index import IndexSettings
+
+        return IndexSettings(**self.model_dump())
+
+
+class IndexMemoryConfig(_Strict):
+    """Job ``index-memory``: stage 1's index of a memory, embedded with Ray Data (``map_batches``
+    on an actor pool that loads the scene encoder once per actor) and written beside the memory
+    (``<memory_dir>/index/<split>/``). Rerun on a memory that changed, it embeds only the new
+    trajectories and drops the deleted ones; a new encoder rebuilds it."""
+
+    memory_dir: Path  # build-memory's output_dir
+    scene_encoder: Path  # pretrain-scene-encoder's output
+    splits: list[Literal["train", "test"]] = Field(default_factory=lambda: ["train", "test"], min_length=1)
+    images: Literal["first", "milestones2", "milestones", "all"] | None = None  # default: the encoder's own
+    index: IndexConfig = IndexConfig()
+    workers: int = Field(2, ge=1, le=10_000)  # Ray Data actors that embed (one encoder each)
+    worker_num_cpus: float = Field(1.0, gt=0)  # CPUs per actor; torch runs that many threads (at least 1)
+    batch_size: int = Field(16, ge=1, le=100_000)  # trajectories per map_batches call
+    ray: RayConfig = RayConfig()
+
+
 class Experiment(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")  # its folder name
     overrides: dict = {}  # nested fields to change in the base config
@@ -462,6 +499,10 @@ class EvaluateConfig(AgentSettings):
     scene_encoder: Path | None = None
     stage1_images: Literal["first", "milestones2", "milestones", "all"] | None = None  # default: the encoder's own
     rerank_k: int = Field(8, ge=1)  # MART: stage 1's top-k the scorer re-ranks (a training candidate set's size)
+    # index-memory's index of this split (<memory_dir>/index/<split>): stage 1 scores only its
+    # stage1_candidates best trajectories when the memory holds more; null: the whole memory
+    memory_index: Path | None = None
+    stage1_candidates: int = Field(256, ge=1)
     # MART+Abstain: its threshold on stage 1's top-1 score is calibrated on this collection (the
     # train tasks' SR with stage 1's top-1 against no reference); null: the scorer's own
     # "no reference" item decides

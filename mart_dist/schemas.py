@@ -190,6 +190,17 @@ TABLES: dict[str, TableSpec] = {
             ]
         ),
     ),
+    "memory_index": TableSpec(
+        "memory_index",
+        1,
+        pa.schema(
+            [pa.field(n, pa.string(), nullable=False) for n in ("traj_id", "task_id", "scene_id", "split")]
+            + [
+                pa.field("key", pa.int64(), nullable=False),  # FAISS ids are key * per_trajectory + j
+                pa.field("centroids", pa.list_(pa.float32())),  # exact mode: (per_trajectory * dim); null under FAISS
+            ]
+        ),
+    ),
     "results": TableSpec(
         "results",
         2,  # v2: one row per (memory protocol, method)
@@ -253,6 +264,21 @@ def read_records(name: str, path: str | Path, cls: type) -> list[Any]:
         raise SchemaError(f"{path}: a '{name}' row holds a value no {cls.__name__} can have: {type(e).__name__}: {e}") from None
 
 
+def read_columns(name: str, path: str | Path, columns: list[str]) -> pa.Table:
+    """Only ``columns`` of one file (e.g. a memory's ids without its images), its whole schema checked."""
+    path = Path(path)
+    if not path.exists():
+        raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
+    try:
+        _check_schema(name, pq.read_schema(path), str(path))
+        table = pq.read_table(path, columns=columns)
+        table.validate(full=True)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise SchemaError(f"{path}: not a readable Parquet file ({type(e).__name__}: {e})") from None
+    _check_nulls(name, table, str(path))
+    return table
+
+
 def _read_one(name: str, path: Path) -> pa.Table:
     if not path.exists():
         raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
@@ -310,6 +336,8 @@ def _check_schema(name: str, schema: pa.Schema, where: str) -> None:
 def _check_nulls(name: str, table: pa.Table, where: str) -> None:
     """Nulls only where the schema allows them (Parquet keeps them wherever they were written)."""
     for f in spec(name).schema:
+        if f.name not in table.column_names:  # read_columns: a subset
+            continue
         for chunk in table.column(f.name).chunks:
             bad = _null_path(f, chunk)
             if bad:

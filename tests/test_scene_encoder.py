@@ -160,15 +160,16 @@ def _task_of(traj):
 
 @pytest.mark.slow
 def test_stage1_plan_takes_the_encoders_top_and_random_others(small_memory_images):
+    from mart_dist.retrieval.retrievers import ranked
     from mart_dist.rollout.plan import stage1_references
 
     memory = _encoder_memory(small_memory_images)
     cfg = PlanConfig(references_per_task=5, random_references=2, strategy="stage1", seed=0)
     score = {t.traj_id: float(n) for n, t in enumerate(memory)}  # a fixed score: the last trajectories first
-    scores = lambda task, trajs: [score[t.traj_id] for t in trajs]  # noqa: E731
+    rank = lambda task, trajs: ranked([t.traj_id for t in trajs], [score[t.traj_id] for t in trajs])  # noqa: E731
     kept_own = 0
     for traj in memory:
-        refs = stage1_references(_task_of(traj), memory, cfg, scores)
+        refs = stage1_references(_task_of(traj), memory, cfg, rank)
         assert len(refs) == len(set(refs)) == 5
         pool = [t for t in memory if t.traj_id in refs or t.task_id != traj.task_id]
         own = traj.traj_id in refs

@@ -89,19 +89,23 @@ def plan_of(cfg: CollectConfig, pool: RolloutPool):
 
 
 def stage1_candidates(cfg: CollectConfig, pool: RolloutPool) -> dict[str, list[str]]:
-    """Stage 1's candidates per task. The query image is the start panorama of the task's own
-    expert trajectory (the start room, as o_1 shows it): the plan is made before any rollout."""
+    """Stage 1's candidates per task, through the memory index when one is given. The query image
+    is the start panorama of the task's own expert trajectory (the start room, as o_1 shows it):
+    the plan is made before any rollout."""
     from ..images import decode_png
     from ..records import Trajectory
-    from ..retrieval.scene_encoder import load_stage1
+    from ..retrieval.index import load_for
+    from ..retrieval.retrievers import Query
+    from ..retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
     from ..rollout.plan import stage1_references
 
-    embedder = load_stage1(cfg.scene_encoder)
     # the pool's memory has no images (the explorer reads none): stage 1 reads them from the table
     memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
+    index = load_for(cfg.memory_index, [t.traj_id for t in memory]) if cfg.memory_index else None
+    stage1 = SceneEncoderRetriever(load_stage1(cfg.scene_encoder), index, cfg.stage1_candidates)
     own = {t.task_id: t for t in memory}
-    scores = lambda task, trajs: embedder.scores(decode_png(own[task.task_id].steps[0].image), trajs)  # noqa: E731
-    return {t.task_id: stage1_references(t, memory, cfg.plan, scores) for t in pool.tasks if t.task_id in own}
+    rank = lambda task, trajs: stage1.rank(Query(task, "", decode_png(own[task.task_id].steps[0].image)), trajs)  # noqa: E731
+    return {t.task_id: stage1_references(t, memory, cfg.plan, rank) for t in pool.tasks if t.task_id in own}
 
 
 def _references(cfg: CollectConfig) -> dict[str, list[str]] | None:

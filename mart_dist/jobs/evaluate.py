@@ -40,6 +40,7 @@ from ..preferences import sr_table
 from ..records import EpisodeRecord, Task, Trajectory
 from ..retrieval.actors import TaskQueries, rank_all
 from ..retrieval.data import start_observations
+from ..retrieval.index import load_for
 from ..retrieval.retrievers import Query
 from ..rollout.plan import PlannedEpisode, episode_id, make_plan
 from ..rollout.pool import RolloutPool, usage_totals
@@ -198,11 +199,16 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
         "scene_encoder_mtime": _mtime(cfg.scene_encoder) if cfg.scene_encoder else None,
         "stage1_images": cfg.stage1_images,
         "rerank_k": cfg.rerank_k,
+        "memory_index": str(Path(cfg.memory_index).resolve()) if cfg.memory_index else None,
+        "memory_index_mtime": _mtime(cfg.memory_index) if cfg.memory_index else None,
+        "stage1_candidates": cfg.stage1_candidates,
         "abstain_calibration": str(cfg.abstain_calibration_dir) if cfg.abstain_calibration_dir else None,
     }
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:
         return _rankings_from_rows(schemas.read_table("retrievals", path).to_pylist())
     memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / f"{cfg.split}.parquet", Trajectory)
+    if cfg.memory_index is not None:
+        load_for(cfg.memory_index, [t.traj_id for t in memory])  # a stale index fails here, not in an actor
     starts = start_observations(out / "probe", per_repeat=True)  # a repeat without o_1: its PA episode was an infra error
     items = [TaskQueries(t, [_query(t, starts.get((t.task_id, r))) for r in range(cfg.repeats)]) for t in tasks]
     rankings = rank_all(cfg, needed, probe_sr, probe_steps, memory, items)

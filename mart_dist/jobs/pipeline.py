@@ -4,6 +4,8 @@ One YAML file holds each stage's settings (the stage job's own config without it
 paths all derive from ``output_dir``::
 
     <output_dir>/manifest.json, memory/, tasks/   build-memory
+    <output_dir>/scene_encoder/                    pretrain-scene-encoder (a copy from the cache)
+    <output_dir>/index/{train,test}/               index-memory (stage 1's memory index)
     <output_dir>/pretrain_memory/, pretrain_retriever/   pretrain-retriever (with a pretrain section)
     <output_dir>/collect/                          collect-preferences
     <output_dir>/retriever/                        train-retriever (scorer in retriever/scorer)
@@ -37,6 +39,7 @@ from ..config import (
     CollectConfig,
     ConfigError,
     EvaluateConfig,
+    IndexMemoryConfig,
     MlflowConfig,
     PretrainConfig,
     RayConfig,
@@ -47,24 +50,27 @@ from ..config import (
 )
 from ..errors import InputError
 from ..tracking import create_run, run_context
+from .index_memory import INDEX_DIR, index_path
 
 MARKER = "pipeline.json"
 ENCODER = "scene_encoder"  # stage 1's encoder, copied from the encoder cache
 PARENT_RUN_FILE = "mlflow_run_id.txt"  # the pipeline's parent MLflow run
-STAGES = ("memory", "encoder", "pretrain", "collect", "train", "evaluate")
+STAGES = ("memory", "encoder", "index", "pretrain", "collect", "train", "evaluate")
 DEPENDS = {
     "memory": (),
     "encoder": (),  # its identity is its own config: trained once per config, cached across runs
+    "index": ("memory", "encoder"),
     "pretrain": (),
-    "collect": ("memory", "encoder"),
+    "collect": ("memory", "encoder", "index"),
     "train": ("memory", "collect", "pretrain"),
-    "evaluate": ("memory", "train", "encoder"),
+    "evaluate": ("memory", "train", "encoder", "index"),
 }
 # evaluate also reads the last round when there are rounds: see depends()
 # what each stage writes under output_dir: deleted when a run with another identity left it
 OUTPUTS = {
     "memory": ("manifest.json", "memory", "tasks"),
     "encoder": (ENCODER,),
+    "index": (INDEX_DIR,),
     "pretrain": ("pretrain_memory", "pretrain_retriever"),
     "collect": ("collect",),
     "train": ("retriever",),
@@ -90,6 +96,9 @@ class PipelineConfig(_Strict):
     # <output_dir>/../scene_encoders, shared by the pipelines there. null: no stage 1 (the plan
     # strategy stage1 and the two-stage methods then cannot run)
     scene_encoder: dict[str, Any] | None = Field(default_factory=dict)
+    # index-memory's fields minus the paths (stage 1's memory index of both splits, read by the
+    # collection's stage-1 plan and the evaluation); null, or no scene_encoder: no index
+    index: dict[str, Any] | None = Field(default_factory=dict)
     # pretrain-retriever's fields minus output_dir; null: no pretraining (train starts from the random local model)
     pretrain: dict[str, Any] | None = None
     # rounds of the interactive loop after the first training: the scorer's top-k over the whole
@@ -116,15 +125,21 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         from .pretrain import pretrained_scorer
 
         pretrained = {"model": {**_mapping(cfg.train, "model", "train"), "init_from": str(pretrained_scorer(out))}}
-    stage1 = {}
+    stage1, indexed = {}, cfg.scene_encoder is not None and cfg.index is not None
     if cfg.scene_encoder is not None:
         stage1 = {"scene_encoder": out / ENCODER}
-    evaluate_paths = {**stage1, "abstain_calibration_dir": out / "collect"} if stage1 else {}
+    index_of = lambda split: {"memory_index": index_path(out, split)} if indexed else {}  # noqa: E731
+    evaluate_paths = {**stage1, **index_of("test"), "abstain_calibration_dir": out / "collect"} if stage1 else {}
     specs: dict[str, tuple[type[BaseModel], str, dict]] = {
         "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
         "encoder": (SceneEncoderConfig, "scene_encoder", encoder_paths(cfg, shared, tracked)),
+        "index": (IndexMemoryConfig, "index", {"memory_dir": out, **stage1, **shared}),
         "pretrain": (PretrainConfig, "pretrain", {"output_dir": out, **shared, **tracked}),
-        "collect": (CollectConfig, "collect", {"memory_dir": out, "output_dir": out / "collect", **stage1, **shared, **tracked}),
+        "collect": (
+            CollectConfig,
+            "collect",
+            {"memory_dir": out, "output_dir": out / "collect", **stage1, **index_of("train"), **shared, **tracked},
+        ),
         "train": (
             TrainRetrieverConfig,
             "train",
@@ -153,7 +168,7 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
     built: dict[str, BaseModel] = {}
     for stage, (cls, section, paths) in specs.items():
         given = getattr(cfg, section)
-        if given is None:
+        if given is None or (stage == "index" and not indexed):
             continue  # an optional stage that is off
         if stage == "train":
             given = {**given, **pretrained}
@@ -321,7 +336,7 @@ def depends(stage: str, stages) -> tuple[str, ...]:
         return ("memory", "collect", "train" if r == 1 else f"round{r - 1}")
     rounds = [s for s in stages if kind(s) == "round"]
     if stage == "evaluate" and rounds:
-        return ("memory", rounds[-1], "encoder")
+        return ("memory", rounds[-1], "encoder", "index")
     return DEPENDS[stage]
 
 
@@ -364,6 +379,12 @@ def _start(out: Path, stage: str, ident: str, log: Callable[[str], None]) -> Non
 def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> None:
     path = _marker(out, stage)
     path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
+
+
+def _index(cfg: IndexMemoryConfig):
+    from .index_memory import index_memory
+
+    return index_memory(cfg)
 
 
 def _encoder(cfg: SceneEncoderConfig):
@@ -411,6 +432,7 @@ def _evaluate(cfg: EvaluateConfig):
 RUNNERS = {
     "memory": _memory,
     "encoder": _encoder,
+    "index": _index,
     "pretrain": _pretrain,
     "collect": _collect,
     "train": _train,

@@ -52,6 +52,12 @@ def stage1_embedder(cfg: EvaluateConfig):
     return load_stage1(cfg.scene_encoder, cfg.stage1_images)
 
 
+def load_index(path: Path):
+    from .index import MemoryIndex
+
+    return MemoryIndex.load(path)
+
+
 def abstention(cfg: EvaluateConfig, embedder) -> dict:
     """MART+Abstain's calibrated threshold on stage 1's top-1 score (:mod:`.abstention`)."""
     from .. import schemas
@@ -70,12 +76,15 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get
     if name == "MART one-stage":
         return get("MART scorer")
     if name == "Scene encoder":
-        return ScoreMemo(SceneEncoderRetriever(stage1_embedder(cfg)))
+        if cfg.memory_index is None:
+            return ScoreMemo(SceneEncoderRetriever(stage1_embedder(cfg)))
+        # not memoised: the index hands each candidate set its own shortlist
+        return SceneEncoderRetriever(stage1_embedder(cfg), load_index(cfg.memory_index), cfg.stage1_candidates)
     if name == "MART":
         return Rerank("MART", get("Scene encoder"), get("MART scorer"), cfg.rerank_k)
     if name == "MART+Abstain":
         if cfg.abstain_calibration_dir is not None:
-            threshold = abstention(cfg, get("Scene encoder").inner.embedder)["threshold"]
+            threshold = abstention(cfg, stage1_embedder(cfg))["threshold"]
             return ConfidenceAbstaining(get("MART"), get("Scene encoder"), threshold)
         _, model_cfg = scorer_meta(cfg.scorer_dir)
         if not model_cfg.no_reference_item:

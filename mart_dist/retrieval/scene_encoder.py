@@ -205,16 +205,29 @@ class SceneEmbedder:
 
 class SceneEncoderRetriever:
     """Stage 1 alone ("Scene encoder" in the tables): the memory ranked by late interaction
-    between o_1's views and each trajectory's views; no interaction data."""
+    between o_1's views and each trajectory's views; no interaction data.
+
+    With a memory index (:mod:`.index`) and a memory larger than ``candidates``, the index picks
+    the ``candidates`` trajectories to score and the ranking holds only those; a memory of at most
+    ``candidates`` is scored whole, so there the index changes nothing."""
 
     name = "Scene encoder"
 
-    def __init__(self, embedder: SceneEmbedder):
-        self.embedder = embedder
+    def __init__(self, embedder: SceneEmbedder, index=None, candidates: int = 256):
+        self.embedder, self.index, self.candidates = embedder, index, candidates
 
     def rank(self, query, memory: list[Trajectory]):
         from .retrievers import ranked
 
         if query.image is None:
             raise InputError("the scene encoder needs the query's o_1 image")
+        memory = self.shortlist(self.embedder.query(query.image).numpy(), memory)
         return ranked([t.traj_id for t in memory], self.embedder.scores(query.image, memory))
+
+    def shortlist(self, views: np.ndarray, memory: list[Trajectory]) -> list[Trajectory]:
+        """The trajectories of ``memory`` to score: all of them, or the index's ``candidates`` best."""
+        if self.index is None or len(memory) <= self.candidates:
+            return memory
+        by_id = {t.traj_id: t for t in memory}
+        excluded = {i for i in self.index.ids if i not in by_id}  # e.g. the task's own (novel_task)
+        return [by_id[i] for i, _ in self.index.search(views, self.candidates, excluded)]

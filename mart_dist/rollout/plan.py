@@ -99,18 +99,16 @@ def _retrieval_shaped(task: Task, memory: list[Trajectory], k: int, rng, strateg
     return sorted(picked)
 
 
-def stage1_references(task: Task, memory: list[Trajectory], cfg: PlanConfig, scores) -> list[str]:
+def stage1_references(task: Task, memory: list[Trajectory], cfg: PlanConfig, rank) -> list[str]:
     """Strategy stage1: the candidates retrieval's first stage would hand the re-ranker.
-    ``scores(task, trajectories)`` is stage 1's score of each trajectory for the task; its top
+    ``rank(task, trajectories)`` is stage 1's ranking (best first) for the task; its top
     K - random_references, plus random_references drawn from the rest. The task's own trajectory
     is a candidate for half of the tasks (the with_own and novel_task protocols)."""
     k = min(cfg.references_per_task, len(memory))
     rng = np.random.default_rng(stable_seed(cfg.seed, "references", task.task_id))
     own = {t.traj_id for t in memory if t.task_id == task.task_id}
     pool = memory if rng.random() < 0.5 else [t for t in memory if t.traj_id not in own]
-    s = np.asarray(scores(task, pool), dtype=float)
-    order = [pool[i].traj_id for i in sorted(range(len(pool)), key=lambda i: (-s[i], pool[i].traj_id))]
-    top = order[: max(0, k - cfg.random_references)]
+    top = [i for i, _ in rank(task, pool)[: max(0, k - cfg.random_references)]]
     rest = sorted({t.traj_id for t in memory} - set(top) - own)
     n_rest = min(k - len(top), len(rest))
     return sorted(top + (rng.choice(rest, size=n_rest, replace=False).tolist() if n_rest else []))

@@ -1,0 +1,128 @@
+"""Job ``index-memory``: stage 1's memory index, embedded with Ray Data.
+
+The memory's Parquet is read with ``ray.data.read_parquet`` and embedded by ``map_batches`` on a
+pool of actors (:class:`CentroidEmbedder`, the scene encoder loaded once per actor): each batch of
+trajectories becomes their views' embeddings and then ``index.per_trajectory`` centroids. The
+driver gathers the centroids and writes :class:`~mart_dist.retrieval.index.MemoryIndex` to
+``<memory_dir>/index/<split>/``. On a cluster the actors spread over the nodes.
+
+A rerun updates the index in place: trajectories new to the memory are embedded and appended,
+those no longer in it are removed, and nothing else is embedded again. An index built by another
+encoder, another image set or other index settings is rebuilt.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import schemas
+from ..config import IndexMemoryConfig
+from ..errors import InputError
+from ..ray_runtime import init_ray
+from ..retrieval.index import ENTRY_FIELDS, META_FILE, MemoryIndex
+
+INDEX_DIR = "index"
+
+
+def index_path(memory_dir: Path, split: str) -> Path:
+    return Path(memory_dir) / INDEX_DIR / split
+
+
+class CentroidEmbedder:
+    """A Ray Data actor: a batch of memory rows (pyarrow) -> their entries and flattened centroids."""
+
+    def __init__(self, encoder: str, images: str | None, per_trajectory: int, threads: int):
+        import torch
+
+        from ..retrieval.scene_encoder import load_stage1
+
+        torch.set_num_threads(threads)
+        self.embedder, self.m = load_stage1(Path(encoder), images), per_trajectory
+
+    def __call__(self, batch) -> dict[str, np.ndarray]:
+        from ..records import Trajectory, from_row
+        from ..retrieval.index import summarise
+        from ..retrieval.scene_encoder import trajectory_views
+
+        trajs = [from_row(Trajectory, r) for r in batch.to_pylist()]
+        e = self.embedder
+        views = [trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs]
+        sets = e.embed(np.concatenate(views)).numpy().astype(np.float32)
+        sets = np.split(sets, np.cumsum([len(v) for v in views])[:-1])
+        out = {f: np.array([getattr(t, f) for t in trajs]) for f in ENTRY_FIELDS}
+        out["centroids"] = np.stack([summarise(s, self.m).ravel() for s in sets])
+        return out
+
+
+def encoder_identity(cfg: IndexMemoryConfig) -> tuple[str, int]:
+    """What the index's vectors depend on (the encoder's config hash and the images it sees), and their size."""
+    from ..retrieval.scene_encoder import load_encoder
+
+    model, meta = load_encoder(cfg.scene_encoder)
+    return f"{meta['config_hash']}:{cfg.images or meta['config']['images']}", model.shape.dim
+
+
+def embed(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) -> dict[str, np.ndarray]:
+    """The centroids of ``traj_ids`` (rows of ``memory_files``) in one Ray Data pass; columns sorted by traj_id."""
+    import ray
+    from ray.data.expressions import col
+
+    init_ray(cfg.ray)
+    ds = ray.data.read_parquet([str(f) for f in memory_files]).filter(expr=col("traj_id").is_in(sorted(traj_ids)))
+    # one block per batch: the actors share the file (a single block would go to one of them).
+    # Read before the actors start: an actor pool holding every CPU of a small cluster would leave
+    # none to the read tasks, and both would wait for ever
+    ds = ds.repartition(max(cfg.workers, -(-len(traj_ids) // cfg.batch_size))).materialize()
+    ds = ds.map_batches(
+        CentroidEmbedder,
+        fn_constructor_kwargs={
+            "encoder": str(cfg.scene_encoder),
+            "images": cfg.images,
+            "per_trajectory": cfg.index.per_trajectory,
+            "threads": max(1, int(cfg.worker_num_cpus)),
+        },
+        batch_size=cfg.batch_size,
+        batch_format="pyarrow",
+        concurrency=cfg.workers,
+        num_cpus=cfg.worker_num_cpus,
+    )
+    parts = list(ds.iter_batches(batch_size=None, batch_format="numpy"))
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in (*ENTRY_FIELDS, "centroids")} if parts else {}
+    if not parts or len(set(cols["traj_id"])) != len(traj_ids):
+        raise InputError(f"{memory_files}: embedded {len(cols.get('traj_id', []))} of {len(traj_ids)} trajectories")
+    order = np.argsort(cols["traj_id"])
+    return {k: v[order] for k, v in cols.items()}
+
+
+def index_memory(cfg: IndexMemoryConfig) -> list[dict]:
+    """Build or update each split's index (the new trajectories of every split embedded in one
+    pass); returns, per split, what changed."""
+    t0 = time.perf_counter()
+    identity, dim = encoder_identity(cfg)
+    settings, todo = cfg.index.settings(), {}
+    for split in cfg.splits:
+        memory_file = Path(cfg.memory_dir) / "memory" / f"{split}.parquet"
+        ids = schemas.read_columns("memory", memory_file, ["traj_id"]).column("traj_id").to_pylist()
+        path = index_path(cfg.memory_dir, split)
+        index = MemoryIndex.load(path) if (path / META_FILE).exists() else None
+        if index is None or index.encoder != identity or index.settings != settings:
+            index = MemoryIndex(dim, settings, identity)
+        removed = index.remove(sorted(set(index.ids) - set(ids)))
+        todo[split] = (index, memory_file, sorted(set(ids) - set(index.ids)), removed)
+    new = {i for _, _, n, _ in todo.values() for i in n}
+    cols = embed(cfg, sorted({f for _, f, n, _ in todo.values() if n}), new) if new else {}
+    out = []
+    for split, (index, _, ids, removed) in todo.items():
+        if ids:
+            rows = np.flatnonzero(np.isin(cols["traj_id"], ids))
+            entries = [{f: cols[f][n] for f in ENTRY_FIELDS} for n in rows]
+            index.add(entries, cols["centroids"][rows].reshape(len(rows), settings.per_trajectory, dim))
+        path = index_path(cfg.memory_dir, split)
+        if ids or removed or not path.exists():
+            index.save(path)
+        out.append({"split": split, "trajectories": len(index), "added": len(ids), "removed": removed, "mode": index.mode})
+        out[-1]["path"] = str(path)
+    return [dict(r, seconds=round(time.perf_counter() - t0, 1)) for r in out]

@@ -1,0 +1,259 @@
+"""The memory index: stage 1's candidate generation over a memory of any size.
+
+Stage 1 scores a query by late interaction over views (:mod:`.scene_encoder`): every view of o_1
+against every view of a trajectory, about 44 views of 64 floats (11 KB) per trajectory. That is
+too much to keep, or to scan, for 10^6 trajectories. The index keeps a few vectors per trajectory
+instead: the ``per_trajectory`` centroids of a k-means over its views (:func:`summarise`). A single
+pooled vector (the mean of the views) was measured first and loses the scene: on the default test
+memory its top-1 same-scene rate is 0.29 against late interaction's 0.82 (README, memory index).
+
+A query's score for a trajectory is late interaction over the centroids::
+
+    s~(q, r) = 1/|q| * sum_{a in q} max_j <e_a, c_rj>
+
+and :meth:`MemoryIndex.search` returns the ``k`` best trajectories by it. Below ``exact_below``
+trajectories the centroids are kept as float32 and scanned exactly. Above it they live in a FAISS
+index (``factory``, e.g. IVF with 4-bit scalar quantisation): each query view asks it for its
+``fanout`` nearest centroids, and a trajectory that a view did not reach is given that view's
+last returned similarity, an upper bound of what the view would have found (as ColBERTv2's
+candidate generation does). The retriever then re-scores the candidates with the full late
+interaction, so the index decides only which trajectories are looked at.
+
+Entries carry the trajectory id, its task, scene and split; ids are unique. :meth:`add` appends
+without a rebuild (an exact index that grows past ``exact_below`` is moved to FAISS then), and
+:meth:`remove` drops trajectories, e.g. a deleted home's. On disk (:meth:`save`) an index is a
+directory: ``index.json``, ``entries.parquet`` and, above the threshold, ``centroids.faiss``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from .. import schemas
+from ..errors import InputError
+
+META_FILE, ENTRIES_FILE, FAISS_FILE = "index.json", "entries.parquet", "centroids.faiss"
+ENTRY_FIELDS = ("traj_id", "task_id", "scene_id", "split")
+
+
+@dataclass(frozen=True)
+class IndexSettings:
+    """How an index is built and searched (``index`` in the job configs: :class:`~mart_dist.config.IndexConfig`)."""
+
+    per_trajectory: int = 4  # k-means centroids kept per trajectory
+    exact_below: int = 50_000  # trajectories: below this the centroids are scanned exactly
+    factory: str = "IVF{nlist},SQ6"  # FAISS index factory; {nlist} becomes about 4 sqrt(vectors)
+    nprobe: int = 32  # inverted lists a FAISS query visits
+    fanout: int = 512  # centroids each query view asks FAISS for
+
+
+def summarise(views: np.ndarray, m: int, iterations: int = 10) -> np.ndarray:
+    """(n, D) unit view vectors -> (m, D) unit centroids of a spherical k-means, seeded with the
+    views farthest from each other (deterministic). Fewer than ``m`` views: each view is kept,
+    the first repeated to fill (a repeat changes no max)."""
+    views = np.asarray(views, dtype=np.float32)
+    if len(views) <= m:
+        return np.concatenate([views, np.repeat(views[:1], m - len(views), axis=0)])
+    chosen = [0]
+    for _ in range(m - 1):  # farthest-point seeding
+        chosen.append(int(np.argmin((views @ views[chosen].T).max(1))))
+    c = views[chosen].copy()
+    for _ in range(iterations):
+        assign = (views @ c.T).argmax(1)
+        for j in range(m):
+            if (assign == j).any():
+                c[j] = views[assign == j].mean(0)
+        c /= np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12)
+    return c
+
+
+def late_interaction_scores(query: np.ndarray, centroids: np.ndarray) -> np.ndarray:
+    """(nq, D) query views, (n, m, D) centroids -> (n,) mean over query views of the best centroid."""
+    return np.einsum("ad,nmd->nam", query, centroids).max(-1).mean(-1)
+
+
+class MemoryIndex:
+    """Trajectories' centroids with their entries; exact below ``settings.exact_below``, FAISS above."""
+
+    def __init__(self, dim: int, settings: IndexSettings = IndexSettings(), encoder: str = ""):
+        self.dim, self.settings, self.encoder = dim, settings, encoder
+        self.entries: dict[str, list] = {f: [] for f in ENTRY_FIELDS}
+        self.keys = np.zeros(0, dtype=np.int64)  # one per entry; FAISS ids are key * m + j
+        self.next_key = 0
+        self.centroids = np.zeros((0, settings.per_trajectory, dim), dtype=np.float32)  # exact mode only
+        self.faiss = None
+        self._row: dict[str, int] = {}
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @property
+    def mode(self) -> str:
+        return "exact" if self.faiss is None else "faiss"
+
+    @property
+    def ids(self) -> list[str]:
+        return self.entries["traj_id"]
+
+    def add(self, entries: list[dict], centroids: np.ndarray) -> None:
+        """Append trajectories (``entries``: dicts of :data:`ENTRY_FIELDS`, ``centroids``: (n, m, D));
+        an id already in the index, or twice in ``entries``, is an :class:`InputError`."""
+        centroids = np.asarray(centroids, dtype=np.float32)
+        m = self.settings.per_trajectory
+        if centroids.shape != (len(entries), m, self.dim):
+            raise InputError(f"memory index: centroids of shape {centroids.shape}, expected ({len(entries)}, {m}, {self.dim})")
+        ids = [e["traj_id"] for e in entries]
+        dup = sorted({i for i in ids if i in self._row} | {i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise InputError(f"memory index: trajectory ids already indexed or repeated: {dup[:5]}")
+        keys = np.arange(self.next_key, self.next_key + len(entries), dtype=np.int64)
+        self.next_key += len(entries)
+        for e in entries:
+            for f in ENTRY_FIELDS:
+                self.entries[f].append(str(e[f]))
+        self._row.update((i, len(self.keys) + n) for n, i in enumerate(ids))
+        self.keys = np.concatenate([self.keys, keys])
+        if self.faiss is not None:
+            self.faiss.add_with_ids(centroids.reshape(-1, self.dim), _vector_ids(keys, m))
+            return
+        self.centroids = np.concatenate([self.centroids, centroids])
+        if len(self) >= self.settings.exact_below:
+            self._to_faiss()
+
+    def remove(self, traj_ids=(), scene_id: str | None = None) -> int:
+        """Drop trajectories by id, or every trajectory of a scene (a deleted home); returns how many."""
+        drop = set(traj_ids) | ({t for t, s in zip(self.ids, self.entries["scene_id"]) if s == scene_id} if scene_id else set())
+        rows = sorted(self._row[i] for i in drop if i in self._row)
+        if not rows:
+            return 0
+        keep = np.ones(len(self), dtype=bool)
+        keep[rows] = False
+        if self.faiss is not None:
+            self.faiss.remove_ids(_vector_ids(self.keys[~keep], self.settings.per_trajectory))
+        else:
+            self.centroids = self.centroids[keep]
+        self.keys = self.keys[keep]
+        self.entries = {f: [v for v, k in zip(vals, keep) if k] for f, vals in self.entries.items()}
+        self._row = {i: n for n, i in enumerate(self.ids)}
+        return len(rows)
+
+    def search(self, query: np.ndarray, k: int, exclude: set[str] = frozenset()) -> list[tuple[str, float]]:
+        """The ``k`` best trajectories for one query's (nq, D) views by s~, best first (ties by id),
+        never one in ``exclude``."""
+        query = np.asarray(query, dtype=np.float32)
+        if self.faiss is None:
+            scores = late_interaction_scores(query, self.centroids)
+            rows = np.arange(len(self))
+        else:
+            rows, scores = self._faiss_scores(query)
+        ids = self.ids
+        pairs = [(ids[r], float(s)) for r, s in zip(rows, scores) if ids[r] not in exclude]
+        pairs.sort(key=lambda p: (-p[1], p[0]))
+        return pairs[:k]
+
+    def _faiss_scores(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m = self.settings.per_trajectory
+        sims, vids = self.faiss.search(query, min(self.settings.fanout, self.faiss.ntotal))
+        found = vids >= 0
+        floor = np.where(found, sims, np.inf).min(1)  # per view: the last similarity it reached
+        keys = np.unique(vids[found] // m)
+        best = np.tile(floor[:, None], (1, len(keys)))  # a view that did not reach a trajectory: its floor
+        col = np.searchsorted(keys, vids // m)
+        for a in range(len(query)):
+            ok = found[a]
+            np.maximum.at(best[a], col[a][ok], sims[a][ok])
+        row_of_key = {int(k): n for n, k in enumerate(self.keys)}
+        return np.array([row_of_key[int(k)] for k in keys], dtype=np.int64), best.mean(0)
+
+    def _to_faiss(self) -> None:
+        import faiss
+
+        vectors = self.centroids.reshape(-1, self.dim)
+        nlist = max(1, int(4 * np.sqrt(len(vectors))))
+        index = faiss.index_factory(self.dim, self.settings.factory.format(nlist=nlist), faiss.METRIC_INNER_PRODUCT)
+        rng = np.random.default_rng(0)
+        train = vectors[rng.choice(len(vectors), min(len(vectors), 64 * nlist), replace=False)]
+        index.train(train)
+        _set_nprobe(index, self.settings.nprobe)
+        index.add_with_ids(vectors, _vector_ids(self.keys, self.settings.per_trajectory))
+        self.faiss, self.centroids = index, self.centroids[:0]
+
+    def save(self, path: Path) -> None:
+        """Write the index to directory ``path``, replacing what was there only once all of it is written."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        rows = dict(self.entries, key=self.keys.tolist())
+        if self.faiss is None:
+            rows["centroids"] = self.centroids.reshape(len(self), -1).tolist()
+        else:
+            import faiss
+
+            faiss.write_index(self.faiss, str(tmp / FAISS_FILE))
+            rows["centroids"] = [None] * len(self)
+        table = pa.Table.from_pydict(rows, schema=schemas.spec("memory_index").with_metadata())
+        schemas.write_table("memory_index", table, tmp / ENTRIES_FILE)
+        meta = {"dim": self.dim, "settings": self.settings.__dict__, "encoder": self.encoder, "mode": self.mode}
+        (tmp / META_FILE).write_text(json.dumps({**meta, "trajectories": len(self), "next_key": self.next_key}, indent=2))
+        old = path.with_name(f".{path.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        if path.exists():
+            path.rename(old)
+        tmp.rename(path)
+        shutil.rmtree(old, ignore_errors=True)
+
+    @classmethod
+    def load(cls, path: Path) -> MemoryIndex:
+        path = Path(path)
+        if not (path / META_FILE).exists():
+            raise InputError(f"{path / META_FILE}: no memory index here (run `mart index-memory`)")
+        meta = json.loads((path / META_FILE).read_text())
+        index = cls(meta["dim"], IndexSettings(**meta["settings"]), meta["encoder"])
+        table = schemas.read_table("memory_index", path / ENTRIES_FILE)
+        if table.num_rows != meta["trajectories"]:
+            raise InputError(f"{path / ENTRIES_FILE}: {table.num_rows} entries, index.json says {meta['trajectories']}")
+        cols = table.to_pydict()
+        index.entries = {f: cols[f] for f in ENTRY_FIELDS}
+        index.keys, index.next_key = np.array(cols["key"], dtype=np.int64), meta["next_key"]
+        index._row = {i: n for n, i in enumerate(index.ids)}
+        if meta["mode"] == "faiss":
+            import faiss
+
+            index.faiss = faiss.read_index(str(path / FAISS_FILE))
+            _set_nprobe(index.faiss, index.settings.nprobe)
+        else:
+            m = index.settings.per_trajectory
+            index.centroids = np.array(cols["centroids"], dtype=np.float32).reshape(len(index.keys), m, index.dim)
+        return index
+
+
+def load_for(path: Path, memory_ids) -> MemoryIndex:
+    """The index at ``path``, checked to hold exactly the trajectories of the memory it serves."""
+    index = MemoryIndex.load(path)
+    missing, extra = set(memory_ids) - set(index.ids), set(index.ids) - set(memory_ids)
+    if missing or extra:
+        raise InputError(
+            f"{path}: the memory index is stale ({len(missing)} trajectories of the memory not in it, "
+            f"{len(extra)} in it not in the memory, e.g. {sorted(missing or extra)[:3]}): rerun `mart index-memory`"
+        )
+    return index
+
+
+def _vector_ids(keys: np.ndarray, m: int) -> np.ndarray:
+    return (np.asarray(keys, dtype=np.int64)[:, None] * m + np.arange(m)).ravel()
+
+
+def _set_nprobe(index, nprobe: int) -> None:
+    import faiss
+
+    try:
+        faiss.extract_index_ivf(index).nprobe = nprobe
+    except RuntimeError:  # not an IVF index (e.g. HNSW): nothing to probe
+        pass

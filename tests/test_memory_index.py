@@ -1,0 +1,243 @@
+"""Stage 1's memory index: online growth and deletion against a rebuild, FAISS against exact
+search, persistence, and the Ray Data job on the default benchmark's test memory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mart_dist.errors import InputError
+from mart_dist.retrieval.index import IndexSettings, MemoryIndex, late_interaction_scores, summarise
+
+DIM, M = 16, 4
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _memory(n: int, scenes: int, seed: int = 0):
+    """``n`` trajectories of ``scenes`` homes: each home a direction, each trajectory's centroids near it."""
+    rng = np.random.default_rng(seed)
+    homes = _unit(rng.normal(size=(scenes, DIM)))
+    scene = rng.integers(0, scenes, n)
+    cents = _unit(homes[scene][:, None, :] + 0.6 * rng.normal(size=(n, M, DIM)))
+    entries = [{"traj_id": f"t{k:05d}", "task_id": f"task{k}", "scene_id": f"s{scene[k]}", "split": "test"} for k in range(n)]
+    return entries, cents
+
+
+def _queries(k: int, seed: int = 1):
+    return _unit(np.random.default_rng(seed).normal(size=(k, 4, DIM)))
+
+
+def _results(index: MemoryIndex, queries, k: int = 10):
+    return [index.search(q, k) for q in queries]
+
+
+def _build(entries, cents, **kw) -> MemoryIndex:
+    index = MemoryIndex(DIM, IndexSettings(per_trajectory=M, **kw))
+    index.add(entries, cents)
+    return index
+
+
+def test_summarise_keeps_m_unit_centroids_deterministically():
+    views = _unit(np.random.default_rng(0).normal(size=(40, DIM)))
+    c = summarise(views, M)
+    assert c.shape == (M, DIM) and np.allclose(np.linalg.norm(c, axis=1), 1, atol=1e-5)
+    assert np.array_equal(c, summarise(views, M))
+    few = summarise(views[:2], M)  # fewer views than centroids: the views themselves, the max unchanged
+    assert np.allclose(late_interaction_scores(views[:3], few[None]), late_interaction_scores(views[:3], views[None, :2]))
+
+
+OPS = st.one_of(st.tuples(st.just("add"), st.integers(1, 30)), st.tuples(st.just("drop"), st.integers(0, 7)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(OPS, max_size=8))
+def test_exact_index_after_appends_and_deletes_equals_a_rebuild(ops):
+    """Any sequence of appends (new trajectories) and deletions (a home, by scene) searches exactly
+    like an index built once on what is left, with each id once."""
+    entries, cents = _memory(200, 8)
+    index, alive, nxt = MemoryIndex(DIM, IndexSettings(per_trajectory=M)), [], 0
+    for op, arg in ops:
+        if op == "add":
+            rows = list(range(nxt, min(nxt + arg, len(entries))))
+            nxt += len(rows)
+            index.add([entries[r] for r in rows], cents[rows])
+            alive += rows
+        else:
+            removed = index.remove(scene_id=f"s{arg}")
+            assert removed == sum(entries[r]["scene_id"] == f"s{arg}" for r in alive)
+            alive = [r for r in alive if entries[r]["scene_id"] != f"s{arg}"]
+    assert sorted(index.ids) == sorted(entries[r]["traj_id"] for r in alive) and len(set(index.ids)) == len(index)
+    if alive:
+        rebuilt = _build([entries[r] for r in alive], cents[alive])
+        assert _results(index, _queries(5)) == _results(rebuilt, _queries(5))
+
+
+def test_an_id_is_indexed_once():
+    entries, cents = _memory(20, 3)
+    index = _build(entries, cents)
+    with pytest.raises(InputError, match="already indexed or repeated"):
+        index.add(entries[:1], cents[:1])
+    with pytest.raises(InputError, match="already indexed or repeated"):
+        MemoryIndex(DIM, IndexSettings(per_trajectory=M)).add([entries[0], entries[0]], cents[:2])
+    with pytest.raises(InputError, match="shape"):
+        index.add([{**entries[0], "traj_id": "new"}], cents[:1, :2])
+
+
+def test_faiss_without_approximation_ranks_exactly_like_the_exact_scan():
+    """IVF over raw vectors, every list probed, every centroid returned: the candidate score is
+    then exact, so the rankings equal the exact scan's (ids, order and scores)."""
+    entries, cents = _memory(300, 12)
+    exact = _build(entries, cents)
+    flat = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=300 * M)
+    assert exact.mode == "exact" and flat.mode == "faiss"
+    for a, b in zip(_results(exact, _queries(20), 300), _results(flat, _queries(20), 300)):
+        assert [i for i, _ in a] == [i for i, _ in b]
+        assert np.allclose([s for _, s in a], [s for _, s in b], atol=1e-5)
+
+
+def test_faiss_append_and_delete_keep_ids_and_find_what_was_added():
+    entries, cents = _memory(600, 20)
+    index = _build(entries[:400], cents[:400], exact_below=0)
+    index.add(entries[400:], cents[400:])  # appended without retraining
+    assert index.mode == "faiss" and len(index) == 600 and index.faiss.ntotal == 600 * M
+    for k in (0, 450, 599):  # a trajectory's own centroids as the query: it comes first
+        assert index.search(cents[k], 1)[0][0] == entries[k]["traj_id"]
+    gone = index.remove(scene_id="s3")
+    assert gone == sum(e["scene_id"] == "s3" for e in entries) and index.faiss.ntotal == len(index) * M
+    left = {e["traj_id"] for e in entries if e["scene_id"] != "s3"}
+    for q in _queries(10):
+        found = [i for i, _ in index.search(q, 50)]
+        assert len(found) == len(set(found)) and set(found) <= left
+
+
+def test_an_exact_index_that_outgrows_the_threshold_moves_to_faiss():
+    entries, cents = _memory(300, 10)
+    index = _build(entries[:100], cents[:100], exact_below=250)
+    assert index.mode == "exact"
+    index.add(entries[100:], cents[100:])
+    assert index.mode == "faiss" and index.faiss.ntotal == 300 * M
+    assert index.search(cents[42], 1)[0][0] == entries[42]["traj_id"]
+
+
+@pytest.mark.parametrize("exact_below", [50_000, 0], ids=["exact", "faiss"])
+def test_a_saved_index_loads_to_the_same_results(tmp_path, exact_below):
+    entries, cents = _memory(300, 10)
+    index = _build(entries, cents, exact_below=exact_below)
+    index.remove(["t00007"])
+    index.save(tmp_path / "ix")
+    loaded = MemoryIndex.load(tmp_path / "ix")
+    assert loaded.mode == index.mode and loaded.ids == index.ids and loaded.next_key == index.next_key
+    assert _results(loaded, _queries(5)) == _results(index, _queries(5))
+    loaded.add([{**entries[7], "traj_id": "again"}], cents[7:8])  # keys continue: no FAISS id reused
+    assert loaded.search(cents[7], 1)[0][0] == "again"
+
+
+def test_excluded_ids_never_come_back():
+    entries, cents = _memory(100, 5)
+    index = _build(entries, cents)
+    hits = index.search(cents[3], 10, exclude={"t00003"})
+    assert "t00003" not in {i for i, _ in hits} and len(hits) == 10
+
+
+@pytest.fixture(scope="module")
+def default_test_memory(tmp_path_factory, ray_local):
+    """The default benchmark's test memory (40 homes x 4 tasks, images kept) and an untrained encoder."""
+    import torch
+    from conftest import untrained_scene_encoder
+
+    from mart_dist.config import BenchmarkConfig, BuildMemoryConfig, RayConfig
+    from mart_dist.jobs.build_memory import build_memory
+
+    out = tmp_path_factory.mktemp("default_memory")
+    bench = BenchmarkConfig(train_scenes=1, test_scenes=40)  # the test split does not depend on the train split's size
+    build_memory(BuildMemoryConfig(output_dir=out, benchmark=bench, ray=RayConfig(num_actors=2), store_images=True))
+    torch.manual_seed(0)
+    return out, untrained_scene_encoder(out / "encoder")
+
+
+def _index_cfg(memory, encoder, **index):
+    from mart_dist.config import IndexConfig, IndexMemoryConfig
+
+    return IndexMemoryConfig(memory_dir=memory, scene_encoder=encoder, splits=["test"], index=IndexConfig(**index), workers=2)
+
+
+def _stage1_rankings(retriever, memory):
+    from test_scene_encoder import _task_of
+
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.actors import protocol_candidates
+    from mart_dist.retrieval.retrievers import Query
+
+    out = {}
+    for traj in memory:
+        task = _task_of(traj)
+        query = Query(task, "", decode_png(traj.steps[0].image))
+        for protocol in ("with_own", "novel_task"):
+            out[(traj.task_id, protocol)] = retriever.rank(query, protocol_candidates(protocol, task, memory))
+    return out
+
+
+def test_index_memory_job_grows_and_shrinks_with_the_memory(default_test_memory):
+    """Built with Ray Data on 2 actors; a home deleted from the memory leaves the index on the next
+    run, and when it comes back only its trajectories are embedded; the result searches like the
+    first build, each id once."""
+    from mart_dist import schemas
+    from mart_dist.jobs.index_memory import index_memory, index_path
+
+    memory_dir, encoder = default_test_memory
+    first = index_memory(_index_cfg(memory_dir, encoder))[0]
+    assert (first["trajectories"], first["added"], first["mode"]) == (160, 160, "exact")
+    built = MemoryIndex.load(index_path(memory_dir, "test"))
+    path = memory_dir / "memory" / "test.parquet"
+    table = schemas.read_table("memory", path)
+    gone = table.column("scene_id")[0].as_py()
+    keep = [s != gone for s in table.column("scene_id").to_pylist()]
+    schemas.write_table("memory", table.filter(keep), path)
+    shrunk = index_memory(_index_cfg(memory_dir, encoder))[0]
+    assert (shrunk["trajectories"], shrunk["added"], shrunk["removed"]) == (160 - 4, 0, 4)
+    assert gone not in MemoryIndex.load(index_path(memory_dir, "test")).entries["scene_id"]
+    schemas.write_table("memory", table, path)
+    grown = index_memory(_index_cfg(memory_dir, encoder))[0]
+    assert (grown["trajectories"], grown["added"], grown["removed"]) == (160, 4, 0)
+    again = MemoryIndex.load(index_path(memory_dir, "test"))
+    assert sorted(again.ids) == sorted(built.ids) and len(set(again.ids)) == 160
+    queries = [built.centroids[k] for k in range(0, 160, 7)]
+    assert [built.search(q, 20) for q in queries] == [again.search(q, 20) for q in queries]
+    assert index_memory(_index_cfg(memory_dir, encoder))[0]["added"] == 0  # nothing new: nothing embedded
+
+
+def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_test_memory):
+    """On the default benchmark's 160 test trajectories: (1) FAISS over raw centroids, nothing
+    approximated, gives the exact scan's rankings; (2) stage 1 through a FAISS index with the
+    default settings ranks both protocols exactly as stage 1 without an index."""
+    from mart_dist import schemas
+    from mart_dist.images import decode_png
+    from mart_dist.records import Trajectory
+    from mart_dist.retrieval.index import ENTRY_FIELDS
+    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+
+    memory_dir, encoder = default_test_memory
+    memory = schemas.read_records("memory", memory_dir / "memory" / "test.parquet", Trajectory)
+    embedder = load_stage1(encoder)
+    cents = np.stack([summarise(s.numpy(), 4) for s in embedder.memory(memory)])
+    entries = [{f: getattr(t, f) for f in ENTRY_FIELDS} for t in memory]
+    exact = MemoryIndex(cents.shape[-1])
+    exact.add(entries, cents)
+    flat = MemoryIndex(cents.shape[-1], IndexSettings(exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=10_000))
+    flat.add(entries, cents)
+    queries = [embedder.query(decode_png(t.steps[0].image)).numpy() for t in memory]
+    for q in queries:  # float32 sums in another order: the same ranking up to ties within 1e-5
+        a, b = dict(exact.search(q, 160)), flat.search(q, 160)
+        assert {i for i, _ in b} == set(a) and all(abs(a[i] - s) < 1e-5 for i, s in b)
+        in_b_order = [a[i] for i, _ in b]
+        assert all(y <= x + 1e-5 for x, y in zip(in_b_order, in_b_order[1:]))
+    faiss_default = MemoryIndex(cents.shape[-1], IndexSettings(exact_below=0))
+    faiss_default.add(entries, cents)
+    assert faiss_default.mode == "faiss"
+    plain = _stage1_rankings(SceneEncoderRetriever(embedder), memory)
+    assert _stage1_rankings(SceneEncoderRetriever(embedder, faiss_default, 256), memory) == plain
