@@ -42,6 +42,9 @@ class RayConfig(_Strict):
 
 class PlannerConfig(_Strict):
     max_steps: int = Field(256, ge=1, le=10_000)  # a planner rollout longer than this drops the task
+    # a planner rollout running longer than this drops the task (BabyAIBot's drop-position search
+    # was seen to loop for minutes on one task of 20,000, its memory growing)
+    timeout_s: float = Field(60.0, gt=0)
 
 
 class ExplorerConfig(_Strict):
@@ -398,7 +401,9 @@ class SceneEncoderConfig(_Strict):
     mlflow: MlflowConfig = MlflowConfig()
 
     def identity(self) -> dict:
-        return self.model_dump(mode="json", exclude={"cache_dir", "export_dir", "eval_memory_dir", "ray", "mlflow"})
+        # the planner's time limit is not part of it: it drops no task that finishes
+        exclude = {"cache_dir": True, "export_dir": True, "eval_memory_dir": True, "ray": True, "mlflow": True}
+        return self.model_dump(mode="json", exclude={**exclude, "planner": {"timeout_s"}})
 
 
 class IndexConfig(_Strict):

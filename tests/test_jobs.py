@@ -48,3 +48,21 @@ def test_reference_effect_on_missing_memory_fails_cleanly(tmp_path, capsys):
     eff.write_text(f"memory_dir: {tmp_path / 'm'}\n")
     assert main(["reference-effect", "--config", str(eff)]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_a_looping_planner_drops_its_task_and_the_runner_goes_on(smoke_benchmark):
+    """A planner that never returns (BabyAIBot's drop-position search once looped for minutes) is
+    stopped at planner.timeout_s: that task is dropped, the next one is solved on a fresh simulator."""
+    import time
+
+    from mart_dist.config import BenchmarkConfig
+    from mart_dist.jobs.build_memory import ExpertRunner, env_kwargs
+
+    runner = ExpertRunner("babyai", env_kwargs(BenchmarkConfig()), 256, False, timeout_s=0.3)
+    solve, stuck = runner.rollout, lambda *a: time.sleep(30)
+    runner.rollout = stuck
+    t0 = time.monotonic()
+    task_id, traj, err = runner.collect(smoke_benchmark["train"][0])
+    assert traj is None and "planner.timeout_s" in err and time.monotonic() - t0 < 5
+    runner.rollout = solve
+    assert runner.collect(smoke_benchmark["train"][1])[1] is not None

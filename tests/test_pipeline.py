@@ -215,7 +215,7 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
         )
 
     quiet = lambda _msg: None  # noqa: E731
-    every = ["memory", "collect", "train", "evaluate"]  # no pretrain section: that stage is off
+    every = ["memory", "index", "collect", "train", "evaluate"]  # no pretrain section: that stage is off
     pipeline.run_pipeline(cfg(0), log=quiet)
     assert calls == ["memory", "encoder", *every[1:]]
     (tmp_path / "run" / "collect" / "old_pairs.parquet").write_text("stale")
@@ -248,7 +248,7 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
 
     out = tmp_path / "run"
     stages = pipeline.stage_configs(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 2, "round_epochs": 3}))
-    assert list(stages) == ["memory", "encoder", "collect", "train", "round1", "round2", "evaluate"]
+    assert list(stages) == ["memory", "encoder", "index", "collect", "train", "round1", "round2", "evaluate"]
     r1, r2 = stages["round1"], stages["round2"]
     assert r1.scorer_dir == out / "retriever" / "scorer" and r2.scorer_dir == out / "retriever_round1" / "scorer"
     assert r2.train.model.warm_start == r2.scorer_dir and r2.train.optim.epochs == 3

@@ -27,6 +27,7 @@ from ..errors import PlannerGaveUp, SimulatorError, SimulatorUnavailable
 from ..images import encode_png
 from ..ray_runtime import actor_count, actor_options, init_ray
 from ..records import Step, Task, Trajectory
+from ..rollout.guarded_env import SimulatorTimeout, time_limited
 from ..seeds import stable_seed
 
 SPLITS = ("train", "test")
@@ -39,15 +40,21 @@ def env_kwargs(bench: BenchmarkConfig) -> dict:
 class ExpertRunner:
     """Holds one simulator and rolls the expert planner out on the tasks it is given."""
 
-    def __init__(self, env_name: str, kwargs: dict, max_steps: int, store_images: bool):
+    def __init__(self, env_name: str, kwargs: dict, max_steps: int, store_images: bool, timeout_s: float = 60.0):
+        self.env_name, self.env_kwargs = env_name, kwargs
         self.env = make_env(env_name, **kwargs)
         self.rollout, self.source = expert_planner(env_name)
-        self.max_steps, self.store_images = max_steps, store_images
+        self.max_steps, self.store_images, self.timeout_s = max_steps, store_images, timeout_s
         self.abstractor = MilestoneAbstractor()
 
     def collect(self, task: Task) -> tuple[str, Trajectory | None, str | None]:
+        seed = stable_seed(task.task_id, "expert")
         try:
-            observations, actions, success = self.rollout(self.env, task, stable_seed(task.task_id, "expert"), self.max_steps)
+            observations, actions, success = time_limited(self.timeout_s, self.rollout, self.env, task, seed, self.max_steps)
+        except SimulatorTimeout as e:  # the planner looping: its simulator state is unknown, so a fresh one
+            self.env.close()
+            self.env = make_env(self.env_name, **self.env_kwargs)
+            return task.task_id, None, f"planner ran past planner.timeout_s: {e}"
         except (PlannerGaveUp, SimulatorError) as e:  # reported per task, counted as dropped; anything else is a bug
             return task.task_id, None, f"{type(e).__name__}: {e}"
         if not success:
@@ -137,7 +144,9 @@ def _collect(
         return [], {}
     n = actor_count(cfg.ray, len(tasks))
     workers = [
-        PlannerWorker.options(**actor_options(cfg.ray)).remote(env_name, kwargs, cfg.planner.max_steps, cfg.store_images)
+        PlannerWorker.options(**actor_options(cfg.ray)).remote(
+            env_name, kwargs, cfg.planner.max_steps, cfg.store_images, cfg.planner.timeout_s
+        )
         for _ in range(n)
     ]
     pool = ActorPool(workers)

@@ -202,6 +202,7 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
         "memory_index": str(Path(cfg.memory_index).resolve()) if cfg.memory_index else None,
         "memory_index_mtime": _mtime(cfg.memory_index) if cfg.memory_index else None,
         "stage1_candidates": cfg.stage1_candidates,
+        "keep_ranks": cfg.keep_ranks,
         "abstain_calibration": str(cfg.abstain_calibration_dir) if cfg.abstain_calibration_dir else None,
     }
     if path.exists() and ident_path.exists() and json.loads(ident_path.read_text()) == ident:

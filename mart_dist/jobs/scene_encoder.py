@@ -55,7 +55,7 @@ def expert_chunk(cfg: SceneEncoderConfig, index: int | str) -> tuple[list[Trajec
 
     bench = chunk_config(cfg, index)
     tasks: list[Task] = generate_benchmark(bench)["train"]
-    runner = ExpertRunner("babyai", env_kwargs(bench), cfg.planner.max_steps, True)
+    runner = ExpertRunner("babyai", env_kwargs(bench), cfg.planner.max_steps, True, cfg.planner.timeout_s)
     trajs = [traj for traj in (runner.collect(t)[1] for t in tasks) if traj is not None]
     return trajs, {t.task_id: t.targets for t in tasks}
 

@@ -54,7 +54,7 @@ class RankingWorker:
         # Ray forwards an actor's stderr to the driver seconds late, past the job's quiet logs:
         # the loading bars of its models would land under the results table
         hf_logging.disable_progress_bar()
-        self.protocols, self.memory = cfg.protocols, memory
+        self.protocols, self.memory, self.keep = cfg.protocols, memory, cfg.keep_ranks
         self.retrievers = build_retrievers(cfg, methods, probe_sr, probe_steps)
 
     def ready(self) -> bool:
@@ -67,7 +67,7 @@ class RankingWorker:
             for protocol in self.protocols:
                 candidates = protocol_candidates(protocol, item.task, self.memory)
                 for name, retriever in self.retrievers.items():
-                    out[(protocol, name, repeat)] = retriever.rank(query, candidates) if query else []
+                    out[(protocol, name, repeat)] = retriever.rank(query, candidates)[: self.keep] if query else []
         return out
 
 

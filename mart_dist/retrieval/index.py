@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,7 +85,7 @@ class MemoryIndex:
     def __init__(self, dim: int, settings: IndexSettings = IndexSettings(), encoder: str = ""):
         self.dim, self.settings, self.encoder = dim, settings, encoder
         self.entries: dict[str, list] = {f: [] for f in ENTRY_FIELDS}
-        self.keys = np.zeros(0, dtype=np.int64)  # one per entry; FAISS ids are key * m + j
+        self.keys = np.zeros(0, dtype=np.int64)  # one per entry, increasing; FAISS ids are key * m + j
         self.next_key = 0
         self.centroids = np.zeros((0, settings.per_trajectory, dim), dtype=np.float32)  # exact mode only
         self.faiss = None
@@ -109,7 +110,7 @@ class MemoryIndex:
         if centroids.shape != (len(entries), m, self.dim):
             raise InputError(f"memory index: centroids of shape {centroids.shape}, expected ({len(entries)}, {m}, {self.dim})")
         ids = [e["traj_id"] for e in entries]
-        dup = sorted({i for i in ids if i in self._row} | {i for i in ids if ids.count(i) > 1})
+        dup = sorted({i for i in ids if i in self._row} | {i for i, n in Counter(ids).items() if n > 1})
         if dup:
             raise InputError(f"memory index: trajectory ids already indexed or repeated: {dup[:5]}")
         keys = np.arange(self.next_key, self.next_key + len(entries), dtype=np.int64)
@@ -146,30 +147,43 @@ class MemoryIndex:
     def search(self, query: np.ndarray, k: int, exclude: set[str] = frozenset()) -> list[tuple[str, float]]:
         """The ``k`` best trajectories for one query's (nq, D) views by s~, best first (ties by id),
         never one in ``exclude``."""
-        query = np.asarray(query, dtype=np.float32)
-        if self.faiss is None:
-            scores = late_interaction_scores(query, self.centroids)
-            rows = np.arange(len(self))
-        else:
-            rows, scores = self._faiss_scores(query)
-        ids = self.ids
-        pairs = [(ids[r], float(s)) for r, s in zip(rows, scores) if ids[r] not in exclude]
-        pairs.sort(key=lambda p: (-p[1], p[0]))
-        return pairs[:k]
+        return self.search_batch([query], k, exclude)[0]
 
-    def _faiss_scores(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def search_batch(self, queries: list[np.ndarray], k: int, exclude: set[str] = frozenset()) -> list[list[tuple[str, float]]]:
+        """:meth:`search` for many queries; under FAISS their views go in one call."""
+        queries = [np.asarray(q, dtype=np.float32) for q in queries]
+        if self.faiss is None:
+            scored = [(np.arange(len(self)), late_interaction_scores(q, self.centroids)) for q in queries]
+        else:
+            sims, vids = self.faiss.search(np.concatenate(queries), min(self.settings.fanout, self.faiss.ntotal))
+            cuts = np.cumsum([len(q) for q in queries])[:-1]
+            scored = [self._aggregate(s, v) for s, v in zip(np.split(sims, cuts), np.split(vids, cuts))]
+        ids = self.ids
+        out = []
+        for rows, scores in scored:
+            top = np.argsort(-scores, kind="stable")
+            pairs = []
+            for r in top:  # best first; a few more than k, for the ties and the excluded
+                if ids[rows[r]] not in exclude:
+                    pairs.append((ids[rows[r]], float(scores[r])))
+                if len(pairs) >= k and scores[r] < pairs[k - 1][1]:
+                    break
+            pairs.sort(key=lambda p: (-p[1], p[0]))
+            out.append(pairs[:k])
+        return out
+
+    def _aggregate(self, sims: np.ndarray, vids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One query's FAISS hits (per view: similarities and vector ids) -> (rows, s~ per row)."""
         m = self.settings.per_trajectory
-        sims, vids = self.faiss.search(query, min(self.settings.fanout, self.faiss.ntotal))
         found = vids >= 0
         floor = np.where(found, sims, np.inf).min(1)  # per view: the last similarity it reached
         keys = np.unique(vids[found] // m)
         best = np.tile(floor[:, None], (1, len(keys)))  # a view that did not reach a trajectory: its floor
         col = np.searchsorted(keys, vids // m)
-        for a in range(len(query)):
+        for a in range(len(sims)):
             ok = found[a]
             np.maximum.at(best[a], col[a][ok], sims[a][ok])
-        row_of_key = {int(k): n for n, k in enumerate(self.keys)}
-        return np.array([row_of_key[int(k)] for k in keys], dtype=np.int64), best.mean(0)
+        return np.searchsorted(self.keys, keys), best.mean(0)  # keys only grow: the rows are in key order
 
     def _to_faiss(self) -> None:
         import faiss

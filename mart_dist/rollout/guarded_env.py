@@ -79,6 +79,12 @@ def _use_alarm() -> bool:
     return hasattr(signal, "SIGALRM") and threading.current_thread() is threading.main_thread()
 
 
+def time_limited(timeout: float, fn: Callable, *args: Any) -> Any:
+    """``fn(*args)``, or :class:`SimulatorTimeout` after ``timeout`` seconds (the interval timer
+    on the main thread; elsewhere a daemon thread, abandoned when late)."""
+    return (_AlarmCaller() if _use_alarm() else _ThreadCaller()).call(timeout, fn, *args)
+
+
 class GuardedEnv:
     def __init__(
         self,

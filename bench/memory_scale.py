@@ -1,0 +1,419 @@
+"""How stage 1's memory index holds as the memory grows (issue 22). Run by hand, in this order:
+
+    python bench/memory_scale.py quality --run runs/final21 --distractors runs/distractors
+    python bench/memory_scale.py embed   --distractors runs/distractors --n 4000
+    python bench/memory_scale.py cost    --run runs/final21 --distractors runs/distractors
+    python bench/memory_scale.py report  # the tables, and runs/memory_scale/memory_scale.png
+
+``--run`` is a finished default pipeline (its memory, scene encoder and scorer). ``--distractors``
+is a build-memory output whose train split holds homes that are not test homes: the default
+benchmark with ``train_scenes: 5050`` (its train scenes 50..5049 are the extra homes, its test
+split is the default one). Every part writes ``runs/memory_scale/<part>.json``.
+
+* quality: the test memory plus 0, 2,000 and 20,000 of those homes' expert trajectories; for
+  each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART; the default
+  run's probe and rollouts copied in, so only episodes whose reference changed are run). Also
+  stage 1 through a FAISS index of the same memory against its exact scan (in this process).
+* embed: the index-memory job's Ray Data embedding of ``--n`` trajectories with 1 and 2 actors.
+* cost: 10^3..10^6 trajectories drawn from the real embeddings' distribution (below): build
+  time, one query and batches of 64 (p50/p99), recall@10 of FAISS against the exact scan of the
+  same centroids, bytes per trajectory on disk and in memory. LanceDB is measured beside FAISS
+  when it is installed (``pip install lancedb``), as the choice of library was.
+
+Synthetic trajectories: a home's mean centroid is drawn from a Gaussian fitted to the real homes'
+mean centroids (covariance shrunk 10% towards its diagonal); a trajectory is that mean plus the
+residuals (centroids minus their home's mean) of a real trajectory drawn at random, renormalised.
+A query is a home's mean plus a real o_1's residuals. Real: the default run's 360 trajectories
+and 2,000 distractor trajectories, embedded by its scene encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path("runs/memory_scale")
+METHODS = ["PA", "RAP", "Scene encoder", "MART"]
+
+
+def _memory(path: Path):
+    from mart_dist import schemas
+    from mart_dist.records import Trajectory
+
+    return schemas.read_records("memory", path, Trajectory)
+
+
+def _write_memory(trajs, path: Path) -> None:
+    from mart_dist import schemas
+
+    schemas.write_records("memory", trajs, path)
+
+
+def _distractors(distractors: Path, n: int):
+    """The first ``n`` trajectories of the extra homes (train scenes 50 and up), in scene order."""
+    import pyarrow.parquet as pq
+
+    from mart_dist.records import Trajectory, from_row
+
+    table = pq.read_table(distractors / "memory" / "train.parquet")
+    scene = np.array(table.column("scene_id").to_pylist())
+    rows = np.flatnonzero(np.array([int(s.split("scene")[1]) >= 50 for s in scene]))
+    rows = rows[np.lexsort((np.array(table.column("traj_id").to_pylist())[rows], scene[rows]))][:n]
+    if len(rows) < n:
+        raise SystemExit(f"{distractors}: only {len(rows)} distractor trajectories, {n} asked for")
+    return [from_row(Trajectory, r) for r in table.take(rows).to_pylist()]
+
+
+def _mart(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "mart_dist", *args], check=True)
+
+
+# ---------------------------------------------------------------- quality
+def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
+    out: dict = {}
+    test = _memory(run / "memory" / "test.parquet")
+    for d in sizes:
+        root = OUT / f"d{d}"
+        (root / "memory").mkdir(parents=True, exist_ok=True)
+        if not (root / "memory" / "test.parquet").exists():
+            _write_memory(test + (_distractors(distractors, d) if d else []), root / "memory" / "test.parquet")
+        shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
+        t0 = time.perf_counter()
+        _mart("index-memory", "--config", "configs/index_memory.yaml", f"memory_dir={root}", f"scene_encoder={run / 'scene_encoder'}", "splits=[test]")
+        index_s = time.perf_counter() - t0
+        evaluation = root / "evaluation"
+        for part in ("probe", "rollouts"):  # episodes are keyed by (task, reference, repeat, seed): reused as they are
+            if not (evaluation / part).exists():
+                shutil.copytree(run / "evaluation" / part, evaluation / part)
+        t0 = time.perf_counter()
+        _mart("evaluate", "--config", str(_evaluate_config(run, root)))
+        row = {"trajectories": len(test) + d, "index_s": index_s, "evaluate_s": time.perf_counter() - t0}
+        results = json.loads((evaluation / "results.json").read_text())
+        for p in ("with_own", "novel_task"):
+            row[p] = {m: {"sr": results[p][m]["sr"], **results["retrieval"][p].get(m, {})} for m in METHODS if m in results[p]}
+        row["faiss_stage1"] = _faiss_against_exact(run, root) if d else None
+        out[str(d)] = row
+        print(json.dumps({d: row}, indent=1))
+        _save("quality", out)
+    return out
+
+
+def _evaluate_config(run: Path, root: Path) -> Path:
+    import yaml
+
+    default = json.loads((run / "stages" / "evaluate.json").read_text())["config"]
+    cfg = {
+        **{k: default[k] for k in ("repeats", "top_k", "rerank_k", "probe", "ray", "retrieval", "seed", "episode")},
+        "memory_dir": str(root),
+        "scorer_dir": default["scorer_dir"],
+        "scene_encoder": default["scene_encoder"],
+        "memory_index": str(root / "index" / "test"),
+        "output_dir": str(root / "evaluation"),
+        "methods": METHODS,
+        "mlflow": {"enabled": False},
+    }
+    path = root / "evaluate.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def _faiss_against_exact(run: Path, root: Path) -> dict:
+    """Stage 1 (own o_1 as the query, novel_task) through the index as built (exact scan below
+    its threshold) and through a FAISS index of the same centroids: top-1 same scene and top-8 overlap."""
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.index import IndexSettings, MemoryIndex
+    from mart_dist.retrieval.retrievers import Query
+    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+
+    sys.path.insert(0, "tests")
+    from test_scene_encoder import _task_of
+
+    built = MemoryIndex.load(root / "index" / "test")
+    faiss_index = MemoryIndex(built.dim, IndexSettings(**{**built.settings.__dict__, "exact_below": 0}), built.encoder)
+    faiss_index.add([{f: built.entries[f][n] for f in built.entries} for n in range(len(built))], built.centroids)
+    memory = _memory(root / "memory" / "test.parquet")
+    embedder = load_stage1(run / "scene_encoder")
+    scene = {t.traj_id: t.scene_id for t in memory}
+    got: dict = {"exact": [], "faiss": []}
+    for traj in memory[:160]:
+        query = Query(_task_of(traj), "", decode_png(traj.steps[0].image))
+        cands = [t for t in memory if t.traj_id != traj.traj_id]
+        for name, index in (("exact", built), ("faiss", faiss_index)):
+            got[name].append(SceneEncoderRetriever(embedder, index, 256).rank(query, cands)[:8])
+    top1 = {k: float(np.mean([scene[r[0][0]] == t.scene_id for r, t in zip(v, memory)])) for k, v in got.items()}
+    overlap = float(np.mean([len({i for i, _ in a} & {i for i, _ in b}) / 8 for a, b in zip(got["exact"], got["faiss"])]))
+    return {"top1_same_scene": top1, "top8_overlap": overlap, "faiss_bytes": len(_serialize(faiss_index)) / len(built)}
+
+
+def _serialize(index) -> bytes:
+    import faiss
+
+    return faiss.serialize_index(index.faiss).tobytes()
+
+
+# ---------------------------------------------------------------- embed
+def embed(distractors: Path, run: Path, n: int) -> dict:
+    from mart_dist.config import IndexMemoryConfig, RayConfig
+    from mart_dist.jobs.index_memory import embed as ray_data_embed
+    from mart_dist.ray_runtime import init_ray
+
+    root = OUT / "embed"
+    path = root / "memory" / "test.parquet"
+    if not path.exists():
+        _write_memory(_distractors(distractors, n), path)
+    ids = {t.traj_id for t in _memory(path)}
+    init_ray(RayConfig(num_cpus=2))
+    out = {"n": n}
+    for workers in (1, 2):
+        cfg = IndexMemoryConfig(memory_dir=root, scene_encoder=run / "scene_encoder", workers=workers, ray=RayConfig(num_cpus=2))
+        t0 = time.perf_counter()
+        ray_data_embed(cfg, [path], ids)
+        seconds = time.perf_counter() - t0
+        out[str(workers)] = {"seconds": seconds, "trajectories_per_s": n / seconds}
+        print(workers, "workers:", out[str(workers)])
+    out["speedup"] = out["2"]["trajectories_per_s"] / out["1"]["trajectories_per_s"]
+    _save("embed", out)
+    return out
+
+
+# ---------------------------------------------------------------- cost
+def real_distribution(run: Path, distractors: Path):
+    """(home means (H, m, D), residuals of real trajectories (T, m, D), residuals of real o_1 (Q, 4, D))."""
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.index import summarise
+    from mart_dist.retrieval.scene_encoder import load_stage1
+
+    trajs = _memory(run / "memory" / "test.parquet") + _memory(run / "memory" / "train.parquet") + _distractors(distractors, 2000)
+    embedder = load_stage1(run / "scene_encoder")
+    cents = np.stack([summarise(s.numpy(), 4) for s in embedder.memory(trajs)])
+    scenes = np.array([t.scene_id for t in trajs])
+    homes = {s: cents[scenes == s].mean(0) for s in np.unique(scenes)}
+    residuals = cents - np.stack([homes[s] for s in scenes])
+    queries = np.stack([embedder.query(decode_png(t.steps[0].image)).numpy() for t in trajs[:160]])
+    q_res = queries - np.stack([homes[t.scene_id] for t in trajs[:160]])
+    return np.stack(list(homes.values())), residuals.astype(np.float32), q_res.astype(np.float32)
+
+
+def synthetic(homes, residuals, q_res, n: int, n_queries: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    flat = homes.reshape(len(homes), -1)
+    cov = np.cov(flat, rowvar=False)
+    cov = 0.9 * cov + 0.1 * np.diag(np.diag(cov))
+    n_homes = max(1, n // 4)
+    means = rng.multivariate_normal(flat.mean(0), cov, size=n_homes, method="cholesky").reshape(n_homes, *homes.shape[1:])
+    norm = lambda x: (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)  # noqa: E731
+    home = rng.integers(0, n_homes, n)
+    trajs = norm(means[home] + residuals[rng.integers(0, len(residuals), n)])
+    # a query sees its home's mean: the mean of the home's centroids stands in for its rooms
+    qh = rng.integers(0, n_homes, n_queries)
+    queries = norm(means[qh].mean(1)[:, None, :] + q_res[rng.integers(0, len(q_res), n_queries)])
+    return trajs, queries
+
+
+def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200) -> dict:
+    import faiss
+
+    from mart_dist.retrieval.index import IndexSettings, MemoryIndex, late_interaction_scores
+
+    faiss.omp_set_num_threads(2)
+    homes, residuals, q_res = real_distribution(run, distractors)
+    out: dict = {}
+    for n in sizes:
+        trajs, queries = synthetic(homes, residuals, q_res, n, n_queries)
+        entries = [{"traj_id": f"s{k:07d}", "task_id": f"s{k:07d}", "scene_id": "synthetic", "split": "test"} for k in range(n)]
+        index = MemoryIndex(trajs.shape[-1], IndexSettings(exact_below=0))
+        t0 = time.perf_counter()
+        index.add(entries, trajs)
+        build = time.perf_counter() - t0
+        one = []
+        for q in queries:
+            t0 = time.perf_counter()
+            index.search(q, 10)
+            one.append(time.perf_counter() - t0)
+        batches = []
+        for b in range(0, n_queries - 63, 64):
+            t0 = time.perf_counter()
+            index.search_batch(list(queries[b : b + 64]), 10)
+            batches.append(time.perf_counter() - t0)
+        exact_top, exact_lat = [], []
+        for q in queries:  # the exact scan of the same centroids, chunked to bound memory
+            t0 = time.perf_counter()
+            s = np.concatenate([late_interaction_scores(q, trajs[i : i + 100_000]) for i in range(0, n, 100_000)])
+            exact_lat.append(time.perf_counter() - t0)
+            exact_top.append(set(np.argsort(-s)[:10]))
+        got = [{int(i[1:]) for i, _ in r} for r in index.search_batch(list(queries), 10)]
+        recall = float(np.mean([len(a & b) / 10 for a, b in zip(got, exact_top)]))
+        path = OUT / "cost_index"
+        index.save(path)
+        disk = {p.name: p.stat().st_size / n for p in path.iterdir()}
+        row = {
+            "build_s": build,
+            "one_p50_ms": 1e3 * np.percentile(one, 50),
+            "one_p99_ms": 1e3 * np.percentile(one, 99),
+            "batch64_p50_ms": 1e3 * np.percentile(batches, 50) if batches else None,
+            "batch64_p99_ms": 1e3 * np.percentile(batches, 99) if batches else None,
+            "exact_one_p50_ms": 1e3 * np.percentile(exact_lat, 50),
+            "recall_at_10": recall,
+            "bytes_per_traj_index_memory": len(_serialize(index)) / n,
+            "bytes_per_traj_disk": disk,
+        }
+        if n == max(sizes):
+            row["lancedb"] = _lancedb(trajs, queries, exact_top)
+        out[str(n)] = row
+        print(n, json.dumps(row))
+        _save("cost", out)
+        shutil.rmtree(path, ignore_errors=True)
+    return out
+
+
+def _lancedb(trajs, queries, exact_top) -> dict | None:
+    """The same centroids in LanceDB (IVF-PQ, refined), searched per view and aggregated like FAISS's hits."""
+    try:
+        import lancedb
+        import pyarrow as pa
+    except ImportError:
+        return None
+    n, m, d = trajs.shape
+    path = OUT / "lancedb"
+    shutil.rmtree(path, ignore_errors=True)
+    db = lancedb.connect(str(path))
+    flat = trajs.reshape(-1, d)
+    t0 = time.perf_counter()
+    table = db.create_table("c", pa.table({"vid": np.arange(len(flat)), "vector": pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), d)}))
+    table.create_index(metric="dot", num_partitions=int(4 * np.sqrt(len(flat))), num_sub_vectors=16)
+    build = time.perf_counter() - t0
+    lat, got = [], []
+    for q in queries:
+        t0 = time.perf_counter()
+        best: dict[int, np.ndarray] = {}
+        floors = []
+        for a, view in enumerate(q):
+            hits = table.search(view).distance_type("dot").limit(512).nprobes(32).refine_factor(2).to_arrow()
+            sims = 1 - hits["_distance"].to_numpy()
+            floors.append(sims.min())
+            for vid, s in zip(hits["vid"].to_numpy() // m, sims):
+                best.setdefault(int(vid), np.full(len(q), -np.inf))[a] = max(best[int(vid)][a], s)
+        floors = np.array(floors)
+        scores = {k: np.where(np.isfinite(v), v, floors).mean() for k, v in best.items()}
+        lat.append(time.perf_counter() - t0)
+        got.append(set(sorted(scores, key=lambda k: -scores[k])[:10]))
+    disk = sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    shutil.rmtree(path, ignore_errors=True)
+    recall = float(np.mean([len(a & b) / 10 for a, b in zip(got, exact_top)]))
+    return {"build_s": build, "one_p50_ms": 1e3 * np.percentile(lat, 50), "one_p99_ms": 1e3 * np.percentile(lat, 99),
+            "recall_at_10": recall, "bytes_per_traj_disk": disk / n}
+
+
+# ---------------------------------------------------------------- report
+def _save(part: str, data: dict) -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"{part}.json").write_text(json.dumps(data, indent=2, default=float))
+
+
+def _load(part: str) -> dict | None:
+    path = OUT / f"{part}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def report() -> None:
+    quality_rows, cost_rows, embed_row = _load("quality"), _load("cost"), _load("embed")
+    if quality_rows:
+        print("| trajectories in the test memory | protocol | stage-1 top-1 same scene | stage-1 recall@8 | MART top-1 same scene | SR PA | SR RAP | SR Scene encoder | SR MART |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for d, row in quality_rows.items():
+            for p in ("with_own", "novel_task"):
+                r = row[p]
+                s1 = r["Scene encoder"]
+                print(f"| {row['trajectories']:,} (+{int(d):,}) | {p} | {s1['top1_same_scene']:.3f} | {s1['recall_at_8']:.3f} | "
+                      f"{r['MART']['top1_same_scene']:.3f} | {r['PA']['sr']:.3f} | {r['RAP']['sr']:.3f} | {s1['sr']:.3f} | {r['MART']['sr']:.3f} |")
+    if cost_rows:
+        print("\n| trajectories | build s | one query p50 / p99 ms | batch of 64 p50 / p99 ms | exact scan p50 ms | recall@10 | index B/traj in memory | B/traj on disk (index + entries) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for n, r in cost_rows.items():
+            disk = sum(r["bytes_per_traj_disk"].values())
+            print(f"| {int(n):,} | {r['build_s']:.1f} | {r['one_p50_ms']:.2f} / {r['one_p99_ms']:.2f} | "
+                  f"{r['batch64_p50_ms']:.1f} / {r['batch64_p99_ms']:.1f} | {r['exact_one_p50_ms']:.1f} | {r['recall_at_10']:.3f} | "
+                  f"{r['bytes_per_traj_index_memory']:.0f} | {disk:.0f} |")
+            if r.get("lancedb"):
+                lance = r["lancedb"]
+                print(f"| {int(n):,} LanceDB | {lance['build_s']:.1f} | {lance['one_p50_ms']:.2f} / {lance['one_p99_ms']:.2f} | - | - | "
+                      f"{lance['recall_at_10']:.3f} | - | {lance['bytes_per_traj_disk']:.0f} |")
+    if embed_row:
+        print(f"\nembedding {embed_row['n']:,} trajectories with Ray Data: 1 actor {embed_row['1']['trajectories_per_s']:.1f} traj/s, "
+              f"2 actors {embed_row['2']['trajectories_per_s']:.1f} traj/s: {embed_row['speedup']:.2f}x")
+    _plot(quality_rows, cost_rows)
+
+
+def _plot(quality_rows, cost_rows) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    if quality_rows:
+        xs = [row["trajectories"] for row in quality_rows.values()]
+        ax = axes[0]
+        for m, style in (("MART", "o-"), ("RAP", "s--"), ("Scene encoder", "^-"), ("PA", "k:")):
+            ax.plot(xs, [row["novel_task"][m]["sr"] for row in quality_rows.values()], style, label=m)
+        ax.plot(xs, [row["novel_task"]["Scene encoder"]["top1_same_scene"] for row in quality_rows.values()], "g-.", label="stage 1 top-1 same scene")
+        ax.set_xscale("log")
+        ax.set_xlabel("trajectories in the test memory")
+        ax.set_title("novel_task: SR and stage 1 with distractor homes")
+        ax.legend(fontsize=8)
+    if cost_rows:
+        ns = [int(n) for n in cost_rows]
+        ax = axes[1]
+        ax.plot(ns, [r["one_p99_ms"] for r in cost_rows.values()], "o-", label="FAISS one query p99")
+        ax.plot(ns, [r["exact_one_p50_ms"] for r in cost_rows.values()], "s--", label="exact scan p50")
+        ax.axhline(20, color="grey", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("trajectories")
+        ax.set_ylabel("ms")
+        ax.set_title("query latency (2 cores)")
+        ax.legend(fontsize=8)
+        ax = axes[2]
+        ax.plot(ns, [r["recall_at_10"] for r in cost_rows.values()], "o-", label="recall@10 vs exact")
+        ax.axhline(0.95, color="grey", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_ylim(0.8, 1.0)
+        ax2 = ax.twinx()
+        ax2.plot(ns, [r["bytes_per_traj_index_memory"] for r in cost_rows.values()], "r^--", label="index bytes/trajectory")
+        ax2.set_ylabel("bytes per trajectory", color="r")
+        ax.set_xlabel("trajectories")
+        ax.set_title("recall@10 and index size")
+        ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(OUT / "memory_scale.png", dpi=110)
+    print(f"\nplot: {OUT / 'memory_scale.png'}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("part", choices=["quality", "embed", "cost", "report"])
+    p.add_argument("--run", type=Path, default=Path("runs/final21"))
+    p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
+    p.add_argument("--sizes", default=None, help="quality: distractor counts (0,2000,20000); cost: trajectories (1000,...,1000000)")
+    p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
+    a = p.parse_args()
+    sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
+    if a.part == "quality":
+        quality(a.run, a.distractors, sizes or [0, 2000, 20000])
+    elif a.part == "embed":
+        embed(a.distractors, a.run, a.n)
+    elif a.part == "cost":
+        cost(a.run, a.distractors, sizes or [1000, 10_000, 100_000, 1_000_000])
+    else:
+        report()
+
+
+if __name__ == "__main__":
+    main()
