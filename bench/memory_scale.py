@@ -86,7 +86,8 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
             _write_memory(test + (_distractors(distractors, d) if d else []), root / "memory" / "test.parquet")
         shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
         t0 = time.perf_counter()
-        _mart("index-memory", "--config", "configs/index_memory.yaml", f"memory_dir={root}", f"scene_encoder={run / 'scene_encoder'}", "splits=[test]")
+        encoder = f"scene_encoder={run / 'scene_encoder'}"
+        _mart("index-memory", "--config", "configs/index_memory.yaml", f"memory_dir={root}", encoder, "splits=[test]")
         index_s = time.perf_counter() - t0
         evaluation = root / "evaluation"
         for part in ("probe", "rollouts"):  # episodes are keyed by (task, reference, repeat, seed): reused as they are
@@ -286,7 +287,8 @@ def _lancedb(trajs, queries, exact_top) -> dict | None:
     db = lancedb.connect(str(path))
     flat = trajs.reshape(-1, d)
     t0 = time.perf_counter()
-    table = db.create_table("c", pa.table({"vid": np.arange(len(flat)), "vector": pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), d)}))
+    vectors = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), d)
+    table = db.create_table("c", pa.table({"vid": np.arange(len(flat)), "vector": vectors}))
     table.create_index(metric="dot", num_partitions=int(4 * np.sqrt(len(flat))), num_sub_vectors=16)
     build = time.perf_counter() - t0
     lat, got = [], []
@@ -307,8 +309,13 @@ def _lancedb(trajs, queries, exact_top) -> dict | None:
     disk = sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
     shutil.rmtree(path, ignore_errors=True)
     recall = float(np.mean([len(a & b) / 10 for a, b in zip(got, exact_top)]))
-    return {"build_s": build, "one_p50_ms": 1e3 * np.percentile(lat, 50), "one_p99_ms": 1e3 * np.percentile(lat, 99),
-            "recall_at_10": recall, "bytes_per_traj_disk": disk / n}
+    return {
+        "build_s": build,
+        "one_p50_ms": 1e3 * np.percentile(lat, 50),
+        "one_p99_ms": 1e3 * np.percentile(lat, 99),
+        "recall_at_10": recall,
+        "bytes_per_traj_disk": disk / n,
+    }
 
 
 # ---------------------------------------------------------------- report
@@ -325,29 +332,39 @@ def _load(part: str) -> dict | None:
 def report() -> None:
     quality_rows, cost_rows, embed_row = _load("quality"), _load("cost"), _load("embed")
     if quality_rows:
-        print("| trajectories in the test memory | protocol | stage-1 top-1 same scene | stage-1 recall@8 | MART top-1 same scene | SR PA | SR RAP | SR Scene encoder | SR MART |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        cols = ["trajectories in the test memory", "protocol", "stage-1 top-1 same scene", "stage-1 recall@8"]
+        cols += ["MART top-1 same scene", "SR PA", "SR RAP", "SR Scene encoder", "SR MART"]
+        print("| " + " | ".join(cols) + " |\n" + "|---" * len(cols) + "|")
         for d, row in quality_rows.items():
             for p in ("with_own", "novel_task"):
                 r = row[p]
                 s1 = r["Scene encoder"]
-                print(f"| {row['trajectories']:,} (+{int(d):,}) | {p} | {s1['top1_same_scene']:.3f} | {s1['recall_at_8']:.3f} | "
-                      f"{r['MART']['top1_same_scene']:.3f} | {r['PA']['sr']:.3f} | {r['RAP']['sr']:.3f} | {s1['sr']:.3f} | {r['MART']['sr']:.3f} |")
+                cells = [f"{row['trajectories']:,} (+{int(d):,})", p, s1["top1_same_scene"], s1["recall_at_8"]]
+                cells += [r["MART"]["top1_same_scene"], r["PA"]["sr"], r["RAP"]["sr"], s1["sr"], r["MART"]["sr"]]
+                print("| " + " | ".join(c if isinstance(c, str) else f"{c:.3f}" for c in cells) + " |")
     if cost_rows:
-        print("\n| trajectories | build s | one query p50 / p99 ms | batch of 64 p50 / p99 ms | exact scan p50 ms | recall@10 | index B/traj in memory | B/traj on disk (index + entries) |")
-        print("|---|---|---|---|---|---|---|---|")
+        cols = ["trajectories", "build s", "one query p50 / p99 ms", "batch of 64 p50 / p99 ms", "exact scan p50 ms"]
+        cols += ["recall@10", "index B/traj in memory", "B/traj on disk (index + entries)"]
+        print("\n| " + " | ".join(cols) + " |\n" + "|---" * len(cols) + "|")
         for n, r in cost_rows.items():
             disk = sum(r["bytes_per_traj_disk"].values())
-            print(f"| {int(n):,} | {r['build_s']:.1f} | {r['one_p50_ms']:.2f} / {r['one_p99_ms']:.2f} | "
-                  f"{r['batch64_p50_ms']:.1f} / {r['batch64_p99_ms']:.1f} | {r['exact_one_p50_ms']:.1f} | {r['recall_at_10']:.3f} | "
-                  f"{r['bytes_per_traj_index_memory']:.0f} | {disk:.0f} |")
+            cells = [f"{int(n):,}", f"{r['build_s']:.1f}", f"{r['one_p50_ms']:.2f} / {r['one_p99_ms']:.2f}"]
+            cells += [f"{r['batch64_p50_ms']:.1f} / {r['batch64_p99_ms']:.1f}", f"{r['exact_one_p50_ms']:.1f}"]
+            cells += [f"{r['recall_at_10']:.3f}", f"{r['bytes_per_traj_index_memory']:.0f}", f"{disk:.0f}"]
+            print("| " + " | ".join(cells) + " |")
             if r.get("lancedb"):
                 lance = r["lancedb"]
-                print(f"| {int(n):,} LanceDB | {lance['build_s']:.1f} | {lance['one_p50_ms']:.2f} / {lance['one_p99_ms']:.2f} | - | - | "
-                      f"{lance['recall_at_10']:.3f} | - | {lance['bytes_per_traj_disk']:.0f} |")
+                cells = [
+                    f"{int(n):,} LanceDB",
+                    f"{lance['build_s']:.1f}",
+                    f"{lance['one_p50_ms']:.2f} / {lance['one_p99_ms']:.2f}",
+                ]
+                cells += ["-", "-", f"{lance['recall_at_10']:.3f}", "-", f"{lance['bytes_per_traj_disk']:.0f}"]
+                print("| " + " | ".join(cells) + " |")
     if embed_row:
-        print(f"\nembedding {embed_row['n']:,} trajectories with Ray Data: 1 actor {embed_row['1']['trajectories_per_s']:.1f} traj/s, "
-              f"2 actors {embed_row['2']['trajectories_per_s']:.1f} traj/s: {embed_row['speedup']:.2f}x")
+        one, two = embed_row["1"]["trajectories_per_s"], embed_row["2"]["trajectories_per_s"]
+        n = embed_row["n"]
+        print(f"\nembedding {n:,} trajectories with Ray Data: 1 actor {one:.1f} traj/s, 2 actors {two:.1f}: {two / one:.2f}x")
     _plot(quality_rows, cost_rows)
 
 
@@ -363,7 +380,8 @@ def _plot(quality_rows, cost_rows) -> None:
         ax = axes[0]
         for m, style in (("MART", "o-"), ("RAP", "s--"), ("Scene encoder", "^-"), ("PA", "k:")):
             ax.plot(xs, [row["novel_task"][m]["sr"] for row in quality_rows.values()], style, label=m)
-        ax.plot(xs, [row["novel_task"]["Scene encoder"]["top1_same_scene"] for row in quality_rows.values()], "g-.", label="stage 1 top-1 same scene")
+        top1 = [row["novel_task"]["Scene encoder"]["top1_same_scene"] for row in quality_rows.values()]
+        ax.plot(xs, top1, "g-.", label="stage 1 top-1 same scene")
         ax.set_xscale("log")
         ax.set_xlabel("trajectories in the test memory")
         ax.set_title("novel_task: SR and stage 1 with distractor homes")
@@ -401,7 +419,7 @@ def main() -> None:
     p.add_argument("part", choices=["quality", "embed", "cost", "report"])
     p.add_argument("--run", type=Path, default=Path("runs/final21"))
     p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
-    p.add_argument("--sizes", default=None, help="quality: distractor counts (0,2000,20000); cost: trajectories (1000,...,1000000)")
+    p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
     a = p.parse_args()
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None

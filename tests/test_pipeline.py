@@ -259,4 +259,4 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
     )
     assert stored["round1"].train.checkpoint_storage == "s3://b/p/retriever_round1/ray_train"  # not the first training's run
     assert stages["evaluate"].scorer_dir == out / "retriever_round2" / "scorer"
-    assert pipeline.depends("evaluate", stages) == ("memory", "round2", "encoder")
+    assert pipeline.depends("evaluate", stages) == ("memory", "round2", "encoder", "index")
