@@ -12,7 +12,7 @@ split is the default one). Every part writes ``runs/memory_scale/<part>.json``.
 
 * quality: the test memory plus 0, 2,000 and 20,000 of those homes' expert trajectories; for
   each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART; the default
-  run's probe and rollouts copied in, so only episodes whose reference changed are run). Also
+  run's probe and rollout episodes copied in, so only episodes whose reference changed are run). Also
   stage 1 through a FAISS index of the same memory against its exact scan (in this process).
 * embed: the index-memory job's Ray Data embedding of ``--n`` trajectories with 1 and 2 actors.
 * cost: 10^3..10^6 trajectories drawn from the real embeddings' distribution (below): build
@@ -85,14 +85,17 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
         if not (root / "memory" / "test.parquet").exists():
             _write_memory(test + (_distractors(distractors, d) if d else []), root / "memory" / "test.parquet")
         shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
+        shutil.copy(run / "manifest.json", root / "manifest.json")  # the benchmark the episodes run on
         t0 = time.perf_counter()
         encoder = f"scene_encoder={run / 'scene_encoder'}"
         _mart("index-memory", "--config", "configs/index_memory.yaml", f"memory_dir={root}", encoder, "splits=[test]")
         index_s = time.perf_counter() - t0
         evaluation = root / "evaluation"
-        for part in ("probe", "rollouts"):  # episodes are keyed by (task, reference, repeat, seed): reused as they are
+        # the default run's episodes, keyed by (task, reference, repeat, seed), each reference a
+        # trajectory that is the same in this memory: reused by the new plans (not their plan.json)
+        for part in ("probe", "rollouts"):
             if not (evaluation / part).exists():
-                shutil.copytree(run / "evaluation" / part, evaluation / part)
+                shutil.copytree(run / "evaluation" / part / "episodes", evaluation / part / "episodes")
         t0 = time.perf_counter()
         _mart("evaluate", "--config", str(_evaluate_config(run, root)))
         row = {"trajectories": len(test) + d, "index_s": index_s, "evaluate_s": time.perf_counter() - t0}

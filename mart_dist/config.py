@@ -508,6 +508,9 @@ class EvaluateConfig(AgentSettings):
     # stage1_candidates best trajectories when the memory holds more; null: the whole memory
     memory_index: Path | None = None
     stage1_candidates: int = Field(256, ge=1)
+    # the head of each method's ranking that is kept (retrievals.parquet): a memory of 10^4 would
+    # otherwise store 10^4 rows per query and method
+    keep_ranks: int = Field(256, ge=8)
     # MART+Abstain: its threshold on stage 1's top-1 score is calibrated on this collection (the
     # train tasks' SR with stage 1's top-1 against no reference); null: the scorer's own
     # "no reference" item decides
