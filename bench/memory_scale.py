@@ -11,8 +11,8 @@ benchmark with ``train_scenes: 5050`` (its train scenes 50..5049 are the extra h
 split is the default one). Every part writes ``runs/memory_scale/<part>.json``.
 
 * quality: the test memory plus 0, 2,000 and 20,000 of those homes' expert trajectories; for
-  each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART; the default
-  run's probe and rollout episodes copied in, so only episodes whose reference changed are run). Also
+  each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART, the default
+  run's settings with a two-reference probe: the probe's PA episodes give o_1). Also
   stage 1 through a FAISS index of the same memory against its exact scan (in this process).
 * embed: the index-memory job's Ray Data embedding of ``--n`` trajectories with 1 and 2 actors.
 * cost: 10^3..10^6 trajectories drawn from the real embeddings' distribution (below): build
@@ -91,11 +91,6 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
         _mart("index-memory", "--config", "configs/index_memory.yaml", f"memory_dir={root}", encoder, "splits=[test]")
         index_s = time.perf_counter() - t0
         evaluation = root / "evaluation"
-        # the default run's episodes, keyed by (task, reference, repeat, seed), each reference a
-        # trajectory that is the same in this memory: reused by the new plans (not their plan.json)
-        for part in ("probe", "rollouts"):
-            if not (evaluation / part).exists():
-                shutil.copytree(run / "evaluation" / part / "episodes", evaluation / part / "episodes")
         t0 = time.perf_counter()
         _mart("evaluate", "--config", str(_evaluate_config(run, root)))
         row = {"trajectories": len(test) + d, "index_s": index_s, "evaluate_s": time.perf_counter() - t0}
@@ -114,7 +109,10 @@ def _evaluate_config(run: Path, root: Path) -> Path:
 
     default = json.loads((run / "stages" / "evaluate.json").read_text())["config"]
     cfg = {
-        **{k: default[k] for k in ("repeats", "top_k", "rerank_k", "probe", "ray", "retrieval", "seed", "episode")},
+        **{k: default[k] for k in ("repeats", "top_k", "rerank_k", "ray", "retrieval", "seed", "episode")},
+        # the probe gives o_1 (its PA episodes, the same as the default run's); its references
+        # serve only the Oracle, which is not compared here
+        "probe": {**default["probe"], "references_per_task": 2, "repeats": 1},
         "memory_dir": str(root),
         "scorer_dir": default["scorer_dir"],
         "scene_encoder": default["scene_encoder"],

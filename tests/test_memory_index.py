@@ -241,3 +241,10 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
     assert faiss_default.mode == "faiss"
     plain = _stage1_rankings(SceneEncoderRetriever(embedder), memory)
     assert _stage1_rankings(SceneEncoderRetriever(embedder, faiss_default, 256), memory) == plain
+    # a memory larger than the shortlist: the index picks 32, late interaction scores them as before
+    shortlisted = _stage1_rankings(SceneEncoderRetriever(embedder, faiss_default, 32), memory)
+    for (task_id, protocol), ranking in shortlisted.items():
+        full = dict(plain[(task_id, protocol)])
+        assert len(ranking) == 32 and all(abs(full[i] - s) < 1e-6 for i, s in ranking)
+        if protocol == "novel_task":
+            assert not any(i.startswith(task_id + "-") for i, _ in ranking)

@@ -76,7 +76,8 @@ def summarise(views: np.ndarray, m: int, iterations: int = 10) -> np.ndarray:
 
 def late_interaction_scores(query: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     """(nq, D) query views, (n, m, D) centroids -> (n,) mean over query views of the best centroid."""
-    return np.einsum("ad,nmd->nam", query, centroids).max(-1).mean(-1)
+    n, m, d = centroids.shape
+    return (centroids.reshape(n * m, d) @ query.T).reshape(n, m, len(query)).max(1).mean(-1)  # one BLAS product
 
 
 class MemoryIndex:
