@@ -20,10 +20,11 @@ split is the default one). Every part writes ``runs/memory_scale/<part>.json``.
   same centroids, bytes per trajectory on disk and in memory. LanceDB is measured beside FAISS
   when it is installed (``pip install lancedb``), as the choice of library was.
 
-Synthetic trajectories: a home's mean centroid is drawn from a Gaussian fitted to the real homes'
-mean centroids (covariance shrunk 10% towards its diagonal); a trajectory is that mean plus the
-residuals (centroids minus their home's mean) of a real trajectory drawn at random, renormalised.
-A query is a home's mean plus a real o_1's residuals. Real: the default run's 360 trajectories
+Synthetic trajectories: a home's mean (of its trajectories' centroids) is drawn from a Gaussian
+fitted to the real homes' means (covariance shrunk 10% towards its diagonal); a trajectory is
+that mean plus the residuals (its centroids minus its home's mean) of a real trajectory drawn at
+random, renormalised. A query is a home's mean plus a real o_1's residuals (its views minus its
+home's mean). Real: the default run's 360 trajectories
 and 2,000 distractor trajectories, embedded by its scene encoder.
 """
 
@@ -187,7 +188,8 @@ def embed(distractors: Path, run: Path, n: int) -> dict:
 
 # ---------------------------------------------------------------- cost
 def real_distribution(run: Path, distractors: Path):
-    """(home means (H, m, D), residuals of real trajectories (T, m, D), residuals of real o_1 (Q, 4, D))."""
+    """(home means (H, D), residuals of real trajectories' centroids (T, m, D), residuals of real
+    o_1 views (Q, 4, D)); a residual is a vector minus the mean of its home's centroids."""
     from mart_dist.images import decode_png
     from mart_dist.retrieval.index import summarise
     from mart_dist.retrieval.scene_encoder import load_stage1
@@ -196,26 +198,24 @@ def real_distribution(run: Path, distractors: Path):
     embedder = load_stage1(run / "scene_encoder")
     cents = np.stack([summarise(s.numpy(), 4) for s in embedder.memory(trajs)])
     scenes = np.array([t.scene_id for t in trajs])
-    homes = {s: cents[scenes == s].mean(0) for s in np.unique(scenes)}
-    residuals = cents - np.stack([homes[s] for s in scenes])
+    homes = {s: cents[scenes == s].reshape(-1, cents.shape[-1]).mean(0) for s in np.unique(scenes)}
+    residuals = cents - np.stack([homes[s] for s in scenes])[:, None, :]
     queries = np.stack([embedder.query(decode_png(t.steps[0].image)).numpy() for t in trajs[:160]])
-    q_res = queries - np.stack([homes[t.scene_id] for t in trajs[:160]])
+    q_res = queries - np.stack([homes[t.scene_id] for t in trajs[:160]])[:, None, :]
     return np.stack(list(homes.values())), residuals.astype(np.float32), q_res.astype(np.float32)
 
 
 def synthetic(homes, residuals, q_res, n: int, n_queries: int, seed: int = 0):
     rng = np.random.default_rng(seed)
-    flat = homes.reshape(len(homes), -1)
-    cov = np.cov(flat, rowvar=False)
+    cov = np.cov(homes, rowvar=False)
     cov = 0.9 * cov + 0.1 * np.diag(np.diag(cov))
     n_homes = max(1, n // 4)
-    means = rng.multivariate_normal(flat.mean(0), cov, size=n_homes, method="cholesky").reshape(n_homes, *homes.shape[1:])
+    means = rng.multivariate_normal(homes.mean(0), cov, size=n_homes, method="cholesky").astype(np.float32)
     norm = lambda x: (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)  # noqa: E731
     home = rng.integers(0, n_homes, n)
-    trajs = norm(means[home] + residuals[rng.integers(0, len(residuals), n)])
-    # a query sees its home's mean: the mean of the home's centroids stands in for its rooms
+    trajs = norm(means[home][:, None, :] + residuals[rng.integers(0, len(residuals), n)])
     qh = rng.integers(0, n_homes, n_queries)
-    queries = norm(means[qh].mean(1)[:, None, :] + q_res[rng.integers(0, len(q_res), n_queries)])
+    queries = norm(means[qh][:, None, :] + q_res[rng.integers(0, len(q_res), n_queries)])
     return trajs, queries
 
 
@@ -237,12 +237,12 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200) -
         one = []
         for q in queries:
             t0 = time.perf_counter()
-            index.search(q, 10)
+            index.search(q, 256)
             one.append(time.perf_counter() - t0)
         batches = []
         for b in range(0, n_queries - 63, 64):
             t0 = time.perf_counter()
-            index.search_batch(list(queries[b : b + 64]), 10)
+            index.search_batch(list(queries[b : b + 64]), 256)
             batches.append(time.perf_counter() - t0)
         exact_top, exact_lat = [], []
         for q in queries:  # the exact scan of the same centroids, chunked to bound memory
@@ -250,8 +250,12 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200) -
             s = np.concatenate([late_interaction_scores(q, trajs[i : i + 100_000]) for i in range(0, n, 100_000)])
             exact_lat.append(time.perf_counter() - t0)
             exact_top.append(set(np.argsort(-s)[:10]))
-        got = [{int(i[1:]) for i, _ in r} for r in index.search_batch(list(queries), 10)]
+        # recall@10: the exact top-10 among the index's 256 candidates, which stage 1 re-scores
+        # exactly (stage1_candidates); raw: the index's own top-10 against the exact top-10
+        shortlists = index.search_batch(list(queries), 256)
+        got = [{int(i[1:]) for i, _ in r} for r in shortlists]
         recall = float(np.mean([len(a & b) / 10 for a, b in zip(got, exact_top)]))
+        raw = float(np.mean([len({int(i[1:]) for i, _ in r[:10]} & b) / 10 for r, b in zip(shortlists, exact_top)]))
         path = OUT / "cost_index"
         index.save(path)
         disk = {p.name: p.stat().st_size / n for p in path.iterdir()}
@@ -263,6 +267,7 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200) -
             "batch64_p99_ms": 1e3 * np.percentile(batches, 99) if batches else None,
             "exact_one_p50_ms": 1e3 * np.percentile(exact_lat, 50),
             "recall_at_10": recall,
+            "raw_recall_at_10": raw,
             "bytes_per_traj_index_memory": len(_serialize(index)) / n,
             "bytes_per_traj_disk": disk,
         }
@@ -299,14 +304,16 @@ def _lancedb(trajs, queries, exact_top) -> dict | None:
         floors = []
         for a, view in enumerate(q):
             hits = table.search(view).distance_type("dot").limit(512).nprobes(32).refine_factor(2).to_arrow()
-            sims = 1 - hits["_distance"].to_numpy()
+            vids = hits["vid"].to_numpy()
+            sims = flat[vids] @ view  # the refined hits' similarities, from the raw vectors
             floors.append(sims.min())
-            for vid, s in zip(hits["vid"].to_numpy() // m, sims):
-                best.setdefault(int(vid), np.full(len(q), -np.inf))[a] = max(best[int(vid)][a], s)
+            for vid, s in zip(vids // m, sims):
+                row = best.setdefault(int(vid), np.full(len(q), -np.inf))
+                row[a] = max(row[a], s)
         floors = np.array(floors)
         scores = {k: np.where(np.isfinite(v), v, floors).mean() for k, v in best.items()}
         lat.append(time.perf_counter() - t0)
-        got.append(set(sorted(scores, key=lambda k: -scores[k])[:10]))
+        got.append(set(sorted(scores, key=lambda k: -scores[k])[:256]))  # its shortlist, as FAISS's
     disk = sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
     shutil.rmtree(path, ignore_errors=True)
     recall = float(np.mean([len(a & b) / 10 for a, b in zip(got, exact_top)]))
@@ -345,13 +352,23 @@ def report() -> None:
                 print("| " + " | ".join(c if isinstance(c, str) else f"{c:.3f}" for c in cells) + " |")
     if cost_rows:
         cols = ["trajectories", "build s", "one query p50 / p99 ms", "batch of 64 p50 / p99 ms", "exact scan p50 ms"]
-        cols += ["recall@10", "index B/traj in memory", "B/traj on disk (index + entries)"]
+        cols += [
+            "recall@10 (in the 256 re-scored)",
+            "raw top-10 overlap",
+            "index B/traj in memory",
+            "B/traj on disk (index + entries)",
+        ]
         print("\n| " + " | ".join(cols) + " |\n" + "|---" * len(cols) + "|")
         for n, r in cost_rows.items():
             disk = sum(r["bytes_per_traj_disk"].values())
             cells = [f"{int(n):,}", f"{r['build_s']:.1f}", f"{r['one_p50_ms']:.2f} / {r['one_p99_ms']:.2f}"]
             cells += [f"{r['batch64_p50_ms']:.1f} / {r['batch64_p99_ms']:.1f}", f"{r['exact_one_p50_ms']:.1f}"]
-            cells += [f"{r['recall_at_10']:.3f}", f"{r['bytes_per_traj_index_memory']:.0f}", f"{disk:.0f}"]
+            cells += [
+                f"{r['recall_at_10']:.3f}",
+                f"{r['raw_recall_at_10']:.3f}",
+                f"{r['bytes_per_traj_index_memory']:.0f}",
+                f"{disk:.0f}",
+            ]
             print("| " + " | ".join(cells) + " |")
             if r.get("lancedb"):
                 lance = r["lancedb"]
@@ -360,7 +377,7 @@ def report() -> None:
                     f"{lance['build_s']:.1f}",
                     f"{lance['one_p50_ms']:.2f} / {lance['one_p99_ms']:.2f}",
                 ]
-                cells += ["-", "-", f"{lance['recall_at_10']:.3f}", "-", f"{lance['bytes_per_traj_disk']:.0f}"]
+                cells += ["-", "-", f"{lance['recall_at_10']:.3f}", "-", "-", f"{lance['bytes_per_traj_disk']:.0f}"]
                 print("| " + " | ".join(cells) + " |")
     if embed_row:
         one, two = embed_row["1"]["trajectories_per_s"], embed_row["2"]["trajectories_per_s"]

@@ -413,7 +413,7 @@ class IndexConfig(_Strict):
     per_trajectory: int = Field(4, ge=1, le=64)  # centroids kept per trajectory
     exact_below: int = Field(50_000, ge=0)  # trajectories: below this, exact search
     factory: str = "IVF{nlist},SQ6"  # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 6-bit codes: 224 B/trajectory
-    nprobe: int = Field(32, ge=1)  # inverted lists a query visits
+    nprobe: int = Field(64, ge=1)  # inverted lists a query visits
     fanout: int = Field(512, ge=1)  # centroids each query view asks FAISS for
 
     def settings(self):

@@ -50,7 +50,7 @@ class IndexSettings:
     per_trajectory: int = 4  # k-means centroids kept per trajectory
     exact_below: int = 50_000  # trajectories: below this the centroids are scanned exactly
     factory: str = "IVF{nlist},SQ6"  # FAISS index factory; {nlist} becomes about 4 sqrt(vectors)
-    nprobe: int = 32  # inverted lists a FAISS query visits
+    nprobe: int = 64  # inverted lists a FAISS query visits
     fanout: int = 512  # centroids each query view asks FAISS for
 
 
