@@ -219,7 +219,7 @@ def synthetic(homes, residuals, q_res, n: int, n_queries: int, seed: int = 0):
     return trajs, queries
 
 
-def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200) -> dict:
+def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, lancedb: bool = True) -> dict:
     import faiss
 
     from mart_dist.retrieval.index import IndexSettings, MemoryIndex, late_interaction_scores
@@ -271,7 +271,7 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200) -
             "bytes_per_traj_index_memory": len(_serialize(index)) / n,
             "bytes_per_traj_disk": disk,
         }
-        if n == max(sizes):
+        if n == max(sizes) and lancedb:
             row["lancedb"] = _lancedb(trajs, queries, exact_top)
         out[str(n)] = row
         print(n, json.dumps(row))
@@ -439,6 +439,7 @@ def main() -> None:
     p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
+    p.add_argument("--no-lancedb", action="store_true", help="cost: skip the LanceDB comparison")
     a = p.parse_args()
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
     if a.part == "quality":
@@ -446,7 +447,7 @@ def main() -> None:
     elif a.part == "embed":
         embed(a.distractors, a.run, a.n)
     elif a.part == "cost":
-        cost(a.run, a.distractors, sizes or [1000, 10_000, 100_000, 1_000_000])
+        cost(a.run, a.distractors, sizes or [1000, 10_000, 100_000, 1_000_000], lancedb=not a.no_lancedb)
     else:
         report()
 

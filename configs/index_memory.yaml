@@ -7,5 +7,5 @@ splits: [train, test]
 workers: 2
 worker_num_cpus: 1.0
 batch_size: 16
-index: {per_trajectory: 4, exact_below: 50000, factory: "IVF{nlist},SQ6", nprobe: 64, fanout: 512}
+index: {per_trajectory: 4, exact_below: 50000, factory: "IVF{nlist},SQ6", nprobe: 64, fanout: 2048}
 ray: {num_cpus: 2}

@@ -414,7 +414,7 @@ class IndexConfig(_Strict):
     exact_below: int = Field(50_000, ge=0)  # trajectories: below this, exact search
     factory: str = "IVF{nlist},SQ6"  # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 6-bit codes: 224 B/trajectory
     nprobe: int = Field(64, ge=1)  # inverted lists a query visits
-    fanout: int = Field(512, ge=1)  # centroids each query view asks FAISS for
+    fanout: int = Field(2048, ge=1)  # centroids each query view asks FAISS for
 
     def settings(self):
         from .retrieval.index import IndexSettings

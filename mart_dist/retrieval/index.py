@@ -51,7 +51,7 @@ class IndexSettings:
     exact_below: int = 50_000  # trajectories: below this the centroids are scanned exactly
     factory: str = "IVF{nlist},SQ6"  # FAISS index factory; {nlist} becomes about 4 sqrt(vectors)
     nprobe: int = 64  # inverted lists a FAISS query visits
-    fanout: int = 512  # centroids each query view asks FAISS for
+    fanout: int = 2048  # centroids each query view asks FAISS for
 
 
 def summarise(views: np.ndarray, m: int, iterations: int = 10) -> np.ndarray:
