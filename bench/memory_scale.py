@@ -1,6 +1,7 @@
 """How stage 1's memory index holds as the memory grows (issue 22). Run by hand, in this order:
 
     python bench/memory_scale.py quality --run runs/final21 --distractors runs/distractors
+    python bench/memory_scale.py pooling --run runs/final21
     python bench/memory_scale.py embed   --distractors runs/distractors --n 4000
     python bench/memory_scale.py cost    --run runs/final21 --distractors runs/distractors
     python bench/memory_scale.py report  # the tables, and runs/memory_scale/memory_scale.png
@@ -14,6 +15,8 @@ split is the default one). Every part writes ``runs/memory_scale/<part>.json``.
   each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART, the default
   run's settings with a two-reference probe: the probe's PA episodes give o_1). Also
   stage 1 through a FAISS index of the same memory against its exact scan (in this process).
+* pooling: what each summary of a trajectory (a mean-pooled vector, 2/4/8 k-means centroids)
+  costs stage 1 once its shortlist is re-scored by the full late interaction.
 * embed: the index-memory job's Ray Data embedding of ``--n`` trajectories with 1 and 2 actors.
 * cost: 10^3..10^6 trajectories drawn from the real embeddings' distribution (below): build
   time, one query and batches of 64 (p50/p99), recall@10 of FAISS against the exact scan of the
@@ -159,6 +162,53 @@ def _serialize(index) -> bytes:
     import faiss
 
     return faiss.serialize_index(index.faiss).tobytes()
+
+
+# ---------------------------------------------------------------- pooling
+def pooling(run: Path) -> dict:
+    """What summarising a trajectory costs stage 1: per summary (one mean-pooled vector, k-means
+    centroids), its shortlist of C candidates re-scored by full late interaction, on the test memory
+    plus the train memory as other homes (360 trajectories; query: a test trajectory's own start
+    panorama, novel_task)."""
+    import torch
+
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.index import late_interaction_scores, summarise
+    from mart_dist.retrieval.scene_encoder import late_interaction, load_stage1, pad_sets
+
+    test = _memory(run / "memory" / "test.parquet")
+    memory = test + _memory(run / "memory" / "train.parquet")
+    embedder = load_stage1(run / "scene_encoder")
+    sets = embedder.memory(memory)
+    queries = [embedder.query(decode_png(t.steps[0].image)) for t in test]
+    q, qm = pad_sets(queries)
+    r, rm = pad_sets(sets)
+    full = late_interaction(q, qm, r, rm).numpy()
+    n = len(test)
+    full[np.arange(n), np.arange(n)] = -9  # novel_task: the own trajectory is not a candidate
+    scene = np.array([t.scene_id for t in memory])
+    truth8 = np.argsort(-full, 1)[:, :8]
+    summaries = {"mean-pooled vector": [torch.nn.functional.normalize(s.mean(0), dim=0).numpy()[None] for s in sets]}
+    summaries |= {f"{m} centroids": [summarise(s.numpy(), m) for s in sets] for m in (2, 4, 8)}
+    out = {
+        "full late interaction": {
+            "per_trajectory": float(np.mean([len(s) for s in sets])),
+            "top1": float(np.mean(scene[truth8[:, 0]] == scene[:n])),
+        }
+    }
+    for name, summary in summaries.items():
+        approx = np.stack([late_interaction_scores(qv.numpy(), np.stack(summary)) for qv in queries])
+        approx[np.arange(n), np.arange(n)] = -9
+        row = {"per_trajectory": len(summary[0]), "top1_summary_alone": float(np.mean(scene[approx.argmax(1)] == scene[:n]))}
+        for c in (32, 64, 256):
+            cand = np.argsort(-approx, 1)[:, :c]
+            best = [cd[np.argmax(full[i, cd])] for i, cd in enumerate(cand)]
+            row[f"top1_rescored_{c}"] = float(np.mean(scene[best] == scene[:n]))
+            row[f"recall8_in_{c}"] = float(np.mean([len(set(a) & set(b)) / 8 for a, b in zip(truth8, cand)]))
+        out[name] = row
+    print(json.dumps(out, indent=1))
+    _save("pooling", out)
+    return out
 
 
 # ---------------------------------------------------------------- embed
@@ -434,7 +484,7 @@ def _plot(quality_rows, cost_rows) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("part", choices=["quality", "embed", "cost", "report"])
+    p.add_argument("part", choices=["quality", "pooling", "embed", "cost", "report"])
     p.add_argument("--run", type=Path, default=Path("runs/final21"))
     p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
@@ -444,6 +494,8 @@ def main() -> None:
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
     if a.part == "quality":
         quality(a.run, a.distractors, sizes or [0, 2000, 20000])
+    elif a.part == "pooling":
+        pooling(a.run)
     elif a.part == "embed":
         embed(a.distractors, a.run, a.n)
     elif a.part == "cost":
