@@ -61,15 +61,16 @@ def _write_memory(trajs, path: Path) -> None:
 
 
 def _distractors(distractors: Path, n: int):
-    """The first ``n`` trajectories of the extra homes (train scenes 50 and up), in scene order."""
+    """The first ``n`` trajectories of the extra homes in scene order: train scenes 50 and up, then
+    0..49 (every one a home that is not a test home; the default run's train homes come last)."""
     import pyarrow.parquet as pq
 
     from mart_dist.records import Trajectory, from_row
 
     table = pq.read_table(distractors / "memory" / "train.parquet")
     scene = np.array(table.column("scene_id").to_pylist())
-    rows = np.flatnonzero(np.array([int(s.split("scene")[1]) >= 50 for s in scene]))
-    rows = rows[np.lexsort((np.array(table.column("traj_id").to_pylist())[rows], scene[rows]))][:n]
+    late = np.array([int(s.split("scene")[1]) < 50 for s in scene])
+    rows = np.lexsort((np.array(table.column("traj_id").to_pylist()), scene, late))[:n]
     if len(rows) < n:
         raise SystemExit(f"{distractors}: only {len(rows)} distractor trajectories, {n} asked for")
     return [from_row(Trajectory, r) for r in table.take(rows).to_pylist()]
@@ -130,9 +131,10 @@ def _evaluate_config(run: Path, root: Path) -> Path:
     return path
 
 
-def _faiss_against_exact(run: Path, root: Path) -> dict:
-    """Stage 1 (own o_1 as the query, novel_task) through the index as built (exact scan below
-    its threshold) and through a FAISS index of the same centroids: top-1 same scene and top-8 overlap."""
+def _faiss_against_exact(run: Path, root: Path, variants=("none", "exact", "faiss")) -> dict:
+    """Stage 1 (own o_1 as the query, novel_task): without an index (late interaction over the
+    whole memory), through the index as built (exact scan below its threshold), and through a
+    FAISS index of the same centroids: top-1 same home, and the top-8 overlap with no index."""
     from mart_dist.images import decode_png
     from mart_dist.retrieval.index import IndexSettings, MemoryIndex
     from mart_dist.retrieval.retrievers import Query
@@ -142,20 +144,28 @@ def _faiss_against_exact(run: Path, root: Path) -> dict:
     from test_scene_encoder import _task_of
 
     built = MemoryIndex.load(root / "index" / "test")
-    faiss_index = MemoryIndex(built.dim, IndexSettings(**{**built.settings.__dict__, "exact_below": 0}), built.encoder)
-    faiss_index.add([{f: built.entries[f][n] for f in built.entries} for n in range(len(built))], built.centroids)
+    indexes = {"none": None, "exact": built}
+    if "faiss" in variants:
+        indexes["faiss"] = MemoryIndex(built.dim, IndexSettings(**{**built.settings.__dict__, "exact_below": 0}), built.encoder)
+        indexes["faiss"].add([{f: built.entries[f][n] for f in built.entries} for n in range(len(built))], built.centroids)
     memory = _memory(root / "memory" / "test.parquet")
     embedder = load_stage1(run / "scene_encoder")
     scene = {t.traj_id: t.scene_id for t in memory}
-    got: dict = {"exact": [], "faiss": []}
+    got: dict = {v: [] for v in variants}
     for traj in memory[:160]:
         query = Query(_task_of(traj), "", decode_png(traj.steps[0].image))
         cands = [t for t in memory if t.traj_id != traj.traj_id]
-        for name, index in (("exact", built), ("faiss", faiss_index)):
-            got[name].append(SceneEncoderRetriever(embedder, index, 256).rank(query, cands)[:8])
+        for v in variants:
+            got[v].append(SceneEncoderRetriever(embedder, indexes[v], 256).rank(query, cands)[:8])
     top1 = {k: float(np.mean([scene[r[0][0]] == t.scene_id for r, t in zip(v, memory)])) for k, v in got.items()}
-    overlap = float(np.mean([len({i for i, _ in a} & {i for i, _ in b}) / 8 for a, b in zip(got["exact"], got["faiss"])]))
-    return {"top1_same_scene": top1, "top8_overlap": overlap, "faiss_bytes": len(_serialize(faiss_index)) / len(built)}
+    base = got[variants[0]]
+    overlap = {
+        v: float(np.mean([len({i for i, _ in a} & {i for i, _ in b}) / 8 for a, b in zip(base, got[v])])) for v in variants
+    }
+    out = {"top1_same_scene": top1, "top8_overlap_with_" + variants[0]: overlap}
+    if "faiss" in variants:
+        out["faiss_bytes"] = len(_serialize(indexes["faiss"])) / len(built)
+    return out
 
 
 def _serialize(index) -> bytes:
