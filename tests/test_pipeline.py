@@ -93,8 +93,8 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     again = _run(["pipeline", "--config", str(path)], repo)
     assert again.returncode == 0, again.stderr[-3000:]
     assert (
-        "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 6
-    )  # incl. encoder and round1
+        "restoring" in again.stdout and again.stdout.count("complete for this config, skipped") == 7
+    )  # incl. encoder, index and round1
     assert json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text()) == results
 
 
