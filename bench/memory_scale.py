@@ -102,7 +102,9 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
         results = json.loads((evaluation / "results.json").read_text())
         for p in ("with_own", "novel_task"):
             row[p] = {m: {"sr": results[p][m]["sr"], **results["retrieval"][p].get(m, {})} for m in METHODS if m in results[p]}
-        row["faiss_stage1"] = _faiss_against_exact(run, root) if d else None
+        # "none" (late interaction over the whole memory, padded at once) needs about 1 GB per
+        # 1,000 trajectories: only the index variants here
+        row["faiss_stage1"] = _faiss_against_exact(run, root, ("exact", "faiss")) if d else None
         out[str(d)] = row
         print(json.dumps({d: row}, indent=1))
         _save("quality", out)
