@@ -198,7 +198,11 @@ class SceneEmbedder:
         return [self._memory[id(t)][1] for t in memory]
 
     def scores(self, image: np.ndarray, memory: list[Trajectory]) -> np.ndarray:
-        q = self.query(image)[None]
+        return self.view_scores(self.query(image), memory)
+
+    def view_scores(self, views: torch.Tensor, memory: list[Trajectory]) -> np.ndarray:
+        """:meth:`scores` for a query already cut into embedded views."""
+        q = views[None]
         r, rmask = pad_sets(self.memory(memory))
         return late_interaction(q, torch.ones(q.shape[:2], dtype=torch.bool), r, rmask)[0].double().numpy()
 
@@ -221,8 +225,9 @@ class SceneEncoderRetriever:
 
         if query.image is None:
             raise InputError("the scene encoder needs the query's o_1 image")
-        memory = self.shortlist(self.embedder.query(query.image).numpy(), memory)
-        return ranked([t.traj_id for t in memory], self.embedder.scores(query.image, memory))
+        views = self.embedder.query(query.image)  # once: for the shortlist and for the scores
+        memory = self.shortlist(views.numpy(), memory)
+        return ranked([t.traj_id for t in memory], self.embedder.view_scores(views, memory))
 
     def shortlist(self, views: np.ndarray, memory: list[Trajectory]) -> list[Trajectory]:
         """The trajectories of ``memory`` to score: all of them, or the index's ``candidates`` best."""
