@@ -104,7 +104,7 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
             row[p] = {m: {"sr": results[p][m]["sr"], **results["retrieval"][p].get(m, {})} for m in METHODS if m in results[p]}
         # "none" (late interaction over the whole memory, padded at once) needs about 1 GB per
         # 1,000 trajectories: only the index variants here
-        row["faiss_stage1"] = _faiss_against_exact(run, root, ("exact", "faiss")) if d else None
+        row["faiss_stage1"] = _stage1_variants(run, root, ("exact", "faiss")) if d else None
         out[str(d)] = row
         print(json.dumps({d: row}, indent=1))
         _save("quality", out)
@@ -133,12 +133,12 @@ def _evaluate_config(run: Path, root: Path) -> Path:
     return path
 
 
-def _faiss_against_exact(run: Path, root: Path, variants=("none", "exact", "faiss")) -> dict:
+def _stage1_variants(run: Path, root: Path, variants=("none", "exact", "faiss")) -> dict:
     """Stage 1 (own o_1 as the query, novel_task): without an index (late interaction over the
     whole memory), through the index as built (exact scan below its threshold), and through a
     FAISS index of the same centroids: top-1 same home, and the top-8 overlap with no index."""
     from mart_dist.images import decode_png
-    from mart_dist.retrieval.index import IndexSettings, MemoryIndex
+    from mart_dist.retrieval.index import MemoryIndex
     from mart_dist.retrieval.retrievers import Query
     from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
 
@@ -148,7 +148,7 @@ def _faiss_against_exact(run: Path, root: Path, variants=("none", "exact", "fais
     built = MemoryIndex.load(root / "index" / "test")
     indexes = {"none": None, "exact": built}
     if "faiss" in variants:
-        indexes["faiss"] = MemoryIndex(built.dim, IndexSettings(**{**built.settings.__dict__, "exact_below": 0}), built.encoder)
+        indexes["faiss"] = MemoryIndex(built.dim, built.settings.model_copy(update={"exact_below": 0}), built.encoder)
         indexes["faiss"].add([{f: built.entries[f][n] for f in built.entries} for n in range(len(built))], built.centroids)
     memory = _memory(root / "memory" / "test.parquet")
     embedder = load_stage1(run / "scene_encoder")
@@ -284,7 +284,8 @@ def synthetic(homes, residuals, q_res, n: int, n_queries: int, seed: int = 0):
 def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, lancedb: bool = True) -> dict:
     import faiss
 
-    from mart_dist.retrieval.index import IndexSettings, MemoryIndex, late_interaction_scores
+    from mart_dist.config import IndexConfig
+    from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores
 
     faiss.omp_set_num_threads(2)
     homes, residuals, q_res = real_distribution(run, distractors)
@@ -292,7 +293,7 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, l
     for n in sizes:
         trajs, queries = synthetic(homes, residuals, q_res, n, n_queries)
         entries = [{"traj_id": f"s{k:07d}", "task_id": f"s{k:07d}", "scene_id": "synthetic", "split": "test"} for k in range(n)]
-        index = MemoryIndex(trajs.shape[-1], IndexSettings(exact_below=0))
+        index = MemoryIndex(trajs.shape[-1], IndexConfig(exact_below=0))
         t0 = time.perf_counter()
         index.add(entries, trajs)
         build = time.perf_counter() - t0

@@ -416,11 +416,6 @@ class IndexConfig(_Strict):
     nprobe: int = Field(64, ge=1)  # inverted lists a query visits
     fanout: int = Field(2048, ge=1)  # centroids each query view asks FAISS for
 
-    def settings(self):
-        from .retrieval.index import IndexSettings
-
-        return IndexSettings(**self.model_dump())
-
 
 class IndexMemoryConfig(_Strict):
     """Job ``index-memory``: stage 1's index of a memory, embedded with Ray Data (``map_batches``

@@ -8,8 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mart_dist.config import IndexConfig
 from mart_dist.errors import InputError
-from mart_dist.retrieval.index import IndexSettings, MemoryIndex, late_interaction_scores, summarise
+from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores, summarise
 
 DIM, M = 16, 4
 
@@ -37,7 +38,7 @@ def _results(index: MemoryIndex, queries, k: int = 10):
 
 
 def _build(entries, cents, **kw) -> MemoryIndex:
-    index = MemoryIndex(DIM, IndexSettings(per_trajectory=M, **kw))
+    index = MemoryIndex(DIM, IndexConfig(per_trajectory=M, **kw))
     index.add(entries, cents)
     return index
 
@@ -60,7 +61,7 @@ def test_exact_index_after_appends_and_deletes_equals_a_rebuild(ops):
     """Any sequence of appends (new trajectories) and deletions (a home, by scene) searches exactly
     like an index built once on what is left, with each id once."""
     entries, cents = _memory(200, 8)
-    index, alive, nxt = MemoryIndex(DIM, IndexSettings(per_trajectory=M)), [], 0
+    index, alive, nxt = MemoryIndex(DIM, IndexConfig(per_trajectory=M)), [], 0
     for op, arg in ops:
         if op == "add":
             rows = list(range(nxt, min(nxt + arg, len(entries))))
@@ -83,7 +84,7 @@ def test_an_id_is_indexed_once():
     with pytest.raises(InputError, match="already indexed or repeated"):
         index.add(entries[:1], cents[:1])
     with pytest.raises(InputError, match="already indexed or repeated"):
-        MemoryIndex(DIM, IndexSettings(per_trajectory=M)).add([entries[0], entries[0]], cents[:2])
+        MemoryIndex(DIM, IndexConfig(per_trajectory=M)).add([entries[0], entries[0]], cents[:2])
     with pytest.raises(InputError, match="shape"):
         index.add([{**entries[0], "traj_id": "new"}], cents[:1, :2])
 
@@ -228,7 +229,7 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
     entries = [{f: getattr(t, f) for f in ENTRY_FIELDS} for t in memory]
     exact = MemoryIndex(cents.shape[-1])
     exact.add(entries, cents)
-    flat = MemoryIndex(cents.shape[-1], IndexSettings(exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=10_000))
+    flat = MemoryIndex(cents.shape[-1], IndexConfig(exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=10_000))
     flat.add(entries, cents)
     queries = [embedder.query(decode_png(t.steps[0].image)).numpy() for t in memory]
     for q in queries:  # float32 sums in another order: the same ranking up to ties within 1e-5
@@ -236,7 +237,7 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
         assert {i for i, _ in b} == set(a) and all(abs(a[i] - s) < 1e-5 for i, s in b)
         in_b_order = [a[i] for i, _ in b]
         assert all(y <= x + 1e-5 for x, y in zip(in_b_order, in_b_order[1:]))
-    faiss_default = MemoryIndex(cents.shape[-1], IndexSettings(exact_below=0))
+    faiss_default = MemoryIndex(cents.shape[-1], IndexConfig(exact_below=0))
     faiss_default.add(entries, cents)
     assert faiss_default.mode == "faiss"
     plain = _stage1_rankings(SceneEncoderRetriever(embedder), memory)

@@ -59,10 +59,10 @@ class CentroidEmbedder:
 
 def encoder_identity(cfg: IndexMemoryConfig) -> tuple[str, int]:
     """What the index's vectors depend on (the encoder's config hash and the images it sees), and their size."""
-    from ..retrieval.scene_encoder import load_encoder
+    from ..retrieval.scene_encoder import encoder_meta
 
-    model, meta = load_encoder(cfg.scene_encoder)
-    return f"{meta['config_hash']}:{cfg.images or meta['config']['images']}", model.shape.dim
+    shape, meta = encoder_meta(cfg.scene_encoder)
+    return f"{meta['config_hash']}:{cfg.images or meta['config']['images']}", shape.dim
 
 
 def embed(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) -> dict[str, np.ndarray]:
@@ -102,7 +102,7 @@ def index_memory(cfg: IndexMemoryConfig) -> list[dict]:
     pass); returns, per split, what changed."""
     t0 = time.perf_counter()
     identity, dim = encoder_identity(cfg)
-    settings, todo = cfg.index.settings(), {}
+    settings, todo = cfg.index, {}
     for split in cfg.splits:
         memory_file = Path(cfg.memory_dir) / "memory" / f"{split}.parquet"
         ids = schemas.read_columns("memory", memory_file, ["traj_id"]).column("traj_id").to_pylist()

@@ -30,28 +30,17 @@ from __future__ import annotations
 import json
 import shutil
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
 from .. import schemas
+from ..config import IndexConfig
 from ..errors import InputError
 
 META_FILE, ENTRIES_FILE, FAISS_FILE = "index.json", "entries.parquet", "centroids.faiss"
 ENTRY_FIELDS = ("traj_id", "task_id", "scene_id", "split")
-
-
-@dataclass(frozen=True)
-class IndexSettings:
-    """How an index is built and searched (``index`` in the job configs: :class:`~mart_dist.config.IndexConfig`)."""
-
-    per_trajectory: int = 4  # k-means centroids kept per trajectory
-    exact_below: int = 50_000  # trajectories: below this the centroids are scanned exactly
-    factory: str = "IVF{nlist},SQ6"  # FAISS index factory; {nlist} becomes about 4 sqrt(vectors)
-    nprobe: int = 64  # inverted lists a FAISS query visits
-    fanout: int = 2048  # centroids each query view asks FAISS for
 
 
 def summarise(views: np.ndarray, m: int, iterations: int = 10) -> np.ndarray:
@@ -83,12 +72,12 @@ def late_interaction_scores(query: np.ndarray, centroids: np.ndarray) -> np.ndar
 class MemoryIndex:
     """Trajectories' centroids with their entries; exact below ``settings.exact_below``, FAISS above."""
 
-    def __init__(self, dim: int, settings: IndexSettings = IndexSettings(), encoder: str = ""):
-        self.dim, self.settings, self.encoder = dim, settings, encoder
+    def __init__(self, dim: int, settings: IndexConfig | None = None, encoder: str = ""):
+        self.dim, self.settings, self.encoder = dim, settings or IndexConfig(), encoder
         self.entries: dict[str, list] = {f: [] for f in ENTRY_FIELDS}
         self.keys = np.zeros(0, dtype=np.int64)  # one per entry, increasing; FAISS ids are key * m + j
         self.next_key = 0
-        self.centroids = np.zeros((0, settings.per_trajectory, dim), dtype=np.float32)  # exact mode only
+        self.centroids = np.zeros((0, self.settings.per_trajectory, dim), dtype=np.float32)  # exact mode only
         self.faiss = None
         self._row: dict[str, int] = {}
 
@@ -215,7 +204,7 @@ class MemoryIndex:
             rows["centroids"] = [None] * len(self)
         table = pa.Table.from_pydict(rows, schema=schemas.spec("memory_index").with_metadata())
         schemas.write_table("memory_index", table, tmp / ENTRIES_FILE)
-        meta = {"dim": self.dim, "settings": self.settings.__dict__, "encoder": self.encoder, "mode": self.mode}
+        meta = {"dim": self.dim, "settings": self.settings.model_dump(), "encoder": self.encoder, "mode": self.mode}
         (tmp / META_FILE).write_text(json.dumps({**meta, "trajectories": len(self), "next_key": self.next_key}, indent=2))
         old = path.with_name(f".{path.name}.old")
         shutil.rmtree(old, ignore_errors=True)
@@ -230,7 +219,7 @@ class MemoryIndex:
         if not (path / META_FILE).exists():
             raise InputError(f"{path / META_FILE}: no memory index here (run `mart index-memory`)")
         meta = json.loads((path / META_FILE).read_text())
-        index = cls(meta["dim"], IndexSettings(**meta["settings"]), meta["encoder"])
+        index = cls(meta["dim"], IndexConfig(**meta["settings"]), meta["encoder"])
         table = schemas.read_table("memory_index", path / ENTRIES_FILE)
         if table.num_rows != meta["trajectories"]:
             raise InputError(f"{path / ENTRIES_FILE}: {table.num_rows} entries, index.json says {meta['trajectories']}")

@@ -152,14 +152,19 @@ def save_encoder(model: ViewEncoder, path: Path, config: dict, history: list[dic
     (path / META_FILE).write_text(json.dumps(meta, indent=2, default=list))
 
 
-def load_encoder(path: Path) -> tuple[ViewEncoder, dict]:
-    from safetensors.torch import load_file
-
+def encoder_meta(path: Path) -> tuple[EncoderShape, dict]:
+    """A trained encoder's shape and metadata (its JSON), without its weights."""
     meta_path = Path(path) / META_FILE
     if not meta_path.exists():
         raise InputError(f"{meta_path}: no trained scene encoder here (run `mart pretrain-scene-encoder`)")
     meta = json.loads(meta_path.read_text())
-    shape = EncoderShape(**{**meta["shape"], "channels": tuple(meta["shape"]["channels"])})
+    return EncoderShape(**{**meta["shape"], "channels": tuple(meta["shape"]["channels"])}), meta
+
+
+def load_encoder(path: Path) -> tuple[ViewEncoder, dict]:
+    from safetensors.torch import load_file
+
+    shape, meta = encoder_meta(path)
     model = ViewEncoder(shape)
     model.load_state_dict(load_file(str(Path(path) / WEIGHTS_FILE)))
     return model.eval(), meta
