@@ -48,7 +48,7 @@ def main() -> None:
     base_cfg = TrainRetrieverConfig.model_validate(
         {"memory_dir": args.memory, "collect_dir": args.collect, "output_dir": "unused", "model": {"lora": {"dropout": 0.0}}}
     )
-    train, _ = load_groups(base_cfg.memory_dir, base_cfg.collect_dir, base_cfg.model, 0, 0.2, args.tasks)
+    train, _, _ = load_groups(base_cfg.memory_dir, base_cfg.collect_dir, base_cfg.model, 0, 0.2, args.tasks)
     with tempfile.TemporaryDirectory() as d:
         base = str(build_local_model(d, [p.text for g in train for p in g.prompts], base_cfg.model.local))
         k = sum(len(g.prompts) for g in train) / len(train)

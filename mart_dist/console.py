@@ -1,6 +1,7 @@
 """What the user sees: progress bars and stage lines on the terminal; everything else (the
-workers' output Ray forwards, Ray Train's per-report lines, library logging) goes to a log
-file under the run folder, unless ``--verbose``.
+workers' output Ray forwards, Ray Train's per-report lines, library logging, and what Ray's C++
+core prints on the process's own file descriptors) goes to a log file under the run folder,
+unless ``--verbose``.
 
 Progress bars are made with :func:`progress` and stage lines printed with :func:`say`; both
 write to the terminal whether or not :func:`quiet` has moved stdout and stderr to the file.
@@ -9,6 +10,7 @@ write to the terminal whether or not :func:`quiet` has moved stdout and stderr t
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,6 +20,7 @@ from typing import Any
 from tqdm import tqdm
 
 _TERMINAL: list[tuple] = []  # (stdout, stderr) of the terminal while quiet (innermost last)
+_QUIET: list[_LazyFile] = []  # the log files of the quiet blocks (innermost last)
 
 
 def terminal(err: bool = True):
@@ -47,6 +50,7 @@ def quiet(log_file: Path | None, verbose: bool = False) -> Iterator[Path | None]
         saved = sys.stdout, sys.stderr
         handlers = _stream_handlers(saved)
         _TERMINAL.append(saved)
+        _QUIET.append(f)
         sys.stdout = sys.stderr = f
         for h in handlers:
             h.setStream(f)
@@ -57,6 +61,38 @@ def quiet(log_file: Path | None, verbose: bool = False) -> Iterator[Path | None]
             for h in handlers:
                 h.setStream(saved[1])
             _TERMINAL.pop()
+            _QUIET.pop()
+            f.release_fds()
+
+
+def capture_native_output() -> None:
+    """Inside :func:`quiet`, also point file descriptors 1 and 2 at the log file, so that what
+    native code and child processes print (Ray's C++ core, the raylet it starts) lands there too.
+    Called when Ray starts, not by :func:`quiet` itself: a job that stops at its input checks
+    should leave no log file behind. The terminal's streams move to copies of the descriptors."""
+    if not _QUIET or _QUIET[-1].saved_fds:
+        return
+    f, (out, err) = _QUIET[-1], _TERMINAL[-1]
+    for stream in (out, err, sys.__stdout__, sys.__stderr__):
+        if stream is not None:
+            stream.flush()
+    f.saved_fds = {fd: os.dup(fd) for fd in (1, 2)}
+    _TERMINAL[-1] = tuple(_on_saved_fd(s, f) for s in (out, err))
+    for fd in (1, 2):
+        os.dup2(f.fileno(), fd)
+
+
+def _on_saved_fd(stream, f: _LazyFile):
+    """``stream`` itself, or a new stream on the saved copy of the descriptor it writes to."""
+    try:
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):  # an in-memory stream (pytest's capsys)
+        return stream
+    if fd not in f.saved_fds:
+        return stream
+    copy = os.fdopen(os.dup(f.saved_fds[fd]), "w", buffering=1, encoding=getattr(stream, "encoding", None))
+    f.terminal_copies.append(copy)
+    return copy
 
 
 class _LazyFile:
@@ -65,6 +101,20 @@ class _LazyFile:
 
     def __init__(self, path: Path):
         self.path, self._f = path, None
+        self.saved_fds: dict[int, int] = {}  # fd -> a copy of what it was, while captured
+        self.terminal_copies: list = []  # the terminal's streams on those copies
+
+    def release_fds(self) -> None:
+        """Give file descriptors 1 and 2 back what they had before :func:`capture_native_output`."""
+        for stream in (*self.terminal_copies, sys.__stdout__, sys.__stderr__):
+            if stream is not None:
+                stream.flush()
+        for fd, copy in self.saved_fds.items():
+            os.dup2(copy, fd)
+            os.close(copy)
+        for stream in self.terminal_copies:
+            stream.close()
+        self.saved_fds, self.terminal_copies = {}, []
 
     def _open(self):
         if self._f is None:

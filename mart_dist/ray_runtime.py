@@ -12,6 +12,7 @@ import ray
 from ray.exceptions import RayActorError
 
 from .config import RayConfig
+from .console import capture_native_output
 from .errors import JobFailed
 
 
@@ -19,6 +20,7 @@ def init_ray(cfg: RayConfig) -> None:
     if ray.is_initialized():
         return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    capture_native_output()  # Ray's C++ core prints on fd 2 (its auth-token line, core_worker warnings)
     address = cfg.address or os.environ.get("RAY_ADDRESS")
     if address:
         ray.init(address=address)

@@ -21,6 +21,7 @@ from typing import Any
 from .config import MlflowConfig
 
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")  # MLflow 3's classic training view
+WORKFLOW_TYPE = "workflowType=machine_learning"  # the UI's "Model training" switch, as a URL parameter
 SECRET_NAMES = frozenset({"api_key", "apikey", "token", "secret", "password", "passwd", "credentials"})
 SECRET_SUFFIXES = ("_api_key", "_token", "_secret", "_password")
 
@@ -45,8 +46,21 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
 
 
 def tracking_uri(cfg: MlflowConfig, run_root: Path) -> str:
-    """The config's URI, else MLFLOW_TRACKING_URI (clusters), else a sqlite store in ``run_root``."""
-    return cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(Path(run_root) / 'mlflow.db').resolve()}"
+    """The config's URI, else MLFLOW_TRACKING_URI (clusters), else a sqlite store in ``run_root``;
+    a local store's relative path made absolute here, on the driver (Ray Train's workers run in
+    another directory, like the data paths they are given)."""
+    uri = cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(run_root) / 'mlflow.db'}"
+    return absolute_store(uri)
+
+
+def absolute_store(uri: str) -> str:
+    """``sqlite:///runs/x.db`` -> ``sqlite:////<cwd>/runs/x.db``, ``mlruns`` -> ``file:///<cwd>/mlruns``;
+    absolute and remote stores unchanged."""
+    if uri.startswith("sqlite:///"):
+        return "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
+    if "://" not in uri and not uri.startswith(("databricks", "sqlite:")):
+        return Path(uri).resolve().as_uri()
+    return uri
 
 
 @dataclass(frozen=True)
@@ -106,8 +120,11 @@ def mark_experiments_for_training(uri: str) -> str | None:
 
 
 def runs_url(host: str, port: int, experiment_id: str | None) -> str:
-    base = f"http://{host}:{port}"
-    return f"{base}/#/experiments/{experiment_id}/runs" if experiment_id else base
+    """The UI's runs page in its "Model training" mode. MLflow 3 takes the mode (sidebar and pages)
+    from the URL's ``workflowType``, else from the browser's last choice, else GenAI; the links
+    inside the UI carry it on."""
+    page = f"experiments/{experiment_id}/runs" if experiment_id else "experiments"
+    return f"http://{host}:{port}/#/{page}?{WORKFLOW_TYPE}"
 
 
 def create_run(

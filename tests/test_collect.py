@@ -166,7 +166,7 @@ def test_interrupted_job_reruns_to_exactly_the_plan(small_memory, tmp_path, ray_
     path.write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, RAY_ADDRESS=ray_local.get_runtime_context().gcs_address)
     proc = subprocess.Popen(
-        [sys.executable, "jobs/collect_preferences.py", "--config", str(path)],
+        [sys.executable, "-m", "mart_dist", "collect-preferences", "--config", str(path)],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

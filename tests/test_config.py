@@ -57,7 +57,7 @@ def test_cli_exits_nonzero_and_writes_nothing(tmp_path, capsys):
 
 def test_job_entry_point_exit_code(tmp_path):
     path = _write(tmp_path, "output_dir: x\nunknown_key: 1\n")
-    r = subprocess.run([sys.executable, "jobs/build_memory.py", "--config", str(path)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "mart_dist", "build-memory", "--config", str(path)], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown_key" in r.stderr
 
 

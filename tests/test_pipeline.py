@@ -193,7 +193,7 @@ def test_a_stage_reruns_when_anything_upstream_changed(tmp_path, monkeypatch):
     def recorder(stage):
         def run(cfg):
             calls.append(stage)
-            name = pipeline.OUTPUTS[stage][-1]
+            name = pipeline.STAGES[stage][1][-1]
             target = tmp_path / "run" / name
             target.mkdir(parents=True, exist_ok=True)
             (target / "written_by.json").write_text(json.dumps(cfg.model_dump(mode="json"), default=str))
@@ -259,4 +259,10 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
     )
     assert stored["round1"].train.checkpoint_storage == "s3://b/p/retriever_round1/ray_train"  # not the first training's run
     assert stages["evaluate"].scorer_dir == out / "retriever_round2" / "scorer"
-    assert pipeline.depends("evaluate", stages) == ("memory", "round2", "encoder", "index")
+    graph = pipeline.stage_graph(PipelineConfig.model_validate({"output_dir": str(out), "rounds": 2}))
+    assert [graph[s].reads for s in ("round1", "round2", "evaluate")] == [
+        ("memory", "collect", "train"),
+        ("memory", "collect", "round1"),
+        ("memory", "round2", "encoder", "index"),
+    ]
+    assert graph["round2"].writes == ("collect_round2", "retriever_round2") and graph["round2"].job == "round"

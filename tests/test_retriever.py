@@ -54,7 +54,7 @@ def _train_cfg(small_memory, collected, out, **over) -> TrainRetrieverConfig:
 @pytest.fixture(scope="module")
 def groups(small_memory, collected):
     cfg = ScorerModelConfig()
-    train, val = load_groups(small_memory, collected, cfg, 0, 0.34)
+    train, val, _ = load_groups(small_memory, collected, cfg, 0, 0.34)
     return train, val
 
 
@@ -63,6 +63,27 @@ def base_dir(groups, tmp_path_factory):
     train, val = groups
     cfg = ScorerModelConfig(local={"hidden": 32, "intermediate": 64, "layers": 1})
     return build_local_model(tmp_path_factory.mktemp("base"), [p.text for g in train + val for p in g.prompts], cfg.local)
+
+
+def test_training_data_decodes_o1_once_and_every_group_is_made_one_way(small_memory, collected, tmp_path, monkeypatch):
+    from mart_dist.retrieval import data
+
+    calls = []
+    real = data.start_observations
+    monkeypatch.setattr(data, "start_observations", lambda *a, **k: calls.append(a) or real(*a, **k))
+    cfg = _train_cfg(small_memory, collected, tmp_path / "r", model={"no_reference_item": True})
+    train, val, starts = data.training_data(cfg)
+    assert len(calls) == 1 and set(starts) >= {g.task_id for g in train + val}
+    deploy = data.deployment_groups(small_memory, starts, val, cfg.model)
+    text_only = data.deployment_groups(small_memory, None, val, cfg.model)
+    fields = ("ref_ids", "srs", "ref_instructions", "ref_scenes", "seen_target", "own")
+    for g in train + val + deploy + text_only:
+        assert len({len(getattr(g, f)) for f in fields}) == 1, g.task_id  # one entry per item in every field
+    for d, t in zip(deploy, text_only):  # the text baseline's groups: everything but the prompts
+        assert len(d.prompts) == len(d.ref_ids) and t.prompts == []
+        assert [getattr(d, f) for f in fields if f != "srs"] == [getattr(t, f) for f in fields if f != "srs"]
+        assert [r for r, own in zip(d.ref_ids, d.own) if own] == [r for r in d.ref_ids if r.startswith(f"{d.task_id}-")]
+    assert any(any(d.own) for d in deploy)
 
 
 def test_split_is_by_scene_and_pairs_index_items(groups):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from mart_dist.config import CollectConfig, MlflowConfig
-from mart_dist.tracking import create_run, flatten, is_secret, mlflow_run
+from mart_dist.tracking import create_run, flatten, is_secret, mlflow_run, tracking_uri
 
 
 def test_secret_filter_matches_key_names_not_substrings():
@@ -48,3 +48,16 @@ def test_runs_in_a_context_nest_under_the_parent_and_carry_its_tags(tmp_path):
     assert tags["mlflow.parentRunId"] == parent.run_id and tags["mart.overrides"] == "plan.repeats=2"
     assert "mlflow.parentRunId" not in client.get_run(outside.run_id).data.tags
     assert client.get_experiment_by_name("t").tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]
+
+
+def test_a_relative_store_is_made_absolute_for_workers_in_another_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    uri = lambda given: tracking_uri(MlflowConfig(tracking_uri=given), tmp_path / "run")  # noqa: E731
+    assert uri("sqlite:///runs/p/mlflow.db") == f"sqlite:///{tmp_path}/runs/p/mlflow.db"
+    assert uri(f"sqlite:///{tmp_path}/a.db") == f"sqlite:///{tmp_path}/a.db"
+    assert uri("mlruns") == (tmp_path / "mlruns").as_uri()
+    assert uri("http://mlflow:5000") == "http://mlflow:5000"
+    assert uri(None) == f"sqlite:///{tmp_path}/run/mlflow.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///shared/m.db")
+    assert uri(None) == f"sqlite:///{tmp_path}/shared/m.db"

@@ -41,7 +41,7 @@ def test_mart_ui_serves_the_runs_and_stops_its_server(tmp_path, sig):
     )
     try:
         first = ui.stdout.readline()
-        assert f"http://127.0.0.1:{port}/#/experiments/" in first and "/runs" in first
+        assert f"http://127.0.0.1:{port}/#/experiments/" in first and "/runs?workflowType=machine_learning" in first
         deadline, up = time.time() + 120, False
         while time.time() < deadline and not up:
             try:

@@ -13,7 +13,9 @@ paths all derive from ``output_dir``::
     <output_dir>/mlflow.db, mlartifacts/           every stage's MLflow run
     <output_dir>/stages/<stage>.json               the config a finished stage ran with
 
-A stage's identity is its config plus the identities of the stages it reads (``DEPENDS``), so a
+The pipeline is a graph of :class:`Stage` s, built in one place (:func:`stage_graph`): each
+holds its job's config, the stages it reads and what it writes. A stage's identity is its config
+plus the identities of the stages it reads, so a
 change upstream (e.g. the benchmark seed) reruns every stage below it. A stage whose marker matches its identity
 is skipped; otherwise it runs and resumes what an interrupted run with the same identity left on
 disk (episodes, checkpoints). Outputs left by a run with another identity are stale (old pairs
@@ -28,6 +30,7 @@ import json
 import shutil
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,27 +58,30 @@ from .index_memory import INDEX_DIR, index_path
 MARKER = "pipeline.json"
 ENCODER = "scene_encoder"  # stage 1's encoder, copied from the encoder cache
 PARENT_RUN_FILE = "mlflow_run_id.txt"  # the pipeline's parent MLflow run
-STAGES = ("memory", "encoder", "index", "pretrain", "collect", "train", "evaluate")
-DEPENDS = {
-    "memory": (),
-    "encoder": (),  # its identity is its own config: trained once per config, cached across runs
-    "index": ("memory", "encoder"),
-    "pretrain": (),
-    "collect": ("memory", "encoder", "index"),
-    "train": ("memory", "collect", "pretrain"),
-    "evaluate": ("memory", "train", "encoder", "index"),
+# the fixed stages in order: (the stages each reads, what it writes under output_dir); rounds of
+# the interactive loop are inserted between train and evaluate by _with_rounds
+STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "memory": ((), ("manifest.json", "memory", "tasks")),
+    # its identity is its own config: trained once per config, cached across runs
+    "encoder": ((), (ENCODER,)),
+    "index": (("memory", "encoder"), (INDEX_DIR,)),
+    "pretrain": ((), ("pretrain_memory", "pretrain_retriever")),
+    "collect": (("memory", "encoder", "index"), ("collect",)),
+    "train": (("memory", "collect", "pretrain"), ("retriever",)),
+    "evaluate": (("memory", "train", "encoder", "index"), ("evaluation",)),
 }
-# evaluate also reads the last round when there are rounds: see depends()
-# what each stage writes under output_dir: deleted when a run with another identity left it
-OUTPUTS = {
-    "memory": ("manifest.json", "memory", "tasks"),
-    "encoder": (ENCODER,),
-    "index": (INDEX_DIR,),
-    "pretrain": ("pretrain_memory", "pretrain_retriever"),
-    "collect": ("collect",),
-    "train": ("retriever",),
-    "evaluate": ("evaluation",),
-}
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage of the pipeline: its job's config, the stages it reads (its identity takes theirs;
+    an optional stage that is off counts as empty), what it writes under output_dir (deleted when
+    a run with another identity left it) and the job that runs it (a key of ``RUNNERS``)."""
+
+    config: BaseModel
+    reads: tuple[str, ...]
+    writes: tuple[str, ...]
+    job: str
 
 
 class PipelineConfig(_Strict):
@@ -112,11 +118,17 @@ class PipelineConfig(_Strict):
 
     @model_validator(mode="after")
     def _stages_valid(self):
-        stage_configs(self)  # every stage's config is checked before any stage runs
+        stage_graph(self)  # every stage's config is checked before any stage runs
         return self
 
 
 def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
+    """Each stage's job config, in the order they run."""
+    return {name: stage.config for name, stage in stage_graph(cfg).items()}
+
+
+def stage_graph(cfg: PipelineConfig) -> dict[str, Stage]:
+    """The stages that run, in order, with their configs, inputs and outputs."""
     out = cfg.output_dir
     shared = {"ray": cfg.ray.model_dump()}
     tracked = {"mlflow": cfg.mlflow.model_dump()}
@@ -165,7 +177,7 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
             },
         ),
     }
-    built: dict[str, BaseModel] = {}
+    built: dict[str, Stage] = {}
     for stage, (cls, section, paths) in specs.items():
         given = getattr(cfg, section)
         if given is None or (stage == "index" and not indexed):
@@ -178,7 +190,7 @@ def stage_configs(cfg: PipelineConfig) -> dict[str, BaseModel]:
         if clash:
             raise ConfigError(f"{section}: {clash} derive from output_dir and cannot be set here")
         try:
-            built[stage] = cls.model_validate({**paths, **given})
+            built[stage] = Stage(cls.model_validate({**paths, **given}), *STAGES[stage], stage)
         except ValidationError as e:
             raise ConfigError(f"section '{section}':\n{_describe(e)}") from None
     return _with_rounds(cfg, built)
@@ -214,13 +226,14 @@ def _mapping(section: dict, key: str, where: str) -> dict:
     return value
 
 
-def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, BaseModel]:
-    """Insert ``round1..N`` between train and evaluate; evaluate then uses the last round's scorer."""
+def _with_rounds(cfg: PipelineConfig, built: dict[str, Stage]) -> dict[str, Stage]:
+    """Insert ``round1..N`` between train and evaluate, each reading the training before it;
+    evaluate then reads the last round and uses its scorer."""
     from .rounds import RoundConfig
 
-    out, train, collect = cfg.output_dir, built["train"], built["collect"]
-    scorer = Path(train.output_dir) / "scorer"
-    rounds: dict[str, BaseModel] = {}
+    out, train, collect = cfg.output_dir, built["train"].config, built["collect"].config
+    scorer, before = Path(train.output_dir) / "scorer", "train"
+    rounds: dict[str, Stage] = {}
     for r in range(1, cfg.rounds + 1):
         collect_dir = out / f"collect_round{r}"
         round_collect = collect.model_copy(
@@ -241,10 +254,22 @@ def _with_rounds(cfg: PipelineConfig, built: dict[str, BaseModel]) -> dict[str, 
                 "checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever_round{r}/ray_train" if cfg.storage_uri else None,
             }
         )
-        rounds[f"round{r}"] = RoundConfig(scorer_dir=scorer, top_k=cfg.round_top_k, collect=round_collect, train=round_train)
-        scorer = Path(round_train.output_dir) / "scorer"
+        rounds[f"round{r}"] = Stage(
+            RoundConfig(scorer_dir=scorer, top_k=cfg.round_top_k, collect=round_collect, train=round_train),
+            ("memory", "collect", before),
+            (f"collect_round{r}", f"retriever_round{r}"),
+            "round",
+        )
+        scorer, before = Path(round_train.output_dir) / "scorer", f"round{r}"
     evaluate = built.pop("evaluate")
-    return {**built, **rounds, "evaluate": evaluate.model_copy(update={"scorer_dir": scorer}) if rounds else evaluate}
+    if rounds:
+        evaluate = Stage(
+            evaluate.config.model_copy(update={"scorer_dir": scorer}),
+            tuple(before if s == "train" else s for s in evaluate.reads),
+            evaluate.writes,
+            evaluate.job,
+        )
+    return {**built, **rounds, "evaluate": evaluate}
 
 
 def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print) -> dict:
@@ -256,25 +281,26 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
         storage.download(cfg.storage_uri, out)
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text(json.dumps({"config": cfg.model_dump(mode="json")}, indent=2))
-    stages = stage_configs(cfg)
+    stages = stage_graph(cfg)
     # one parent run per pipeline folder: every stage's run nests under it
     parent = create_run(cfg.mlflow, out, cfg.model_dump(mode="json"), f"pipeline-{out.name}", resume_file=out / PARENT_RUN_FILE)
     timings: dict[str, float] = {}
     results = None
     idents: dict[str, str] = {}
     with run_context(parent):
-        for stage, stage_cfg in stages.items():
-            ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in depends(stage, stages)])
+        for stage, node in stages.items():
+            stage_cfg = node.config
+            ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in node.reads])
             if _done(out, stage, ident):
                 log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
                 timings[stage] = 0.0
                 if stage == "evaluate":
                     results = json.loads((Path(stage_cfg.output_dir) / "results.json").read_text())
                 continue
-            _start(out, stage, ident, log)
+            _start(out, stage, node.writes, ident, log)
             log(f"[{stage}] running")
             t0 = time.monotonic()
-            value = RUNNERS[kind(stage)](stage_cfg)
+            value = RUNNERS[node.job](stage_cfg)
             timings[stage] = time.monotonic() - t0
             _mark(out, stage, stage_cfg, ident, timings[stage])
             log(f"[{stage}] done in {timings[stage]:.0f} s")
@@ -285,10 +311,10 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
                 results = value
     if parent is not None:
         _log_parent(parent, stages, timings)
-    return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].output_dir}
+    return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].config.output_dir}
 
 
-def _log_parent(parent, stages: dict[str, BaseModel], timings: dict[str, float]) -> None:
+def _log_parent(parent, stages: dict[str, Stage], timings: dict[str, float]) -> None:
     """The pipeline's run: stage times, the results table (rendered by the UI) and the plots."""
     from mlflow import MlflowClient
 
@@ -296,8 +322,8 @@ def _log_parent(parent, stages: dict[str, BaseModel], timings: dict[str, float])
 
     client = MlflowClient(parent.uri)
     client.log_batch(parent.run_id, metrics=metric_batch({f"stage_seconds.{k}": v for k, v in timings.items()}, 0))
-    evaluation = Path(stages["evaluate"].output_dir)
-    last_train = [c for s, c in stages.items() if s == "train" or kind(s) == "round"][-1]
+    evaluation = Path(stages["evaluate"].config.output_dir)
+    last_train = [s.config for s in stages.values() if s.job in ("train", "round")][-1]
     training = Path(getattr(last_train, "train", last_train).output_dir)
     if (evaluation / "results.parquet").exists():
         import pandas as pd
@@ -308,7 +334,7 @@ def _log_parent(parent, stages: dict[str, BaseModel], timings: dict[str, float])
         client.log_table(parent.run_id, pd.DataFrame(table), "results_table.json")
     plots = [evaluation / n for n in ("results.md", "sr_by_method.png", "figure2.png")] + [training / "learning_curve.png"]
     if "encoder" in stages:
-        plots.append(Path(stages["encoder"].export_dir) / "pretraining_curves.png")
+        plots.append(Path(stages["encoder"].config.export_dir) / "pretraining_curves.png")
     for path in plots:
         if path.exists():
             client.log_artifact(parent.run_id, str(path))
@@ -322,28 +348,6 @@ def remove_output(out: Path) -> None:
     if not (out / MARKER).exists() and any(out.iterdir()):
         raise InputError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
     shutil.rmtree(out)
-
-
-def kind(stage: str) -> str:
-    return "round" if stage.startswith("round") else stage
-
-
-def depends(stage: str, stages) -> tuple[str, ...]:
-    """The stages ``stage`` reads: a round reads the training (or round) before it; evaluate the
-    last round when there are rounds."""
-    if kind(stage) == "round":
-        r = int(stage[5:])
-        return ("memory", "collect", "train" if r == 1 else f"round{r - 1}")
-    rounds = [s for s in stages if kind(s) == "round"]
-    if stage == "evaluate" and rounds:
-        return ("memory", rounds[-1], "encoder", "index")
-    return DEPENDS[stage]
-
-
-def outputs(stage: str) -> tuple[str, ...]:
-    if kind(stage) == "round":
-        return (f"collect_round{stage[5:]}", f"retriever_round{stage[5:]}")
-    return OUTPUTS[stage]
 
 
 def identity(cfg: BaseModel, upstream: list[str]) -> str:
@@ -361,12 +365,12 @@ def _done(out: Path, stage: str, ident: str) -> bool:
     return path.exists() and json.loads(path.read_text()).get("identity") == ident
 
 
-def _start(out: Path, stage: str, ident: str, log: Callable[[str], None]) -> None:
+def _start(out: Path, stage: str, writes: tuple[str, ...], ident: str, log: Callable[[str], None]) -> None:
     """Record what this stage is about to run; delete what a run with another identity left."""
     started, done = _marker(out, stage, ".started"), _marker(out, stage)
     previous = json.loads(started.read_text()).get("identity") if started.exists() else None
     if previous != ident and (previous is not None or done.exists()):
-        stale = [out / name for name in outputs(stage) if (out / name).exists()]
+        stale = [out / name for name in writes if (out / name).exists()]
         for path in stale:
             shutil.rmtree(path) if path.is_dir() else path.unlink()
         done.unlink(missing_ok=True)

@@ -94,7 +94,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         }
     )
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker
-    train, val, starts = training_data(cfg)
+    train, val, _ = training_data(cfg)
     if not train or not any(g.pairs for g in train):
         raise DataError(f"{cfg.collect_dir}: no training pairs after the scene split")
     out = Path(cfg.output_dir)
@@ -102,7 +102,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     texts = [p.text for g in train + val for p in g.prompts] + [load_template(cfg.model.template).header, PLAIN_QUESTION]
     base = base_model_path(cfg, texts)
     if cfg.similarity_baseline:
-        baseline = similarity_baseline(val, deployment_groups(cfg.memory_dir, starts, val, cfg.model), cfg.optim.decisive_margin)
+        baseline = similarity_baseline(val, deployment_groups(cfg.memory_dir, None, val, cfg.model), cfg.optim.decisive_margin)
     else:
         baseline = {}
     run = _mlflow_run(cfg)

@@ -74,11 +74,12 @@ def load_groups(
     val_fraction: float,
     max_train_tasks: int | None = None,
     extra_dirs=(),
-) -> tuple[list[Group], list[Group]]:
-    """Train and validation groups. With ``model_cfg.no_reference_item`` each group also holds the
-    "no reference" item (its SR: the no-reference episodes'), paired with every reference whose SR
-    differs (preference_pairs' rule). ``extra_dirs``: further collections (rounds), whose episodes
-    join collect_dir's before SR and pairs are computed."""
+) -> tuple[list[Group], list[Group], dict]:
+    """Train and validation groups, and o_1 per task (read and decoded once, here). With
+    ``model_cfg.no_reference_item`` each group also holds the "no reference" item (its SR: the
+    no-reference episodes'), paired with every reference whose SR differs (preference_pairs'
+    rule). ``extra_dirs``: further collections (rounds), whose episodes join collect_dir's before
+    SR and pairs are computed."""
     memory_dir, collect_dir = Path(memory_dir), Path(collect_dir)
     srs, pairs = _sr_and_pairs(collect_dir, [Path(d) for d in extra_dirs])
     if not pairs:
@@ -103,29 +104,40 @@ def load_groups(
     for task_id in sorted(pairs_by_task):
         task = tasks[task_id]
         feedback, image = starts[task_id]
-        refs = sorted(by_task[task_id], key=lambda r: r["reference_id"])
-        index = {r["reference_id"]: i for i, r in enumerate(refs)}
-        prompts = [
-            reference_prompt(template, task, feedback, image, memory[r["reference_id"]], abstractor, model_cfg) for r in refs
-        ]
-        group = Group(
-            task_id,
-            task.scene_id,
-            [r["reference_id"] for r in refs],
-            [r["sr"] for r in refs],
-            prompts,
+        rows = sorted(by_task[task_id], key=lambda r: r["reference_id"])
+        index = {r["reference_id"]: i for i, r in enumerate(rows)}
+        refs = [memory[r["reference_id"]] for r in rows]
+        group = task_group(
+            task,
+            refs,
+            [r["sr"] for r in rows],
+            [reference_prompt(template, task, feedback, image, r, abstractor, model_cfg) for r in refs],
             [(index[p["chosen_id"]], index[p["rejected_id"]]) for p in pairs_by_task[task_id]],
-            task.instruction,
-            [memory[r["reference_id"]].instruction for r in refs],
-            [memory[r["reference_id"]].scene_id for r in refs],
         )
-        group.seen_target = [saw_target(task, memory[r["reference_id"]]) for r in refs]
-        group.targets = list(task.targets)
         if model_cfg.no_reference_item and task_id in none_sr:
             add_no_reference(group, none_sr[task_id], no_reference_prompt(template, task, feedback, image, model_cfg))
         groups.append(group)
     train, val = split_by_scene(groups, split_seed, val_fraction, collect_dir)
-    return train[:max_train_tasks], val
+    return train[:max_train_tasks], val, starts
+
+
+def task_group(task: Task, refs: list[Trajectory], srs: list[float], prompts: list[Prompt], pairs=(), seen=None) -> Group:
+    """The one way a group is made: ``task`` against the memory trajectories ``refs`` (per item
+    its SR and prompt; ``seen``: saw_target per item where the caller has it already)."""
+    return Group(
+        task.task_id,
+        task.scene_id,
+        [r.traj_id for r in refs],
+        list(srs),
+        prompts,
+        list(pairs),
+        task.instruction,
+        [r.instruction for r in refs],
+        [r.scene_id for r in refs],
+        list(seen) if seen is not None else [saw_target(task, r) for r in refs],
+        list(task.targets),
+        [r.task_id == task.task_id for r in refs],
+    )
 
 
 def _sr_and_pairs(collect_dir: Path, extra_dirs: list[Path]) -> tuple[list[dict], list[dict]]:
@@ -151,10 +163,9 @@ def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
         groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)
         train, val = split_by_scene(groups, o.seed, o.val_fraction, cfg.memory_dir)
         return train[: o.max_train_tasks], val, starts
-    train, val = load_groups(
+    return load_groups(
         cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks, cfg.extra_collect_dirs
     )
-    return train, val, start_observations(cfg.collect_dir)
 
 
 def generated_groups(memory_dir: Path, model_cfg, k: int, seed: int) -> tuple[list[Group], dict]:
@@ -179,25 +190,14 @@ def generated_groups(memory_dir: Path, model_cfg, k: int, seed: int) -> tuple[li
         first = own[task.task_id].steps[0]
         starts[task.task_id] = (first.feedback, _decoded(first.image) if first.image else None)
         refs = [by_id[i] for i in choose_references(task, memory, plan)]
-        labels = [float(saw_target(task, r)) for r in refs]
+        seen = [saw_target(task, r) for r in refs]
+        labels = [float(s) for s in seen]
         pairs = [(i, j) for i, a in enumerate(labels) for j, b in enumerate(labels) if a > b]
         if not pairs:
             continue
         feedback, image = starts[task.task_id]
-        g = Group(
-            task.task_id,
-            task.scene_id,
-            [r.traj_id for r in refs],
-            labels,
-            [reference_prompt(template, task, feedback, image, r, abstractor, model_cfg) for r in refs],
-            pairs,
-            task.instruction,
-            [r.instruction for r in refs],
-            [r.scene_id for r in refs],
-            [saw_target(task, r) for r in refs],
-            list(task.targets),
-        )
-        groups.append(g)
+        prompts = [reference_prompt(template, task, feedback, image, r, abstractor, model_cfg) for r in refs]
+        groups.append(task_group(task, refs, labels, prompts, pairs, seen))
     if not groups:
         raise DataError(f"{memory_dir}: the generated memory gives no task a useful and a useless candidate")
     return groups, starts
@@ -213,10 +213,11 @@ def split_by_scene(groups: list[Group], seed: int, val_fraction: float, where) -
     return [g for g in groups if g.scene_id not in val_scenes], [g for g in groups if g.scene_id in val_scenes]
 
 
-def deployment_groups(memory_dir: Path, starts: dict, val: list[Group], model_cfg) -> list[Group]:
+def deployment_groups(memory_dir: Path, starts: dict | None, val: list[Group], model_cfg) -> list[Group]:
     """Validation as retrieval sees it: per validation task, every trajectory of the validation
     scenes' memory as a candidate (its own one included), with the collected SR where one was
-    measured (NaN otherwise) and no pairs. ``starts``: o_1 per task."""
+    measured (NaN otherwise) and no pairs. ``starts``: o_1 per task, to render the scorer's
+    prompts; None: no prompts (what a text baseline needs is the rest)."""
     memory_dir = Path(memory_dir)
     scenes = {g.scene_id for g in val}
     pool = sorted(
@@ -228,23 +229,12 @@ def deployment_groups(memory_dir: Path, starts: dict, val: list[Group], model_cf
     out = []
     for g in val:
         task = tasks[g.task_id]
-        feedback, image = starts[g.task_id]
         measured = dict(zip(g.ref_ids, g.srs))
-        d = Group(
-            g.task_id,
-            g.scene_id,
-            [t.traj_id for t in pool],
-            [measured.get(t.traj_id, math.nan) for t in pool],
-            [reference_prompt(template, task, feedback, image, t, abstractor, model_cfg) for t in pool],
-            [],
-            g.instruction,
-            [t.instruction for t in pool],
-            [t.scene_id for t in pool],
-            [saw_target(task, t) for t in pool],
-            list(task.targets),
-        )
-        d.own = [t.task_id == g.task_id for t in pool]
-        out.append(d)
+        prompts = []
+        if starts is not None:
+            feedback, image = starts[g.task_id]
+            prompts = [reference_prompt(template, task, feedback, image, t, abstractor, model_cfg) for t in pool]
+        out.append(task_group(task, pool, [measured.get(t.traj_id, math.nan) for t in pool], prompts))
     return out
 
 
@@ -257,6 +247,7 @@ def add_no_reference(group: Group, sr: float, prompt: Prompt) -> None:
     group.ref_instructions.append(NO_REFERENCE)
     group.ref_scenes.append("")
     group.seen_target.append(False)
+    group.own.append(False)
 
 
 def saw_target(task: Task, traj: Trajectory) -> bool:
