@@ -19,8 +19,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-_TERMINAL: list[tuple] = []  # (stdout, stderr) of the terminal while quiet (innermost last)
-_QUIET: list[_LazyFile] = []  # the log files of the quiet blocks (innermost last)
+_TERMINAL: list[tuple] = []  # (stdout, stderr, log file) of each quiet block (innermost last)
 
 
 def terminal(err: bool = True):
@@ -49,8 +48,7 @@ def quiet(log_file: Path | None, verbose: bool = False) -> Iterator[Path | None]
     with _LazyFile(log_file) as f:
         saved = sys.stdout, sys.stderr
         handlers = _stream_handlers(saved)
-        _TERMINAL.append(saved)
-        _QUIET.append(f)
+        _TERMINAL.append((*saved, f))
         sys.stdout = sys.stderr = f
         for h in handlers:
             h.setStream(f)
@@ -61,7 +59,6 @@ def quiet(log_file: Path | None, verbose: bool = False) -> Iterator[Path | None]
             for h in handlers:
                 h.setStream(saved[1])
             _TERMINAL.pop()
-            _QUIET.pop()
             f.release_fds()
 
 
@@ -70,16 +67,21 @@ def capture_native_output() -> None:
     native code and child processes print (Ray's C++ core, the raylet it starts) lands there too.
     Called when Ray starts, not by :func:`quiet` itself: a job that stops at its input checks
     should leave no log file behind. The terminal's streams move to copies of the descriptors."""
-    if not _QUIET or _QUIET[-1].saved_fds:
+    if not _TERMINAL or _TERMINAL[-1][2].saved_fds:
         return
-    f, (out, err) = _QUIET[-1], _TERMINAL[-1]
-    for stream in (out, err, sys.__stdout__, sys.__stderr__):
-        if stream is not None:
-            stream.flush()
+    out, err, f = _TERMINAL[-1]
+    _flush(out, err)
     f.saved_fds = {fd: os.dup(fd) for fd in (1, 2)}
-    _TERMINAL[-1] = tuple(_on_saved_fd(s, f) for s in (out, err))
+    _TERMINAL[-1] = (_on_saved_fd(out, f), _on_saved_fd(err, f), f)
     for fd in (1, 2):
         os.dup2(f.fileno(), fd)
+
+
+def _flush(*streams) -> None:
+    """``streams`` and the process's own stdout and stderr, before a descriptor changes hands."""
+    for stream in (*streams, sys.__stdout__, sys.__stderr__):
+        if stream is not None:
+            stream.flush()
 
 
 def _on_saved_fd(stream, f: _LazyFile):
@@ -106,9 +108,7 @@ class _LazyFile:
 
     def release_fds(self) -> None:
         """Give file descriptors 1 and 2 back what they had before :func:`capture_native_output`."""
-        for stream in (*self.terminal_copies, sys.__stdout__, sys.__stderr__):
-            if stream is not None:
-                stream.flush()
+        _flush(*self.terminal_copies)
         for fd, copy in self.saved_fds.items():
             os.dup2(copy, fd)
             os.close(copy)

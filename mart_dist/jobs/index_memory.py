@@ -102,14 +102,14 @@ def index_memory(cfg: IndexMemoryConfig) -> list[dict]:
     pass); returns, per split, what changed."""
     t0 = time.perf_counter()
     identity, dim = encoder_identity(cfg)
-    settings, todo = cfg.index, {}
+    todo = {}
     for split in cfg.splits:
         memory_file = Path(cfg.memory_dir) / "memory" / f"{split}.parquet"
         ids = schemas.read_columns("memory", memory_file, ["traj_id"]).column("traj_id").to_pylist()
         path = index_path(cfg.memory_dir, split)
         index = MemoryIndex.load(path) if (path / META_FILE).exists() else None
-        if index is None or index.encoder != identity or index.settings != settings:
-            index = MemoryIndex(dim, settings, identity)
+        if index is None or index.encoder != identity or index.settings != cfg.index:
+            index = MemoryIndex(dim, cfg.index, identity)
         removed = index.remove(sorted(set(index.ids) - set(ids)))
         todo[split] = (index, memory_file, sorted(set(ids) - set(index.ids)), removed)
     new = {i for _, _, n, _ in todo.values() for i in n}
@@ -119,7 +119,7 @@ def index_memory(cfg: IndexMemoryConfig) -> list[dict]:
         if ids:
             rows = np.flatnonzero(np.isin(cols["traj_id"], ids))
             entries = [{f: cols[f][n] for f in ENTRY_FIELDS} for n in rows]
-            index.add(entries, cols["centroids"][rows].reshape(len(rows), settings.per_trajectory, dim))
+            index.add(entries, cols["centroids"][rows].reshape(len(rows), cfg.index.per_trajectory, dim))
         path = index_path(cfg.memory_dir, split)
         if ids or removed or not path.exists():
             index.save(path)
