@@ -6,7 +6,7 @@ It starts Ray's own multi-node harness (``ray.cluster_utils.Cluster``): a head n
 where this driver runs, and a worker node with 1 CPU, each with its own raylet. It runs ``mart
 JOB --config CONFIG.yaml`` (the CLI, in this process, on that cluster), and when ``TRIGGER`` is
 met (a glob under the config's ``output_dir`` matches, or ``busy:Class.method``: a call of that
-actor method runs on the worker node; optionally ``+SECONDS`` after that) it
+actor method runs on the worker node; ``A&B``: both at once; optionally ``+SECONDS`` after that) it
 removes the worker node: every actor and Ray Train worker on it dies with its raylet. With
 ``--node-returns`` a fresh worker node joins 2 s later, as an autoscaler replaces a preempted
 instance; without it the job must finish on what is left. RESULT.json gets the exit status, when
@@ -54,6 +54,8 @@ def _node_processes(node) -> list:
 
 
 def _met(condition: str, root: Path, node) -> bool:
+    if "&" in condition:  # every part at once
+        return all(_met(part, root, node) for part in condition.split("&"))
     if condition.startswith("busy:"):  # a call of that actor method runs on the node
         import psutil
 

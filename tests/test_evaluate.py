@@ -409,23 +409,41 @@ def test_abstaining_hands_no_reference_when_the_none_item_wins():
     assert kept[0] == best and None not in [i for i, _ in kept]
 
 
-def test_a_lost_node_changes_no_ranking_and_no_result(small_memory, tmp_path, ray_local):
-    """The worker node of a 2-node cluster is lost while its retrieval actor ranks a task; no
-    capacity returns, so the survivor on the head ranks the rest and runs the rollouts: the
-    rankings and the results equal an uninterrupted evaluation's."""
+LOST_NODE_KW = {"methods": ["PA", "RAP", "MART one-stage", "Oracle"], "retrieval": {"num_actors": 2, "num_cpus": 1.0}}
+
+
+@pytest.fixture(scope="module")
+def clean_evaluation(small_memory, tmp_path_factory):
+    """(the scorer, an uninterrupted evaluation's folder) for the node-loss drills."""
+    tmp = tmp_path_factory.mktemp("clean_evaluation")
+    scorer = _untrained_scorer(small_memory, tmp)
+    evaluate(_eval_cfg(small_memory, scorer, tmp / "clean", **LOST_NODE_KW))
+    return scorer, tmp / "clean"
+
+
+@pytest.mark.parametrize(
+    "trigger, lost",
+    [
+        ("busy:RankingWorker.rank", "ray::RankingWorker.rank"),
+        ("rollouts/plan.json&busy:EpisodeRunner.run_batch", "ray::EpisodeRunner.run_batch"),
+    ],
+    ids=["retrieval", "method-rollouts"],
+)
+def test_a_lost_node_changes_no_ranking_and_no_result(small_memory, clean_evaluation, tmp_path, trigger, lost):
+    """The worker node of a 2-node cluster is lost while its actor ranks a task (retrieval), or
+    while the methods' rollouts run; no capacity returns, so the survivor on the head does
+    the rest: the rankings and the results equal an uninterrupted evaluation's."""
     from node_loss import run_drill
 
-    scorer = _untrained_scorer(small_memory, tmp_path)
-    kw = {"methods": ["PA", "RAP", "MART one-stage", "Oracle"], "retrieval": {"num_actors": 2, "num_cpus": 1.0}}
-    evaluate(_eval_cfg(small_memory, scorer, tmp_path / "clean", **kw))
-    cfg = _eval_cfg(small_memory, scorer, tmp_path / "eval", **kw).model_dump(mode="json")
+    scorer, clean = clean_evaluation
+    cfg = _eval_cfg(small_memory, scorer, tmp_path / "eval", **LOST_NODE_KW).model_dump(mode="json")
     cfg["ray"] = {"num_actors": 2, "actor_num_cpus": 1.0}
-    drill = run_drill("evaluate", cfg, "busy:RankingWorker.rank", tmp_path, node_returns=False)
-    assert "ray::RankingWorker.rank" in drill["lost"]  # a retrieval actor went with the node, mid-task
+    drill = run_drill("evaluate", cfg, trigger, tmp_path, node_returns=False)
+    assert lost in drill["lost"], drill  # the phase's actor went with the node, mid-call
     for name in ("results.json", "results.md"):
-        assert (tmp_path / "eval" / name).read_text() == (tmp_path / "clean" / name).read_text(), name
+        assert (tmp_path / "eval" / name).read_text() == (clean / name).read_text(), name
     ranked = lambda d: sorted(  # noqa: E731
         (r["protocol"], r["method"], r["task_id"], r["repeat"], r["rank"], r["reference_id"] or "")
         for r in schemas.read_table("retrievals", d / "retrievals.parquet").to_pylist()
     )
-    assert ranked(tmp_path / "eval") == ranked(tmp_path / "clean")
+    assert ranked(tmp_path / "eval") == ranked(clean)
