@@ -224,8 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .jobs.pipeline import PipelineConfig
 
-    parser = argparse.ArgumentParser(
-        prog="mart", description=plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(  # no abbreviated flags: an override that starts like one is an error, not a flag
+        prog="mart", description=plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False
     )
     parser.add_argument("--version", action="version", version=f"mart-dist {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="<command>")
@@ -237,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, job in JOBS.items():
         p = sub.add_parser(
             name,
+            allow_abbrev=False,
             help=summary(job.config.__doc__),
             description=plain(job.config.__doc__),
             formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -252,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
             )
     p = sub.add_parser(
         "pipeline",
+        allow_abbrev=False,
         help="every stage: memory, collection, training, evaluation (skips what is done)",
         description=plain(PipelineConfig.__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -281,7 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from .jobs.pipeline import PipelineConfig
 
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # argparse printed a usage error (2: e.g. an override that looks like a flag) or --help (0)
+        return int(e.code or 0)
     if args.command == "ui":
         return ui(args.root, args.port, args.host)
     if args.command == "config":

@@ -41,8 +41,7 @@ def test_every_command_has_its_own_flags_and_plain_help(capsys):
 def test_version_and_config_commands(capsys):
     from mart_dist import __version__
 
-    with pytest.raises(SystemExit):
-        main(["--version"])
+    assert main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"mart-dist {__version__}"
     assert main(["config", "collect-preferences"]) == 0
     assert "plan.references_per_task" in capsys.readouterr().out

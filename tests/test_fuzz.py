@@ -29,7 +29,7 @@ import pytest
 import yaml
 from conftest import episode_record
 from fake_openai import FakeEndpoint
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 
 from mart_dist import schemas
@@ -59,6 +59,7 @@ JOB_OF = {  # configs/<prefix>*.yaml -> its job
     "sweep_retriever": "sweep-retriever",
     "train_retriever": "train-retriever",
 }
+FLAGS = {"-h", "--help", "--verbose", "--dry-run", "--fresh"}  # the jobs' flags that take no value
 CONFIGS = sorted(
     (job, p) for p in (REPO / "configs").glob("*.yaml") for prefix, job in JOB_OF.items() if p.stem.startswith(prefix)
 )
@@ -99,6 +100,7 @@ def mutated_configs(draw):
     job, path = draw(st.sampled_from(CONFIGS))
     raw = yaml.safe_load(path.read_text()) or {}
     kind = draw(st.sampled_from(["set", "unknown_key", "delete", "section_to_value", "garbage_file", "override"]))
+    event(f"mutation: {kind}")
     paths = list(_paths(raw))
     overrides: list[str] = []
     if kind == "garbage_file":
@@ -125,10 +127,16 @@ def mutated_configs(draw):
     return job, yaml.safe_dump(raw), overrides
 
 
+BUILD_MEMORY = (REPO / "configs" / "build_memory.yaml").read_text()
+
+
 @CASES
 @given(case=mutated_configs())
+@example(case=("build-memory", BUILD_MEMORY, ["-="]))  # found by a campaign: argparse exited (SystemExit) inside main()
+@example(case=("build-memory", BUILD_MEMORY, ["--conf=x"]))  # an abbreviated flag is not --config
 def test_a_mutated_config_exits_2_naming_the_file_or_validates(case):
     job, text, overrides = case
+    assume(not FLAGS & set(overrides))  # a real flag (`--verbose`) would run the job
     root = Path(tempfile.mkdtemp(prefix="fuzz-"))
     cwd = os.getcwd()
     try:
@@ -138,12 +146,15 @@ def test_a_mutated_config_exits_2_naming_the_file_or_validates(case):
         before = sorted(p.name for p in root.rglob("*"))
         try:
             load_config(path, _config_class(job), overrides)
+            event("outcome: valid")
         except ConfigError as e:
+            event("outcome: ConfigError, exit 2")
             assert str(path) in str(e)
             err = io.StringIO()
             with contextlib.redirect_stderr(err):
                 assert main([job, "--config", str(path), *overrides]) == 2
-            assert err.getvalue().startswith(f"error: {path}")
+            flag = any(o.startswith("-") for o in overrides)  # argparse reads it as an option: its usage error
+            assert ("error: " in err.getvalue()) if flag else err.getvalue().startswith(f"error: {path}"), err.getvalue()
             assert sorted(p.name for p in root.rglob("*")) == before  # nothing written
     finally:
         os.chdir(cwd)
@@ -194,6 +205,7 @@ def test_a_corrupt_table_is_a_schema_error_never_a_crash(tables, data):
     draw = data.draw
     name = draw(st.sampled_from(["memory", "tasks", "episodes", "sr", "pairs"]))
     kind = draw(st.sampled_from(["truncate", "flip", "drop_column", "version", "table_name", "nulls"]))
+    event(f"corruption: {kind}")
     path, cls = tables[name]
     data = path.read_bytes()
     if kind == "truncate":
@@ -213,8 +225,10 @@ def test_a_corrupt_table_is_a_schema_error_never_a_crash(tables, data):
         try:
             (schemas.read_records(name, target, cls) if cls else schemas.read_table(name, target))
         except schemas.SchemaError as e:
+            event("outcome: SchemaError, exit 2")
             assert str(target) in str(e)
             return
+    event("outcome: still a valid table")
     # read without an error: only a flip that left a valid table can get here
     assert kind == "flip", f"{kind} of '{name}' was read as valid"
 
@@ -223,18 +237,18 @@ def _containers(children):
     return st.lists(children) | st.dictionaries(st.text(max_size=5), children)
 
 
-_replies = st.one_of(
-    st.text(max_size=300).map(lambda t: (200, t)),  # any text, no action or an unknown one
+_replies = st.one_of(  # (HTTP status, body, what kind of reply)
+    st.text(max_size=300).map(lambda t: (200, t, "any text")),  # no action or an unknown one, mostly
     st.sampled_from(["", "Action:", "Action: Fly to the moon", '{"action": "MoveAhead"}', "Action: MoveAhead"]).map(
-        lambda t: (200, t)
+        lambda t: (200, t, "near misses")
     ),
-    st.integers(100_000, 2_000_000).map(lambda n: (200, "Action: " + "x" * n)),  # huge
-    st.binary(max_size=300).map(lambda b: (200, b)),  # a body that is not JSON, or not UTF-8
+    st.integers(100_000, 2_000_000).map(lambda n: (200, "Action: " + "x" * n, "huge")),
+    st.binary(max_size=300).map(lambda b: (200, b, "bytes")),  # a body that is not JSON, or not UTF-8
     st.recursive(
         st.none() | st.booleans() | st.integers() | st.text(max_size=10),
         _containers,
         max_leaves=10,
-    ).map(lambda j: (200, json.dumps({"choices": j}).encode())),  # JSON of another shape
+    ).map(lambda j: (200, json.dumps({"choices": j}).encode(), "JSON of another shape")),
 )
 
 
@@ -256,7 +270,8 @@ def test_a_malformed_reply_is_an_invalid_step_or_an_infra_error(small_memory, fa
     from mart_dist.episode import run_episode
     from mart_dist.jobs.build_memory import env_kwargs
 
-    fake_endpoint.responder = lambda body: reply
+    event(f"reply: {reply[2]}")
+    fake_endpoint.responder = lambda body: reply[:2]
     task = schemas.read_records("tasks", small_memory / "tasks" / "test.parquet", Task)[0]
     env = make_env("babyai", **env_kwargs(BenchmarkConfig()))
     cfg = MllmConfig(base_url=fake_endpoint.url, model="fake", api_key_env=None, max_retries=0)
@@ -264,10 +279,12 @@ def test_a_malformed_reply_is_an_invalid_step_or_an_infra_error(small_memory, fa
     try:
         result = run_episode(env, policy, task, 1, 2)
     except MllmUnavailable:
+        event("outcome: infra error (MllmUnavailable)")
         return  # the reply could not be read: an infrastructure error of the episode
     finally:
         env.close()
     assert result.actions  # the episode ran
+    event(f"outcome: {'every step invalid' if result.invalid_actions == len(result.actions) else 'valid actions'}")
     if isinstance(reply[1], str) and action_from_answer(reply[1]) is None:
         assert result.invalid_actions == len(result.actions)  # no action in an answer: an invalid step each time
 
