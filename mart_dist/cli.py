@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
 
 from .config import (
@@ -48,6 +49,12 @@ def _build_memory(cfg: BuildMemoryConfig) -> None:
     say(format_summary(summaries))
     test = next(s for s in summaries if s.split == "test")
     say(f"abstraction on the test memory: {test.mean_steps:.2f} steps -> {test.mean_milestones:.2f} milestones")
+
+
+def _reference_effect_folder(cfg: ReferenceEffectConfig) -> Path:
+    from .jobs.reference_effect import output_dir
+
+    return output_dir(cfg)
 
 
 def _reference_effect(cfg: ReferenceEffectConfig) -> None:
@@ -190,17 +197,18 @@ class Job:
     config: type
     run: Callable
     dry_run: bool = False  # takes --dry-run (an MLLM agent's cost, nothing sent)
+    folder: Callable = attrgetter("output_dir")  # the folder whose logs/ gets the job's log file
 
 
 JOBS = {
     "build-memory": Job(BuildMemoryConfig, _build_memory),
     "collect-preferences": Job(CollectConfig, _collect_preferences, dry_run=True),
     "pretrain-retriever": Job(PretrainConfig, _pretrain_retriever),
-    "pretrain-scene-encoder": Job(SceneEncoderConfig, _pretrain_scene_encoder),
-    "index-memory": Job(IndexMemoryConfig, _index_memory),
+    "pretrain-scene-encoder": Job(SceneEncoderConfig, _pretrain_scene_encoder, folder=attrgetter("run_root")),
+    "index-memory": Job(IndexMemoryConfig, _index_memory, folder=attrgetter("memory_dir")),
     "train-retriever": Job(TrainRetrieverConfig, _train_retriever),
     "sweep-retriever": Job(SweepConfig, _sweep_retriever),
-    "reference-effect": Job(ReferenceEffectConfig, _reference_effect),
+    "reference-effect": Job(ReferenceEffectConfig, _reference_effect, folder=_reference_effect_folder),
     "evaluate": Job(EvaluateConfig, _evaluate, dry_run=True),
 }
 
@@ -300,11 +308,11 @@ def main(argv: list[str] | None = None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if args.command == "pipeline":
-        cls, run = PipelineConfig, _pipeline
+        cls, run, folder = PipelineConfig, _pipeline, attrgetter("output_dir")
         path = args.config or Path(f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
     else:
         job = JOBS[args.command]
-        cls, run, path = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config
+        cls, run, path, folder = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config, job.folder
     # errors by kind (mart_dist.errors): bad config or input data -> 2; a job that failed -> 1 with
     # its message; anything else is a bug and leaves with its traceback (exit 1)
     try:
@@ -313,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
             from .jobs.pipeline import remove_output
 
             remove_output(cfg.output_dir)  # before the log file opens there
-        log_file = Path(getattr(cfg, "output_dir", None) or cfg.memory_dir) / "logs" / f"{args.command}.log"
+        log_file = Path(folder(cfg)) / "logs" / f"{args.command}.log"
         tags = {"mart.overrides": " ".join(args.overrides)} if args.overrides else {}
         with run_context(tags=tags), quiet(log_file, args.verbose):
             if not args.verbose:

@@ -405,6 +405,11 @@ class SceneEncoderConfig(_Strict):
         exclude = {"cache_dir": True, "export_dir": True, "eval_memory_dir": True, "ray": True, "mlflow": True}
         return self.model_dump(mode="json", exclude={**exclude, "planner": {"timeout_s"}})
 
+    @property
+    def run_root(self) -> Path:
+        """Where its MLflow store and log go: beside ``export_dir`` (a run folder), else the cache."""
+        return Path(self.export_dir).parent if self.export_dir else Path(self.cache_dir)
+
 
 class IndexConfig(_Strict):
     """Stage 1's memory index (:mod:`mart_dist.retrieval.index`): a few k-means centroids of each

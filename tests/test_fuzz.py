@@ -68,7 +68,8 @@ CONFIGS = sorted(
 def test_every_shipped_config_is_fuzzed_and_valid():
     assert {job for job, _ in CONFIGS} == set(JOB_OF.values()) and len(CONFIGS) >= 20
     for job, path in CONFIGS:
-        load_config(path, _config_class(job))
+        cfg = load_config(path, _config_class(job))
+        assert isinstance(JOBS[job].folder(cfg) if job in JOBS else cfg.output_dir, Path), path  # where its log goes
 
 
 def _config_class(job: str):

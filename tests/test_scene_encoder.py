@@ -233,3 +233,21 @@ def test_shipped_encoders_match_their_config_hash_and_the_default_pipeline_uses_
     for name in ("pipeline.yaml", "pipeline_grey.yaml", "pipeline_smoke.yaml"):
         encoder = stage_configs(load_config(root / name, PipelineConfig))["encoder"]
         assert config_hash(encoder.identity()) in {p.name for p in shipped}, name
+
+
+def test_the_pretraining_command_exports_the_shipped_encoder(tmp_path):
+    """`mart pretrain-scene-encoder` on its shipped config, with an empty cache: the shipped encoder
+    is exported (nothing trained), and the log and the MLflow run land beside the export."""
+    from mart_dist.cli import main
+
+    config = Path(__file__).resolve().parent.parent / "configs" / "pretrain_scene_encoder.yaml"
+    run = tmp_path / "run"
+    argv = ["pretrain-scene-encoder", "--config", str(config), f"cache_dir={tmp_path / 'cache'}"]
+    assert main([*argv, f"export_dir={run / 'scene_encoder'}"]) == 0
+    import mlflow
+
+    assert (run / "scene_encoder" / "scene_encoder.safetensors").exists()
+    assert (run / "logs" / "pretrain-scene-encoder.log").exists()
+    client = mlflow.MlflowClient(f"sqlite:///{run / 'mlflow.db'}")
+    (r,) = client.search_runs([client.get_experiment_by_name("mart-dist").experiment_id])
+    assert r.data.tags["mart.scene_encoder"].endswith("(cached)")  # the shipped one: nothing trained

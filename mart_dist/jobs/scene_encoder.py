@@ -80,8 +80,7 @@ def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
     """The trained encoder's folder (the cache's; ``export_dir`` when set, a copy). One MLflow run
     either way (in the store beside ``export_dir``, else the cache's): the pretraining curves,
     logged as they are measured or, for a cached encoder, from its history."""
-    root = Path(cfg.export_dir).parent if cfg.export_dir else Path(cfg.cache_dir)
-    with mlflow_run(cfg.mlflow, root, cfg.model_dump(mode="json"), default_name="pretrain-scene-encoder") as run:
+    with mlflow_run(cfg.mlflow, cfg.run_root, cfg.model_dump(mode="json"), default_name="pretrain-scene-encoder") as run:
         log = _metric_logger(run)
         cached = cached_encoder(cfg)
         if cached is None:
