@@ -228,6 +228,11 @@ def summary(doc: str | None) -> str:
 VERBOSE = "show Ray's, Ray Train's and the libraries' logs here too (they always go to <output_dir>/logs/)"
 
 
+def log_folder(command: str, cfg) -> Path:
+    """The folder whose logs/ gets the command's log file (the pipeline's: its output_dir)."""
+    return Path(JOBS[command].folder(cfg) if command in JOBS else cfg.output_dir)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .jobs.pipeline import PipelineConfig
@@ -308,11 +313,11 @@ def main(argv: list[str] | None = None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if args.command == "pipeline":
-        cls, run, folder = PipelineConfig, _pipeline, attrgetter("output_dir")
+        cls, run = PipelineConfig, _pipeline
         path = args.config or Path(f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
     else:
         job = JOBS[args.command]
-        cls, run, path, folder = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config, job.folder
+        cls, run, path = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config
     # errors by kind (mart_dist.errors): bad config or input data -> 2; a job that failed -> 1 with
     # its message; anything else is a bug and leaves with its traceback (exit 1)
     try:
@@ -321,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             from .jobs.pipeline import remove_output
 
             remove_output(cfg.output_dir)  # before the log file opens there
-        log_file = Path(folder(cfg)) / "logs" / f"{args.command}.log"
+        log_file = log_folder(args.command, cfg) / "logs" / f"{args.command}.log"
         tags = {"mart.overrides": " ".join(args.overrides)} if args.overrides else {}
         with run_context(tags=tags), quiet(log_file, args.verbose):
             if not args.verbose:

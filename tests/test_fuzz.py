@@ -15,6 +15,7 @@ Anything else raised is an unnamed crash: a bug. ``pytest --hypothesis-show-stat
 the cases tried per kind.
 """
 
+import argparse
 import contextlib
 import io
 import json
@@ -33,7 +34,7 @@ from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 
 from mart_dist import schemas
-from mart_dist.cli import JOBS, main
+from mart_dist.cli import JOBS, build_parser, log_folder, main
 from mart_dist.config import ConfigError, load_config
 from mart_dist.jobs.pipeline import PipelineConfig
 from mart_dist.records import EpisodeRecord, Task, Trajectory
@@ -59,7 +60,15 @@ JOB_OF = {  # configs/<prefix>*.yaml -> its job
     "sweep_retriever": "sweep-retriever",
     "train_retriever": "train-retriever",
 }
-FLAGS = {"-h", "--help", "--verbose", "--dry-run", "--fresh"}  # the jobs' flags that take no value
+
+
+def _flags() -> set[str]:
+    """Every subcommand's flags that take no value (`--verbose`, `-h`, ...), as the parser has them."""
+    (commands,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return {s for p in commands.choices.values() for a in p._actions if a.nargs == 0 for s in a.option_strings}
+
+
+FLAGS = _flags()
 CONFIGS = sorted(
     (job, p) for p in (REPO / "configs").glob("*.yaml") for prefix, job in JOB_OF.items() if p.stem.startswith(prefix)
 )
@@ -69,7 +78,7 @@ def test_every_shipped_config_is_fuzzed_and_valid():
     assert {job for job, _ in CONFIGS} == set(JOB_OF.values()) and len(CONFIGS) >= 20
     for job, path in CONFIGS:
         cfg = load_config(path, _config_class(job))
-        assert isinstance(JOBS[job].folder(cfg) if job in JOBS else cfg.output_dir, Path), path  # where its log goes
+        assert isinstance(log_folder(job, cfg), Path), path  # where its log goes
 
 
 def _config_class(job: str):

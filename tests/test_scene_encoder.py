@@ -238,14 +238,14 @@ def test_shipped_encoders_match_their_config_hash_and_the_default_pipeline_uses_
 def test_the_pretraining_command_exports_the_shipped_encoder(tmp_path):
     """`mart pretrain-scene-encoder` on its shipped config, with an empty cache: the shipped encoder
     is exported (nothing trained), and the log and the MLflow run land beside the export."""
+    import mlflow
+
     from mart_dist.cli import main
 
     config = Path(__file__).resolve().parent.parent / "configs" / "pretrain_scene_encoder.yaml"
     run = tmp_path / "run"
     argv = ["pretrain-scene-encoder", "--config", str(config), f"cache_dir={tmp_path / 'cache'}"]
     assert main([*argv, f"export_dir={run / 'scene_encoder'}"]) == 0
-    import mlflow
-
     assert (run / "scene_encoder" / "scene_encoder.safetensors").exists()
     assert (run / "logs" / "pretrain-scene-encoder.log").exists()
     client = mlflow.MlflowClient(f"sqlite:///{run / 'mlflow.db'}")
