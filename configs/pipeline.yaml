@@ -13,7 +13,10 @@ collect:
   plan: {references_per_task: 8, random_references: 2, repeats: 4, strategy: stage1, seed: 0}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
 train:
-  model: {backbone: llava, template: compact, max_milestone_images: 2, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}}
+  # stage 1's logit joins the score (q = w.h + b + a * s1 / tau, a learned from 1): the scorer learns
+  # what stage 1 misses; abstention is stage 1's calibrated threshold, so no 'no reference' item
+  model: {backbone: llava, template: compact, max_milestone_images: 2, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0},
+          stage1_prior: true, no_reference_item: false}
   optim: {epochs: 16, lr: 5.0e-4, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 4, loss: listwise}
   distributed: {num_workers: 2, strategy: ddp}
 evaluate:

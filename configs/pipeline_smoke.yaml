@@ -13,6 +13,8 @@ train:
   model:
     local: {hidden: 32, intermediate: 64, layers: 1}
     max_milestone_images: 1
+    stage1_prior: true
+    no_reference_item: false
   optim: {epochs: 2, tasks_per_batch: 2, val_fraction: 0.34}
   distributed: {num_workers: 2, cpus_per_worker: 0.5}
 evaluate:

@@ -1,13 +1,17 @@
 # The default local scorer: a tiny LLaVA from scratch, LoRA on its language model's attention,
+# stage 1's logit in its score,
 # listwise Bradley-Terry over each task's unique references, 2 CPU workers (DDP, gloo).
 memory_dir: runs/local
 collect_dir: runs/local/collect
 output_dir: runs/local/retriever
+scene_encoder: runs/local/scene_encoder   # model.stage1_prior: pretrain-scene-encoder's output
 model:
   backbone: llava
   model_name_or_path: null      # a hub id or directory selects real weights (see train_retriever_llava_next_7b.yaml)
   template: compact
   max_milestone_images: 2
+  stage1_prior: true          # stage 1's logit joins the score: a * s1 / tau, a learned from 1
+  no_reference_item: false    # abstention is stage 1's calibrated threshold (evaluate's abstain_calibration_dir)
   lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0}
 optim:
   epochs: 16

@@ -269,6 +269,11 @@ class ScorerModelConfig(_Strict):
     # also score a "no reference" item, trained on the no-reference episodes' SR (abstention):
     # MART+Abstain hands the agent no reference when that item outscores every candidate
     no_reference_item: bool = True
+    # add stage 1's logit to the score: q = w . h_last + b + a * s1(o_1, reference) / tau, a learned
+    # (from 1: training starts at stage 1's order), s1 the scene encoder's late interaction and tau
+    # its InfoNCE temperature; the scorer then learns what stage 1 misses. Needs scene_encoder, in
+    # training and evaluation the same one (its config hash is checked)
+    stage1_prior: bool = False
     # a pretrained scorer to start from (pretrain-retriever's output_dir/retriever/scorer, full
     # fine-tuning): its backbone weights and score head, and its base model (the same tokenizer)
     init_from: Path | None = None
@@ -331,6 +336,15 @@ class TrainRetrieverConfig(_Strict):
     extra_collect_dirs: list[Path] = []
     generated_references: int = Field(8, ge=2, le=256)  # data generated: candidates per task
     checkpoint_storage: str | None = None  # Ray Train storage_path (a dir or s3:// / gs:// URI); default <output_dir>/ray_train
+    scene_encoder: Path | None = None  # model.stage1_prior: pretrain-scene-encoder's output
+
+    @model_validator(mode="after")
+    def _prior_inputs(self):
+        if self.model.stage1_prior and self.scene_encoder is None:
+            raise ValueError("model.stage1_prior needs scene_encoder (pretrain-scene-encoder's output)")
+        if self.model.stage1_prior and self.model.no_reference_item:
+            raise ValueError("model.stage1_prior: a 'no reference' item has no stage-1 score; set model.no_reference_item: false")
+        return self
 
 
 class PretrainConfig(_Strict):

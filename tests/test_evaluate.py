@@ -447,3 +447,53 @@ def test_a_lost_node_changes_no_ranking_and_no_result(small_memory, clean_evalua
         for r in schemas.read_table("retrievals", d / "retrievals.parquet").to_pylist()
     )
     assert ranked(tmp_path / "eval") == ranked(clean)
+
+
+def test_a_stage1_prior_scorer_starts_at_stage1s_order_and_keeps_its_encoder(small_memory_images, tmp_path):
+    """model.stage1_prior: score = head + a * s1 / tau. Untrained (head at zero, a = 1) the scorer
+    ranks the memory exactly as stage 1 does; the cached engine plus the prior equals the training
+    forward; a saved scorer reloads its a and refuses an encoder other than its own."""
+    import torch
+
+    from mart_dist.errors import InputError
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.data import encode
+    from mart_dist.retrieval.local_model import build_local_model as build
+    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, Stage1Prior, ViewEncoder, load_stage1, save_encoder
+
+    torch.manual_seed(0)
+    memory = schemas.read_records("memory", small_memory_images / "memory" / "test.parquet", Trajectory)
+    tasks = {t.task_id: t for t in schemas.read_records("tasks", small_memory_images / "tasks" / "test.parquet", Task)}
+    encoder = untrained_scene_encoder(tmp_path / "encoder")
+    cfg_m = ScorerModelConfig(
+        use_images=False, local=LocalModelConfig(**TINY), lora={"dropout": 0.0}, max_length=4096, stage1_prior=True
+    )
+    base = build(tmp_path / "base", [*(t.instruction for t in tasks.values()), TEXT], cfg_m.local)
+    scorer, processor = build_scorer(str(base), cfg_m)
+    with torch.no_grad():
+        scorer.score_head.weight.zero_()
+    prior = Stage1Prior(encoder)
+    scorer_dir = save_scorer(scorer, processor, tmp_path / "scorer", str(base), cfg_m, prior)
+    own = memory[0]
+    query = Query(tasks[own.task_id], own.steps[0].feedback, decode_png(own.steps[0].image))
+    stage1 = SceneEncoderRetriever(load_stage1(encoder)).rank(query, memory)
+    untrained = MartRetriever(scorer_dir).rank(query, memory)
+    assert [i for i, _ in untrained] == [i for i, _ in stage1]
+    np.testing.assert_allclose([s for _, s in untrained], [s / 0.05 for _, s in stage1], rtol=1e-5)
+
+    with torch.no_grad():  # a trained scorer: a head that reads the prompt, a weight other than 1
+        scorer.score_head.weight.normal_(std=0.5)
+        scorer.prior_weight.fill_(0.25)
+    trained_dir = save_scorer(scorer, processor, tmp_path / "trained", str(base), cfg_m, prior)
+    mart = MartRetriever(trained_dir)
+    assert float(mart.scorer.prior_weight) == 0.25
+    got = dict(mart.rank(query, memory))
+    logits = prior.logits(query.image, memory).tolist()
+    with torch.no_grad():
+        forward = scorer.eval()(**encode(processor, mart.prompts(query, memory), 4096, logits)).numpy()
+    np.testing.assert_allclose([got[t.traj_id] for t in memory], forward, atol=1e-4)
+    assert [i for i, _ in mart.rank(query, memory)] != [i for i, _ in stage1]  # the head now counts
+
+    save_encoder(ViewEncoder(), tmp_path / "other", {"images": "all", "seed": 1, "tau": 0.05}, [])
+    with pytest.raises(InputError, match="trained with encoder"):
+        MartRetriever(trained_dir, scene_encoder=tmp_path / "other")

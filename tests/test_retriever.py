@@ -1,5 +1,6 @@
 """The retriever: pooling, prompts, losses, save/load, and Ray Train runs (DDP and DeepSpeed)."""
 
+import dataclasses
 import json
 import shutil
 
@@ -116,12 +117,22 @@ def test_scores_identical_with_left_and_right_padding(groups, base_dir):
     torch.testing.assert_close(model(**left_batch), right, atol=1e-5, rtol=1e-5)
 
 
-def test_pairwise_and_listwise_give_same_loss_and_gradients(groups, base_dir, small_memory, collected, tmp_path):
+@pytest.mark.parametrize("stage1_prior", [False, True])
+def test_pairwise_and_listwise_give_same_loss_and_gradients(groups, base_dir, small_memory, collected, tmp_path, stage1_prior):
     train, _ = groups
+    if stage1_prior:  # each item's stage-1 logit (what training_data attaches): any numbers will do here
+        rng = np.random.default_rng(0)
+        train = [dataclasses.replace(g, prior=rng.normal(size=len(g.prompts)).tolist()) for g in train]
+    model_over = {"stage1_prior": True, "no_reference_item": False} if stage1_prior else {}
     results = {}
     for form in ("pairwise", "listwise"):
         cfg = _train_cfg(
-            small_memory, collected, tmp_path, optim={"loss": form, "center_rewards_coefficient": 0.01, "margin_scale": 0.5}
+            small_memory,
+            collected,
+            tmp_path,
+            optim={"loss": form, "center_rewards_coefficient": 0.01, "margin_scale": 0.5},
+            model={**model_over, "lora": {"dropout": 0.0}},
+            **({"scene_encoder": str(tmp_path / "encoder")} if stage1_prior else {}),
         )
         torch.manual_seed(0)
         model, proc = build_scorer(str(base_dir), cfg.model)
@@ -132,6 +143,7 @@ def test_pairwise_and_listwise_give_same_loss_and_gradients(groups, base_dir, sm
     (lp, gp, n_pair), (ll, gl, n_list) = results["pairwise"], results["listwise"]
     torch.testing.assert_close(lp, ll, atol=1e-6, rtol=1e-5)
     assert gp.keys() == gl.keys() and any("lora" in k for k in gp) and any("score_head" in k for k in gp)
+    assert ("prior_weight" in gp) == stage1_prior and (not stage1_prior or float(gp["prior_weight"]) != 0.0)
     for k in gp:
         torch.testing.assert_close(gp[k], gl[k], atol=1e-6, rtol=1e-4)
     assert n_list == sum(len(g.prompts) for g in train[:2]) < n_pair == 2 * sum(len(g.pairs) for g in train[:2])
@@ -395,3 +407,12 @@ def test_a_lost_node_restarts_training_from_its_checkpoint(ray_local, small_memo
     run_id = (tmp_path / "retriever" / "mlflow_run_id.txt").read_text()
     assert [m.step for m in client.get_metric_history(run_id, "val_bt_loss")] == [0, 1, 2, 3]  # no step twice
     assert [m.step for m in client.get_metric_history(run_id, "train_loss")] == [1, 2, 3]
+
+
+def test_a_stage1_prior_needs_its_encoder_and_no_none_item(small_memory, collected, tmp_path):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="stage1_prior needs scene_encoder"):
+        _train_cfg(small_memory, collected, tmp_path, model={"stage1_prior": True, "no_reference_item": False})
+    with pytest.raises(ValidationError, match="set model.no_reference_item: false"):
+        _train_cfg(small_memory, collected, tmp_path, model={"stage1_prior": True}, scene_encoder=str(tmp_path))

@@ -159,6 +159,7 @@ def stage_graph(cfg: PipelineConfig) -> dict[str, Stage]:
                 "memory_dir": out,
                 "collect_dir": out / "collect",
                 "output_dir": out / "retriever",
+                **stage1,
                 **shared,
                 **tracked,
                 **({"checkpoint_storage": f"{cfg.storage_uri.rstrip('/')}/retriever/ray_train"} if cfg.storage_uri else {}),

@@ -91,6 +91,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         update={
             "model": cfg.model.model_copy(update=starts),
             "extra_collect_dirs": [Path(d).resolve() for d in cfg.extra_collect_dirs],
+            "scene_encoder": Path(cfg.scene_encoder).resolve() if cfg.scene_encoder is not None else None,
         }
     )
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker

@@ -15,6 +15,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from .. import schemas
 from ..abstraction import MilestoneAbstractor
@@ -43,6 +44,7 @@ class Group:
     seen_target: list[bool] = field(default_factory=list)  # per item: same scene and saw a target
     targets: list[str] = field(default_factory=list)  # the task's target descriptions ("red ball")
     own: list[bool] = field(default_factory=list)  # per item: the task's own trajectory
+    prior: list[float] = field(default_factory=list)  # per item: stage 1's logit (model.stage1_prior), else empty
 
     def margins(self) -> list[float]:
         return [self.srs[w] - self.srs[lo] for w, lo in self.pairs]
@@ -162,10 +164,32 @@ def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
     if cfg.data == "generated":
         groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)
         train, val = split_by_scene(groups, o.seed, o.val_fraction, cfg.memory_dir)
-        return train[: o.max_train_tasks], val, starts
-    return load_groups(
-        cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks, cfg.extra_collect_dirs
-    )
+        train = train[: o.max_train_tasks]
+    else:
+        train, val, starts = load_groups(
+            cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks, cfg.extra_collect_dirs
+        )
+    prior = stage1_prior(cfg)
+    if prior is not None:
+        add_stage1_prior(train + val, starts, _memory(Path(cfg.memory_dir)), prior)
+    return train, val, starts
+
+
+def stage1_prior(cfg):
+    """The TrainRetrieverConfig's :class:`~.scene_encoder.Stage1Prior` (None without ``model.stage1_prior``)."""
+    from .scene_encoder import Stage1Prior
+
+    return Stage1Prior(cfg.scene_encoder) if cfg.model.stage1_prior else None
+
+
+def add_stage1_prior(groups: list[Group], starts: dict, memory: dict[str, Trajectory], prior) -> None:
+    """Each item's stage-1 logit for its task's o_1 (``Group.prior``)."""
+    for g in groups:
+        g.prior = prior.logits(starts[g.task_id][1], [memory[i] for i in g.ref_ids]).tolist()
+
+
+def _memory(memory_dir: Path) -> dict[str, Trajectory]:
+    return {t.traj_id: t for t in schemas.read_records("memory", memory_dir / "memory" / "train.parquet", Trajectory)}
 
 
 def generated_groups(memory_dir: Path, model_cfg, k: int, seed: int) -> tuple[list[Group], dict]:
@@ -213,7 +237,7 @@ def split_by_scene(groups: list[Group], seed: int, val_fraction: float, where) -
     return [g for g in groups if g.scene_id not in val_scenes], [g for g in groups if g.scene_id in val_scenes]
 
 
-def deployment_groups(memory_dir: Path, starts: dict | None, val: list[Group], model_cfg) -> list[Group]:
+def deployment_groups(memory_dir: Path, starts: dict | None, val: list[Group], model_cfg, prior=None) -> list[Group]:
     """Validation as retrieval sees it: per validation task, every trajectory of the validation
     scenes' memory as a candidate (its own one included), with the collected SR where one was
     measured (NaN otherwise) and no pairs. ``starts``: o_1 per task, to render the scorer's
@@ -235,6 +259,8 @@ def deployment_groups(memory_dir: Path, starts: dict | None, val: list[Group], m
             feedback, image = starts[g.task_id]
             prompts = [reference_prompt(template, task, feedback, image, t, abstractor, model_cfg) for t in pool]
         out.append(task_group(task, pool, [measured.get(t.traj_id, math.nan) for t in pool], prompts))
+    if prior is not None:
+        add_stage1_prior(out, starts, {t.traj_id: t for t in pool}, prior)
     return out
 
 
@@ -315,8 +341,9 @@ def read_only_image(png: bytes) -> np.ndarray:
 _decoded = lru_cache(maxsize=4096)(read_only_image)  # memory images are decoded once
 
 
-def encode(processor, prompts: list[Prompt], max_length: int):
-    """Tokenise a batch (right padding) and preprocess its images, in prompt order."""
+def encode(processor, prompts: list[Prompt], max_length: int, prior: list[float] | None = None):
+    """Tokenise a batch (right padding) and preprocess its images, in prompt order; ``prior``: the
+    items' stage-1 logits (``Group.prior``), passed on to the scorer as ``prior``."""
     images = [img for p in prompts for img in p.images]
     kwargs = {"images": images} if images else {}
     batch = processor(text=[p.text for p in prompts], padding=True, return_tensors="pt", **kwargs)
@@ -325,4 +352,6 @@ def encode(processor, prompts: list[Prompt], max_length: int):
             f"a prompt is {batch['input_ids'].shape[1]} tokens, over model.max_length={max_length}; "
             "shorten the template or lower model.max_milestone_images"
         )
+    if prior:
+        batch["prior"] = torch.tensor(prior, dtype=torch.float32)
     return batch

@@ -92,16 +92,46 @@ class MartRetriever(_PromptScorer):
         prompt = no_reference_prompt(self.template, query.task, query.feedback, query.image, self.cfg)
         return float(self.engine.scores([prompt])[0])
 
-    def __init__(self, scorer_dir: str | Path, batch_size: int = 32, prefix_cache: bool = True):
+    def __init__(
+        self, scorer_dir: str | Path, batch_size: int = 32, prefix_cache: bool = True, scene_encoder: str | Path | None = None
+    ):
+        """``scene_encoder``: where a scorer trained with ``model.stage1_prior`` finds its encoder
+        (default: the path recorded at training); it must be the encoder it was trained with."""
         from .scorer import load_scorer
 
         scorer, processor, cfg = load_scorer(scorer_dir)
         self.scorer = scorer
+        self.prior = _trained_prior(Path(scorer_dir), scene_encoder) if cfg.stage1_prior else None
 
         def head(h: torch.Tensor) -> torch.Tensor:
             return scorer.score_head(h.to(scorer.score_head.weight.dtype)).squeeze(-1)
 
         super().__init__(ScoringEngine(scorer.backbone, head, processor, cfg.max_length, batch_size, prefix_cache), cfg)
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        scores = self.engine.scores(self.prompts(query, memory))
+        if self.prior is not None and memory:
+            logits = torch.from_numpy(self.prior.logits(query.image, memory))
+            with torch.no_grad():
+                scores = self.scorer.with_prior(torch.as_tensor(scores, dtype=torch.float64), logits).numpy()
+        return ranked([t.traj_id for t in memory], scores)
+
+
+def _trained_prior(scorer_dir: Path, scene_encoder: str | Path | None):
+    """The :class:`~.scene_encoder.Stage1Prior` a scorer was trained with, checked by config hash."""
+    from .scene_encoder import Stage1Prior
+    from .scorer import PRIOR_FILE, prior_meta
+
+    meta = prior_meta(scorer_dir)
+    if meta is None:
+        raise InputError(f"{scorer_dir / PRIOR_FILE}: missing (the scorer was trained with model.stage1_prior)")
+    prior = Stage1Prior(Path(scene_encoder or meta["scene_encoder"]))
+    if prior.encoder_hash != meta["encoder_hash"]:
+        raise InputError(
+            f"{prior.path}: scene encoder {prior.encoder_hash}, but the scorer in {scorer_dir} was trained with "
+            f"encoder {meta['encoder_hash']} ({meta['scene_encoder']}); evaluate with that encoder or retrain the scorer"
+        )
+    return prior
 
 
 def yes_no_ids(tokenizer) -> tuple[int, int]:

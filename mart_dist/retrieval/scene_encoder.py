@@ -176,6 +176,24 @@ def load_stage1(path: Path, images: str | None = None) -> SceneEmbedder:
     return SceneEmbedder(model, images or meta["config"]["images"])
 
 
+class Stage1Prior:
+    """Stage 1's logit ``s1(o_1, r) / tau`` per reference (``tau``: the encoder's InfoNCE
+    temperature, so the logits are on the scale its pretraining softmax used): the term that a
+    scorer trained with ``model.stage1_prior`` adds to its score. The encoder sees the images it
+    was pretrained with."""
+
+    def __init__(self, path: Path):
+        model, meta = load_encoder(path)
+        self.path, self.encoder_hash = Path(path), meta["config_hash"]
+        self.tau = float(meta["config"]["tau"])
+        self.embedder = SceneEmbedder(model, meta["config"]["images"])
+
+    def logits(self, image: np.ndarray | None, memory: list[Trajectory]) -> np.ndarray:
+        if image is None:
+            raise InputError("model.stage1_prior: the scene encoder needs the query's o_1 image")
+        return self.embedder.scores(image, memory) / self.tau
+
+
 class SceneEmbedder:
     """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
     memory's view sets by trajectory object, so a memory is embedded once."""

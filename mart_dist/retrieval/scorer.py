@@ -1,7 +1,10 @@
 """q_theta: a LLaVA-family backbone with a Bradley-Terry score head (paper 3.3, appendix A.1).
 
 ``score = w . h_last + b`` where ``h_last`` is the final hidden state of the last non-pad token,
-found from the attention mask (right and left padding both work). The backbone's language-model
+found from the attention mask (right and left padding both work). With ``model.stage1_prior``
+the score is ``w . h_last + b + a * p`` with ``p`` the item's stage-1 logit (the scene encoder's
+``s1 / tau``) and ``a`` a learned scalar that starts at 1: the untrained scorer ranks as stage 1
+does, and Bradley-Terry training learns the correction. The backbone's language-model
 head is not used, so it is not kept. LoRA (peft) goes on the language model's attention
 projections; the score head, and optionally the multimodal projector, are trained in full.
 
@@ -27,6 +30,7 @@ SCORER_FILE = "scorer.json"
 HEAD_FILE = "score_head.safetensors"
 PROJECTOR_FILE = "projector.safetensors"
 BACKBONE_FILE = "backbone.safetensors"  # full fine-tuning only
+PRIOR_FILE = "stage1_prior.json"  # model.stage1_prior: the weight a, the encoder (path, config hash)
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
@@ -37,21 +41,30 @@ def last_token_index(attention_mask: torch.Tensor) -> torch.Tensor:
 
 
 class BTScorer(nn.Module):
-    def __init__(self, backbone: nn.Module, hidden_size: int):
+    def __init__(self, backbone: nn.Module, hidden_size: int, stage1_prior: bool = False):
         super().__init__()
         self.backbone = backbone  # LlavaModel / LlavaNextModel (vision tower, projector, language model)
         self.score_head = nn.Linear(hidden_size, 1)
         nn.init.normal_(self.score_head.weight, std=1.0 / (hidden_size + 1))
         nn.init.zeros_(self.score_head.bias)
+        self.prior_weight = nn.Parameter(torch.ones(())) if stage1_prior else None
 
-    def forward(self, input_ids, attention_mask, **vision: Any) -> torch.Tensor:
+    def with_prior(self, scores: torch.Tensor, prior: torch.Tensor | None) -> torch.Tensor:
+        """``scores + a * prior`` for a scorer with a stage-1 prior; ``scores`` otherwise."""
+        if self.prior_weight is None:
+            return scores
+        if prior is None:
+            raise InputError("this scorer was trained with model.stage1_prior: each item needs its stage-1 logit")
+        return scores + self.prior_weight.to(scores.dtype) * prior.to(scores.device, scores.dtype)
+
+    def forward(self, input_ids, attention_mask, prior: torch.Tensor | None = None, **vision: Any) -> torch.Tensor:
         # positions count real tokens only, so left padding gives the same scores as right padding
         position_ids = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
         out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids, **vision)
         hidden = out.last_hidden_state
         last = last_token_index(attention_mask)
         pooled = hidden[torch.arange(hidden.shape[0], device=hidden.device), last]
-        return self.score_head(pooled.to(self.score_head.weight.dtype)).squeeze(-1)
+        return self.with_prior(self.score_head(pooled.to(self.score_head.weight.dtype)).squeeze(-1), prior)
 
     def projector(self) -> nn.Module:
         return _inner(self.backbone).multi_modal_projector
@@ -124,9 +137,11 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     else:
         for p in backbone.parameters():
             p.requires_grad_(True)
-    scorer = BTScorer(backbone, hidden)
+    scorer = BTScorer(backbone, hidden, cfg.stage1_prior)
     if cfg.init_from is not None or cfg.warm_start is not None:
         scorer.score_head.load_state_dict(head.state_dict())
+    if cfg.stage1_prior and cfg.warm_start is not None and (Path(cfg.warm_start) / PRIOR_FILE).exists():
+        _load_prior_weight(scorer, Path(cfg.warm_start))
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():
             p.requires_grad_(cfg.train_projector)
@@ -152,7 +167,22 @@ def freeze_unused(scorer: BTScorer, batch: dict) -> list[str]:
     return unused
 
 
-def save_scorer(scorer: BTScorer, processor: Any, out_dir: str | Path, base_model: str, cfg: ScorerModelConfig) -> Path:
+def _load_prior_weight(scorer: BTScorer, path: Path) -> None:
+    with torch.no_grad():
+        scorer.prior_weight.fill_(json.loads((path / PRIOR_FILE).read_text())["weight"])
+
+
+def prior_meta(path: str | Path) -> dict | None:
+    """A saved scorer's stage-1 prior: ``{weight, scene_encoder, encoder_hash, tau}``; None without one."""
+    file = Path(path) / PRIOR_FILE
+    return json.loads(file.read_text()) if file.exists() else None
+
+
+def save_scorer(
+    scorer: BTScorer, processor: Any, out_dir: str | Path, base_model: str, cfg: ScorerModelConfig, prior=None
+) -> Path:
+    """``prior``: the :class:`~mart_dist.retrieval.scene_encoder.Stage1Prior` the scorer was trained
+    with (required with ``cfg.stage1_prior``): its encoder is recorded beside the weight."""
     from safetensors.torch import save_file
 
     out = Path(out_dir)
@@ -164,6 +194,12 @@ def save_scorer(scorer: BTScorer, processor: Any, out_dir: str | Path, base_mode
     save_file({k: v.detach().cpu().contiguous() for k, v in scorer.score_head.state_dict().items()}, out / HEAD_FILE)
     if cfg.train_projector:
         save_file({k: v.detach().cpu().contiguous() for k, v in scorer.projector().state_dict().items()}, out / PROJECTOR_FILE)
+    if cfg.stage1_prior:
+        if prior is None:
+            raise ValueError("save_scorer: a scorer with model.stage1_prior is saved with its Stage1Prior")
+        weight = float(scorer.prior_weight.detach())
+        meta = {"weight": weight, "scene_encoder": str(prior.path), "encoder_hash": prior.encoder_hash, "tau": prior.tau}
+        (out / PRIOR_FILE).write_text(json.dumps(meta, indent=2))
     processor.save_pretrained(out / "processor")
     (out / SCORER_FILE).write_text(json.dumps({"base_model": str(base_model), "model": cfg.model_dump(mode="json")}, indent=2))
     return out
@@ -184,8 +220,10 @@ def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
         backbone = PeftModel.from_pretrained(backbone, path / "adapter")
     else:
         backbone.load_state_dict(load_file(path / BACKBONE_FILE))
-    scorer = BTScorer(backbone, hidden)
+    scorer = BTScorer(backbone, hidden, cfg.stage1_prior)
     scorer.score_head.load_state_dict(load_file(path / HEAD_FILE))
+    if cfg.stage1_prior:
+        _load_prior_weight(scorer, path)
     if (path / PROJECTOR_FILE).exists():
         scorer.projector().load_state_dict(load_file(path / PROJECTOR_FILE))
     processor = AutoProcessor.from_pretrained(path / "processor")

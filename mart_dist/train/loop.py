@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from ..config import TrainRetrieverConfig
-from ..retrieval.data import Group, deployment_groups, encode, training_data
+from ..retrieval.data import Group, deployment_groups, encode, stage1_prior, training_data
 from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_scorer
 from .losses import bt_loss, gather_pairs
 
@@ -102,10 +102,11 @@ def deployment_metrics(scores: list[np.ndarray], groups: list[Group]) -> dict[st
 @torch.no_grad()
 def score_groups(model: BTScorer, processor, groups: list[Group], max_length: int, batch: int = 32) -> list[np.ndarray]:
     model.eval()
-    flat = [(gi, p) for gi, g in enumerate(groups) for p in g.prompts]
+    flat = [p for g in groups for p in g.prompts]
+    prior = [x for g in groups for x in g.prior]
     out = np.empty(len(flat), dtype=np.float64)
     for i in range(0, len(flat), batch):
-        enc = encode(processor, [p for _, p in flat[i : i + batch]], max_length)
+        enc = encode(processor, flat[i : i + batch], max_length, prior[i : i + batch])
         out[i : i + batch] = model(**enc).float().cpu().numpy()
     scores, k = [], 0
     for g in groups:
@@ -120,7 +121,7 @@ def batch_loss(
     """Loss of one batch of tasks (mean or sum over its pairs) and the number of sequences the model ran."""
     o, max_len = cfg.optim, cfg.model.max_length
     if o.loss == "listwise":
-        enc = encode(processor, [p for g in groups for p in g.prompts], max_len)
+        enc = encode(processor, [p for g in groups for p in g.prompts], max_len, [x for g in groups for x in g.prior])
         flat = model(**enc)
         scores, k = [], 0
         for g in groups:
@@ -129,10 +130,12 @@ def batch_loss(
         s_w, s_l = gather_pairs(scores, [g.pairs for g in groups])
         n = len(flat)
     else:
-        chosen = [g.prompts[w] for g in groups for w, _ in g.pairs]
-        rejected = [g.prompts[l_] for g in groups for _, l_ in g.pairs]
+        sides = [[(g, i) for g in groups for i in (p[side] for p in g.pairs)] for side in (0, 1)]
+        prompts = [g.prompts[i] for g, i in sides[0] + sides[1]]
+        prior = [g.prior[i] for g, i in sides[0] + sides[1] if g.prior]
+        chosen = sides[0]
         # one call over both sides (DDP wants one forward per backward); still 2 sequences per pair
-        both = model(**encode(processor, chosen + rejected, max_len))
+        both = model(**encode(processor, prompts, max_len, prior))
         s_w, s_l = both[: len(chosen)], both[len(chosen) :]
         n = 2 * len(chosen)
     margins = torch.tensor([m for g in groups for m in g.margins()], dtype=s_w.dtype) * o.margin_scale
@@ -187,7 +190,7 @@ def _train(config: dict[str, Any]) -> None:
     torch.manual_seed(cfg.optim.seed)
     train, val, starts = training_data(cfg)
     model, processor = build_scorer(config["base_model"], cfg.model)
-    freeze_unused(model, encode(processor, train[0].prompts, cfg.model.max_length))  # identical on every rank
+    freeze_unused(model, encode(processor, train[0].prompts, cfg.model.max_length, train[0].prior))  # identical on every rank
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
     per_rank = math.ceil(len(train) / world)
     steps_per_epoch = math.ceil(per_rank / cfg.optim.tasks_per_batch)
@@ -216,7 +219,8 @@ def _train(config: dict[str, Any]) -> None:
             else model
         )
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
-    deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model) if rank == 0 else []
+    prior = stage1_prior(cfg)
+    deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model, prior) if rank == 0 else []
     if start_epoch == 0:
         untrained = {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}
         _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, untrained, rank, logger, None, history)
@@ -252,7 +256,7 @@ def _train(config: dict[str, Any]) -> None:
             "lr": float(scheduler.get_last_lr()[0]),
             "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
         }
-        state = (optimizer, scheduler, engine, config, resumes)
+        state = (optimizer, scheduler, engine, config, resumes, prior)
         _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history)
 
 
@@ -277,6 +281,8 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
     import ray.train
 
     metrics = {"epoch": epoch, "step": step, **train_metrics}
+    if model.prior_weight is not None:  # how much of stage 1's logit the score keeps
+        metrics["prior_weight"] = float(model.prior_weight.detach())
     if rank == 0:
         val, deploy = val_sets
         metrics.update(evaluate(score_groups(model, processor, val, cfg.model.max_length), val, cfg.optim.decisive_margin))
@@ -288,7 +294,7 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
     if state is None:
         ray.train.report(metrics)
         return
-    optimizer, scheduler, engine, config, resumes = state
+    optimizer, scheduler, engine, config, resumes, prior = state
     rng = _gather_rng_states()
     with tempfile.TemporaryDirectory() as d:
         if rank == 0:
@@ -303,7 +309,7 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
                 },
                 Path(d) / STATE_FILE,
             )
-            save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model)
+            save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model, prior)
             (Path(d) / HISTORY_FILE).write_text(json.dumps(history))
             (Path(d) / RESUMES_FILE).write_text(json.dumps(resumes))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d))
