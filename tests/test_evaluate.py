@@ -486,7 +486,7 @@ def test_a_stage1_prior_scorer_starts_at_stage1s_order_and_keeps_its_encoder(sma
         scorer.prior_weight.fill_(0.25)
     trained_dir = save_scorer(scorer, processor, tmp_path / "trained", str(base), cfg_m, prior)
     mart = MartRetriever(trained_dir)
-    assert float(mart.scorer.prior_weight) == 0.25
+    assert float(mart.scorer.prior_weight.detach()) == 0.25
     got = dict(mart.rank(query, memory))
     logits = prior.logits(query.image, memory).tolist()
     with torch.no_grad():
