@@ -72,7 +72,9 @@ def abstention(cfg: EvaluateConfig, embedder) -> dict:
 def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get) -> Retriever:
     # MART, LP and RAP score each candidate on its own: memoised per query (protocols, re-rankers)
     if name == "MART scorer":
-        return ScoreMemo(MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache, cfg.scene_encoder))
+        # a stage-1 prior reads the encoder the scorer was trained with, whatever stage 1 is here
+        # (the ablation swaps stage 1's encoder, not the scorer's)
+        return ScoreMemo(MartRetriever(cfg.scorer_dir, cfg.batch_size, cfg.prefix_cache))
     if name == "MART one-stage":
         return get("MART scorer")
     if name == "Scene encoder":
