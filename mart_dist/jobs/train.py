@@ -23,6 +23,7 @@ from ..console import progress
 from ..errors import InputError, JobFailed
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
+from ..retrieval.scene_encoder import stage1_prior
 from ..retrieval.scorer import init_base
 from ..tracking import create_run, log_once
 from ..train.loop import FAILURE_FILE, HISTORY_FILE, evaluate, read_history, read_resumes
@@ -95,7 +96,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         }
     )
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker
-    train, val, _ = training_data(cfg)
+    train, val, _ = training_data(cfg, stage1_prior(cfg))
     if not train or not any(g.pairs for g in train):
         raise DataError(f"{cfg.collect_dir}: no training pairs after the scene split")
     out = Path(cfg.output_dir)

@@ -156,10 +156,11 @@ def _sr_and_pairs(collect_dir: Path, extra_dirs: list[Path]) -> tuple[list[dict]
     return srs, preference_pairs(srs)
 
 
-def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
+def training_data(cfg, prior=None) -> tuple[list[Group], list[Group], dict]:
     """(train groups, validation groups, o_1 per task) for a TrainRetrieverConfig: from the
     collection's measured SR (``data: collection``), or labelled by the generator
-    (``data: generated``, pretraining only)."""
+    (``data: generated``, pretraining only). ``prior``: the config's stage-1 prior
+    (:func:`~.scene_encoder.stage1_prior`), whose logits every item then holds."""
     o = cfg.optim
     if cfg.data == "generated":
         groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)
@@ -169,17 +170,11 @@ def training_data(cfg) -> tuple[list[Group], list[Group], dict]:
         train, val, starts = load_groups(
             cfg.memory_dir, cfg.collect_dir, cfg.model, o.seed, o.val_fraction, o.max_train_tasks, cfg.extra_collect_dirs
         )
-    prior = stage1_prior(cfg)
-    if prior is not None:
+    if cfg.model.stage1_prior:
+        if prior is None:
+            raise ValueError("training_data: model.stage1_prior needs the config's prior (scene_encoder.stage1_prior)")
         add_stage1_prior(train + val, starts, _memory(Path(cfg.memory_dir)), prior)
     return train, val, starts
-
-
-def stage1_prior(cfg):
-    """The TrainRetrieverConfig's :class:`~.scene_encoder.Stage1Prior` (None without ``model.stage1_prior``)."""
-    from .scene_encoder import Stage1Prior
-
-    return Stage1Prior(cfg.scene_encoder) if cfg.model.stage1_prior else None
 
 
 def add_stage1_prior(groups: list[Group], starts: dict, memory: dict[str, Trajectory], prior) -> None:

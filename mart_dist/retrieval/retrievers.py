@@ -29,9 +29,8 @@ from ..images import decode_png
 from ..records import Task, Trajectory
 from .data import no_reference_prompt, query_prompt, reference_part
 from .prompting import PLAIN_QUESTION, Prompt, ReferencePart, load_template
+from .ranking import Ranking, ranked
 from .scoring import ScoringEngine, image_key
-
-Ranking = list[tuple[str, float]]
 
 
 @dataclass(frozen=True)
@@ -45,11 +44,6 @@ class Retriever(Protocol):
     name: str
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking: ...
-
-
-def ranked(ids: list[str], scores) -> Ranking:
-    pairs = [(i, float(s)) for i, s in zip(ids, scores)]
-    return sorted(pairs, key=lambda p: (-p[1], p[0]))
 
 
 _PARTS: dict[tuple, tuple[Task, Trajectory, ReferencePart]] = {}

@@ -194,6 +194,11 @@ class Stage1Prior:
         return self.embedder.scores(image, memory) / self.tau
 
 
+def stage1_prior(cfg) -> Stage1Prior | None:
+    """A TrainRetrieverConfig's prior (None without ``model.stage1_prior``)."""
+    return Stage1Prior(cfg.scene_encoder) if cfg.model.stage1_prior else None
+
+
 class SceneEmbedder:
     """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
     memory's view sets by trajectory object, so a memory is embedded once."""
@@ -244,7 +249,7 @@ class SceneEncoderRetriever:
         self.embedder, self.index, self.candidates = embedder, index, candidates
 
     def rank(self, query, memory: list[Trajectory]):
-        from .retrievers import ranked
+        from .ranking import ranked
 
         if query.image is None:
             raise InputError("the scene encoder needs the query's o_1 image")

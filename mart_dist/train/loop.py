@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from ..config import TrainRetrieverConfig
-from ..retrieval.data import Group, deployment_groups, encode, stage1_prior, training_data
+from ..retrieval.data import Group, deployment_groups, encode, training_data
+from ..retrieval.scene_encoder import stage1_prior
 from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_scorer
 from .losses import bt_loss, gather_pairs
 
@@ -188,7 +189,8 @@ def _train(config: dict[str, Any]) -> None:
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     torch.manual_seed(cfg.optim.seed)
-    train, val, starts = training_data(cfg)
+    prior = stage1_prior(cfg)
+    train, val, starts = training_data(cfg, prior)
     model, processor = build_scorer(config["base_model"], cfg.model)
     freeze_unused(model, encode(processor, train[0].prompts, cfg.model.max_length, train[0].prior))  # identical on every rank
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
@@ -219,7 +221,6 @@ def _train(config: dict[str, Any]) -> None:
             else model
         )
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
-    prior = stage1_prior(cfg)
     deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model, prior) if rank == 0 else []
     if start_epoch == 0:
         untrained = {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}
