@@ -271,8 +271,8 @@ class ScorerModelConfig(_Strict):
     no_reference_item: bool = True
     # add stage 1's logit to the score: q = w . h_last + b + a * s1(o_1, reference) / tau, a learned
     # (from 1: training starts at stage 1's order), s1 the scene encoder's late interaction and tau
-    # its InfoNCE temperature; the scorer then learns what stage 1 misses. Needs scene_encoder, in
-    # training and evaluation the same one (its config hash is checked)
+    # its InfoNCE temperature; the scorer then learns what stage 1 misses. Needs the training's
+    # scene_encoder; the saved scorer records it and scores with it wherever it runs
     stage1_prior: bool = False
     # a pretrained scorer to start from (pretrain-retriever's output_dir/retriever/scorer, full
     # fine-tuning): its backbone weights and score head, and its base model (the same tokenizer)
