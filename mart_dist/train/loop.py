@@ -131,14 +131,14 @@ def batch_loss(
         s_w, s_l = gather_pairs(scores, [g.pairs for g in groups])
         n = len(flat)
     else:
-        sides = [[(g, i) for g in groups for i in (p[side] for p in g.pairs)] for side in (0, 1)]
-        prompts = [g.prompts[i] for g, i in sides[0] + sides[1]]
-        prior = [g.prior[i] for g, i in sides[0] + sides[1] if g.prior]
-        chosen = sides[0]
-        # one call over both sides (DDP wants one forward per backward); still 2 sequences per pair
-        both = model(**encode(processor, prompts, max_len, prior))
-        s_w, s_l = both[: len(chosen)], both[len(chosen) :]
-        n = 2 * len(chosen)
+        # chosen items, then rejected ones: one call over both sides (DDP wants one forward per
+        # backward); still 2 sequences per pair
+        items = [(g, p[side]) for side in (0, 1) for g in groups for p in g.pairs]
+        prior = [g.prior[i] for g, i in items if g.prior]
+        both = model(**encode(processor, [g.prompts[i] for g, i in items], max_len, prior))
+        half = len(items) // 2
+        s_w, s_l = both[:half], both[half:]
+        n = len(items)
     margins = torch.tensor([m for g in groups for m in g.margins()], dtype=s_w.dtype) * o.margin_scale
     return bt_loss(s_w, s_l, margins if o.margin_scale else None, o.center_rewards_coefficient, reduction), n
 
