@@ -303,6 +303,15 @@ class OptimConfig(_Strict):
     val_fraction: float = Field(0.2, gt=0, lt=1)  # of scenes, held out
     decisive_margin: float = Field(0.5, gt=0, le=1)  # SR difference that makes a validation pair decisive
     seed: int = 0  # data order and initialisation
+    # the scorer kept: the last epoch's, or the epoch (0 = untrained) best on this validation metric
+    # (novel_task ones rank the whole validation memory as retrieval does; ties keep the earlier epoch)
+    select: Literal[
+        "last",
+        "val_novel_task_top1_probed_sr",
+        "val_novel_task_top1_saw_target",
+        "val_novel_task_top1_same_scene",
+        "val_decisive_acc",
+    ] = "last"
 
 
 class DistributedConfig(_Strict):
@@ -349,10 +358,21 @@ class TrainRetrieverConfig(_Strict):
 
 class PretrainConfig(_Strict):
     """Job ``pretrain-retriever``: the local scorer's pretraining on generated scenes (disjoint from
-    the benchmark's: another seed), labelled by the generator. It plays the role LLaVA's own
-    pretraining plays in the paper; BT fine-tuning then starts from it (``model.init_from``)."""
+    the benchmark's: another seed). ``labels: interaction`` (the paper's loop on generated homes):
+    the collection's agent rolls out stage 1's candidates for every generated task and the SRs it
+    measures are the Bradley-Terry labels; ``labels: generated``: the generator's facts (same home
+    and saw a target) label the candidates. It plays the role LLaVA's own pretraining plays in the
+    paper; BT fine-tuning then starts from it (``model.init_from``)."""
 
-    output_dir: Path  # pretrain_memory/ and pretrain_retriever/ go here
+    output_dir: Path  # pretrain_memory/ (labels generated) and pretrain_retriever/ go here
+    labels: Literal["generated", "interaction"] = "generated"
+    # labels interaction: collect-preferences' fields minus its paths (plan, explorer, episode, ...):
+    # the same agent and repeats as the benchmark's collection (the pipeline fills it from its collect section)
+    collect: dict = Field(default_factory=dict)
+    # labels interaction: a config's rollouts are kept in <cache_dir>/<hash of benchmark, planner,
+    # collect and the encoder>/ and reused (default: <output_dir>/interaction)
+    cache_dir: Path | None = None
+    scene_encoder: Path | None = None  # labels interaction: stage 1 (the candidates; model.stage1_prior)
     benchmark: BenchmarkConfig = BenchmarkConfig(
         seed=1_000_003, train_scenes=400, test_scenes=1
     )  # the generated scenes (another seed than the benchmark's)
@@ -368,11 +388,32 @@ class PretrainConfig(_Strict):
 
     @model_validator(mode="after")
     def _full_fine_tuning(self):
+        if self.labels == "interaction":
+            if self.scene_encoder is None:
+                raise ValueError("labels interaction: the candidates are stage 1's, set scene_encoder")
+            self.interaction_collect(Path("."), None)  # its collect section is valid before anything runs
+        elif self.collect:
+            raise ValueError(f"collect: {sorted(self.collect)} only apply with labels: interaction")
+        if self.model.stage1_prior and self.scene_encoder is None:
+            raise ValueError("model.stage1_prior needs scene_encoder (pretrain-scene-encoder's output)")
         if self.model.lora.enabled:
             raise ValueError("pretraining trains the whole local model: set model.lora.enabled: false")
         if self.model.model_name_or_path:
             raise ValueError("pretraining is for the local tiny model: model.model_name_or_path must be null")
         return self
+
+    def interaction_collect(self, data_dir: Path, memory_index: Path | None) -> CollectConfig:
+        """labels interaction: the collection on the generated memory in ``data_dir``."""
+        paths = {"memory_dir": data_dir, "output_dir": data_dir / "collect", "scene_encoder": self.scene_encoder}
+        clash = sorted(set(self.collect) & {*paths, "memory_index"})
+        if clash:
+            raise ValueError(f"collect: {clash} are set by the pretraining (its memory, index and encoder)")
+        try:
+            return CollectConfig.model_validate(
+                {**paths, "memory_index": memory_index, "ray": self.ray, "mlflow": self.mlflow, **self.collect}
+            )
+        except ValidationError as e:
+            raise ValueError(f"collect: invalid\n{_describe(e)}") from None
 
 
 class SceneEncoderConfig(_Strict):
@@ -470,7 +511,7 @@ METHODS = NAMES  # mart_dist.methods describes each
 # with_own: the paper's protocol, the test memory holds each test task's own expert trajectory;
 # novel_task: it does not (the scene's other tasks and other scenes' tasks remain)
 PROTOCOLS = ("with_own", "novel_task")
-STAGE1_METHODS = ("Scene encoder", "MART", "MART+Abstain", "MART w/o Abstraction")
+STAGE1_METHODS = ("Scene encoder", "Scene encoder + RAP", "MART", "MART+Abstain", "MART w/o Abstraction")
 
 
 class RapConfig(_Strict):

@@ -29,6 +29,9 @@ METHODS: dict[str, Method] = {
         Method("RAP", "RAP"),
         # stage 1 alone: the scene encoder's top-1 (learned similarity, no interaction data)
         Method("Scene encoder", "Scene encoder", role="ours"),
+        # two-stage without interaction: the scene encoder's top-k re-ranked by RAP's similarity
+        # (the best retriever that no rollout trained: what MART's interaction must beat)
+        Method("Scene encoder + RAP", "Scene encoder + RAP"),
         # two-stage: the scene encoder's top-k re-ranked by the Bradley-Terry scorer
         Method("MART", "MART", role="ours"),
         Method("MART one-stage", "MART one-stage", role="ours"),  # the paper's: the scorer over the whole memory
@@ -41,4 +44,4 @@ METHODS: dict[str, Method] = {
 }
 NAMES = tuple(METHODS)
 PROPOSED = "MART"
-COMPARED = ("RAP", "PA", "Scene encoder", "Oracle")  # MART - X, paired over tasks, in results.json's differences
+COMPARED = ("RAP", "PA", "Scene encoder", "Scene encoder + RAP", "Oracle")  # MART - X, paired over tasks, in results.json's differences

@@ -65,7 +65,8 @@ STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # its identity is its own config: trained once per config, cached across runs
     "encoder": ((), (ENCODER,)),
     "index": (("memory", "encoder"), (INDEX_DIR,)),
-    "pretrain": ((), ("pretrain_memory", "pretrain_retriever")),
+    # labels interaction: its rollouts are cached by config beside output_dir (pretrain.interaction_data)
+    "pretrain": (("encoder",), ("pretrain_memory", "pretrain_retriever")),
     "collect": (("memory", "encoder", "index"), ("collect",)),
     "train": (("memory", "collect", "pretrain"), ("retriever",)),
     "evaluate": (("memory", "train", "encoder", "index"), ("evaluation",)),
@@ -146,7 +147,7 @@ def stage_graph(cfg: PipelineConfig) -> dict[str, Stage]:
         "memory": (BuildMemoryConfig, "build_memory", {"output_dir": out, **shared}),
         "encoder": (SceneEncoderConfig, "scene_encoder", encoder_paths(cfg, shared, tracked)),
         "index": (IndexMemoryConfig, "index", {"memory_dir": out, **stage1, **shared}),
-        "pretrain": (PretrainConfig, "pretrain", {"output_dir": out, **shared, **tracked}),
+        "pretrain": (PretrainConfig, "pretrain", pretrain_paths(cfg, stage1, shared, tracked)),
         "collect": (
             CollectConfig,
             "collect",
@@ -185,8 +186,11 @@ def stage_graph(cfg: PipelineConfig) -> dict[str, Stage]:
             continue  # an optional stage that is off
         if stage == "train":
             given = {**given, **pretrained}
-        if stage == "encoder":
+        if stage in ("encoder", "pretrain"):
             given = {**given, "benchmark": paths.pop("benchmark")}
+        if stage == "pretrain" and given.get("labels") == "interaction":
+            given = {**given, "collect": {**paths.pop("collect"), **_mapping(given, "collect", "pretrain")}}
+        paths.pop("collect", None)
         clash = sorted(set(given) & {k for k in paths if k.endswith("_dir") and k != "cache_dir"})
         if clash:
             raise ConfigError(f"{section}: {clash} derive from output_dir and cannot be set here")
@@ -217,6 +221,28 @@ def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
         **shared,
         **tracked,
     }
+
+
+def pretrain_paths(cfg: PipelineConfig, stage1: dict, shared: dict, tracked: dict) -> dict:
+    """The pretrain stage's defaults: generated homes rendered like build_memory's (their own seed
+    and size), and with ``labels: interaction`` stage 1, the rollout cache beside output_dir and
+    the collection's agent and plan (the collect section's, minus its paths)."""
+    section = cfg.pretrain or {}
+    try:
+        rendering = BuildMemoryConfig.model_validate({"output_dir": cfg.output_dir, **cfg.build_memory}).benchmark
+    except ValidationError as e:
+        raise ConfigError(f"section 'build_memory':\n{_describe(e)}") from None
+    own = _mapping(section, "benchmark", "pretrain")
+    homes = {k: v for k, v in PretrainConfig.model_fields["benchmark"].default.model_dump().items() if k in _HOMES}
+    benchmark = {**rendering.model_dump(mode="json"), **homes, **own}
+    collect = {k: v for k, v in cfg.collect.items() if not k.endswith("_dir") and k not in ("memory_index", "scene_encoder")}
+    paths = {"output_dir": cfg.output_dir, "benchmark": benchmark, "collect": collect, **shared, **tracked}
+    if section.get("labels") == "interaction":
+        paths.update({"cache_dir": cfg.output_dir.parent / "interaction", **stage1})
+    return paths
+
+
+_HOMES = ("seed", "train_scenes", "test_scenes")  # what makes the pretraining's homes its own
 
 
 def _mapping(section: dict, key: str, where: str) -> dict:

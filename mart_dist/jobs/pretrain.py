@@ -2,28 +2,35 @@
 
 The local scorer is a tiny LLaVA built from scratch: nothing pretrained is there for LoRA or BT
 fine-tuning to adapt (the paper adapts LLaVA, pretrained on web data). The benchmark's generator
-supplies what a few thousand noisy SR pairs cannot: unlimited scenes and expert trajectories with
-dense labels. This job
+supplies what a few thousand noisy SR pairs cannot: unlimited homes. With ``labels: interaction``
+(the paper's loop, at the scale generated homes allow) this job
 
-1. builds an expert memory of ``benchmark`` (another seed: scenes disjoint from the benchmark's
-   train, validation and test scenes) in ``<output_dir>/pretrain_memory``;
-2. trains the whole scorer (Ray Train, the same loop, loss and input as fine-tuning) on
-   retrieval-shaped candidate sets labelled by the generator: a candidate is useful when it comes
-   from the task's scene and saw one of the task's targets (``retrieval.data.generated_groups``),
-   in ``<output_dir>/pretrain_retriever``.
+1. builds an expert memory of ``benchmark`` (another seed: homes disjoint from the benchmark's
+   train, validation and test homes), indexes it with stage 1, and runs collect-preferences on
+   it with the benchmark collection's agent and plan: stage 1's candidates for each generated
+   task, rolled out, their measured SRs the labels. This part is cached in
+   ``<cache_dir>/<hash>/`` (the hash of the benchmark, planner, collection settings and the
+   encoder's identity): a second pipeline with the same settings reuses it;
+2. trains the whole scorer on that collection (Ray Train, the same loop, loss and input as
+   fine-tuning) in ``<output_dir>/pretrain_retriever``.
 
-BT fine-tuning then starts from ``pretrain_retriever/scorer`` (``model.init_from``). The
-generator's facts supervise this stage only; the scorer's input stays what retrieval sees.
+With ``labels: generated`` step 1 builds ``<output_dir>/pretrain_memory`` only and the generator's
+facts label the candidates (``retrieval.data.generated_groups``): a candidate is useful when it
+comes from the task's home and saw one of the task's targets.
+
+BT fine-tuning then starts from ``pretrain_retriever/scorer`` (``model.init_from``).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
-from ..config import BuildMemoryConfig, PretrainConfig, TrainRetrieverConfig
+from ..config import BuildMemoryConfig, IndexMemoryConfig, PretrainConfig, TrainRetrieverConfig
 
-MEMORY, RETRIEVER = "pretrain_memory", "pretrain_retriever"
+MEMORY, RETRIEVER, INTERACTION = "pretrain_memory", "pretrain_retriever", "interaction"
+DONE_FILE = "interaction.json"  # in a finished interaction folder: its identity and the collection's summary
 
 
 def pretrained_scorer(output_dir: Path) -> Path:
@@ -31,26 +38,74 @@ def pretrained_scorer(output_dir: Path) -> Path:
 
 
 def pretrain_retriever(cfg: PretrainConfig) -> dict:
-    from .build_memory import build_memory
     from .train import train_retriever
 
     out = Path(cfg.output_dir)
-    memory = out / MEMORY
-    manifest = memory / "manifest.json"
-    if not manifest.exists() or json.loads(manifest.read_text())["benchmark"] != cfg.benchmark.model_dump(mode="json"):
-        build_memory(BuildMemoryConfig(output_dir=memory, benchmark=cfg.benchmark, planner=cfg.planner, ray=cfg.ray))
+    memory = interaction_data(cfg) if cfg.labels == "interaction" else _generated_memory(cfg, out / MEMORY)
     mlflow = cfg.mlflow.model_copy(update={"run_name": cfg.mlflow.run_name or "pretrain-retriever"})
+    labelled = {"collect_dir": memory / "collect"} if cfg.labels == "interaction" else {"collect_dir": memory, "data": "generated"}
     return train_retriever(
         TrainRetrieverConfig(
             memory_dir=memory,
-            collect_dir=memory,
             output_dir=out / RETRIEVER,
             model=cfg.model,
             optim=cfg.optim,
             distributed=cfg.distributed,
             ray=cfg.ray,
             mlflow=mlflow,
-            data="generated",
             generated_references=cfg.references_per_task,
+            scene_encoder=cfg.scene_encoder,
+            **labelled,
         )
     )
+
+
+def _generated_memory(cfg: PretrainConfig, memory: Path) -> Path:
+    from .build_memory import build_memory
+
+    manifest = memory / "manifest.json"
+    if not manifest.exists() or json.loads(manifest.read_text())["benchmark"] != cfg.benchmark.model_dump(mode="json"):
+        build_memory(BuildMemoryConfig(output_dir=memory, benchmark=cfg.benchmark, planner=cfg.planner, ray=cfg.ray))
+    return memory
+
+
+def interaction_identity(cfg: PretrainConfig) -> dict:
+    """What the generated homes' interaction depends on: the homes, the planner, the collection's
+    agent and plan, and stage 1 (by its config hash)."""
+    from ..retrieval.scene_encoder import encoder_meta
+
+    collect = cfg.interaction_collect(Path("."), None).model_dump(
+        mode="json", exclude={"memory_dir", "output_dir", "memory_index", "scene_encoder", "ray", "mlflow"}
+    )
+    return {
+        "benchmark": cfg.benchmark.model_dump(mode="json"),
+        "planner": cfg.planner.model_dump(mode="json"),
+        "collect": collect,
+        "encoder": encoder_meta(cfg.scene_encoder)[1]["config_hash"],
+    }
+
+
+def interaction_data(cfg: PretrainConfig) -> Path:
+    """The generated homes' memory, index and collection (``collect/``) for this config: found in
+    the cache, else built there (an interrupted build resumes its collection)."""
+    from ..retrieval.scene_encoder import config_hash
+    from .build_memory import build_memory
+    from .collect import collect_preferences
+    from .index_memory import index_memory, index_path
+
+    ident = interaction_identity(cfg)
+    folder = Path(cfg.cache_dir or Path(cfg.output_dir) / INTERACTION) / config_hash(ident)
+    done = folder / DONE_FILE
+    if done.exists() and json.loads(done.read_text())["identity"] == ident:
+        print(f"interaction on generated homes: cached in {folder}")
+        return folder
+    manifest = folder / "manifest.json"
+    if not manifest.exists() or json.loads(manifest.read_text())["benchmark"] != ident["benchmark"]:
+        shutil.rmtree(folder / "collect", ignore_errors=True)  # episodes of another memory
+        build_memory(BuildMemoryConfig(output_dir=folder, benchmark=cfg.benchmark, planner=cfg.planner, ray=cfg.ray))
+    index_memory(IndexMemoryConfig(memory_dir=folder, scene_encoder=cfg.scene_encoder, splits=["train"], ray=cfg.ray))
+    collect = cfg.interaction_collect(folder, index_path(folder, "train"))
+    collect = collect.model_copy(update={"mlflow": collect.mlflow.model_copy(update={"run_name": "collect-interaction"})})
+    summary = collect_preferences(collect)
+    done.write_text(json.dumps({"identity": ident, "summary": summary.__dict__}, indent=2, default=float))
+    return folder

@@ -26,7 +26,16 @@ from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..retrieval.scene_encoder import stage1_prior
 from ..retrieval.scorer import init_base
 from ..tracking import create_run, log_once
-from ..train.loop import FAILURE_FILE, HISTORY_FILE, evaluate, read_history, read_resumes
+from ..train.loop import (
+    FAILURE_FILE,
+    HISTORY_FILE,
+    SELECTED_DIR,
+    SELECTED_FILE,
+    best_epoch,
+    evaluate,
+    read_history,
+    read_resumes,
+)
 
 RUN_ID_FILE = "mlflow_run_id.txt"
 DEPLOYMENT_KEYS = tuple(
@@ -150,13 +159,16 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     if final.exists():
         shutil.rmtree(final)
     with result.checkpoint.as_directory() as ckpt:
-        shutil.copytree(Path(ckpt) / "scorer", final)
+        chosen = selected_scorer(cfg, read_history(Path(ckpt))) or Path(ckpt) / "scorer"
+        shutil.copytree(chosen, final)
         epochs = read_history(Path(ckpt))  # rank 0's metrics of every epoch, carried across resumes
         resumes = read_resumes(Path(ckpt))
     history = {k: [(int(e["epoch"]), e[k]) for e in epochs if k in e] for k in HISTORY_KEYS}
     last = {**(result.metrics or {}), **(epochs[-1] if epochs else {})}
     summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": last, "text_similarity": baseline}
     summary["resumed_from_epochs"] = resumes  # restarts after a lost worker or node, and reruns
+    if (final / SELECTED_FILE).exists():  # optim.select: which epoch's scorer this is
+        summary["selected"] = json.loads((final / SELECTED_FILE).read_text())
     if run:
         (final / RUN_ID_FILE).write_text(run["run_id"])
         summary["mlflow_run_id"] = run["run_id"]
@@ -172,6 +184,18 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         client.set_terminated(run["run_id"])
     summary["history"] = history
     return summary
+
+
+def selected_scorer(cfg: TrainRetrieverConfig, history: list[dict]) -> Path | None:
+    """``optim.select``: the scorer of the best epoch in ``history`` (None: keep the last one)."""
+    if cfg.optim.select == "last":
+        return None
+    chosen = Path(cfg.output_dir) / SELECTED_DIR
+    meta = json.loads((chosen / SELECTED_FILE).read_text()) if (chosen / SELECTED_FILE).exists() else {}
+    best = best_epoch(history, cfg.optim.select)
+    if meta.get("epoch") != best:
+        raise TrainingFailed(f"{chosen}: holds epoch {meta.get('epoch')}, but the best {cfg.optim.select} is epoch {best}")
+    return chosen
 
 
 def _raise_recorded_failure(path: Path, cfg: TrainRetrieverConfig) -> None:

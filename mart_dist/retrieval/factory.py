@@ -84,6 +84,8 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get
         return SceneEncoderRetriever(stage1_embedder(cfg), load_index(cfg.memory_index), cfg.stage1_candidates)
     if name == "MART":
         return Rerank("MART", get("Scene encoder"), get("MART scorer"), cfg.rerank_k)
+    if name == "Scene encoder + RAP":  # the same candidate set as MART's, ordered by similarity
+        return Rerank("Scene encoder + RAP", get("Scene encoder"), get("RAP"), cfg.rerank_k)
     if name == "MART+Abstain":
         if cfg.abstain_calibration_dir is not None:
             threshold = abstention(cfg, stage1_embedder(cfg))["threshold"]

@@ -140,8 +140,9 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     scorer = BTScorer(backbone, hidden, cfg.stage1_prior)
     if cfg.init_from is not None or cfg.warm_start is not None:
         scorer.score_head.load_state_dict(head.state_dict())
-    if cfg.stage1_prior and cfg.warm_start is not None and (Path(cfg.warm_start) / PRIOR_FILE).exists():
-        _load_prior_weight(scorer, Path(cfg.warm_start))
+    start = cfg.warm_start or cfg.init_from  # an earlier round's or the pretrained scorer's weight a
+    if cfg.stage1_prior and start is not None and (Path(start) / PRIOR_FILE).exists():
+        _load_prior_weight(scorer, Path(start))
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():
             p.requires_grad_(cfg.train_projector)

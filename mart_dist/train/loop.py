@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -36,6 +37,8 @@ STATE_FILE = "train_state.pt"
 HISTORY_FILE = "history.json"  # in every checkpoint: rank 0's metrics of each epoch so far (epoch 0 = untrained)
 RESUMES_FILE = "resumes.json"  # in every checkpoint: the epochs this training resumed from (a restart, a rerun)
 FAILURE_FILE = "training_failed.json"  # in output_dir: a failure that restarting would repeat
+SELECTED_DIR = "selected_scorer"  # in output_dir with optim.select: the best epoch's scorer (SELECTED_FILE says which)
+SELECTED_FILE = "selected.json"
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -222,9 +225,10 @@ def _train(config: dict[str, Any]) -> None:
         )
     logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
     deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model, prior) if rank == 0 else []
+    keep = _selection(model, processor, cfg, config["base_model"], prior) if rank == 0 else None
     if start_epoch == 0:
         untrained = {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}
-        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, untrained, rank, logger, None, history)
+        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, untrained, rank, logger, None, history, keep)
     for epoch in range(start_epoch, cfg.optim.epochs):
         model.train()
         order = np.random.default_rng([cfg.optim.seed, epoch]).permutation(len(train))
@@ -258,7 +262,35 @@ def _train(config: dict[str, Any]) -> None:
             "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
         }
         state = (optimizer, scheduler, engine, config, resumes, prior)
-        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history)
+        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history, keep)
+
+
+def best_epoch(history: list[dict], metric: str) -> int | None:
+    """The epoch with the highest ``metric`` (NaN never wins; a tie keeps the earlier epoch)."""
+    scored = [(e[metric], -int(e["epoch"])) for e in history if not math.isnan(e.get(metric, math.nan))]
+    return -max(scored)[1] if scored else None
+
+
+def _selection(model: BTScorer, processor, cfg: TrainRetrieverConfig, base_model: str, prior):
+    """With ``optim.select``: a callback that saves the scorer into ``<output_dir>/selected_scorer``
+    (atomically: a temp folder, then a rename) whenever the epoch just validated is the best so far."""
+    metric = cfg.optim.select
+    if metric == "last":
+        return None
+    out = Path(cfg.output_dir)
+
+    def keep(history: list[dict]) -> None:
+        epoch = int(history[-1]["epoch"])
+        if best_epoch(history, metric) != epoch:
+            return
+        tmp = out / (SELECTED_DIR + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        save_scorer(model, processor, tmp, base_model, cfg.model, prior)
+        (tmp / SELECTED_FILE).write_text(json.dumps({"epoch": epoch, "metric": metric, "value": history[-1][metric]}))
+        shutil.rmtree(out / SELECTED_DIR, ignore_errors=True)
+        tmp.rename(out / SELECTED_DIR)
+
+    return keep
 
 
 def _global_sum(value: float, world: int) -> float:
@@ -278,7 +310,11 @@ def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None
         )
 
 
-def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state, history: list[dict]) -> None:
+def _end_of_epoch(
+    model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state, history: list[dict], keep=None
+) -> None:
+    """Rank 0 validates, logs, and (``keep``: ``optim.select``) saves a new best scorer before the
+    checkpoint is reported, so a resumed run never misses an epoch's selection."""
     import ray.train
 
     metrics = {"epoch": epoch, "step": step, **train_metrics}
@@ -292,6 +328,8 @@ def _end_of_epoch(model, processor, val_sets, cfg, epoch, step, train_metrics, r
         if logger:
             logger.log(metrics, epoch)
         history.append({k: float(v) for k, v in metrics.items()})
+        if keep is not None:
+            keep(history)
     if state is None:
         ray.train.report(metrics)
         return
