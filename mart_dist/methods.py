@@ -44,4 +44,5 @@ METHODS: dict[str, Method] = {
 }
 NAMES = tuple(METHODS)
 PROPOSED = "MART"
-COMPARED = ("RAP", "PA", "Scene encoder", "Scene encoder + RAP", "Oracle")  # MART - X, paired over tasks, in results.json's differences
+# MART - X, paired over tasks, in results.json's differences
+COMPARED = ("RAP", "PA", "Scene encoder", "Scene encoder + RAP", "Oracle")

@@ -43,7 +43,8 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
     out = Path(cfg.output_dir)
     memory = interaction_data(cfg) if cfg.labels == "interaction" else _generated_memory(cfg, out / MEMORY)
     mlflow = cfg.mlflow.model_copy(update={"run_name": cfg.mlflow.run_name or "pretrain-retriever"})
-    labelled = {"collect_dir": memory / "collect"} if cfg.labels == "interaction" else {"collect_dir": memory, "data": "generated"}
+    interaction = cfg.labels == "interaction"
+    labelled = {"collect_dir": memory / "collect"} if interaction else {"collect_dir": memory, "data": "generated"}
     return train_retriever(
         TrainRetrieverConfig(
             memory_dir=memory,
