@@ -54,7 +54,7 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     assert "Reporting training result" in (tmp_path / "run" / "logs" / "pipeline.log").read_text()
     results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
     assert set(results) == {"with_own", "novel_task", "differences", "retrieval"}
-    ranked = {"LP", "SL", "RAP", "Scene encoder", "MART", "MART one-stage", "MART+Abstain", "Sim+FTM"}
+    ranked = {"LP", "SL", "RAP", "Scene encoder", "Scene encoder + RAP", "MART", "MART one-stage", "MART+Abstain", "Sim+FTM"}
     for protocol in ("with_own", "novel_task"):
         assert ranked | {"PA", "Oracle", "MART w/o Abstraction"} == set(results[protocol])
         assert all(r["n_episodes"] > 0 for r in results[protocol].values())
@@ -241,6 +241,33 @@ def test_a_pretrain_section_adds_the_stage_and_fine_tunes_from_it(tmp_path):
     assert stages["train"].model.init_from == tmp_path / "run" / "pretrain_retriever" / "scorer"
     assert stages["train"].model.template == "fused"  # the section's own model settings are kept
     assert "pretrain" not in pipeline.stage_configs(PipelineConfig(output_dir=tmp_path / "run"))
+
+
+def test_an_interaction_pretrain_section_takes_stage1_the_cache_and_the_collections_agent(tmp_path):
+    from mart_dist.jobs import pipeline
+
+    out = tmp_path / "run"
+    cfg = PipelineConfig.model_validate(
+        {
+            "output_dir": str(out),
+            "build_memory": {"benchmark": {"room_colours": False, "seed": 3}},
+            "collect": {"plan": {"repeats": 3, "strategy": "stage1"}, "explorer": {"epsilon": 0.1}},
+            "pretrain": {
+                "labels": "interaction",
+                "benchmark": {"train_scenes": 7},
+                "collect": {"explorer": {"epsilon": 0.2}},
+                "model": {"lora": {"enabled": False}, "stage1_prior": True, "no_reference_item": False},
+            },
+        }
+    )
+    graph = pipeline.stage_graph(cfg)
+    pre = graph["pretrain"].config
+    assert pre.scene_encoder == out / pipeline.ENCODER and pre.cache_dir == tmp_path / "interaction"
+    assert "encoder" in graph["pretrain"].reads  # the candidates and the prior are stage 1's
+    collect = pre.interaction_collect(tmp_path, None)
+    assert collect.plan.repeats == 3 and collect.explorer.epsilon == 0.2  # the collection's plan, the section's override
+    # the homes are the pretraining's own (seed, count), rendered as the benchmark's
+    assert pre.benchmark.seed == 1_000_003 and pre.benchmark.train_scenes == 7 and not pre.benchmark.room_colours
 
 
 def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_path):

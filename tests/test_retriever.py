@@ -416,3 +416,90 @@ def test_a_stage1_prior_needs_its_encoder_and_no_none_item(small_memory, collect
         _train_cfg(small_memory, collected, tmp_path, model={"stage1_prior": True, "no_reference_item": False})
     with pytest.raises(ValidationError, match="set model.no_reference_item: false"):
         _train_cfg(small_memory, collected, tmp_path, model={"stage1_prior": True}, scene_encoder=str(tmp_path))
+
+
+def _interaction_cfg(tmp_path, encoder, **over):
+    from mart_dist.config import PretrainConfig
+
+    base = {
+        "output_dir": str(tmp_path / "pre"),
+        "labels": "interaction",
+        "scene_encoder": str(encoder),
+        "cache_dir": str(tmp_path / "cache"),
+        "benchmark": {"seed": 1000003, "train_scenes": 3, "test_scenes": 1, "tasks_per_scene": 3},
+        "collect": {"plan": {"references_per_task": 3, "random_references": 1, "repeats": 2, "strategy": "stage1"}},
+        "model": {
+            "template": "fused",
+            "use_images": False,
+            "lora": {"enabled": False},
+            "stage1_prior": True,
+            "no_reference_item": False,
+            "local": {"hidden": 32, "intermediate": 64, "layers": 1},
+        },
+        "optim": {"epochs": 2, "tasks_per_batch": 2, "val_fraction": 0.34, "select": "val_novel_task_top1_probed_sr"},
+        "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
+        "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+        "mlflow": {"enabled": False},
+    }
+    for k, v in over.items():
+        base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
+    return PretrainConfig.model_validate(base)
+
+
+def test_pretraining_on_interaction_with_generated_homes_is_cached_and_keeps_the_best_epoch(
+    ray_local, small_memory, tmp_path, monkeypatch
+):
+    """labels interaction: the generated homes' stage-1 candidates are rolled out and their measured
+    SRs train the scorer; the rollouts are cached by config (a second call runs nothing, another
+    plan is another folder); optim.select keeps the epoch best on the whole-memory metric."""
+    from conftest import untrained_scene_encoder
+
+    from mart_dist.jobs import pretrain
+    from mart_dist.retrieval.scorer import prior_meta
+    from mart_dist.train.loop import SELECTED_FILE
+
+    cfg = _interaction_cfg(tmp_path, untrained_scene_encoder(tmp_path / "encoder"))
+    summary = pretrain.pretrain_retriever(cfg)
+    folder = pretrain.interaction_data(cfg)
+    srs = {(r["task_id"], r["reference_id"]): r["sr"] for r in schemas.read_table("sr", folder / "collect" / "sr.parquet").to_pylist()}
+    pairs = schemas.read_table("pairs", folder / "collect" / "pairs.parquet").to_pylist()
+    assert pairs and all(srs[(p["task_id"], p["chosen_id"])] > srs[(p["task_id"], p["rejected_id"])] for p in pairs)
+    tasks = {t.task_id for t in schemas.read_records("tasks", folder / "tasks" / "train.parquet", Task)}
+    assert {t for t, _ in srs} <= tasks  # the labels are the generated homes' own rollouts
+    # the kept scorer is the best epoch's on the selection metric (ties: the earlier epoch)
+    curve = dict(summary["history"]["val_novel_task_top1_probed_sr"])
+    best = max(curve, key=lambda e: (curve[e], -e))
+    scorer = pretrain.pretrained_scorer(tmp_path / "pre")
+    assert summary["selected"]["epoch"] == best == json.loads((scorer / SELECTED_FILE).read_text())["epoch"]
+    assert prior_meta(scorer)["weight"] == pytest.approx(dict(summary["history"]["prior_weight"])[best])
+
+    def refuse(*a, **k):
+        raise AssertionError("the cached interaction was rebuilt")
+
+    monkeypatch.setattr("mart_dist.jobs.build_memory.build_memory", refuse)
+    monkeypatch.setattr("mart_dist.jobs.collect.collect_preferences", refuse)
+    assert pretrain.interaction_data(cfg) == folder  # the same config: found in the cache
+    other = _interaction_cfg(tmp_path, tmp_path / "encoder", collect={"plan": {"repeats": 3}})
+    assert pretrain.interaction_identity(other) != pretrain.interaction_identity(cfg)
+
+
+def test_interaction_settings_are_checked_before_anything_runs(tmp_path):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="labels interaction: the candidates are stage 1's"):
+        _interaction_cfg(tmp_path, tmp_path, scene_encoder=None)
+    with pytest.raises(ValidationError, match="set by the pretraining"):
+        _interaction_cfg(tmp_path, tmp_path, collect={"memory_dir": "x"})
+    with pytest.raises(ValidationError, match="collect: invalid"):
+        _interaction_cfg(tmp_path, tmp_path, collect={"plan": {"repeats": 0}})
+    with pytest.raises(ValidationError, match="only apply with labels: interaction"):
+        _interaction_cfg(tmp_path, tmp_path, labels="generated", model={"stage1_prior": False})
+
+
+def test_the_best_epoch_ignores_nan_and_keeps_the_earlier_of_a_tie():
+    from mart_dist.train.loop import best_epoch
+
+    history = [{"epoch": 0, "m": 0.5}, {"epoch": 1, "m": float("nan")}, {"epoch": 2, "m": 0.7}, {"epoch": 3, "m": 0.7}]
+    assert best_epoch(history, "m") == 2
+    assert best_epoch(history[:2], "m") == 0
+    assert best_epoch([{"epoch": 0, "m": float("nan")}], "m") is None

@@ -51,6 +51,28 @@ def test_pretraining_homes_share_no_layout_with_any_benchmark_split(benchmark_se
     assert not first & heldout
 
 
+@pytest.mark.parametrize("pipeline_file", ["configs/pipeline.yaml", "configs/pipeline_grey.yaml"])
+def test_interaction_homes_share_no_layout_with_any_benchmark_split_or_the_encoder_stream(pipeline_file):
+    """The generated homes the re-ranker's interaction is collected on (the shipped pipelines'
+    pretrain section) are disjoint from the benchmark's train and test homes at seeds 0 and 1, and
+    from the encoder's stream, whose homes stage 1 learned."""
+    from mart_dist.config import load_config
+    from mart_dist.jobs.pipeline import PipelineConfig, stage_configs
+    from mart_dist.jobs.scene_encoder import chunk_config
+
+    root = Path(__file__).resolve().parent.parent
+    stages = stage_configs(load_config(root / pipeline_file, PipelineConfig))
+    pre = stages["pretrain"]
+    assert pre.labels == "interaction" and pre.benchmark.room_colours == stages["memory"].benchmark.room_colours
+    homes = _layouts(generate_benchmark(pre.benchmark)["train"])
+    assert len(homes) == pre.benchmark.train_scenes
+    for seed in (0, 1):
+        bench = generate_benchmark(stages["memory"].benchmark.model_copy(update={"seed": seed}))
+        assert not homes & (_layouts(bench["train"]) | _layouts(bench["test"]))
+    stream = set().union(*(_layouts(generate_benchmark(chunk_config(stages["encoder"], i))["train"]) for i in (0, 1, "heldout")))
+    assert not homes & stream
+
+
 def test_late_interaction_is_the_mean_of_best_matches():
     g = torch.Generator().manual_seed(0)
     q = [torch.nn.functional.normalize(torch.randn(n, 5, generator=g), dim=-1) for n in (4, 2)]

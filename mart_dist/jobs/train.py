@@ -50,6 +50,7 @@ HISTORY_KEYS = (
     "val_top1_regret",
     "val_trap_acc",
     "items_per_s",
+    "prior_weight",
     *DEPLOYMENT_KEYS,
 )
 
