@@ -461,7 +461,8 @@ def test_pretraining_on_interaction_with_generated_homes_is_cached_and_keeps_the
     cfg = _interaction_cfg(tmp_path, untrained_scene_encoder(tmp_path / "encoder"))
     summary = pretrain.pretrain_retriever(cfg)
     folder = pretrain.interaction_data(cfg)
-    srs = {(r["task_id"], r["reference_id"]): r["sr"] for r in schemas.read_table("sr", folder / "collect" / "sr.parquet").to_pylist()}
+    rows = schemas.read_table("sr", folder / "collect" / "sr.parquet").to_pylist()
+    srs = {(r["task_id"], r["reference_id"]): r["sr"] for r in rows}
     pairs = schemas.read_table("pairs", folder / "collect" / "pairs.parquet").to_pylist()
     assert pairs and all(srs[(p["task_id"], p["chosen_id"])] > srs[(p["task_id"], p["rejected_id"])] for p in pairs)
     tasks = {t.task_id for t in schemas.read_records("tasks", folder / "tasks" / "train.parquet", Task)}
