@@ -479,7 +479,10 @@ def test_pretraining_on_interaction_with_generated_homes_is_cached_and_keeps_the
 
     monkeypatch.setattr("mart_dist.jobs.build_memory.build_memory", refuse)
     monkeypatch.setattr("mart_dist.jobs.collect.collect_preferences", refuse)
+    monkeypatch.setattr("mart_dist.jobs.train.train_retriever", refuse)
     assert pretrain.interaction_data(cfg) == folder  # the same config: found in the cache
+    again = pretrain.pretrain_retriever(cfg.model_copy(update={"output_dir": tmp_path / "pre2"}))  # and its scorer
+    assert again["selected"] == summary["selected"] and (pretrain.pretrained_scorer(tmp_path / "pre2") / "scorer.json").exists()
     other = _interaction_cfg(tmp_path, tmp_path / "encoder", collect={"plan": {"repeats": 3}})
     assert pretrain.interaction_identity(other) != pretrain.interaction_identity(cfg)
 

@@ -38,27 +38,47 @@ def pretrained_scorer(output_dir: Path) -> Path:
 
 
 def pretrain_retriever(cfg: PretrainConfig) -> dict:
+    from ..tracking import tracking_uri
     from .train import train_retriever
 
     out = Path(cfg.output_dir)
-    memory = interaction_data(cfg) if cfg.labels == "interaction" else _generated_memory(cfg, out / MEMORY)
-    mlflow = cfg.mlflow.model_copy(update={"run_name": cfg.mlflow.run_name or "pretrain-retriever"})
+    # every run in this job's store (the pipeline's), wherever the cached data lives
+    uri = tracking_uri(cfg.mlflow, out)
+    cfg = cfg.model_copy(update={"mlflow": cfg.mlflow.model_copy(update={"tracking_uri": uri})})
     interaction = cfg.labels == "interaction"
+    memory = interaction_data(cfg) if interaction else _generated_memory(cfg, out / MEMORY)
     labelled = {"collect_dir": memory / "collect"} if interaction else {"collect_dir": memory, "data": "generated"}
-    return train_retriever(
-        TrainRetrieverConfig(
-            memory_dir=memory,
-            output_dir=out / RETRIEVER,
-            model=cfg.model,
-            optim=cfg.optim,
-            distributed=cfg.distributed,
-            ray=cfg.ray,
-            mlflow=mlflow,
-            generated_references=cfg.references_per_task,
-            scene_encoder=cfg.scene_encoder,
-            **labelled,
-        )
+    train = TrainRetrieverConfig(
+        memory_dir=memory,
+        output_dir=out / RETRIEVER,
+        model=cfg.model,
+        optim=cfg.optim,
+        distributed=cfg.distributed,
+        ray=cfg.ray,
+        mlflow=cfg.mlflow.model_copy(update={"run_name": cfg.mlflow.run_name or "pretrain-retriever"}),
+        generated_references=cfg.references_per_task,
+        scene_encoder=cfg.scene_encoder,
+        **labelled,
     )
+    if not interaction:
+        return train_retriever(train)
+    # trained once per (interaction, model, optimiser, workers): kept beside the cached rollouts
+    from ..retrieval.scene_encoder import config_hash
+
+    ident = {k: getattr(cfg, k).model_dump(mode="json") for k in ("model", "optim", "distributed")}
+    cached = memory / "pretrained" / config_hash(ident)
+    if not (cached / "summary.json").exists():
+        train_retriever(train.model_copy(update={"output_dir": cached}))
+    else:
+        print(f"pretrained scorer: cached in {cached}")
+    shutil.rmtree(out / RETRIEVER, ignore_errors=True)
+    (out / RETRIEVER).mkdir(parents=True)
+    for name in ("scorer", "learning_curve.png", "summary.json"):
+        if (cached / name).is_dir():
+            shutil.copytree(cached / name, out / RETRIEVER / name)
+        elif (cached / name).exists():
+            shutil.copy2(cached / name, out / RETRIEVER / name)
+    return json.loads((cached / "summary.json").read_text())
 
 
 def _generated_memory(cfg: PretrainConfig, memory: Path) -> Path:

@@ -173,6 +173,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     if run:
         (final / RUN_ID_FILE).write_text(run["run_id"])
         summary["mlflow_run_id"] = run["run_id"]
+    summary["history"] = history  # per key: (epoch, value), epoch 0 the untrained scorer
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     plot = _plot(history, baseline, out / "learning_curve.png") if history else None
     if run:
@@ -183,7 +184,6 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         if plot:
             client.log_artifact(run["run_id"], str(plot))
         client.set_terminated(run["run_id"])
-    summary["history"] = history
     return summary
 
 
