@@ -266,6 +266,10 @@ class ScorerModelConfig(_Strict):
     template: str = "compact"  # a built-in name (compact | paper) or a path to a template file
     max_milestone_images: int = Field(2, ge=0, le=64)  # milestone images in one prompt (after o_1)
     use_images: bool = True  # false: text-only prompts
+    # what the prompt images pass through: the backbone's own vision tower (CLIP on the 7B path; the
+    # local model's is a random ViT), or scene_encoder: stage 1's frozen encoder, one token per view
+    # through a trained projector (retrieval/eye.py; needs the training's scene_encoder)
+    eye: Literal["vision_tower", "scene_encoder"] = "vision_tower"
     # also score a "no reference" item, trained on the no-reference episodes' SR (abstention):
     # MART+Abstain hands the agent no reference when that item outscores every candidate
     no_reference_item: bool = True
@@ -349,6 +353,8 @@ class TrainRetrieverConfig(_Strict):
 
     @model_validator(mode="after")
     def _prior_inputs(self):
+        if self.model.eye == "scene_encoder" and (self.scene_encoder is None or not self.model.use_images):
+            raise ValueError("model.eye scene_encoder sees the prompt images with stage 1: set scene_encoder and model.use_images")
         if self.model.stage1_prior and self.scene_encoder is None:
             raise ValueError("model.stage1_prior needs scene_encoder (pretrain-scene-encoder's output)")
         if self.model.stage1_prior and self.model.no_reference_item:

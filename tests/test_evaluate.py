@@ -497,3 +497,56 @@ def test_a_stage1_prior_scorer_starts_at_stage1s_order_and_keeps_its_encoder(sma
     save_encoder(ViewEncoder(), tmp_path / "other", {"images": "all", "seed": 1, "tau": 0.05}, [])
     with pytest.raises(InputError, match="trained with encoder"):
         MartRetriever(trained_dir, scene_encoder=tmp_path / "other")
+
+
+def test_the_scene_encoder_eye_scores_alike_in_training_and_the_engine_and_travels_with_the_scorer(small_memory_images, tmp_path):
+    """model.eye scene_encoder: each prompt image becomes one token per encoder view (o_1's panorama
+    4) through a trained projector, stage 1's encoder frozen in eval mode;
+    the engine's scores equal the training forward's; the saved scorer holds its encoder and
+    reloads without the original."""
+    import shutil
+
+    import torch
+
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.data import encode
+
+    torch.manual_seed(0)
+    memory = schemas.read_records("memory", small_memory_images / "memory" / "test.parquet", Trajectory)
+    tasks = {t.task_id: t for t in schemas.read_records("tasks", small_memory_images / "tasks" / "test.parquet", Task)}
+    encoder = untrained_scene_encoder(tmp_path / "encoder")
+    cfg_m = ScorerModelConfig(
+        eye="scene_encoder", local=LocalModelConfig(**TINY), lora={"dropout": 0.0}, max_length=4096, max_milestone_images=2
+    )
+    base = build_local_model(tmp_path / "base", [*(t.instruction for t in tasks.values()), TEXT], cfg_m.local)
+    scorer, processor = build_scorer(str(base), cfg_m, encoder)
+    with torch.no_grad():
+        scorer.score_head.weight.normal_(std=0.5)
+        scorer.eye.projector[0].weight.normal_(std=0.5)
+    own = memory[0]
+    query = Query(tasks[own.task_id], own.steps[0].feedback, decode_png(own.steps[0].image))
+    scorer_dir = save_scorer(scorer, processor, tmp_path / "scorer", str(base), cfg_m)
+    shutil.rmtree(encoder)  # the scorer's folder is complete by itself
+    mart = MartRetriever(scorer_dir)
+    prompts = mart.prompts(query, memory)
+    from mart_dist.retrieval.scene_encoder import split_views
+
+    assert scorer.eye.tokens(prompts[0].images[0]) == 4  # o_1's panorama: 4 headings
+    assert all(scorer.eye.tokens(i) == len(split_views(i, 56)) for p in prompts for i in p.images)
+    batch = encode(processor, prompts, 4096, eye=scorer.eye)
+    assert "pixel_values" not in batch and (batch["input_ids"] == scorer.backbone.config.image_token_id).sum() == sum(
+        scorer.eye.tokens(i) for p in prompts for i in p.images
+    )
+    with torch.no_grad():
+        forward = scorer.eval()(**batch).numpy()
+    got = dict(mart.rank(query, memory))
+    np.testing.assert_allclose([got[t.traj_id] for t in memory], forward, atol=1e-4)
+    # training: the projector learns, the encoder stays frozen and in eval mode
+    scorer.train()
+    assert not scorer.eye.encoder.training and scorer.eye.projector.training
+    scorer(**encode(processor, prompts[:3], 4096, eye=scorer.eye)).sum().backward()
+    assert scorer.eye.projector[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in scorer.eye.encoder.parameters())
+    other = ScorerModelConfig(eye="scene_encoder", local=LocalModelConfig(**TINY))
+    with pytest.raises(Exception, match="eye is stage 1's encoder"):
+        build_scorer(str(base), other)

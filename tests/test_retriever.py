@@ -507,3 +507,27 @@ def test_the_best_epoch_ignores_nan_and_keeps_the_earlier_of_a_tie():
     assert best_epoch(history, "m") == 2
     assert best_epoch(history[:2], "m") == 0
     assert best_epoch([{"epoch": 0, "m": float("nan")}], "m") is None
+
+
+def test_training_with_the_scene_encoder_eye_learns_its_projector_on_two_workers(ray_local, small_memory, collected, tmp_path):
+    """model.eye scene_encoder through Ray Train (2 DDP workers): the eye's projector trains, and the
+    saved scorer holds it with its own copy of stage 1's encoder."""
+    from conftest import untrained_scene_encoder
+    from safetensors.torch import load_file
+
+    from mart_dist.retrieval.eye import PROJECTOR_FILE
+    from mart_dist.retrieval.scorer import ENCODER_DIR
+
+    encoder = untrained_scene_encoder(tmp_path / "encoder")
+    cfg = _train_cfg(
+        small_memory, collected, tmp_path / "eye", model={"eye": "scene_encoder"}, optim={"warmup_ratio": 0.0}, scene_encoder=str(encoder)
+    )
+    summary = train_retriever(cfg)
+    scorer_dir = tmp_path / "eye" / "scorer"
+    assert summary["final"]["epoch"] == 1 and (scorer_dir / ENCODER_DIR / "scene_encoder.safetensors").exists()
+    trained = load_file(scorer_dir / PROJECTOR_FILE)
+    model, _, _ = load_scorer(scorer_dir)
+    torch.manual_seed(cfg.optim.seed)  # the projector's initialisation, as training drew it
+    fresh, _ = build_scorer(summary["base_model"], cfg.model, encoder)
+    assert any(not torch.equal(trained[k], v) for k, v in fresh.eye.projector.state_dict().items())
+    assert all(torch.equal(trained[k], v) for k, v in model.eye.projector.state_dict().items())

@@ -23,7 +23,7 @@ from ..envs.capabilities import capabilities
 from ..errors import InputError
 from ..images import decode_png
 from ..records import Task, Trajectory
-from .prompting import Prompt, ReferencePart, load_template, render, render_reference
+from .prompting import IMAGE_TOKEN, Prompt, ReferencePart, load_template, render, render_reference
 
 
 class DataError(InputError):
@@ -336,12 +336,22 @@ def read_only_image(png: bytes) -> np.ndarray:
 _decoded = lru_cache(maxsize=4096)(read_only_image)  # memory images are decoded once
 
 
-def encode(processor, prompts: list[Prompt], max_length: int, prior: list[float] | None = None):
+def encode(processor, prompts: list[Prompt], max_length: int, prior: list[float] | None = None, eye=None):
     """Tokenise a batch (right padding) and preprocess its images, in prompt order; ``prior``: the
-    items' stage-1 logits (``Group.prior``), passed on to the scorer as ``prior``."""
+    items' stage-1 logits (``Group.prior``), passed on to the scorer as ``prior``. ``eye``: the
+    scorer's :class:`~.eye.SceneEye`, which takes the raw images (``eye_images``) and gives each
+    image as many tokens as it has views, in place of the processor's pixels."""
     images = [img for p in prompts for img in p.images]
-    kwargs = {"images": images} if images else {}
-    batch = processor(text=[p.text for p in prompts], padding=True, return_tensors="pt", **kwargs)
+    if eye is not None and images:
+        texts = []
+        for p in prompts:
+            parts = p.text.split(IMAGE_TOKEN)
+            texts.append(parts[0] + "".join(IMAGE_TOKEN * eye.tokens(i) + t for i, t in zip(p.images, parts[1:])))
+        batch = processor.tokenizer(texts, padding=True, return_tensors="pt")
+        batch["eye_images"] = images
+    else:
+        kwargs = {"images": images} if images else {}
+        batch = processor(text=[p.text for p in prompts], padding=True, return_tensors="pt", **kwargs)
     if batch["input_ids"].shape[1] > max_length:
         raise DataError(
             f"a prompt is {batch['input_ids'].shape[1]} tokens, over model.max_length={max_length}; "

@@ -100,7 +100,8 @@ class MartRetriever(_PromptScorer):
         def head(h: torch.Tensor) -> torch.Tensor:
             return scorer.score_head(h.to(scorer.score_head.weight.dtype)).squeeze(-1)
 
-        super().__init__(ScoringEngine(scorer.backbone, head, processor, cfg.max_length, batch_size, prefix_cache), cfg)
+        engine = ScoringEngine(scorer.backbone, head, processor, cfg.max_length, batch_size, prefix_cache, scorer.eye)
+        super().__init__(engine, cfg)
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
         scores = self.engine.scores(self.prompts(query, memory))
@@ -114,12 +115,13 @@ class MartRetriever(_PromptScorer):
 def _trained_prior(scorer_dir: Path, scene_encoder: str | Path | None):
     """The :class:`~.scene_encoder.Stage1Prior` a scorer was trained with, checked by config hash."""
     from .scene_encoder import Stage1Prior
-    from .scorer import PRIOR_FILE, prior_meta
+    from .scorer import ENCODER_DIR, PRIOR_FILE, prior_meta
 
     meta = prior_meta(scorer_dir)
     if meta is None:
         raise InputError(f"{scorer_dir / PRIOR_FILE}: missing (the scorer was trained with model.stage1_prior)")
-    prior = Stage1Prior(Path(scene_encoder or meta["scene_encoder"]))
+    own = scorer_dir / ENCODER_DIR  # the copy saved with the scorer; older scorers recorded a path
+    prior = Stage1Prior(Path(scene_encoder or (own if own.exists() else meta["scene_encoder"])))
     if prior.encoder_hash != meta["encoder_hash"]:
         raise InputError(
             f"{prior.path}: scene encoder {prior.encoder_hash}, but the scorer in {scorer_dir} was trained with "

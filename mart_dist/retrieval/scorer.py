@@ -9,8 +9,10 @@ head is not used, so it is not kept. LoRA (peft) goes on the language model's at
 projections; the score head, and optionally the multimodal projector, are trained in full.
 
 A trained scorer is saved as ``adapter/`` (peft) + ``score_head.safetensors`` (+ the projector)
-+ the processor + ``scorer.json`` (base model and prompt settings); :func:`load_scorer` needs
-only that directory and the base model, not the training code.
++ the processor + ``scorer.json`` (base model and prompt settings), and, when it sees through
+stage 1 (the prior, ``model.eye: scene_encoder``), a copy of that encoder in ``scene_encoder/``
+(+ ``eye_projector.safetensors``); :func:`load_scorer` needs only that directory and the base
+model, not the training code.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ HEAD_FILE = "score_head.safetensors"
 PROJECTOR_FILE = "projector.safetensors"
 BACKBONE_FILE = "backbone.safetensors"  # full fine-tuning only
 PRIOR_FILE = "stage1_prior.json"  # model.stage1_prior: the weight a, the encoder (path, config hash)
+ENCODER_DIR = "scene_encoder"  # a copy of stage 1's encoder, for the prior and the eye
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
@@ -41,13 +44,20 @@ def last_token_index(attention_mask: torch.Tensor) -> torch.Tensor:
 
 
 class BTScorer(nn.Module):
-    def __init__(self, backbone: nn.Module, hidden_size: int, stage1_prior: bool = False):
+    def __init__(self, backbone: nn.Module, hidden_size: int, stage1_prior: bool = False, eye: nn.Module | None = None):
         super().__init__()
         self.backbone = backbone  # LlavaModel / LlavaNextModel (vision tower, projector, language model)
         self.score_head = nn.Linear(hidden_size, 1)
         nn.init.normal_(self.score_head.weight, std=1.0 / (hidden_size + 1))
         nn.init.zeros_(self.score_head.bias)
         self.prior_weight = nn.Parameter(torch.ones(())) if stage1_prior else None
+        self.eye = eye  # model.eye scene_encoder: stage 1's encoder + a trained projector (retrieval/eye.py)
+
+    def vision(self, images: list) -> dict:
+        """The prompt images as the language model's inputs: the eye's tokens (``mm_encoder_outputs``)."""
+        from transformers.modeling_outputs import BaseModelOutputWithPooling
+
+        return {"mm_encoder_outputs": {"image": BaseModelOutputWithPooling(pooler_output=self.eye(images))}}
 
     def with_prior(self, scores: torch.Tensor, prior: torch.Tensor | None) -> torch.Tensor:
         """``scores + a * prior`` for a scorer with a stage-1 prior; ``scores`` otherwise."""
@@ -57,7 +67,11 @@ class BTScorer(nn.Module):
             raise InputError("this scorer was trained with model.stage1_prior: each item needs its stage-1 logit")
         return scores + self.prior_weight.to(scores.dtype) * prior.to(scores.device, scores.dtype)
 
-    def forward(self, input_ids, attention_mask, prior: torch.Tensor | None = None, **vision: Any) -> torch.Tensor:
+    def forward(
+        self, input_ids, attention_mask, prior: torch.Tensor | None = None, eye_images: list | None = None, **vision: Any
+    ) -> torch.Tensor:
+        if eye_images:
+            vision = self.vision(eye_images)
         # positions count real tokens only, so left padding gives the same scores as right padding
         position_ids = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
         out = self.backbone(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids, **vision)
@@ -114,7 +128,8 @@ def _load_pretrained(backbone: nn.Module, head: nn.Linear, cfg: ScorerModelConfi
         head.load_state_dict(load_file(Path(cfg.init_from) / HEAD_FILE))
 
 
-def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
+def build_scorer(path: str, cfg: ScorerModelConfig, scene_encoder: Path | None = None) -> tuple[BTScorer, Any]:
+    """``scene_encoder``: stage 1's encoder, for ``model.eye: scene_encoder``."""
     backbone, processor, hidden = load_backbone(path, cfg)
     head = nn.Linear(hidden, 1)
     _load_pretrained(backbone, head, cfg)
@@ -137,12 +152,14 @@ def build_scorer(path: str, cfg: ScorerModelConfig) -> tuple[BTScorer, Any]:
     else:
         for p in backbone.parameters():
             p.requires_grad_(True)
-    scorer = BTScorer(backbone, hidden, cfg.stage1_prior)
+    scorer = BTScorer(backbone, hidden, cfg.stage1_prior, _eye(cfg, scene_encoder, hidden))
     if cfg.init_from is not None or cfg.warm_start is not None:
         scorer.score_head.load_state_dict(head.state_dict())
-    start = cfg.warm_start or cfg.init_from  # an earlier round's or the pretrained scorer's weight a
+    start = cfg.warm_start or cfg.init_from  # an earlier round's or the pretrained scorer's weight a and eye
     if cfg.stage1_prior and start is not None and (Path(start) / PRIOR_FILE).exists():
         _load_prior_weight(scorer, Path(start))
+    if scorer.eye is not None and start is not None:
+        _load_eye(scorer, Path(start))
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():
             p.requires_grad_(cfg.train_projector)
@@ -166,6 +183,28 @@ def freeze_unused(scorer: BTScorer, batch: dict) -> list[str]:
             p.requires_grad_(False)
     scorer.zero_grad(set_to_none=True)
     return unused
+
+
+def _eye(cfg: ScorerModelConfig, scene_encoder: Path | None, hidden: int) -> nn.Module | None:
+    if cfg.eye != "scene_encoder":
+        return None
+    if scene_encoder is None:
+        raise InputError("model.eye scene_encoder: the scorer's eye is stage 1's encoder; set scene_encoder")
+    from .eye import SceneEye
+
+    return SceneEye(Path(scene_encoder), hidden)
+
+
+def _load_eye(scorer: BTScorer, path: Path) -> None:
+    """A saved scorer's eye projector (its encoder must be the one this scorer sees with)."""
+    from safetensors.torch import load_file
+
+    from .eye import PROJECTOR_FILE
+
+    own = json.loads((path / ENCODER_DIR / "scene_encoder.json").read_text())["config_hash"]
+    if own != scorer.eye.encoder_hash:
+        raise InputError(f"{path}: its eye is encoder {own}, this scorer's is {scorer.eye.encoder_hash} ({scorer.eye.encoder_dir})")
+    scorer.eye.projector.load_state_dict(load_file(path / PROJECTOR_FILE))
 
 
 def _load_prior_weight(scorer: BTScorer, path: Path) -> None:
@@ -201,9 +240,32 @@ def save_scorer(
         weight = float(scorer.prior_weight.detach())
         meta = {"weight": weight, "scene_encoder": str(prior.path), "encoder_hash": prior.encoder_hash, "tau": prior.tau}
         (out / PRIOR_FILE).write_text(json.dumps(meta, indent=2))
+    encoders = {prior.encoder_hash: prior.path} if prior is not None and cfg.stage1_prior else {}
+    if scorer.eye is not None:
+        encoders[scorer.eye.encoder_hash] = scorer.eye.encoder_dir
+    if len(encoders) > 1:
+        raise ValueError(f"save_scorer: the prior and the eye see with different encoders {sorted(encoders)}")
+    for encoder in encoders.values():  # stage 1 travels with the scorer: its folder is complete by itself
+        _copy_encoder(Path(encoder), out / ENCODER_DIR)
+    if scorer.eye is not None:
+        from .eye import PROJECTOR_FILE as EYE_FILE
+
+        save_file({k: v.detach().cpu().contiguous() for k, v in scorer.eye.projector.state_dict().items()}, out / EYE_FILE)
     processor.save_pretrained(out / "processor")
     (out / SCORER_FILE).write_text(json.dumps({"base_model": str(base_model), "model": cfg.model_dump(mode="json")}, indent=2))
     return out
+
+
+def _copy_encoder(source: Path, target: Path) -> None:
+    import shutil
+
+    from .scene_encoder import META_FILE, WEIGHTS_FILE
+
+    if source.resolve() == target.resolve():
+        return
+    target.mkdir(parents=True, exist_ok=True)
+    for name in (META_FILE, WEIGHTS_FILE):
+        shutil.copy2(source / name, target / name)
 
 
 def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
@@ -221,10 +283,12 @@ def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
         backbone = PeftModel.from_pretrained(backbone, path / "adapter")
     else:
         backbone.load_state_dict(load_file(path / BACKBONE_FILE))
-    scorer = BTScorer(backbone, hidden, cfg.stage1_prior)
+    scorer = BTScorer(backbone, hidden, cfg.stage1_prior, _eye(cfg, path / ENCODER_DIR, hidden))
     scorer.score_head.load_state_dict(load_file(path / HEAD_FILE))
     if cfg.stage1_prior:
         _load_prior_weight(scorer, path)
+    if scorer.eye is not None:
+        _load_eye(scorer, path)
     if (path / PROJECTOR_FILE).exists():
         scorer.projector().load_state_dict(load_file(path / PROJECTOR_FILE))
     processor = AutoProcessor.from_pretrained(path / "processor")

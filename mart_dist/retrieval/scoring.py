@@ -66,9 +66,17 @@ def _inner(backbone: nn.Module) -> nn.Module:
 
 class ScoringEngine:
     def __init__(
-        self, backbone: nn.Module, head: Head, processor: Any, max_length: int, batch_size: int = 32, prefix_cache: bool = True
+        self,
+        backbone: nn.Module,
+        head: Head,
+        processor: Any,
+        max_length: int,
+        batch_size: int = 32,
+        prefix_cache: bool = True,
+        eye: nn.Module | None = None,
     ):
-        self.backbone, self.head, self.processor = backbone, head, processor
+        """``eye``: a scorer's :class:`~.eye.SceneEye`, whose tokens replace the vision tower's."""
+        self.backbone, self.head, self.processor, self.eye = backbone, head, processor, eye
         self.max_length, self.batch_size, self.prefix_cache = max_length, batch_size, prefix_cache
         self.model = _inner(backbone)
         self.config = self.model.config
@@ -82,7 +90,10 @@ class ScoringEngine:
         """Projected vision features per image (n_tokens x hidden), computed once per image."""
         keys = [image_key(i) for i in images]
         todo = {k: img for k, img in zip(keys, images) if k not in self._features}
-        if todo:
+        if todo and self.eye is not None:
+            self._features.update(zip(todo, self.eye(list(todo.values()))))
+            self.stats["images_embedded"] += len(todo)
+        elif todo:
             out = self.processor.image_processor(list(todo.values()), return_tensors="pt")
             kwargs = {"image_sizes": out["image_sizes"]} if "image_sizes" in out else {}
             dtype = next(self.model.parameters()).dtype

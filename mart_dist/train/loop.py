@@ -110,7 +110,7 @@ def score_groups(model: BTScorer, processor, groups: list[Group], max_length: in
     prior = [x for g in groups for x in g.prior]
     out = np.empty(len(flat), dtype=np.float64)
     for i in range(0, len(flat), batch):
-        enc = encode(processor, flat[i : i + batch], max_length, prior[i : i + batch])
+        enc = encode(processor, flat[i : i + batch], max_length, prior[i : i + batch], model.eye)
         out[i : i + batch] = model(**enc).float().cpu().numpy()
     scores, k = [], 0
     for g in groups:
@@ -124,8 +124,9 @@ def batch_loss(
 ) -> tuple[torch.Tensor, int]:
     """Loss of one batch of tasks (mean or sum over its pairs) and the number of sequences the model ran."""
     o, max_len = cfg.optim, cfg.model.max_length
+    eye = getattr(model, "module", model).eye  # under DDP / DeepSpeed, the wrapped scorer's
     if o.loss == "listwise":
-        enc = encode(processor, [p for g in groups for p in g.prompts], max_len, [x for g in groups for x in g.prior])
+        enc = encode(processor, [p for g in groups for p in g.prompts], max_len, [x for g in groups for x in g.prior], eye)
         flat = model(**enc)
         scores, k = [], 0
         for g in groups:
@@ -138,7 +139,7 @@ def batch_loss(
         # backward); still 2 sequences per pair
         items = [(g, p[side]) for side in (0, 1) for g in groups for p in g.pairs]
         prior = [g.prior[i] for g, i in items if g.prior]
-        both = model(**encode(processor, [g.prompts[i] for g, i in items], max_len, prior))
+        both = model(**encode(processor, [g.prompts[i] for g, i in items], max_len, prior, eye))
         half = len(items) // 2
         s_w, s_l = both[:half], both[half:]
         n = len(items)
@@ -194,8 +195,9 @@ def _train(config: dict[str, Any]) -> None:
     torch.manual_seed(cfg.optim.seed)
     prior = stage1_prior(cfg)
     train, val, starts = training_data(cfg, prior)
-    model, processor = build_scorer(config["base_model"], cfg.model)
-    freeze_unused(model, encode(processor, train[0].prompts, cfg.model.max_length, train[0].prior))  # identical on every rank
+    model, processor = build_scorer(config["base_model"], cfg.model, cfg.scene_encoder)
+    first = encode(processor, train[0].prompts, cfg.model.max_length, train[0].prior, model.eye)
+    freeze_unused(model, first)  # identical on every rank
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
     per_rank = math.ceil(len(train) / world)
     steps_per_epoch = math.ceil(per_rank / cfg.optim.tasks_per_batch)
