@@ -354,7 +354,7 @@ class TrainRetrieverConfig(_Strict):
     @model_validator(mode="after")
     def _prior_inputs(self):
         if self.model.eye == "scene_encoder" and (self.scene_encoder is None or not self.model.use_images):
-            raise ValueError("model.eye scene_encoder sees the prompt images with stage 1: set scene_encoder and model.use_images")
+            raise ValueError("model.eye scene_encoder sees the prompt images with stage 1: set scene_encoder, model.use_images")
         if self.model.stage1_prior and self.scene_encoder is None:
             raise ValueError("model.stage1_prior needs scene_encoder (pretrain-scene-encoder's output)")
         if self.model.stage1_prior and self.model.no_reference_item:

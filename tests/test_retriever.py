@@ -519,9 +519,8 @@ def test_training_with_the_scene_encoder_eye_learns_its_projector_on_two_workers
     from mart_dist.retrieval.scorer import ENCODER_DIR
 
     encoder = untrained_scene_encoder(tmp_path / "encoder")
-    cfg = _train_cfg(
-        small_memory, collected, tmp_path / "eye", model={"eye": "scene_encoder"}, optim={"warmup_ratio": 0.0}, scene_encoder=str(encoder)
-    )
+    over = {"model": {"eye": "scene_encoder"}, "optim": {"warmup_ratio": 0.0}, "scene_encoder": str(encoder)}
+    cfg = _train_cfg(small_memory, collected, tmp_path / "eye", **over)
     summary = train_retriever(cfg)
     scorer_dir = tmp_path / "eye" / "scorer"
     assert summary["final"]["epoch"] == 1 and (scorer_dir / ENCODER_DIR / "scene_encoder.safetensors").exists()

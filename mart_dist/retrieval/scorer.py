@@ -203,7 +203,7 @@ def _load_eye(scorer: BTScorer, path: Path) -> None:
 
     own = json.loads((path / ENCODER_DIR / "scene_encoder.json").read_text())["config_hash"]
     if own != scorer.eye.encoder_hash:
-        raise InputError(f"{path}: its eye is encoder {own}, this scorer's is {scorer.eye.encoder_hash} ({scorer.eye.encoder_dir})")
+        raise InputError(f"{path}: its eye is encoder {own}, this scorer's {scorer.eye.encoder_hash} ({scorer.eye.encoder_dir})")
     scorer.eye.projector.load_state_dict(load_file(path / PROJECTOR_FILE))
 
 
