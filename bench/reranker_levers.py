@@ -12,6 +12,7 @@ Methods: PA, Scene encoder, Scene encoder + RAP, MART, Oracle; both memory proto
     preN         pretraining on the first N generated tasks of the run's interaction (pre0: none)
     last         the run's own training, its last epoch's scorer (checkpoint selection off)
     images       pre0 with the tiny LLaVA's random ViT on the prompts' images (the run: text only)
+    eye          pre0 seeing the prompts' images through stage 1 (model.eye: scene_encoder)
     compact      pre0 with the compact template (two spellings: ``red ball`` / ``red_ball_1``)
     noprior      pre0 without the stage-1 prior (the scorer alone re-ranks stage 1's top-k)
     noselect     pre0, its last epoch's scorer
@@ -31,7 +32,7 @@ import shutil
 from pathlib import Path
 
 METHODS = ["PA", "Scene encoder", "Scene encoder + RAP", "MART", "Oracle"]
-FIXED = ("run", "last", "images", "compact", "noprior", "noselect")
+FIXED = ("run", "last", "images", "eye", "compact", "noprior", "noselect")
 
 
 def stage_config(run: Path, stage: str, cls):
@@ -65,8 +66,8 @@ def train_variant(run: Path, name: str) -> Path:
         if not (pretrained_scorer(out) / "scorer.json").exists():
             pretrain_retriever(pre)
         model["init_from"] = pretrained_scorer(out)
-    if name == "images":
-        model.update(use_images=True, max_milestone_images=2)
+    if name in ("images", "eye"):
+        model.update(use_images=True, max_milestone_images=2, eye="scene_encoder" if name == "eye" else "vision_tower")
     if name == "compact":
         model["template"] = "compact"
     if name == "noprior":
