@@ -175,7 +175,8 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         summary["mlflow_run_id"] = run["run_id"]
     summary["history"] = history  # per key: (epoch, value), epoch 0 the untrained scorer
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    plot = _plot(history, baseline, out / "learning_curve.png") if history else None
+    chosen = summary.get("selected", {}).get("epoch")
+    plot = _plot(history, baseline, out / "learning_curve.png", chosen) if history else None
     if run:
         from mlflow import MlflowClient
 
@@ -249,14 +250,15 @@ def _train_loop_entry(config):
     train_loop(config)
 
 
-def _plot(history, baseline, path: Path) -> Path:
+def _plot(history, baseline, path: Path, selected: int | None = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 5, figsize=(21, 3.6))
+    fig, axes = plt.subplots(1, 6, figsize=(25, 3.6))
     panels = [
+        ("val_novel_task_top1_probed_sr", "probed SR of the top-1, whole val memory\n(novel_task)"),
         ("val_decisive_acc", "decisive-pair accuracy"),
         ("val_top1_regret", "top-1 regret"),
         ("train_loss", "train BT loss"),
@@ -269,6 +271,8 @@ def _plot(history, baseline, path: Path) -> Path:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label="MART scorer")
         if key in baseline:
             ax.axhline(baseline[key], color="tab:red", linestyle="--", label="text similarity (MiniLM)")
+        if selected is not None:
+            ax.axvline(selected, color="tab:green", linestyle=":", label=f"kept (optim.select): epoch {selected}")
         ax.set_xlabel("epoch (0 = untrained)")
         ax.set_title(title, fontsize=9)
     axes[0].legend(fontsize=8)
@@ -310,6 +314,9 @@ def format_summary(summary: dict) -> str:
             f"regret {b['val_top1_regret']:.3f}, trap {b['val_trap_acc']:.3f}, "
             f"top-1 same scene (novel_task) {b.get('val_novel_task_top1_same_scene', float('nan')):.3f}"
         )
+    if "selected" in summary:
+        sel = summary["selected"]
+        lines.append(f"kept: epoch {sel['epoch']}, the best {sel['metric']} ({sel['value']:.3f}; epoch 0 = untrained)")
     if "mlflow_run_id" in summary:
         lines.append(f"MLflow run {summary['mlflow_run_id']}")
     return "\n".join(lines)
