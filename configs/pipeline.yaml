@@ -16,8 +16,10 @@ pretrain:
   labels: interaction
   benchmark: {seed: 1000003, train_scenes: 200, test_scenes: 1, tasks_per_scene: 4}
   model: {template: fused, use_images: false, lora: {enabled: false}, stage1_prior: true, no_reference_item: false}
-  optim: {epochs: 4, lr: 5.0e-4, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 8, loss: listwise,
-          val_fraction: 0.1, select: val_novel_task_top1_probed_sr}
+  # small batches: an update every 2 tasks a worker (4 epochs of 8-task batches, 120 steps, left the
+  # scorer at stage 1's order: epoch 0 was kept); the last epoch is kept, selection is the fine-tuning's
+  optim: {epochs: 8, lr: 1.0e-3, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 2, loss: listwise,
+          val_fraction: 0.1, select: last}
   distributed: {num_workers: 2, strategy: ddp}
 collect:
   # stage 1's top-6 over the train memory plus 2 random others: the re-ranker's candidate sets
