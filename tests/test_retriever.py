@@ -436,7 +436,7 @@ def _interaction_cfg(tmp_path, encoder, **over):
             "no_reference_item": False,
             "local": {"hidden": 32, "intermediate": 64, "layers": 1},
         },
-        "optim": {"epochs": 2, "tasks_per_batch": 2, "val_fraction": 0.34, "select": "val_novel_task_top1_probed_sr"},
+        "optim": {"epochs": 2, "tasks_per_batch": 2, "val_fraction": 0.34, "select": "val_novel_task_top1_same_scene"},
         "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
         "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
         "mlflow": {"enabled": False},
@@ -468,7 +468,7 @@ def test_pretraining_on_interaction_with_generated_homes_is_cached_and_keeps_the
     tasks = {t.task_id for t in schemas.read_records("tasks", folder / "tasks" / "train.parquet", Task)}
     assert {t for t, _ in srs} <= tasks  # the labels are the generated homes' own rollouts
     # the kept scorer is the best epoch's on the selection metric (ties: the earlier epoch)
-    curve = dict(summary["history"]["val_novel_task_top1_probed_sr"])
+    curve = dict(summary["history"]["val_novel_task_top1_same_scene"])
     best = max(curve, key=lambda e: (curve[e], -e))
     scorer = pretrain.pretrained_scorer(tmp_path / "pre")
     assert summary["selected"]["epoch"] == best == json.loads((scorer / SELECTED_FILE).read_text())["epoch"]

@@ -195,6 +195,9 @@ def selected_scorer(cfg: TrainRetrieverConfig, history: list[dict]) -> Path | No
     chosen = Path(cfg.output_dir) / SELECTED_DIR
     meta = json.loads((chosen / SELECTED_FILE).read_text()) if (chosen / SELECTED_FILE).exists() else {}
     best = best_epoch(history, cfg.optim.select)
+    if best is None:  # the metric was never measured (e.g. no top-1 with a collected SR): the last epoch
+        print(f"optim.select: {cfg.optim.select} is NaN at every epoch; the last epoch's scorer is kept")
+        return None
     if meta.get("epoch") != best:
         raise TrainingFailed(f"{chosen}: holds epoch {meta.get('epoch')}, but the best {cfg.optim.select} is epoch {best}")
     return chosen
