@@ -126,7 +126,7 @@ def interaction_episodes(run: Path, name: str) -> int:
     tasks = json.loads((pre_dir / "summary.json").read_text())["train_tasks"]
     folder = interaction_data(stage_config(run, "pretrain", PretrainConfig))  # cached: nothing runs
     ids = schemas.read_table("episodes", folder / "collect" / "episodes").column("task_id")
-    return round(tasks * len(ids) / len(set(ids.to_pylist())))
+    return own + round(tasks * len(ids) / len(set(ids.to_pylist())))
 
 
 def row(run: Path, name: str, results: dict) -> dict:
