@@ -39,12 +39,12 @@ def stage_config(run: Path, stage: str, cls):
     return cls.model_validate(json.loads((run / "stages" / f"{stage}.json").read_text())["config"])
 
 
-def _update(model, **fields):
+def _update(config, **fields):
     """A pydantic config with nested fields changed (``optim={"select": "last"}``)."""
-    data = model.model_dump()
+    data = config.model_dump()
     for k, v in fields.items():
         data[k] = {**data[k], **v} if isinstance(v, dict) and isinstance(data.get(k), dict) else v
-    return type(model).model_validate(data)
+    return type(config).model_validate(data)
 
 
 def train_variant(run: Path, name: str) -> Path:
