@@ -233,7 +233,7 @@ def test_evaluation_runs_every_method_and_resumes(small_memory_images, tmp_path,
     scorer_dir = _untrained_scorer(small_memory, tmp_path)
     out = tmp_path / "eval"
     cfg = _eval_cfg(small_memory, scorer_dir, out, scene_encoder=str(untrained_scene_encoder(tmp_path / "encoder")))
-    assert {"Scene encoder", "MART", "MART one-stage", "MART+Abstain"} <= set(cfg.methods)  # every method
+    assert {"Scene encoder", "Scene encoder + RAP", "MART", "MART one-stage", "MART+Abstain"} <= set(cfg.methods)  # every method
     first = evaluate(cfg)
     assert set(first) == {"with_own", "novel_task"}
     for protocol, by_method in first.items():
@@ -264,6 +264,7 @@ def test_evaluation_runs_every_method_and_resumes(small_memory_images, tmp_path,
         "MART-RAP",
         "MART-PA",
         "MART-Scene encoder",
+        "MART-Scene encoder + RAP",
         "MART-Oracle",
     }
     assert set(saved["retrieval"]["novel_task"]) == {m for m in cfg.methods if m not in ("PA", "Oracle", "MART w/o Abstraction")}
