@@ -248,6 +248,12 @@ def test_evaluation_runs_every_method_and_resumes(small_memory_images, tmp_path,
     novel = [r for r in rows if r["protocol"] == "novel_task"]
     assert novel and all(r["reference_id"] != own[r["task_id"]] for r in novel)  # the own trajectory is no candidate
     assert any(r["reference_id"] == own[r["task_id"]] for r in rows if r["protocol"] == "with_own")
+    stage1_top = {}  # Scene encoder + RAP re-orders MART's candidate set: stage 1's top rerank_k
+    for r in rows:
+        if r["method"] == "Scene encoder" and r["rank"] < cfg.rerank_k:
+            stage1_top.setdefault((r["protocol"], r["task_id"], r["repeat"]), set()).add(r["reference_id"])
+    similar = [(k, ref) for k, ref in top1.items() if k[1] == "Scene encoder + RAP"]
+    assert similar and all(ref in stage1_top[(p, t, rep)] for (p, _, t, rep), ref in similar)
     probe_sr = schemas.read_table("sr", out / "probe" / "sr.parquet").to_pylist()
     probed = {(r["task_id"], r["reference_id"]): r["sr"] for r in probe_sr if r["reference_id"]}
     for (protocol, method, t, _), ref in top1.items():  # each protocol's Oracle took its best-measured candidate
