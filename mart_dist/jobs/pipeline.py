@@ -206,10 +206,7 @@ def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
     and a stream benchmark rendered like build_memory's (its own chunk size and seeds)."""
     out = cfg.output_dir
     section = cfg.scene_encoder or {}
-    try:
-        rendering = BuildMemoryConfig.model_validate({"output_dir": out, **cfg.build_memory}).benchmark.model_dump(mode="json")
-    except ValidationError as e:
-        raise ConfigError(f"section 'build_memory':\n{_describe(e)}") from None
+    rendering = _benchmark(cfg)
     # the benchmark's seed and split sizes say nothing about the stream: another benchmark seed
     # must find the same cached encoder
     stream = {"seed": 0, "train_scenes": 32, "test_scenes": 1, **_mapping(section, "benchmark", "scene_encoder")}
@@ -228,13 +225,10 @@ def pretrain_paths(cfg: PipelineConfig, stage1: dict, shared: dict, tracked: dic
     and size), and with ``labels: interaction`` stage 1, the rollout cache beside output_dir and
     the collection's agent and plan (the collect section's, minus its paths)."""
     section = cfg.pretrain or {}
-    try:
-        rendering = BuildMemoryConfig.model_validate({"output_dir": cfg.output_dir, **cfg.build_memory}).benchmark
-    except ValidationError as e:
-        raise ConfigError(f"section 'build_memory':\n{_describe(e)}") from None
+    rendering = _benchmark(cfg)
     own = _mapping(section, "benchmark", "pretrain")
     homes = {k: v for k, v in PretrainConfig.model_fields["benchmark"].default.model_dump().items() if k in _HOMES}
-    benchmark = {**rendering.model_dump(mode="json"), **homes, **own}
+    benchmark = {**rendering, **homes, **own}
     collect = {k: v for k, v in cfg.collect.items() if not k.endswith("_dir") and k not in ("memory_index", "scene_encoder")}
     paths = {"output_dir": cfg.output_dir, "benchmark": benchmark, "collect": collect, **shared, **tracked}
     if section.get("labels") == "interaction":
@@ -243,6 +237,15 @@ def pretrain_paths(cfg: PipelineConfig, stage1: dict, shared: dict, tracked: dic
 
 
 _HOMES = ("seed", "train_scenes", "test_scenes")  # what makes the pretraining's homes its own
+
+
+def _benchmark(cfg: PipelineConfig) -> dict:
+    """The build_memory section's benchmark (its rendering is every generated home's too)."""
+    try:
+        memory = BuildMemoryConfig.model_validate({"output_dir": cfg.output_dir, **cfg.build_memory})
+    except ValidationError as e:
+        raise ConfigError(f"section 'build_memory':\n{_describe(e)}") from None
+    return memory.benchmark.model_dump(mode="json")
 
 
 def _mapping(section: dict, key: str, where: str) -> dict:
