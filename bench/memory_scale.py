@@ -67,6 +67,11 @@ def _distractors(distractors: Path, n: int):
 
     from mart_dist.records import Trajectory, from_row
 
+    if distractors.is_file():  # pretrain-scene-encoder's distractor memory (<cache_dir>/distractors/<hash>.parquet)
+        table = pq.read_table(distractors)
+        if table.num_rows < n:
+            raise SystemExit(f"{distractors}: only {table.num_rows} distractor trajectories, {n} asked for")
+        return [from_row(Trajectory, r) for r in table.slice(0, n).to_pylist()]
     table = pq.read_table(distractors / "memory" / "train.parquet")
     scene = np.array(table.column("scene_id").to_pylist())
     late = np.array([int(s.split("scene")[1]) < 50 for s in scene])
@@ -281,7 +286,10 @@ def synthetic(homes, residuals, q_res, n: int, n_queries: int, seed: int = 0):
     return trajs, queries
 
 
-def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, lancedb: bool = True) -> dict:
+def cost(
+    run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, lancedb: bool = True, settings: dict | None = None
+) -> dict:
+    """``settings``: IndexConfig fields over the defaults (the rows land in ``cost_<field=value,...>.json``)."""
     import faiss
 
     from mart_dist.config import IndexConfig
@@ -293,7 +301,7 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, l
     for n in sizes:
         trajs, queries = synthetic(homes, residuals, q_res, n, n_queries)
         entries = [{"traj_id": f"s{k:07d}", "task_id": f"s{k:07d}", "scene_id": "synthetic", "split": "test"} for k in range(n)]
-        index = MemoryIndex(trajs.shape[-1], IndexConfig(exact_below=0))
+        index = MemoryIndex(trajs.shape[-1], IndexConfig(**{**(settings or {}), "exact_below": 0}))
         t0 = time.perf_counter()
         index.add(entries, trajs)
         build = time.perf_counter() - t0
@@ -331,14 +339,15 @@ def cost(run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, l
             "exact_one_p50_ms": 1e3 * np.percentile(exact_lat, 50),
             "recall_at_10": recall,
             "raw_recall_at_10": raw,
-            "bytes_per_traj_index_memory": len(_serialize(index)) / n,
+            "bytes_per_traj_index_memory": (len(_serialize(index)) + index.codes.nbytes) / n,
+            "settings": index.settings.model_dump(),
             "bytes_per_traj_disk": disk,
         }
         if n == max(sizes) and lancedb:
             row["lancedb"] = _lancedb(trajs, queries, exact_top)
         out[str(n)] = row
         print(n, json.dumps(row))
-        _save("cost", out)
+        _save(_cost_part(settings), out)
         shutil.rmtree(path, ignore_errors=True)
     return out
 
@@ -389,6 +398,10 @@ def _lancedb(trajs, queries, exact_top) -> dict | None:
     }
 
 
+def _cost_part(settings: dict | None) -> str:
+    return "cost" + ("_" + ",".join(f"{k}={v}" for k, v in sorted(settings.items())) if settings else "")
+
+
 # ---------------------------------------------------------------- report
 def _save(part: str, data: dict) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
@@ -402,6 +415,7 @@ def _load(part: str) -> dict | None:
 
 def report() -> None:
     quality_rows, cost_rows, embed_row = _load("quality"), _load("cost"), _load("embed")
+    variants = {p.stem: json.loads(p.read_text()) for p in sorted(OUT.glob("cost_*.json"))}
     if quality_rows:
         cols = ["trajectories in the test memory", "protocol", "stage-1 top-1 same scene", "stage-1 recall@8"]
         cols += ["MART top-1 same scene", "SR PA", "SR RAP", "SR Scene encoder", "SR MART"]
@@ -413,6 +427,18 @@ def report() -> None:
                 cells = [f"{row['trajectories']:,} (+{int(d):,})", p, s1["top1_same_scene"], s1["recall_at_8"]]
                 cells += [r["MART"]["top1_same_scene"], r["PA"]["sr"], r["RAP"]["sr"], s1["sr"], r["MART"]["sr"]]
                 print("| " + " | ".join(c if isinstance(c, str) else f"{c:.3f}" for c in cells) + " |")
+    for name, rows in ({"cost": cost_rows} | variants).items():
+        if rows:
+            print(f"\n{name}: " + json.dumps({k: v for k, v in next(iter(rows.values())).get("settings", {}).items()}))
+            _cost_table(rows)
+    if embed_row:
+        one, two = embed_row["1"]["trajectories_per_s"], embed_row["2"]["trajectories_per_s"]
+        n = embed_row["n"]
+        print(f"\nembedding {n:,} trajectories with Ray Data: 1 actor {one:.1f} traj/s, 2 actors {two:.1f}: {two / one:.2f}x")
+    _plot(quality_rows, cost_rows)
+
+
+def _cost_table(cost_rows: dict) -> None:
     if cost_rows:
         cols = ["trajectories", "build s", "one query p50 / p99 ms", "batch of 64 p50 / p99 ms", "exact scan p50 ms"]
         cols += [
@@ -442,11 +468,6 @@ def report() -> None:
                 ]
                 cells += ["-", "-", f"{lance['recall_at_10']:.3f}", "-", "-", f"{lance['bytes_per_traj_disk']:.0f}"]
                 print("| " + " | ".join(cells) + " |")
-    if embed_row:
-        one, two = embed_row["1"]["trajectories_per_s"], embed_row["2"]["trajectories_per_s"]
-        n = embed_row["n"]
-        print(f"\nembedding {n:,} trajectories with Ray Data: 1 actor {one:.1f} traj/s, 2 actors {two:.1f}: {two / one:.2f}x")
-    _plot(quality_rows, cost_rows)
 
 
 def _plot(quality_rows, cost_rows) -> None:
@@ -503,7 +524,10 @@ def main() -> None:
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
     p.add_argument("--no-lancedb", action="store_true", help="cost: skip the LanceDB comparison")
+    p.add_argument("--index", nargs="*", default=[], help="cost: IndexConfig fields (key=value), e.g. rescore=1024")
     a = p.parse_args()
+    import yaml
+
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
     if a.part == "quality":
         quality(a.run, a.distractors, sizes or [0, 2000, 20000])
@@ -512,7 +536,8 @@ def main() -> None:
     elif a.part == "embed":
         embed(a.distractors, a.run, a.n)
     elif a.part == "cost":
-        cost(a.run, a.distractors, sizes or [1000, 10_000, 100_000, 1_000_000], lancedb=not a.no_lancedb)
+        settings = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.index)}
+        cost(a.run, a.distractors, sizes or [1000, 10_000, 100_000, 1_000_000], lancedb=not a.no_lancedb, settings=settings)
     else:
         report()
 

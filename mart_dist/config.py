@@ -445,6 +445,12 @@ class SceneEncoderConfig(_Strict):
     steps: int = Field(300, ge=1, le=1_000_000)  # optimiser steps
     batch_scenes: int = Field(48, ge=2, le=1024)  # homes per batch (one query and one positive each)
     hard_negatives: int = Field(16, ge=0, le=1024)  # extra references of other homes with a query's instruction
+    # ANCE-style: hard negatives from the encoder's own ranking of the window, refreshed every
+    # mine_every steps; this many kept per query (0: the hard negatives share its instruction)
+    mined_negatives: int = Field(0, ge=0, le=1024)
+    mine_every: int = Field(50, ge=1, le=100_000)
+    # a batch's positive: room (a sibling that shows o_1's room, where the home has one) | home (any sibling)
+    positives: Literal["room", "home"] = "room"
     lr: float = Field(1e-3, gt=0)  # peak learning rate (one-cycle)
     tau: float = Field(0.05, gt=0)  # InfoNCE temperature
     # the images of a reference stage 1 sees: first | milestones2 | milestones (the start and every
@@ -453,18 +459,29 @@ class SceneEncoderConfig(_Strict):
     train_views: int = Field(16, ge=0, le=4096)  # views per reference in a training batch, drawn at random (0: all)
     dim: int = Field(64, ge=4, le=4096)  # embedding size per view
     channels: list[int] = Field(default_factory=lambda: [32, 64, 128], min_length=3, max_length=3)  # conv widths
+    # local descriptors: each view pooled over a regions x regions grid, regions^2 vectors a view (1: one a view)
+    regions: int = Field(1, ge=1, le=7)
     eval_every: int = Field(100, ge=1)  # steps between the curves' points
     eval_scenes: int = Field(40, ge=2, le=10_000)  # held-out generated homes for the curves
     # a benchmark memory (build-memory's output_dir) whose train split is also scored at every
     # curve point: a curve only, never training data, not part of the identity
     eval_memory_dir: Path | None = None
+    # curves with this many distractor trajectories (expert trajectories of generated homes of
+    # their own, the same for every encoder, built once into <cache_dir>/distractors/) beside the
+    # benchmark memory (the held-out homes without eval_memory_dir); a curve only, not the identity
+    eval_distractors: list[int] = Field(default_factory=list, max_length=4)
     ray: RayConfig = RayConfig()
     mlflow: MlflowConfig = MlflowConfig()
 
     def identity(self) -> dict:
         # the planner's time limit is not part of it: it drops no task that finishes
-        exclude = {"cache_dir": True, "export_dir": True, "eval_memory_dir": True, "ray": True, "mlflow": True}
-        return self.model_dump(mode="json", exclude={**exclude, "planner": {"timeout_s"}})
+        exclude = {"cache_dir": True, "export_dir": True, "eval_memory_dir": True, "eval_distractors": True}
+        out = self.model_dump(mode="json", exclude={**exclude, "ray": True, "mlflow": True, "planner": {"timeout_s"}})
+        # levers added after encoders were shipped: at their defaults they leave an encoder's name as it was
+        for key in ("mined_negatives", "mine_every", "positives", "regions"):
+            if out[key] == type(self).model_fields[key].default:
+                del out[key]
+        return out
 
     @property
     def run_root(self) -> Path:
@@ -481,6 +498,10 @@ class IndexConfig(_Strict):
     factory: str = "IVF{nlist},SQ6"  # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 6-bit codes: 224 B/trajectory
     nprobe: int = Field(64, ge=1)  # inverted lists a query visits
     fanout: int = Field(2048, ge=1)  # centroids each query view asks FAISS for
+    # FAISS mode: this many best trajectories by the first pass are scored again on their own
+    # centroids, decoded from rescore_codes (a FAISS factory string: SQ4 is 32 B a centroid); 0: no second pass
+    rescore: int = Field(0, ge=0)
+    rescore_codes: str = "SQ4"
 
 
 class IndexMemoryConfig(_Strict):

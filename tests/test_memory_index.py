@@ -101,6 +101,42 @@ def test_faiss_without_approximation_ranks_exactly_like_the_exact_scan():
         assert np.allclose([s for _, s in a], [s for _, s in b], atol=1e-5)
 
 
+def test_the_second_pass_scores_reached_trajectories_on_their_own_centroids():
+    """A coarse first pass (PQ, few hits a view) with a second pass on lossless codes (SQfp16):
+    every trajectory it returns carries its exact s~, so its order is the exact scan's on them,
+    and it finds at least as much of the exact top-10 as the first pass alone."""
+    entries, cents = _memory(800, 30)
+    exact = _build(entries, cents)
+    coarse = dict(exact_below=0, factory="IVF{nlist},PQ4", fanout=64)
+    first = _build(entries, cents, **coarse)
+    second = _build(entries, cents, **coarse, rescore=200, rescore_codes="SQfp16")
+    found = {"first": 0, "second": 0}
+    for q in _queries(20):
+        want = {i for i, _ in exact.search(q, 10)}
+        ranked = second.search(q, 50)
+        assert len(ranked) == 50
+        scores = dict(exact.search(q, 800))
+        assert np.allclose([s for _, s in ranked], [scores[i] for i, _ in ranked], atol=1e-3)
+        found["first"] += len(want & {i for i, _ in first.search(q, 50)})
+        found["second"] += len(want & {i for i, _ in ranked})
+    assert found["second"] >= found["first"] and found["second"] >= 0.9 * 200
+
+
+def test_the_second_passs_codes_follow_appends_deletes_and_a_reload(tmp_path):
+    entries, cents = _memory(600, 20)
+    index = _build(entries[:400], cents[:400], exact_below=0, rescore=100, rescore_codes="SQfp16")
+    index.add(entries[400:], cents[400:])
+    index.remove(scene_id="s3")
+    assert index.codes.shape[0] == len(index) == index.faiss.ntotal // M
+    index.save(tmp_path / "ix")
+    loaded = MemoryIndex.load(tmp_path / "ix")
+    assert _results(loaded, _queries(5)) == _results(index, _queries(5))
+    for k in (0, 450, 599):  # its own centroids as the query: first, with the score 1
+        if entries[k]["scene_id"] != "s3":
+            top = loaded.search(cents[k], 1)[0]
+            assert top[0] == entries[k]["traj_id"] and top[1] == pytest.approx(1.0, abs=1e-3)
+
+
 def test_faiss_append_and_delete_keep_ids_and_find_what_was_added():
     entries, cents = _memory(600, 20)
     index = _build(entries[:400], cents[:400], exact_below=0)

@@ -202,11 +202,87 @@ def test_stage1_plan_takes_the_encoders_top_and_random_others(small_memory_image
     assert 0 < kept_own < len(memory)  # the own trajectory is a candidate for some tasks, not all
 
 
+def test_distractors_are_candidates_only_and_a_copy_of_the_query_in_another_home_takes_its_top1(small_memory_images):
+    """memory_quality with distractors: a distractor never is a query (their count is the memory's),
+    and a distractor that is the query's own trajectory under another home's name outscores every
+    sibling (its start panorama is the query), so top-1 same home falls to the share of ties."""
+    from dataclasses import replace
+
+    from mart_dist import schemas
+    from mart_dist.records import Trajectory
+    from mart_dist.train.scene_encoder import memory_quality
+
+    memory = schemas.read_records("memory", small_memory_images / "memory" / "train.parquet", Trajectory)
+    embedder = SceneEmbedder(ViewEncoder().eval(), "all")
+    plain = memory_quality(embedder, memory)
+    copies = [replace(t, traj_id=f"copy/{t.traj_id}", scene_id=f"elsewhere/{t.scene_id}") for t in memory]
+    crowded = memory_quality(embedder, memory, distractors=copies)
+    assert crowded["n_queries"] == plain["n_queries"] == len(memory)
+    # only a sibling with the very same start panorama (a tie) can keep a query's top-1
+    tied = [any(o is not t and o.scene_id == t.scene_id and o.steps[0].image == t.steps[0].image for o in memory) for t in memory]
+    assert crowded["top1_same_scene"] <= np.mean(tied) < plain["top1_same_scene"]
+    assert crowded["recall_at_8"] <= plain["recall_at_8"]
+
+
+def test_mined_negatives_are_other_homes_ranked_by_the_encoder():
+    """ANCE mining: a sample's mined negatives are never of its own home, come best first by the
+    current encoder's late interaction, and the encoder's train/eval mode is left as it was."""
+    from mart_dist.train.scene_encoder import Sample, mine_negatives
+
+    rng = np.random.default_rng(0)
+    pool = [
+        Sample(
+            f"home{h}",
+            "go to the red ball",
+            [],
+            rng.integers(0, 255, (4, 56, 56, 3), dtype=np.uint8),
+            rng.integers(0, 255, (6, 56, 56, 3), dtype=np.uint8),
+            "",
+        )
+        for h in range(5)
+        for _ in range(3)
+    ]
+    model = ViewEncoder().train()
+    mined = mine_negatives(model, pool, keep=6, views=0, rng=rng)
+    assert model.training and set(mined) == {id(s) for s in pool}
+    model.eval()
+    with torch.no_grad():
+        for s in pool[:4]:
+            negs = mined[id(s)]
+            assert negs and all(n.scene_id != s.scene_id for n in negs)
+            q = model(torch.from_numpy(s.query))[None]
+            scores = [
+                late_interaction(
+                    q,
+                    torch.ones(1, 4, dtype=torch.bool),
+                    model(torch.from_numpy(n.views))[None],
+                    torch.ones(1, 6, dtype=torch.bool),
+                ).item()
+                for n in negs
+            ]
+            assert scores == sorted(scores, reverse=True)
+            others = [n for n in pool if n.scene_id != s.scene_id and all(n is not x for x in negs)]
+            best_other = max(
+                late_interaction(
+                    q,
+                    torch.ones(1, 4, dtype=torch.bool),
+                    model(torch.from_numpy(n.views))[None],
+                    torch.ones(1, 6, dtype=torch.bool),
+                ).item()
+                for n in others
+            )
+            assert best_other <= scores[-1] + 1e-5
+
+
 @pytest.mark.slow
 def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_path, small_memory_images):
     """A short pretraining: it writes weights, curves and history under the config's hash; a second
     call with the same config trains nothing; the loss falls below chance's."""
+    from mart_dist import schemas
     from mart_dist.jobs.scene_encoder import CURVES_FILE, cached_encoder, encoder_dir, pretrain_scene_encoder
+    from mart_dist.records import Trajectory
+
+    benchmark = schemas.read_records("memory", small_memory_images / "memory" / "train.parquet", Trajectory)
 
     cfg = SceneEncoderConfig(
         cache_dir=tmp_path / "cache",
@@ -219,6 +295,10 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
         eval_every=12,
         eval_scenes=6,
         eval_memory_dir=small_memory_images,
+        eval_distractors=[8],
+        mined_negatives=4,
+        mine_every=6,
+        positives="home",
         mlflow={"enabled": True},
     )
     assert cached_encoder(cfg) is None
@@ -229,6 +309,11 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
     steps = [h["step"] for h in meta["history"]]
     assert steps == [0, 12, 24]
     assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
+    assert all(0 <= h["benchmark+8.top1_same_scene"] <= 1 for h in meta["history"])  # beside 8 distractor trajectories
+    (distractors,) = (tmp_path / "cache" / "distractors").glob("*.parquet")
+    others = schemas.read_records("memory", distractors, Trajectory)
+    assert len(others) >= 8 and all(t.scene_id.startswith("distractor") for t in others)
+    assert not {t.scene_id for t in others} & {t.scene_id for t in benchmark}
     assert meta["history"][-1]["homes_seen"] == 6 * (2 + 24 // 8)  # 2 chunks to start, then one every 8 steps
     assert meta["history"][-1]["loss"] < math.log(6 + 2)  # below a uniform guess over the batch's references
     mtime = (path / META_FILE).stat().st_mtime
@@ -273,3 +358,39 @@ def test_the_pretraining_command_exports_the_shipped_encoder(tmp_path):
     client = mlflow.MlflowClient(f"sqlite:///{run / 'mlflow.db'}")
     (r,) = client.search_runs([client.get_experiment_by_name("mart-dist").experiment_id])
     assert r.data.tags["mart.scene_encoder"].endswith("(cached)")  # the shipped one: nothing trained
+
+
+def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views_are_embedded(small_memory_images, tmp_path):
+    """regions 2: a view becomes 4 unit vectors, a view's together, in the query, the memory's sets,
+    the index job's actor and the scorer's eye; a saved encoder keeps its regions."""
+    from mart_dist import schemas
+    from mart_dist.jobs.index_memory import CentroidEmbedder
+    from mart_dist.records import Trajectory
+    from mart_dist.retrieval.eye import SceneEye
+    from mart_dist.retrieval.scene_encoder import EncoderShape, load_stage1, save_encoder, trajectory_views
+
+    torch.manual_seed(0)
+    model = ViewEncoder(EncoderShape(regions=2)).eval()
+    save_encoder(model, tmp_path / "enc", {"images": "all", "seed": 0, "tau": 0.05}, [])
+    embedder = load_stage1(tmp_path / "enc")
+    assert embedder.model.per_view == 4
+    memory = schemas.read_records("memory", small_memory_images / "memory" / "train.parquet", Trajectory)[:3]
+    sets = embedder.memory(memory)
+    for t, s in zip(memory, sets):
+        n_views = len(trajectory_views(t, "all", 56))
+        assert s.shape == (4 * n_views, 64) and torch.allclose(s.norm(dim=1), torch.ones(len(s)), atol=1e-5)
+    from mart_dist.images import decode_png
+
+    panorama = decode_png(memory[0].steps[0].image)
+    q = embedder.query(panorama)
+    assert q.shape == (4 * len(split_views(panorama, 56)), 64)
+    assert torch.allclose(q, sets[0][: len(q)], atol=1e-5)  # the start panorama's views come first in its set
+    actor = CentroidEmbedder(str(tmp_path / "enc"), "all", 4, 1)
+    import pyarrow as pa
+
+    from mart_dist.records import to_row
+
+    out = actor(pa.Table.from_pylist([to_row(t) for t in memory]))
+    assert out["centroids"].shape == (3, 4 * 64)
+    eye = SceneEye(tmp_path / "enc", hidden=8)
+    assert eye.tokens(panorama) == len(q) and eye([panorama])[0].shape == (len(q), 8)

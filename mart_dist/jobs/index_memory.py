@@ -49,9 +49,10 @@ class CentroidEmbedder:
 
         trajs = [from_row(Trajectory, r) for r in batch.to_pylist()]
         e = self.embedder
-        views = [trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs]
-        sets = e.embed(np.concatenate(views)).numpy().astype(np.float32)
-        sets = np.split(sets, np.cumsum([len(v) for v in views])[:-1])
+        sets = [
+            s.numpy().astype(np.float32)
+            for s in e.embed_sets([trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs])
+        ]
         out = {f: np.array([getattr(t, f) for t in trajs]) for f in ENTRY_FIELDS}
         out["centroids"] = np.stack([summarise(s, self.m).ravel() for s in sets])
         return out

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import ray
@@ -23,6 +24,7 @@ import ray
 from .. import schemas
 from ..config import SceneEncoderConfig
 from ..console import progress
+from ..errors import InputError
 from ..records import Task, Trajectory
 from ..retrieval.scene_encoder import (
     META_FILE,
@@ -38,22 +40,27 @@ from ..tracking import mlflow_run
 
 SHIPPED = Path(__file__).resolve().parent.parent / "assets" / "scene_encoders"
 CURVES_FILE = "pretraining_curves.png"
+DISTRACTORS = "distractors"  # the distractor memory's stream: the same for every encoder of a rendering, so curves compare
 
 
-def chunk_config(cfg: SceneEncoderConfig, index: int | str):
-    """The generated benchmark of one chunk (``index`` 'heldout': the curves' homes)."""
+def chunk_config(cfg: SceneEncoderConfig, index: int | str, stream: str = "scene-encoder"):
+    """The generated benchmark of one chunk (``index`` 'heldout': the curves' homes); ``stream``
+    'distractors': a chunk of the distractor memory, whose seeds do not depend on ``cfg.seed``."""
     bench = cfg.benchmark
     size = cfg.eval_scenes if index == "heldout" else bench.train_scenes
-    return bench.model_copy(update={"seed": stable_seed(cfg.seed, "scene-encoder", index), "train_scenes": size})
+    seed = stable_seed(DISTRACTORS, index) if stream == DISTRACTORS else stable_seed(cfg.seed, stream, index)
+    return bench.model_copy(update={"seed": seed, "train_scenes": size})
 
 
 @ray.remote(num_cpus=1)
-def expert_chunk(cfg: SceneEncoderConfig, index: int | str) -> tuple[list[Trajectory], dict[str, list[str]]]:
+def expert_chunk(
+    cfg: SceneEncoderConfig, index: int | str, stream: str = "scene-encoder"
+) -> tuple[list[Trajectory], dict[str, list[str]]]:
     """One chunk's expert trajectories (train split of its generated benchmark) and their targets."""
     from ..envs.babyai.benchmark import generate_benchmark
     from .build_memory import ExpertRunner, env_kwargs
 
-    bench = chunk_config(cfg, index)
+    bench = chunk_config(cfg, index, stream)
     tasks: list[Task] = generate_benchmark(bench)["train"]
     runner = ExpertRunner("babyai", env_kwargs(bench), cfg.planner.max_steps, True, cfg.planner.timeout_s)
     trajs = [traj for traj in (runner.collect(t)[1] for t in tasks) if traj is not None]
@@ -134,16 +141,25 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     init_ray(cfg.ray)
     heldout_ref = expert_chunk.remote(cfg, "heldout")
     stream = _stream(cfg)
-    model = ViewEncoder(EncoderShape(view_px=7 * cfg.benchmark.tile_size, channels=tuple(cfg.channels), dim=cfg.dim))
+    shape = EncoderShape(view_px=7 * cfg.benchmark.tile_size, channels=tuple(cfg.channels), dim=cfg.dim, regions=cfg.regions)
+    model = ViewEncoder(shape)
     heldout, _ = ray.get(heldout_ref)
     bench_memory = _benchmark_memory(cfg.eval_memory_dir)
+    distractors = distractor_memory(cfg, max(cfg.eval_distractors, default=0))
+    base, base_name = (bench_memory, "benchmark") if bench_memory else (heldout, "heldout")
 
     def evaluate(step: int) -> dict[str, float]:
         embedder = SceneEmbedder(model, cfg.images)
-        points = {f"heldout.{k}": v for k, v in memory_quality(embedder, heldout).items() if k != "n_queries"}
+        curves = {"heldout": (heldout, [])}
         if bench_memory:
-            points.update({f"benchmark.{k}": v for k, v in memory_quality(embedder, bench_memory).items() if k != "n_queries"})
-        return points
+            curves["benchmark"] = (bench_memory, [])
+        curves.update({f"{base_name}+{n}": (base, distractors[:n]) for n in cfg.eval_distractors})
+        return {
+            f"{name}.{k}": v
+            for name, (memory, extra) in curves.items()
+            for k, v in memory_quality(embedder, memory, distractors=extra).items()
+            if k != "n_queries"
+        }
 
     settings = TrainSettings(
         cfg.steps,
@@ -155,6 +171,9 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
         cfg.seed,
         cfg.train_views,
         cfg.steps_per_chunk,
+        positives=cfg.positives,
+        mined_negatives=cfg.mined_negatives,
+        mine_every=cfg.mine_every,
     )
     untrained = {"step": 0, **evaluate(0)}
     log(0, untrained)
@@ -171,6 +190,33 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     shutil.rmtree(target, ignore_errors=True)
     tmp.replace(target)
     return target
+
+
+def distractor_memory(cfg: SceneEncoderConfig, n: int) -> list[Trajectory]:
+    """``n`` expert trajectories of generated homes of their own (chunks of ``benchmark``'s size at
+    seeds no stream, held-out chunk or benchmark uses), built by Ray tasks once per rendering and
+    size and cached in ``<cache_dir>/distractors/<hash>.parquet``."""
+    if n == 0:
+        return []
+    per_chunk = cfg.benchmark.train_scenes * cfg.benchmark.tasks_per_scene
+    chunks = -(-n // per_chunk) + 1  # one spare: the planner drops a task now and then
+    bench = cfg.benchmark.model_dump(mode="json", exclude={"seed"})
+    path = Path(cfg.cache_dir) / "distractors" / f"{config_hash({'benchmark': bench, 'chunks': chunks})}.parquet"
+    if not path.exists():
+        from ..ray_runtime import init_ray
+
+        init_ray(cfg.ray)
+        refs = [expert_chunk.remote(cfg, i, DISTRACTORS) for i in range(chunks)]
+        trajs = []
+        for i, ref in enumerate(progress(refs, desc="distractor homes", unit="chunk")):
+            for t in ray.get(ref)[0]:  # every chunk names its homes train-scene0000...: keep them apart
+                trajs.append(replace(t, **{f: f"distractor{i}/{getattr(t, f)}" for f in ("scene_id", "task_id", "traj_id")}))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        schemas.write_records("memory", trajs, path)  # atomic: temp file + rename
+    trajs = schemas.read_records("memory", path, Trajectory)
+    if len(trajs) < n:
+        raise InputError(f"{path}: {len(trajs)} distractor trajectories, eval_distractors asks for {n}")
+    return trajs[:n]
 
 
 def _stream(cfg: SceneEncoderConfig) -> Iterator[list]:

@@ -40,8 +40,8 @@ class SceneEye(nn.Module):
         return self
 
     def tokens(self, image: np.ndarray) -> int:
-        """Tokens the image becomes (one per view)."""
-        return (image.shape[0] // self.view_px) * (image.shape[1] // self.view_px)
+        """Tokens the image becomes (one per encoder vector: per view, or per region of a view)."""
+        return (image.shape[0] // self.view_px) * (image.shape[1] // self.view_px) * self.encoder.per_view
 
     def forward(self, images: list[np.ndarray]) -> list[torch.Tensor]:
         """Per image, its (views x hidden) tokens; the encoder runs once over all the views."""
@@ -50,4 +50,4 @@ class SceneEye(nn.Module):
         with torch.no_grad():
             embedded = self.encoder(flat)
         dtype = self.projector[0].weight.dtype
-        return list(self.projector(embedded.to(dtype)).split([len(v) for v in views]))
+        return list(self.projector(embedded.to(dtype)).split([len(v) * self.encoder.per_view for v in views]))

@@ -16,13 +16,19 @@ trajectories the centroids are kept as float32 and scanned exactly. Above it the
 index (``factory``, e.g. IVF with 4-bit scalar quantisation): each query view asks it for its
 ``fanout`` nearest centroids, and a trajectory that a view did not reach is given that view's
 last returned similarity, an upper bound of what the view would have found (as ColBERTv2's
-candidate generation does). The retriever then re-scores the candidates with the full late
-interaction, so the index decides only which trajectories are looked at.
+candidate generation does). With ``rescore``, the ``rescore`` best trajectories by s~ are then
+scored again by the same late interaction over their own centroids, decoded from compact codes
+kept beside FAISS (``rescore_codes``, e.g. 4-bit scalar quantisation): the floor is an upper
+bound, so partly reached trajectories crowd the top of s~, and this second pass puts each of
+them back where its centroids say (as PLAID's second stage does). The retriever then re-scores
+the candidates with the full late interaction, so the index decides only which trajectories are
+looked at.
 
 Entries carry the trajectory id, its task, scene and split; ids are unique. :meth:`add` appends
 without a rebuild (an exact index that grows past ``exact_below`` is moved to FAISS then), and
 :meth:`remove` drops trajectories, e.g. a deleted home's. On disk (:meth:`save`) an index is a
-directory: ``index.json``, ``entries.parquet`` and, above the threshold, ``centroids.faiss``.
+directory: ``index.json``, ``entries.parquet`` and, above the threshold, ``centroids.faiss`` (and
+with ``rescore``, ``codes.npy`` and the codes' quantiser ``coder.faiss``).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from ..config import IndexConfig
 from ..errors import InputError
 
 META_FILE, ENTRIES_FILE, FAISS_FILE = "index.json", "entries.parquet", "centroids.faiss"
+CODES_FILE, CODER_FILE = "codes.npy", "coder.faiss"
 ENTRY_FIELDS = ("traj_id", "task_id", "scene_id", "split")
 
 
@@ -79,6 +86,7 @@ class MemoryIndex:
         self.next_key = 0
         self.centroids = np.zeros((0, self.settings.per_trajectory, dim), dtype=np.float32)  # exact mode only
         self.faiss = None
+        self.coder, self.codes = None, np.zeros((0, self.settings.per_trajectory, 0), dtype=np.uint8)  # FAISS mode, rescore
         self._row: dict[str, int] = {}
 
     def __len__(self) -> int:
@@ -112,6 +120,8 @@ class MemoryIndex:
         self.keys = np.concatenate([self.keys, keys])
         if self.faiss is not None:
             self.faiss.add_with_ids(centroids.reshape(-1, self.dim), _vector_ids(keys, m))
+            if self.coder is not None:
+                self.codes = np.concatenate([self.codes, self._encode(centroids)])
             return
         self.centroids = np.concatenate([self.centroids, centroids])
         if len(self) >= self.settings.exact_below:
@@ -127,6 +137,8 @@ class MemoryIndex:
         keep[rows] = False
         if self.faiss is not None:
             self.faiss.remove_ids(_vector_ids(self.keys[~keep], self.settings.per_trajectory))
+            if self.coder is not None:
+                self.codes = self.codes[keep]
         else:
             self.centroids = self.centroids[keep]
         self.keys = self.keys[keep]
@@ -148,6 +160,8 @@ class MemoryIndex:
             sims, vids = self.faiss.search(np.concatenate(queries), min(self.settings.fanout, self.faiss.ntotal))
             cuts = np.cumsum([len(q) for q in queries])[:-1]
             scored = [self._aggregate(s, v) for s, v in zip(np.split(sims, cuts), np.split(vids, cuts))]
+            if self.coder is not None:
+                scored = [self._rescore(q, rows, s, k) for q, (rows, s) in zip(queries, scored)]
         ids = self.ids
         out = []
         for rows, scores in scored:
@@ -175,6 +189,18 @@ class MemoryIndex:
             np.maximum.at(best[a], col[a][ok], sims[a][ok])
         return np.searchsorted(self.keys, keys), best.mean(0)  # keys only grow: the rows are in key order
 
+    def _rescore(self, query: np.ndarray, rows: np.ndarray, scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``rescore`` (at least ``k``) best rows by s~, scored by late interaction over their decoded centroids."""
+        keep = np.argsort(-scores, kind="stable")[: max(self.settings.rescore, k)]
+        rows = rows[keep]
+        m = self.settings.per_trajectory
+        decoded = self.coder.sa_decode(self.codes[rows].reshape(len(rows) * m, -1)).reshape(len(rows), m, self.dim)
+        return rows, late_interaction_scores(query, decoded)
+
+    def _encode(self, centroids: np.ndarray) -> np.ndarray:
+        n, m, d = centroids.shape
+        return self.coder.sa_encode(np.ascontiguousarray(centroids.reshape(n * m, d))).reshape(n, m, -1)
+
     def _to_faiss(self) -> None:
         import faiss
 
@@ -186,6 +212,10 @@ class MemoryIndex:
         index.train(train)
         _set_nprobe(index, self.settings.nprobe)
         index.add_with_ids(vectors, _vector_ids(self.keys, self.settings.per_trajectory))
+        if self.settings.rescore:
+            self.coder = faiss.index_factory(self.dim, self.settings.rescore_codes, faiss.METRIC_INNER_PRODUCT)
+            self.coder.train(train)
+            self.codes = self._encode(self.centroids)
         self.faiss, self.centroids = index, self.centroids[:0]
 
     def save(self, path: Path) -> None:
@@ -202,6 +232,9 @@ class MemoryIndex:
 
             faiss.write_index(self.faiss, str(tmp / FAISS_FILE))
             rows["centroids"] = [None] * len(self)
+            if self.coder is not None:
+                faiss.write_index(self.coder, str(tmp / CODER_FILE))
+                np.save(tmp / CODES_FILE, self.codes)
         table = pa.Table.from_pydict(rows, schema=schemas.spec("memory_index").with_metadata())
         schemas.write_table("memory_index", table, tmp / ENTRIES_FILE)
         meta = {"dim": self.dim, "settings": self.settings.model_dump(), "encoder": self.encoder, "mode": self.mode}
@@ -219,7 +252,8 @@ class MemoryIndex:
         if not (path / META_FILE).exists():
             raise InputError(f"{path / META_FILE}: no memory index here (run `mart index-memory`)")
         meta = json.loads((path / META_FILE).read_text())
-        index = cls(meta["dim"], IndexConfig(**meta["settings"]), meta["encoder"])
+        # an index saved before the second pass existed has none
+        index = cls(meta["dim"], IndexConfig(**{"rescore": 0, **meta["settings"]}), meta["encoder"])
         table = schemas.read_table("memory_index", path / ENTRIES_FILE)
         if table.num_rows != meta["trajectories"]:
             raise InputError(f"{path / ENTRIES_FILE}: {table.num_rows} entries, index.json says {meta['trajectories']}")
@@ -232,6 +266,9 @@ class MemoryIndex:
 
             index.faiss = faiss.read_index(str(path / FAISS_FILE))
             _set_nprobe(index.faiss, index.settings.nprobe)
+            if index.settings.rescore:
+                index.coder = faiss.read_index(str(path / CODER_FILE))
+                index.codes = np.load(path / CODES_FILE)
         else:
             m = index.settings.per_trajectory
             index.centroids = np.array(cols["centroids"], dtype=np.float32).reshape(len(index.keys), m, index.dim)

@@ -46,11 +46,14 @@ class EncoderShape:
     patch: int = 4  # the first convolution's kernel and stride: half a grid tile at 8 px per tile
     channels: tuple[int, ...] = (32, 64, 128)
     dim: int = 64
+    regions: int = 1  # the last feature map is pooled over a regions x regions grid: that many squared vectors per view
 
 
 class ViewEncoder(nn.Module):
     """Patchify convolution, two 3x3 convolutions (the last with stride 2), then mean- and
-    max-pooling over positions, a linear map and L2 normalisation: one vector per view."""
+    max-pooling over positions, a linear map and L2 normalisation: one vector per view, or with
+    ``regions`` g > 1 one per cell of a g x g grid over the view (:attr:`per_view` = g^2 local
+    descriptors, so that a part of a view, a room seen through a door, can match on its own)."""
 
     def __init__(self, shape: EncoderShape = EncoderShape()):
         super().__init__()
@@ -72,11 +75,21 @@ class ViewEncoder(nn.Module):
         self.norm = nn.BatchNorm1d(2 * c3)
         self.proj = nn.Linear(2 * c3, shape.dim, bias=False)  # a bias can outgrow the features: one vector for every view
 
+    @property
+    def per_view(self) -> int:
+        return self.shape.regions**2
+
     def forward(self, views: torch.Tensor) -> torch.Tensor:
-        """uint8 (N, H, W, 3) -> float (N, dim), unit norm."""
+        """uint8 (N, H, W, 3) -> float (N * per_view, dim), unit norm, a view's vectors together."""
         x = views.permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
-        h = self.convs(x).flatten(2)
-        pooled = torch.cat([h.mean(-1), h.amax(-1)], dim=-1)
+        h = self.convs(x)
+        g = self.shape.regions
+        if g == 1:
+            h = h.flatten(2)
+            pooled = torch.cat([h.mean(-1), h.amax(-1)], dim=-1)
+        else:
+            cells = torch.cat([F.adaptive_avg_pool2d(h, g), F.adaptive_max_pool2d(h, g)], dim=1)
+            pooled = cells.flatten(2).transpose(1, 2).reshape(-1, cells.shape[1])
         return F.normalize(self.proj(self.norm(pooled)), dim=-1)
 
 
@@ -214,14 +227,18 @@ class SceneEmbedder:
         t = torch.from_numpy(np.ascontiguousarray(views))
         return torch.cat([self.model(t[i : i + self.batch]) for i in range(0, len(t), self.batch)])
 
+    def embed_sets(self, view_sets: list[np.ndarray]) -> list[torch.Tensor]:
+        """Several sets of views (e.g. trajectories') embedded in one pass, split back per set."""
+        emb = self.embed(np.concatenate(view_sets))
+        return list(emb.split([len(v) * self.model.per_view for v in view_sets]))
+
     def query(self, image: np.ndarray) -> torch.Tensor:
         return self.embed(np.stack(split_views(image, self.model.shape.view_px)))
 
     def memory(self, memory: list[Trajectory]) -> list[torch.Tensor]:
         todo = [t for t in memory if self._memory.get(id(t), (None,))[0] is not t]
         if todo:
-            views = [trajectory_views(t, self.images, self.model.shape.view_px) for t in todo]
-            emb = self.embed(np.concatenate(views)).split([len(v) for v in views])
+            emb = self.embed_sets([trajectory_views(t, self.images, self.model.shape.view_px) for t in todo])
             self._memory.update({id(t): (t, e) for t, e in zip(todo, emb)})
         return [self._memory[id(t)][1] for t in memory]
 

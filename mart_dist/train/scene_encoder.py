@@ -3,9 +3,16 @@
 A step draws ``batch_scenes`` homes from a sliding window of the most recent chunks of the
 stream. For each home one trajectory is the query (its start panorama, as o_1 is) and another
 trajectory of the same home is the positive (preferably one that saw the query's target). Every
-other reference in the batch is a negative; ``hard_negatives`` more are added from other homes
-with the same instruction where the window holds them. Loss: InfoNCE over the batch
-(:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
+other reference in the batch is a negative; ``hard_negatives`` more are added: from other homes
+with the same instruction where the window holds them or, with ``mined_negatives``, ANCE-style
+from the encoder's own ranking (:func:`mine_negatives`: every ``mine_every`` steps each sample of
+the window is scored, as a query, against every other home's references by the current encoder;
+a batch's query brings one of the other-home references it ranks highest). Loss: InfoNCE over
+the batch (:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
+
+``positives: room`` picks a positive that shows o_1's room where the home has one; ``home`` picks
+any sibling of the home, as the test memory offers them (about one query in five has no sibling
+that entered its start room).
 
 Chunks keep arriving during training (one every ``steps_per_chunk`` steps; the window drops the
 oldest), so the encoder sees far more homes than it could memorise, and the schedule does not
@@ -24,7 +31,6 @@ import torch
 
 from ..abstraction import mentions
 from ..records import Trajectory
-from ..retrieval.quality import same_scene_quality
 from ..retrieval.scene_encoder import (
     SceneEmbedder,
     ViewEncoder,
@@ -82,9 +88,21 @@ class Window:
         self.chunks.append(chunk)
         self.homes_seen += len({s.scene_id for s in chunk})
 
-    def batch(self, rng: np.random.Generator, n: int, hard: int, views: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    def samples(self) -> list[Sample]:
+        return [s for chunk in self.chunks for s in chunk]
+
+    def batch(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        hard: int,
+        views: int = 0,
+        positives: str = "room",
+        mined: dict[int, list[Sample]] | None = None,
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Query view sets and reference view sets (positives first, then hard negatives); with
-        ``views`` each reference keeps a random subset of that many views (all: 0)."""
+        ``views`` each reference keeps a random subset of that many views (all: 0). ``mined``: a
+        sample's hard negatives by :func:`mine_negatives` (its id -> samples of other homes)."""
         by_scene: dict[str, list[Sample]] = {}
         for chunk in self.chunks:
             for s in chunk:
@@ -99,10 +117,13 @@ class Window:
         for scene in picked:
             group = by_scene[scene]
             q = group[int(rng.integers(len(group)))]
-            pos = _positive(q, [s for s in group if s is not q], rng)
+            pos = _positive(q, [s for s in group if s is not q], rng, positives)
             queries.append(q.query)
             refs.append(pos.views)
-            traps = [s for s in by_instruction[q.instruction] if s.scene_id not in picked]
+            if mined is not None and id(q) in mined:
+                traps = [s for s in mined[id(q)] if s.scene_id not in picked]
+            else:
+                traps = [s for s in by_instruction[q.instruction] if s.scene_id not in picked]
             if traps and len(hard_refs) < hard:
                 hard_refs.append(traps[int(rng.integers(len(traps)))].views)
         return queries, [_subset(r, views, rng) for r in refs + hard_refs]
@@ -114,12 +135,14 @@ def _subset(views: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return views[np.sort(rng.choice(len(views), size=n, replace=False))]
 
 
-def _positive(q: Sample, others: list[Sample], rng: np.random.Generator) -> Sample:
-    """A same-home reference that shows o_1's room and saw a target of the query, else the best
-    of those two it can have: a sibling that never entered the start room shares nothing visible
-    with o_1, a label no encoder can learn."""
+def _positive(q: Sample, others: list[Sample], rng: np.random.Generator, mode: str = "room") -> Sample:
+    """``room``: a same-home reference that shows o_1's room and saw a target of the query, else
+    the best of those two it can have (a sibling that never entered the start room shares little
+    visible with o_1). ``home``: any same-home reference."""
     seen = lambda s: any(mentions(s.feedback, t) for t in q.targets)  # noqa: E731
-    for keep in (lambda s: q.start_room in s.rooms and seen(s), lambda s: q.start_room in s.rooms, seen, lambda s: True):
+    rules = (lambda s: True,) if mode == "home" else ()
+    rules = rules or (lambda s: q.start_room in s.rooms and seen(s), lambda s: q.start_room in s.rooms, seen, lambda s: True)
+    for keep in rules:
         pool = [s for s in others if keep(s)]
         if pool:
             return pool[int(rng.integers(len(pool)))]
@@ -128,21 +151,65 @@ def _positive(q: Sample, others: list[Sample], rng: np.random.Generator) -> Samp
 
 def embed_sets(model: ViewEncoder, sets: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     flat = torch.from_numpy(np.concatenate(sets))
-    return pad_sets(list(model(flat).split([len(s) for s in sets])))
+    return pad_sets(list(model(flat).split([len(s) * model.per_view for s in sets])))
 
 
-def memory_quality(embedder: SceneEmbedder, memory: list[Trajectory], k: int = 8) -> dict:
+@torch.no_grad()
+def mine_negatives(
+    model: ViewEncoder, pool: list[Sample], keep: int, views: int, rng: np.random.Generator
+) -> dict[int, list[Sample]]:
+    """ANCE-style hard negatives: each sample of ``pool`` as a query (its start panorama) against
+    every reference of another home (``views`` random views each, as in training) by the current
+    encoder; its ``keep`` best-scored other-home samples, by the sample's id."""
+    was_training = model.training
+    model.eval()
+    q, qmask = _embed_chunked(model, [s.query for s in pool])
+    r, rmask = _embed_chunked(model, [_subset(s.views, views, rng) for s in pool])
+    scene = np.array([s.scene_id for s in pool])
+    out: dict[int, list[Sample]] = {}
+    block = _query_block(q, r)
+    for a0 in range(0, len(pool), block):
+        scores = late_interaction(q[a0 : a0 + block], qmask[a0 : a0 + block], r, rmask)
+        scores.masked_fill_(torch.from_numpy(scene[a0 : a0 + block, None] == scene[None, :]), -float("inf"))
+        top = scores.topk(min(keep, len(pool)), dim=1).indices.tolist()
+        out.update((id(pool[a0 + a]), [pool[j] for j in row if scene[j] != scene[a0 + a]]) for a, row in enumerate(top))
+    model.train(was_training)
+    return out
+
+
+def _query_block(q: torch.Tensor, r: torch.Tensor) -> int:
+    """Queries scored at a time against all of ``r``: about 200 MB of view-to-view similarities."""
+    return max(1, int(5e7 // (r.shape[0] * r.shape[1] * q.shape[1])))
+
+
+def _embed_chunked(model: ViewEncoder, sets: list[np.ndarray], batch: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+    flat = torch.from_numpy(np.concatenate(sets))
+    emb = torch.cat([model(flat[i : i + batch]) for i in range(0, len(flat), batch)])
+    return pad_sets(list(emb.split([len(s) * model.per_view for s in sets])))
+
+
+def memory_quality(embedder: SceneEmbedder, memory: list[Trajectory], k: int = 8, distractors: list[Trajectory] = ()) -> dict:
     """Top-1 same-scene and recall@k over ``memory``: each trajectory's start panorama is the
-    query, every other trajectory a candidate (the novel_task protocol)."""
-    r, rmask = pad_sets(embedder.memory(memory))
+    query, every other trajectory a candidate (the novel_task protocol); ``distractors`` are
+    candidates too (other homes), never queries. A query whose home has no other trajectory is
+    skipped (:func:`~mart_dist.retrieval.quality.same_scene_quality`'s rule)."""
+    candidates = [*memory, *distractors]
+    r, rmask = pad_sets(embedder.memory(candidates))
     q, qmask = pad_sets([embedder.query(_first_image(t)) for t in memory])
-    scores = late_interaction(q, qmask, r, rmask)
-    scores.fill_diagonal_(-float("inf"))
-    order = scores.argsort(dim=1, descending=True)[:, :-1].tolist()  # the last: the query's own
-    ids = [t.traj_id for t in memory]
-    rankings = {(t.task_id, 0): [(ids[j], 0.0) for j in row] for t, row in zip(memory, order)}
-    scene_of_task = {t.task_id: t.scene_id for t in memory}
-    return same_scene_quality(rankings, scene_of_task, {t.traj_id: t.scene_id for t in memory}, k)
+    scene = np.array([t.scene_id for t in candidates])
+    top1, recall = [], []
+    block = _query_block(q, r)
+    for a0 in range(0, len(memory), block):
+        scores = late_interaction(q[a0 : a0 + block], qmask[a0 : a0 + block], r, rmask)
+        scores[torch.arange(len(scores)), torch.arange(a0, a0 + len(scores))] = -float("inf")  # its own
+        top = scores.topk(min(k, len(candidates) - 1), dim=1).indices.numpy()
+        for a, row in enumerate(top):
+            own = scene[a0 + a]
+            if (scene[: len(memory)] == own).sum() > 1:
+                top1.append(scene[row[0]] == own)
+                recall.append((scene[row] == own).any())
+    mean = lambda x: float(np.mean(x)) if x else float("nan")  # noqa: E731
+    return {"top1_same_scene": mean(top1), f"recall_at_{k}": mean(recall), "n_queries": len(top1)}
 
 
 def _first_image(t: Trajectory) -> np.ndarray:
@@ -163,6 +230,9 @@ class TrainSettings:
     train_views: int = 0  # views per reference in a batch (a random subset; 0: all)
     steps_per_chunk: int = 15  # a new chunk enters the window every this many steps
     min_chunks: int = 2  # chunks in the window before the first step
+    positives: str = "room"  # room | home (see the module's docstring)
+    mined_negatives: int = 0  # other-home references kept per sample by mine_negatives (0: instruction traps)
+    mine_every: int = 50  # steps between two minings
 
 
 def train_scene_encoder(
@@ -183,12 +253,16 @@ def train_scene_encoder(
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, settings.lr, total_steps=settings.steps, pct_start=0.05)
     for _ in range(settings.min_chunks):
         window.add(next(stream))
-    history, losses, t0 = [], [], time.monotonic()
+    history, losses, t0, mined = [], [], time.monotonic(), None
     for step in range(1, settings.steps + 1):
         if step % settings.steps_per_chunk == 0:
             window.add(next(stream))
+        if settings.mined_negatives and (step - 1) % settings.mine_every == 0:
+            mined = mine_negatives(model, window.samples(), settings.mined_negatives, settings.train_views, rng)
         model.train()
-        queries, refs = window.batch(rng, settings.batch_scenes, settings.hard_negatives, settings.train_views)
+        queries, refs = window.batch(
+            rng, settings.batch_scenes, settings.hard_negatives, settings.train_views, settings.positives, mined
+        )
         q, qmask = embed_sets(model, queries)
         r, rmask = embed_sets(model, refs)
         loss = info_nce(late_interaction(q, qmask, r, rmask), settings.tau)

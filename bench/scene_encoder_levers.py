@@ -1,0 +1,125 @@
+"""What each lever of the scene encoder's pretraining buys in home identity (issue 31). By hand:
+
+    python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 [--variants base steps900 ...]
+    python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 --report
+
+Every variant is ``configs/pretrain_scene_encoder.yaml`` with one change (``VARIANTS``), trained by
+the job itself into ``runs/scene_encoders/<config hash>/`` (a variant already there, or shipped,
+trains nothing and keeps the time it took). Each is measured without rollouts on the test memory
+of every ``--runs`` pipeline run (benchmark seeds 0 and 1 in the default runs): each trajectory's
+start panorama is the query, every other trajectory of the memory a candidate (novel_task), and
+again with ``--distractors`` trajectories of the job's distractor homes among the candidates.
+Rows go to ``runs/scene_encoder_levers/levers.json`` as they are measured; ``--report`` writes
+``levers.md`` and ``curves.png`` (the held-out curves of every variant).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+OUT = Path("runs/scene_encoder_levers")
+BASE = Path("configs/pretrain_scene_encoder.yaml")
+VARIANTS: dict[str, list[str]] = {
+    "base": [],
+    "steps600": ["steps=600"],
+    "steps1200": ["steps=1200"],
+    "mined": ["mined_negatives=16"],
+    "home_positives": ["positives=home"],
+    "wide": ["channels=[64, 128, 256]", "dim=128"],
+    "batch96": ["batch_scenes=96"],
+    "views32": ["train_views=32"],
+    "regions2": ["regions=2"],
+}
+
+
+def variant_config(name: str, extra: list[str]):
+    from mart_dist.config import SceneEncoderConfig, load_config
+
+    over = ["export_dir=null", "mlflow.enabled=false", *VARIANTS.get(name, []), *extra]
+    return load_config(BASE, SceneEncoderConfig, over)
+
+
+def measure(name: str, extra: list[str], runs: list[Path], distractors: int) -> dict:
+    from mart_dist import schemas
+    from mart_dist.jobs.scene_encoder import distractor_memory, encoder_dir, pretrain_scene_encoder
+    from mart_dist.records import Trajectory
+    from mart_dist.retrieval.scene_encoder import META_FILE, load_stage1
+    from mart_dist.train.scene_encoder import memory_quality
+
+    cfg = variant_config(name, extra)
+    t0 = time.monotonic()
+    path = pretrain_scene_encoder(cfg)
+    meta = json.loads((encoder_dir(cfg) / META_FILE).read_text())
+    row = {"variant": name, "encoder": path.name, "changes": VARIANTS.get(name, []) + extra}
+    row["pretraining_s"] = meta["history"][-1]["seconds"]  # the training's own clock, cached or not
+    row["this_call_s"] = time.monotonic() - t0
+    embedder = load_stage1(path)
+    others = distractor_memory(cfg, distractors)
+    for run in runs:
+        memory = schemas.read_records("memory", run / "memory" / "test.parquet", Trajectory)
+        for label, extra_refs in ((run.name, []), (f"{run.name}+{distractors}", others)):
+            q = memory_quality(embedder, memory, distractors=extra_refs)
+            row[f"{label}.top1"], row[f"{label}.recall8"] = q["top1_same_scene"], q["recall_at_8"]
+    row["heldout_curve"] = [(h["step"], h["heldout.top1_same_scene"]) for h in meta["history"]]
+    return row
+
+
+def report(rows: list[dict], runs: list[Path], distractors: int) -> str:
+    cols = [(f"{r.name}{s}.{m}", f"{r.name}{s} {m}") for r in runs for s in ("", f"+{distractors}") for m in ("top1", "recall8")]
+    lines = [
+        "| variant | change | " + " | ".join(c[1] for c in cols) + " | pretraining s |",
+        "|---|---|" + "---|" * (len(cols) + 1),
+    ]
+    for r in rows:
+        cells = " | ".join(f"{r[k]:.3f}" if k in r else "-" for k, _ in cols)
+        lines.append(f"| {r['variant']} | {', '.join(r['changes']) or '(shipped config)'} | {cells} | {r['pretraining_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for r in rows:
+        steps, top1 = zip(*r["heldout_curve"])
+        ax.plot(steps, top1, marker="o", label=r["variant"])
+    ax.set_xlabel("pretraining step")
+    ax.set_ylabel("held-out generated homes: top-1 same home")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--runs", nargs="+", type=Path, default=[Path("runs/pipeline")])
+    p.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    p.add_argument("--set", nargs="*", default=[], help="overrides applied to every variant (key=value)")
+    p.add_argument("--distractors", type=int, default=2000)
+    p.add_argument("--report", action="store_true")
+    args = p.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    store = OUT / "levers.json"
+    rows = json.loads(store.read_text()) if store.exists() else []
+    if not args.report:
+        for name in args.variants:
+            row = measure(name, args.set, args.runs, args.distractors)
+            rows = [r for r in rows if r["variant"] != name] + [row]
+            store.write_text(json.dumps(rows, indent=2))
+            print(report([row], args.runs, args.distractors), flush=True)
+    table = report(rows, args.runs, args.distractors)
+    (OUT / "levers.md").write_text(table + "\n")
+    plot(rows, OUT / "curves.png")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
