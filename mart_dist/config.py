@@ -470,12 +470,20 @@ class SceneEncoderConfig(_Strict):
     # their own, the same for every encoder, built once into <cache_dir>/distractors/) beside the
     # benchmark memory (the held-out homes without eval_memory_dir); a curve only, not the identity
     eval_distractors: list[int] = Field(default_factory=list, max_length=4)
+    # ... and these sizes at the last curve point only (20,000 take minutes of embedding a point)
+    final_distractors: list[int] = Field(default_factory=list, max_length=4)
     ray: RayConfig = RayConfig()
     mlflow: MlflowConfig = MlflowConfig()
 
     def identity(self) -> dict:
         # the planner's time limit is not part of it: it drops no task that finishes
-        exclude = {"cache_dir": True, "export_dir": True, "eval_memory_dir": True, "eval_distractors": True}
+        exclude = {
+            "cache_dir": True,
+            "export_dir": True,
+            "eval_memory_dir": True,
+            "eval_distractors": True,
+            "final_distractors": True,
+        }
         out = self.model_dump(mode="json", exclude={**exclude, "ray": True, "mlflow": True, "planner": {"timeout_s"}})
         # levers added after encoders were shipped: at their defaults they leave an encoder's name as it was
         for key in ("mined_negatives", "mine_every", "positives", "regions"):

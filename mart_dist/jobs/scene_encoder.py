@@ -145,7 +145,7 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     model = ViewEncoder(shape)
     heldout, _ = ray.get(heldout_ref)
     bench_memory = _benchmark_memory(cfg.eval_memory_dir)
-    distractors = distractor_memory(cfg, max(cfg.eval_distractors, default=0))
+    distractors = distractor_memory(cfg, max([*cfg.eval_distractors, *cfg.final_distractors], default=0))
     base, base_name = (bench_memory, "benchmark") if bench_memory else (heldout, "heldout")
 
     def evaluate(step: int) -> dict[str, float]:
@@ -153,7 +153,8 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
         curves = {"heldout": (heldout, [])}
         if bench_memory:
             curves["benchmark"] = (bench_memory, [])
-        curves.update({f"{base_name}+{n}": (base, distractors[:n]) for n in cfg.eval_distractors})
+        sizes = [*cfg.eval_distractors, *(cfg.final_distractors if step == cfg.steps else [])]
+        curves.update({f"{base_name}+{n}": (base, distractors[:n]) for n in sizes})
         return {
             f"{name}.{k}": v
             for name, (memory, extra) in curves.items()
@@ -193,27 +194,27 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
 
 
 def distractor_memory(cfg: SceneEncoderConfig, n: int) -> list[Trajectory]:
-    """``n`` expert trajectories of generated homes of their own (chunks of ``benchmark``'s size at
-    seeds no stream, held-out chunk or benchmark uses), built by Ray tasks once per rendering and
-    size and cached in ``<cache_dir>/distractors/<hash>.parquet``."""
+    """The first ``n`` expert trajectories of generated homes of their own (chunks of ``benchmark``'s
+    size at seeds no stream, held-out chunk or benchmark uses), built by Ray tasks once per
+    rendering and cached in ``<cache_dir>/distractors/<hash>.parquet``: a larger ``n`` later adds
+    the chunks it lacks (chunk i is the same in every size, so every size is a prefix of the next)."""
     if n == 0:
         return []
     per_chunk = cfg.benchmark.train_scenes * cfg.benchmark.tasks_per_scene
     chunks = -(-n // per_chunk) + 1  # one spare: the planner drops a task now and then
-    bench = cfg.benchmark.model_dump(mode="json", exclude={"seed"})
-    path = Path(cfg.cache_dir) / "distractors" / f"{config_hash({'benchmark': bench, 'chunks': chunks})}.parquet"
-    if not path.exists():
+    path = Path(cfg.cache_dir) / "distractors" / f"{config_hash(cfg.benchmark.model_dump(mode='json', exclude={'seed'}))}.parquet"
+    trajs = schemas.read_records("memory", path, Trajectory) if path.exists() else []
+    have = 1 + max((int(t.scene_id.split("/")[0].removeprefix(DISTRACTORS)) for t in trajs), default=-1)
+    if have < chunks:
         from ..ray_runtime import init_ray
 
         init_ray(cfg.ray)
-        refs = [expert_chunk.remote(cfg, i, DISTRACTORS) for i in range(chunks)]
-        trajs = []
-        for i, ref in enumerate(progress(refs, desc="distractor homes", unit="chunk")):
+        refs = {i: expert_chunk.remote(cfg, i, DISTRACTORS) for i in range(have, chunks)}
+        for i, ref in progress(refs.items(), desc="distractor homes", unit="chunk"):
             for t in ray.get(ref)[0]:  # every chunk names its homes train-scene0000...: keep them apart
-                trajs.append(replace(t, **{f: f"distractor{i}/{getattr(t, f)}" for f in ("scene_id", "task_id", "traj_id")}))
+                trajs.append(replace(t, **{f: f"{DISTRACTORS}{i}/{getattr(t, f)}" for f in ("scene_id", "task_id", "traj_id")}))
         path.parent.mkdir(parents=True, exist_ok=True)
         schemas.write_records("memory", trajs, path)  # atomic: temp file + rename
-    trajs = schemas.read_records("memory", path, Trajectory)
     if len(trajs) < n:
         raise InputError(f"{path}: {len(trajs)} distractor trajectories, eval_distractors asks for {n}")
     return trajs[:n]
@@ -247,20 +248,20 @@ def plot_curves(history: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [h["step"] for h in history]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
     trained = [h for h in history if "loss" in h]
     ax1.plot([h["step"] for h in trained], [h["loss"] for h in trained], marker="o")
     ax1.set_xlabel("step")
     ax1.set_ylabel("InfoNCE loss (train batches)")
-    for key, label in (
-        ("heldout.top1_same_scene", "held-out homes: top-1 same home"),
-        ("heldout.recall_at_8", "held-out homes: recall@8"),
-        ("benchmark.top1_same_scene", "benchmark train memory: top-1 same home"),
-        ("benchmark.recall_at_8", "benchmark train memory: recall@8"),
-    ):
-        if key in history[0]:
-            ax2.plot(steps, [h[key] for h in history], marker="o", label=label)
+    names = {"heldout": "held-out homes", "benchmark": "benchmark train memory"}
+    keys = sorted({k for h in history for k in h if k.endswith((".top1_same_scene", ".recall_at_8"))})
+    for key in keys:  # every memory's curves; a size scored only at the last point shows as a point
+        memory, metric = key.rsplit(".", 1)
+        base, _, extra = memory.partition("+")
+        label = f"{names.get(base, base)}{f' +{int(extra):,} distractors' if extra else ''}: "
+        label += "top-1 same home" if metric == "top1_same_scene" else "recall@8"
+        points = [(h["step"], h[key]) for h in history if key in h]
+        ax2.plot(*zip(*points), marker="o", ls="-" if metric == "top1_same_scene" else "--", label=label)
     ax2.set_xlabel("step")
     ax2.set_ylim(0, 1)
     ax2.legend(fontsize=7)
