@@ -310,7 +310,7 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
     assert steps == [0, 12, 24]
     assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
     assert all(0 <= h["benchmark+8.top1_same_scene"] <= 1 for h in meta["history"])  # beside 8 distractor trajectories
-    (distractors,) = (tmp_path / "cache" / "distractors").glob("*.parquet")
+    (distractors,) = (tmp_path / "cache" / "distractors").glob("*")
     others = schemas.read_records("memory", distractors, Trajectory)
     assert len(others) >= 8 and all(t.scene_id.startswith("distractor") for t in others)
     assert not {t.scene_id for t in others} & {t.scene_id for t in benchmark}

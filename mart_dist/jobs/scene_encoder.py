@@ -196,28 +196,39 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
 def distractor_memory(cfg: SceneEncoderConfig, n: int) -> list[Trajectory]:
     """The first ``n`` expert trajectories of generated homes of their own (chunks of ``benchmark``'s
     size at seeds no stream, held-out chunk or benchmark uses), built by Ray tasks once per
-    rendering and cached in ``<cache_dir>/distractors/<hash>.parquet``: a larger ``n`` later adds
-    the chunks it lacks (chunk i is the same in every size, so every size is a prefix of the next)."""
+    rendering into ``<cache_dir>/distractors/<hash>/``, a Parquet shard per chunk (written
+    atomically as it lands, so an interrupted build resumes). Chunk i is the same for every size:
+    a larger ``n`` later adds the chunks it lacks."""
     if n == 0:
         return []
     per_chunk = cfg.benchmark.train_scenes * cfg.benchmark.tasks_per_scene
     chunks = -(-n // per_chunk) + 1  # one spare: the planner drops a task now and then
-    path = Path(cfg.cache_dir) / "distractors" / f"{config_hash(cfg.benchmark.model_dump(mode='json', exclude={'seed'}))}.parquet"
-    trajs = schemas.read_records("memory", path, Trajectory) if path.exists() else []
-    have = 1 + max((int(t.scene_id.split("/")[0].removeprefix(DISTRACTORS)) for t in trajs), default=-1)
-    if have < chunks:
+    folder = Path(cfg.cache_dir) / DISTRACTORS / config_hash(cfg.benchmark.model_dump(mode="json", exclude={"seed"}))
+    shard = lambda i: folder / f"chunk-{i:05d}.parquet"  # noqa: E731
+    todo = [i for i in range(chunks) if not shard(i).exists()]
+    if todo:
         from ..ray_runtime import init_ray
 
         init_ray(cfg.ray)
-        refs = {i: expert_chunk.remote(cfg, i, DISTRACTORS) for i in range(have, chunks)}
-        for i, ref in progress(refs.items(), desc="distractor homes", unit="chunk"):
-            for t in ray.get(ref)[0]:  # every chunk names its homes train-scene0000...: keep them apart
-                trajs.append(replace(t, **{f: f"{DISTRACTORS}{i}/{getattr(t, f)}" for f in ("scene_id", "task_id", "traj_id")}))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        schemas.write_records("memory", trajs, path)  # atomic: temp file + rename
+        folder.mkdir(parents=True, exist_ok=True)
+        pending = {expert_chunk.remote(cfg, i, DISTRACTORS): i for i in todo}
+        bar = progress(total=len(todo), desc="distractor homes", unit="chunk")
+        while pending:
+            (ref,), _ = ray.wait(list(pending))
+            i = pending.pop(ref)
+            renamed = [_distractor(t, i) for t in ray.get(ref)[0]]
+            schemas.write_records("memory", renamed, shard(i))
+            bar.update(1)
+        bar.close()
+    trajs = [t for i in range(chunks) for t in schemas.read_records("memory", shard(i), Trajectory)]
     if len(trajs) < n:
-        raise InputError(f"{path}: {len(trajs)} distractor trajectories, eval_distractors asks for {n}")
+        raise InputError(f"{folder}: {len(trajs)} distractor trajectories, eval_distractors asks for {n}")
     return trajs[:n]
+
+
+def _distractor(t: Trajectory, chunk: int) -> Trajectory:
+    """Every chunk names its homes train-scene0000...: keep them apart."""
+    return replace(t, **{f: f"{DISTRACTORS}{chunk}/{getattr(t, f)}" for f in ("scene_id", "task_id", "traj_id")})
 
 
 def _stream(cfg: SceneEncoderConfig) -> Iterator[list]:
