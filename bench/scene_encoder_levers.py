@@ -9,6 +9,9 @@ trains nothing and keeps the time it took). Each is measured without rollouts on
 of every ``--runs`` pipeline run (benchmark seeds 0 and 1 in the default runs): each trajectory's
 start panorama is the query, every other trajectory of the memory a candidate (novel_task), and
 again with ``--distractors`` trajectories of the job's distractor homes among the candidates.
+Each row also splits top-1 by whether the query's home holds a sibling trajectory that entered
+the query's start room (the generator's room facts, for this table only): what o_1 shows of a
+home, that sibling can match by pixels; the other queries hold the headroom.
 Rows go to ``runs/scene_encoder_levers/levers.json`` as they are measured; ``--report`` writes
 ``levers.md`` and ``curves.png`` (the held-out curves of every variant).
 """
@@ -28,7 +31,8 @@ VARIANTS: dict[str, list[str]] = {
     "steps1200": ["steps=1200"],
     "mined": ["mined_negatives=16"],
     "home_positives": ["positives=home"],
-    "wide": ["channels=[64, 128, 256]", "dim=128"],
+    "wide": ["channels=[64, 128, 256]"],
+    "dim128": ["dim=128"],
     "batch96": ["batch_scenes=96"],
     "views32": ["train_views=32"],
     "regions2": ["regions=2"],
@@ -63,8 +67,37 @@ def measure(name: str, extra: list[str], runs: list[Path], distractors: int) -> 
         for label, extra_refs in ((run.name, []), (f"{run.name}+{distractors}", others)):
             q = memory_quality(embedder, memory, distractors=extra_refs)
             row[f"{label}.top1"], row[f"{label}.recall8"] = q["top1_same_scene"], q["recall_at_8"]
+        row[f"{run.name}.by_start_room"] = top1_by_start_room(embedder, memory)
     row["heldout_curve"] = [(h["step"], h["heldout.top1_same_scene"]) for h in meta["history"]]
     return row
+
+
+def top1_by_start_room(embedder, memory) -> dict:
+    """Top-1 same home split by whether a sibling of the query entered its start room (step meta)."""
+    import torch
+
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.scene_encoder import image_indices, late_interaction, pad_sets
+
+    room = lambda t, i: tuple(t.steps[i].meta.get("room") or ())  # noqa: E731
+    r, rmask = pad_sets(embedder.memory(memory))
+    q, qmask = pad_sets([embedder.query(decode_png(t.steps[0].image)) for t in memory])
+    scores = torch.cat([late_interaction(q[a : a + 16], qmask[a : a + 16], r, rmask) for a in range(0, len(memory), 16)])
+    scores.fill_diagonal_(-float("inf"))
+    out: dict = {"entered": [], "not_entered": []}
+    for qt, top in zip(memory, scores.argmax(1).tolist()):
+        sibs = [t for t in memory if t.scene_id == qt.scene_id and t is not qt]
+        entered = any(room(qt, 0) in {room(t, i) for i in image_indices(t, "all")} for t in sibs)
+        out["entered" if entered else "not_entered"].append(memory[top].scene_id == qt.scene_id)
+    return {k: {"share": len(v) / len(memory), "top1": sum(v) / max(1, len(v))} for k, v in out.items()}
+
+
+def _split(encoder: Path, run: Path) -> dict:
+    from mart_dist import schemas
+    from mart_dist.records import Trajectory
+    from mart_dist.retrieval.scene_encoder import load_stage1
+
+    return top1_by_start_room(load_stage1(encoder), schemas.read_records("memory", run / "memory" / "test.parquet", Trajectory))
 
 
 def report(rows: list[dict], runs: list[Path], distractors: int) -> str:
@@ -76,6 +109,17 @@ def report(rows: list[dict], runs: list[Path], distractors: int) -> str:
     for r in rows:
         cells = " | ".join(f"{r[k]:.3f}" if k in r else "-" for k, _ in cols)
         lines.append(f"| {r['variant']} | {', '.join(r['changes']) or '(shipped config)'} | {cells} | {r['pretraining_s']:.0f} |")
+    lines += ["", "Top-1 same home by whether a sibling entered the query's start room (share of queries: top-1):", ""]
+    lines += ["| variant | " + " | ".join(f"{r.name}: entered | {r.name}: not entered" for r in runs) + " |"]
+    lines += ["|---|" + "---|---|" * len(runs)]
+    for r in rows:
+        cells = []
+        for run in runs:
+            split = r.get(f"{run.name}.by_start_room", {})
+            cells += [
+                f"{split[k]['share']:.3f}: {split[k]['top1']:.3f}" if k in split else "-" for k in ("entered", "not_entered")
+            ]
+        lines.append(f"| {r['variant']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -115,6 +159,11 @@ def main() -> None:
             rows = [r for r in rows if r["variant"] != name] + [row]
             store.write_text(json.dumps(rows, indent=2))
             print(report([row], args.runs, args.distractors), flush=True)
+    for row in rows:  # rows measured before the split existed
+        for run in args.runs:
+            if f"{run.name}.by_start_room" not in row:
+                row[f"{run.name}.by_start_room"] = _split(Path("runs/scene_encoders") / row["encoder"], run)
+    store.write_text(json.dumps(rows, indent=2))
     table = report(rows, args.runs, args.distractors)
     (OUT / "levers.md").write_text(table + "\n")
     plot(rows, OUT / "curves.png")

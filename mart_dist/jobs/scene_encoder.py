@@ -14,6 +14,7 @@ hash), and trains nothing.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Iterator
 from dataclasses import replace
@@ -134,6 +135,19 @@ def _replay(path: Path, cfg: SceneEncoderConfig, log) -> None:
 
 
 def _train(cfg: SceneEncoderConfig, log) -> Path:
+    import torch
+
+    # the stream's planner is a Ray task at Ray's worker niceness: a trainer on every core of this
+    # node starves it, and then waits at every chunk for it (py-spy: in ray.get)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
+    try:
+        return _train_on(cfg, log)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_on(cfg: SceneEncoderConfig, log) -> Path:
     from ..ray_runtime import init_ray
     from ..train.scene_encoder import TrainSettings, Window, memory_quality, train_scene_encoder
 
