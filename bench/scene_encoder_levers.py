@@ -14,12 +14,20 @@ the query's start room (the generator's room facts, for this table only): what o
 home, that sibling can match by pixels; the other queries hold the headroom.
 Rows go to ``runs/scene_encoder_levers/levers.json`` as they are measured; ``--report`` writes
 ``levers.md`` and ``curves.png`` (the held-out curves of every variant).
+
+    python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 --rollouts VARIANT
+
+re-runs each run's evaluation with that variant's encoder as stage 1 (PA and Scene encoder, the
+run's probe copied in: the same tasks, o_1 and start seeds) into ``<run>/stage1_levers/VARIANT/``
+and prints SR(Scene encoder) with the paired difference against the run's own stage 1, per
+protocol (``rollouts.json``). MART is not in it: its scorer was trained on the run's stage 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -142,6 +150,59 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def sr_by_task(evaluation: Path, protocol: str, method: str) -> dict[str, float]:
+    """Task -> SR of ``method``'s top-1 in a finished evaluation (its retrievals and episodes)."""
+    import pyarrow.parquet as pq
+
+    from mart_dist import schemas
+
+    filters = [("protocol", "=", protocol), ("method", "=", method), ("rank", "=", 0)]
+    top1 = pq.read_table(evaluation / "retrievals.parquet", filters=filters).to_pylist()
+    outcome = {}
+    for part in ("probe", "rollouts"):
+        for e in schemas.read_table("episodes", evaluation / part / "episodes").to_pylist():
+            if e["status"] != "infra_error":
+                outcome[(e["task_id"], e["reference_id"], e["repeat"])] = float(e["success"])
+    by_task: dict[str, list[float]] = {}
+    for r in top1:
+        key = (r["task_id"], r["reference_id"], r["repeat"])
+        if key in outcome:
+            by_task.setdefault(r["task_id"], []).append(outcome[key])
+    return {t: sum(v) / len(v) for t, v in by_task.items()}
+
+
+def rollouts(variant: str, extra: list[str], runs: list[Path]) -> list[dict]:
+    from mart_dist.config import EvaluateConfig
+    from mart_dist.jobs.evaluate import evaluate
+    from mart_dist.jobs.scene_encoder import encoder_dir
+    from mart_dist.metrics import paired_difference
+
+    encoder = encoder_dir(variant_config(variant, extra))
+    rows = []
+    for run in runs:
+        base = EvaluateConfig.model_validate(json.loads((run / "stages" / "evaluate.json").read_text())["config"])
+        out = run / "stage1_levers" / variant / "evaluation"
+        if not (out / "results.json").exists():
+            if not (out / "probe").exists():
+                shutil.copytree(Path(base.output_dir) / "probe", out / "probe")
+            update = {"output_dir": out, "scene_encoder": encoder, "memory_index": None, "methods": ["PA", "Scene encoder"]}
+            evaluate(type(base).model_validate({**base.model_dump(), **update, "mlflow": {"enabled": False}}))
+        for protocol in base.protocols:
+            new, old = sr_by_task(out, protocol, "Scene encoder"), sr_by_task(Path(base.output_dir), protocol, "Scene encoder")
+            common = sorted(set(new) & set(old))
+            diff = paired_difference([new[t] for t in common], [old[t] for t in common])
+            row = {"run": run.name, "protocol": protocol, "variant": variant, "tasks": len(common)}
+            row |= {"new": sum(new[t] for t in common) / len(common), "old": sum(old[t] for t in common) / len(common)}
+            rows.append(row | {"diff": diff})
+            print(
+                f"{run.name} {protocol}: Scene encoder {row['old']:.3f} -> {row['new']:.3f}, "
+                f"{diff[0]:+.3f} [{diff[1]:+.3f}, {diff[2]:+.3f}] over {len(common)} tasks",
+                flush=True,
+            )
+    (OUT / "rollouts.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", nargs="+", type=Path, default=[Path("runs/pipeline")])
@@ -149,8 +210,12 @@ def main() -> None:
     p.add_argument("--set", nargs="*", default=[], help="overrides applied to every variant (key=value)")
     p.add_argument("--distractors", type=int, default=2000)
     p.add_argument("--report", action="store_true")
+    p.add_argument("--rollouts", metavar="VARIANT", help="evaluate stage 1 with this variant's encoder (rollouts)")
     args = p.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
+    if args.rollouts:
+        rollouts(args.rollouts, args.set, args.runs)
+        return
     store = OUT / "levers.json"
     rows = json.loads(store.read_text()) if store.exists() else []
     if not args.report:
