@@ -44,6 +44,7 @@ VARIANTS: dict[str, list[str]] = {
     "batch96": ["batch_scenes=96"],
     "views32": ["train_views=32"],
     "regions2": ["regions=2"],
+    "regions3": ["regions=3"],
 }
 
 
