@@ -9,7 +9,8 @@
 ``--run`` is a finished default pipeline (its memory, scene encoder and scorer). ``--distractors``
 is a build-memory output whose train split holds homes that are not test homes: the default
 benchmark with ``train_scenes: 5050`` (its train scenes 50..5049 are the extra homes, its test
-split is the default one). Every part writes ``runs/memory_scale/<part>.json``.
+split is the default one), or pretrain-scene-encoder's distractor memory
+(``<cache_dir>/distractors/<hash>/``, generated homes of their own seeds). Every part writes ``runs/memory_scale/<part>.json``.
 
 * quality: the test memory plus 0, 2,000 and 20,000 of those homes' expert trajectories; for
   each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART, the default
@@ -67,8 +68,10 @@ def _distractors(distractors: Path, n: int):
 
     from mart_dist.records import Trajectory, from_row
 
-    if distractors.is_file():  # pretrain-scene-encoder's distractor memory (<cache_dir>/distractors/<hash>.parquet)
-        table = pq.read_table(distractors)
+    if not (distractors / "memory").exists():  # pretrain-scene-encoder's distractor memory (<cache_dir>/distractors/<hash>/)
+        from mart_dist import schemas
+
+        table = schemas.read_table("memory", distractors)
         if table.num_rows < n:
             raise SystemExit(f"{distractors}: only {table.num_rows} distractor trajectories, {n} asked for")
         return [from_row(Trajectory, r) for r in table.slice(0, n).to_pylist()]

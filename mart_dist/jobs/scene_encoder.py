@@ -246,11 +246,16 @@ def _distractor(t: Trajectory, chunk: int) -> Trajectory:
 
 
 def _stream(cfg: SceneEncoderConfig) -> Iterator[list]:
-    """Chunk after chunk, the next one always in flight while the driver trains on the last."""
+    """Chunk after chunk, the next one always in flight while the driver trains on the last; the
+    first is asked for now (beside the held-out chunk), not when training starts."""
+    return _chunks(cfg, expert_chunk.remote(cfg, 0))
+
+
+def _chunks(cfg: SceneEncoderConfig, pending) -> Iterator[list]:
     from ..train.scene_encoder import samples
 
     view_px = 7 * cfg.benchmark.tile_size
-    index, pending = 0, expert_chunk.remote(cfg, 0)
+    index = 0
     while True:
         trajs, targets = ray.get(pending)
         pending = expert_chunk.remote(cfg, index + 1)
