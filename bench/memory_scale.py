@@ -257,7 +257,7 @@ def embed(distractors: Path, run: Path, n: int) -> dict:
 
 
 # ---------------------------------------------------------------- cost
-def real_distribution(run: Path, distractors: Path):
+def real_distribution(run: Path, distractors: Path, encoder: Path | None = None):
     """(home means (H, D), residuals of real trajectories' centroids (T, m, D), residuals of real
     o_1 views (Q, 4, D)); a residual is a vector minus the mean of its home's centroids."""
     from mart_dist.images import decode_png
@@ -265,7 +265,7 @@ def real_distribution(run: Path, distractors: Path):
     from mart_dist.retrieval.scene_encoder import load_stage1
 
     trajs = _memory(run / "memory" / "test.parquet") + _memory(run / "memory" / "train.parquet") + _distractors(distractors, 2000)
-    embedder = load_stage1(run / "scene_encoder")
+    embedder = load_stage1(encoder or run / "scene_encoder")
     cents = np.stack([summarise(s.numpy(), 4) for s in embedder.memory(trajs)])
     scenes = np.array([t.scene_id for t in trajs])
     homes = {s: cents[scenes == s].reshape(-1, cents.shape[-1]).mean(0) for s in np.unique(scenes)}
@@ -290,16 +290,23 @@ def synthetic(homes, residuals, q_res, n: int, n_queries: int, seed: int = 0):
 
 
 def cost(
-    run: Path, distractors: Path, sizes: list[int], n_queries: int = 200, lancedb: bool = True, settings: dict | None = None
+    run: Path,
+    distractors: Path,
+    sizes: list[int],
+    n_queries: int = 200,
+    lancedb: bool = True,
+    settings: dict | None = None,
+    encoder: Path | None = None,
 ) -> dict:
-    """``settings``: IndexConfig fields over the defaults (the rows land in ``cost_<field=value,...>.json``)."""
+    """``settings``: IndexConfig fields over the defaults (the rows land in ``cost_<field=value,...>.json``);
+    ``encoder``: the embeddings' encoder instead of the run's."""
     import faiss
 
     from mart_dist.config import IndexConfig
     from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores
 
     faiss.omp_set_num_threads(2)
-    homes, residuals, q_res = real_distribution(run, distractors)
+    homes, residuals, q_res = real_distribution(run, distractors, encoder)
     out: dict = {}
     for n in sizes:
         trajs, queries = synthetic(homes, residuals, q_res, n, n_queries)
@@ -527,6 +534,7 @@ def main() -> None:
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
     p.add_argument("--no-lancedb", action="store_true", help="cost: skip the LanceDB comparison")
+    p.add_argument("--encoder", type=Path, default=None, help="cost: embed with this encoder, not the run's")
     p.add_argument("--index", nargs="*", default=[], help="cost: IndexConfig fields (key=value), e.g. rescore=1024")
     a = p.parse_args()
     import yaml
@@ -540,7 +548,14 @@ def main() -> None:
         embed(a.distractors, a.run, a.n)
     elif a.part == "cost":
         settings = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.index)}
-        cost(a.run, a.distractors, sizes or [1000, 10_000, 100_000, 1_000_000], lancedb=not a.no_lancedb, settings=settings)
+        cost(
+            a.run,
+            a.distractors,
+            sizes or [1000, 10_000, 100_000, 1_000_000],
+            lancedb=not a.no_lancedb,
+            settings=settings,
+            encoder=a.encoder,
+        )
     else:
         report()
 

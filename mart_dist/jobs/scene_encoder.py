@@ -142,12 +142,12 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
     try:
-        return _train_on(cfg, log)
+        return _train_on(cfg, log, threads)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train_on(cfg: SceneEncoderConfig, log) -> Path:
+def _train_on(cfg: SceneEncoderConfig, log, eval_threads: int) -> Path:
     from ..ray_runtime import init_ray
     from ..train.scene_encoder import TrainSettings, Window, memory_quality, train_scene_encoder
 
@@ -163,6 +163,16 @@ def _train_on(cfg: SceneEncoderConfig, log) -> Path:
     base, base_name = (bench_memory, "benchmark") if bench_memory else (heldout, "heldout")
 
     def evaluate(step: int) -> dict[str, float]:
+        import torch
+
+        train_threads = torch.get_num_threads()
+        torch.set_num_threads(eval_threads)  # the next chunk is in flight already: the curves may take every core
+        try:
+            return curves_at(step)
+        finally:
+            torch.set_num_threads(train_threads)
+
+    def curves_at(step: int) -> dict[str, float]:
         embedder = SceneEmbedder(model, cfg.images)
         curves = {"heldout": (heldout, [])}
         if bench_memory:
