@@ -1,11 +1,19 @@
-# Stage 1's scene encoder, pretrained on a stream of generated coloured homes (seeds of its own:
+# Stage 1's scene encoder, pretrained on a stream of generated coloured homes (seeds of their own:
 # disjoint from every benchmark split). Trained once per config: the result lands in
 # <cache_dir>/<config hash>/ and is reused (the default config's encoder ships with the package).
+# regions 3: each 56-px view gives 9 local descriptors (issue 31's lever table, README).
 cache_dir: runs/scene_encoders
 seed: 0
 benchmark: {train_scenes: 32, test_scenes: 1, tasks_per_scene: 4, room_colours: true}
-steps: 300
+steps: 600
 batch_scenes: 48
 images: all
+regions: 3
+eval_every: 200
+# the curves: the held-out homes, and (with eval_memory_dir) a benchmark memory alone and beside
+# 2,000 distractor trajectories (built once into <cache_dir>/distractors/); final_distractors:
+# sizes scored at the last point only (20,000 take many minutes a point on 2 cores)
 eval_memory_dir: null
+eval_distractors: [2000]
+final_distractors: []
 export_dir: runs/local/scene_encoder  # collect-preferences and evaluate read it from here

@@ -296,6 +296,7 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
         eval_scenes=6,
         eval_memory_dir=small_memory_images,
         eval_distractors=[8],
+        final_distractors=[12],
         mined_negatives=4,
         mine_every=6,
         positives="home",
@@ -309,7 +310,8 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
     steps = [h["step"] for h in meta["history"]]
     assert steps == [0, 12, 24]
     assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
-    assert all(0 <= h["benchmark+8.top1_same_scene"] <= 1 for h in meta["history"])  # beside 8 distractor trajectories
+    assert all(0 <= h["benchmark:8.top1_same_scene"] <= 1 for h in meta["history"])  # beside 8 distractor trajectories
+    assert ["benchmark:12.recall_at_8" in h for h in meta["history"]] == [False, False, True]  # the last point only
     (distractors,) = (tmp_path / "cache" / "distractors").glob("*")
     others = schemas.read_records("memory", distractors, Trajectory)
     assert len(others) >= 8 and all(t.scene_id.startswith("distractor") for t in others)

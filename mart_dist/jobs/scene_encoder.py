@@ -178,7 +178,7 @@ def _train_on(cfg: SceneEncoderConfig, log, eval_threads: int) -> Path:
         if bench_memory:
             curves["benchmark"] = (bench_memory, [])
         sizes = [*cfg.eval_distractors, *(cfg.final_distractors if step == cfg.steps else [])]
-        curves.update({f"{base_name}+{n}": (base, distractors[:n]) for n in sizes})
+        curves.update({f"{base_name}:{n}": (base, distractors[:n]) for n in sizes})  # MLflow names take no +
         return {
             f"{name}.{k}": v
             for name, (memory, extra) in curves.items()
@@ -297,7 +297,7 @@ def plot_curves(history: list[dict], path: Path) -> None:
     keys = sorted({k for h in history for k in h if k.endswith((".top1_same_scene", ".recall_at_8"))})
     for key in keys:  # every memory's curves; a size scored only at the last point shows as a point
         memory, metric = key.rsplit(".", 1)
-        base, _, extra = memory.partition("+")
+        base, _, extra = memory.partition(":")
         label = f"{names.get(base, base)}{f' +{int(extra):,} distractors' if extra else ''}: "
         label += "top-1 same home" if metric == "top1_same_scene" else "recall@8"
         points = [(h["step"], h[key]) for h in history if key in h]
