@@ -251,26 +251,15 @@ def test_mined_negatives_are_other_homes_ranked_by_the_encoder():
             negs = mined[id(s)]
             assert negs and all(n.scene_id != s.scene_id for n in negs)
             q = model(torch.from_numpy(s.query))[None]
-            scores = [
-                late_interaction(
-                    q,
-                    torch.ones(1, 4, dtype=torch.bool),
-                    model(torch.from_numpy(n.views))[None],
-                    torch.ones(1, 6, dtype=torch.bool),
-                ).item()
-                for n in negs
-            ]
+
+            def score(n, q=q):
+                r = model(torch.from_numpy(n.views))[None]
+                return late_interaction(q, torch.ones(1, 4, dtype=torch.bool), r, torch.ones(1, 6, dtype=torch.bool)).item()
+
+            scores = [score(n) for n in negs]
             assert scores == sorted(scores, reverse=True)
             others = [n for n in pool if n.scene_id != s.scene_id and all(n is not x for x in negs)]
-            best_other = max(
-                late_interaction(
-                    q,
-                    torch.ones(1, 4, dtype=torch.bool),
-                    model(torch.from_numpy(n.views))[None],
-                    torch.ones(1, 6, dtype=torch.bool),
-                ).item()
-                for n in others
-            )
+            best_other = max(score(n) for n in others)
             assert best_other <= scores[-1] + 1e-5
 
 
