@@ -162,9 +162,9 @@ def mine_negatives(
     every reference of another home (``views`` random views each, as in training) by the current
     encoder; its ``keep`` best-scored other-home samples, by the sample's id."""
     was_training = model.training
-    model.eval()
-    q, qmask = _embed_chunked(model, [s.query for s in pool])
-    r, rmask = _embed_chunked(model, [_subset(s.views, views, rng) for s in pool])
+    embedder = SceneEmbedder(model)  # eval mode, no gradients, in batches
+    q, qmask = pad_sets(embedder.embed_sets([s.query for s in pool]))
+    r, rmask = pad_sets(embedder.embed_sets([_subset(s.views, views, rng) for s in pool]))
     scene = np.array([s.scene_id for s in pool])
     out: dict[int, list[Sample]] = {}
     block = _query_block(q, r)
@@ -180,12 +180,6 @@ def mine_negatives(
 def _query_block(q: torch.Tensor, r: torch.Tensor) -> int:
     """Queries scored at a time against all of ``r``: about 200 MB of view-to-view similarities."""
     return max(1, int(5e7 // (r.shape[0] * r.shape[1] * q.shape[1])))
-
-
-def _embed_chunked(model: ViewEncoder, sets: list[np.ndarray], batch: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
-    flat = torch.from_numpy(np.concatenate(sets))
-    emb = torch.cat([model(flat[i : i + batch]) for i in range(0, len(flat), batch)])
-    return pad_sets(list(emb.split([len(s) * model.per_view for s in sets])))
 
 
 def memory_quality(embedder: SceneEmbedder, memory: list[Trajectory], k: int = 8, distractors: list[Trajectory] = ()) -> dict:
