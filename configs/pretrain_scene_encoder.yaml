@@ -10,10 +10,10 @@ batch_scenes: 48
 images: all
 regions: 3
 eval_every: 200
-# the curves: the held-out homes, and (with eval_memory_dir) a benchmark memory alone and beside
-# 2,000 distractor trajectories (built once into <cache_dir>/distractors/); final_distractors:
-# sizes scored at the last point only (20,000 take many minutes a point on 2 cores)
+# the curves: the held-out homes and (with eval_memory_dir) a benchmark memory; eval_distractors:
+# sizes of distractor trajectories (built once into <cache_dir>/distractors/) beside it at every
+# point, final_distractors: at the last point only (2,000 cost about 4 min a point on 2 cores)
 eval_memory_dir: null
-eval_distractors: [2000]
-final_distractors: []
+eval_distractors: []
+final_distractors: [2000]
 export_dir: runs/local/scene_encoder  # collect-preferences and evaluate read it from here

@@ -263,6 +263,30 @@ def test_mined_negatives_are_other_homes_ranked_by_the_encoder():
             assert best_other <= scores[-1] + 1e-5
 
 
+def test_a_room_positive_shows_the_start_room_and_a_target_before_anything_less_and_home_takes_any():
+    """``room``: a sibling that entered o_1's room and saw a target beats one that only entered the
+    room, which beats one that only saw a target; ``home`` draws from every sibling."""
+    from mart_dist.train.scene_encoder import Sample, _positive
+
+    empty = np.zeros((1, 1, 1, 3), dtype=np.uint8)
+    sib = lambda rooms, feedback: Sample("h", "go to the red ball", [], empty, empty, feedback, (0, 0), frozenset(rooms))  # noqa: E731
+    q = sib([(0, 0)], "")
+    q.targets.append("red ball")
+    both, room, seen, none = (
+        sib([(0, 0)], "you see red ball 1"),
+        sib([(0, 0)], ""),
+        sib([(1, 0)], "you see red ball 1"),
+        sib([(1, 0)], ""),
+    )
+    rng = np.random.default_rng(0)
+    for pool, want in [([none, seen, room, both], both), ([none, seen, room], room), ([none, seen], seen), ([none], none)]:
+        assert all(_positive(q, pool, rng) is want for _ in range(5))
+    drawn = {id(_positive(q, [none, seen, room, both], rng, "home")) for _ in range(60)}
+    assert drawn == {id(none), id(seen), id(room), id(both)}
+    with pytest.raises(ValueError, match="one trajectory"):
+        _positive(q, [], rng)
+
+
 @pytest.mark.slow
 def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_path, small_memory_images):
     """A short pretraining: it writes weights, curves and history under the config's hash; a second
@@ -288,7 +312,6 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
         final_distractors=[12],
         mined_negatives=4,
         mine_every=6,
-        positives="home",
         mlflow={"enabled": True},
     )
     assert cached_encoder(cfg) is None
