@@ -505,7 +505,10 @@ class IndexConfig(_Strict):
     exact_below: int = Field(50_000, ge=0)  # trajectories: below this, exact search
     factory: str = "IVF{nlist},SQ6"  # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 6-bit codes: 224 B/trajectory
     nprobe: int = Field(64, ge=1)  # inverted lists a query visits
-    fanout: int = Field(2048, ge=1)  # centroids each query view asks FAISS for
+    fanout: int = Field(2048, ge=1)  # centroids each query vector asks FAISS for
+    # FAISS mode: the first pass asks with this many k-means centroids of the query's vectors
+    # (weighted by their clusters' sizes), the second pass with all of them; 0: every vector
+    query_vectors: int = Field(0, ge=0)
     # FAISS mode: this many best trajectories by the first pass are scored again on their own
     # centroids, decoded from rescore_codes (a FAISS factory string: SQ4 is 32 B a centroid); 0: no second pass
     rescore: int = Field(0, ge=0)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from mart_dist.config import IndexConfig
 from mart_dist.errors import InputError
-from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores, summarise
+from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores, summarise, summarise_query
 
 DIM, M = 16, 4
 
@@ -99,6 +99,44 @@ def test_faiss_without_approximation_ranks_exactly_like_the_exact_scan():
     for a, b in zip(_results(exact, _queries(20), 300), _results(flat, _queries(20), 300)):
         assert [i for i, _ in a] == [i for i, _ in b]
         assert np.allclose([s for _, s in a], [s for _, s in b], atol=1e-5)
+
+
+def test_a_summarised_query_probes_with_its_centroids_weighted_by_their_shares():
+    """query_vectors: the first pass asks with k-means centroids of the query's vectors, each
+    weighted by the share of vectors nearest it; every list probed and every centroid returned,
+    a trajectory's score is then exactly sum_c w_c max_j <c, c_rj>."""
+    q = _unit(np.random.default_rng(3).normal(size=(12, DIM)))
+    same, w = summarise_query(q, 0)
+    assert same is q and np.allclose(w, 1 / 12)
+    probe, w = summarise_query(q, 3)
+    assert probe.shape == (3, DIM) and w.sum() == pytest.approx(1) and (w > 0).all()
+    entries, cents = _memory(200, 8)
+    flat = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=200 * M, query_vectors=3)
+    got = dict(flat.search(q, 200))
+    want = (np.einsum("cd,tjd->tcj", probe, cents).max(-1) * w).sum(-1)
+    assert np.allclose([got[e["traj_id"]] for e in entries], want, atol=1e-5)
+
+
+def test_a_view_that_missed_a_trajectory_counts_its_last_similarity():
+    """Few hits a query vector: a trajectory's first-pass score is the mean over the vectors of
+    its best reached centroid, or of the vector's floor (its last hit) where it was not reached;
+    the candidates are the trajectories some vector reached."""
+    entries, cents = _memory(300, 12)
+    index = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=40)
+    for q in _queries(5):
+        sims = np.einsum("ad,td->at", q, cents.reshape(-1, DIM))  # every query vector against every centroid
+        hit = np.argsort(-sims, axis=1)[:, :40]
+        floor = np.take_along_axis(sims, hit[:, -1:], 1)[:, 0]
+        reached = np.unique(hit // M)
+        best = np.tile(floor[:, None], (1, len(reached)))
+        for a in range(len(q)):
+            for v in hit[a]:
+                col = np.searchsorted(reached, v // M)
+                best[a, col] = max(best[a, col], sims[a, v])
+        want = dict(zip((entries[t]["traj_id"] for t in reached), best.mean(0)))
+        got = dict(index.search(q, 300))
+        assert set(got) == set(want)
+        assert np.allclose([got[i] for i in want], list(want.values()), atol=1e-5)
 
 
 def test_the_second_pass_scores_reached_trajectories_on_their_own_centroids():

@@ -16,7 +16,9 @@ trajectories the centroids are kept as float32 and scanned exactly. Above it the
 index (``factory``, e.g. IVF with 4-bit scalar quantisation): each query view asks it for its
 ``fanout`` nearest centroids, and a trajectory that a view did not reach is given that view's
 last returned similarity, an upper bound of what the view would have found (as ColBERTv2's
-candidate generation does). With ``rescore``, the ``rescore`` best trajectories by s~ are then
+candidate generation does). With ``query_vectors`` the first pass asks with that many k-means
+centroids of the query's vectors instead, each weighted by the share of vectors nearest it: a
+query of 4 views x 9 regions costs 36 FAISS searches without it. With ``rescore``, the ``rescore`` best trajectories by s~ are then
 scored again by the same late interaction over their own centroids, decoded from compact codes
 kept beside FAISS (``rescore_codes``, e.g. 4-bit scalar quantisation): the floor is an upper
 bound, so partly reached trajectories crowd the top of s~, and this second pass puts each of
@@ -74,6 +76,17 @@ def late_interaction_scores(query: np.ndarray, centroids: np.ndarray) -> np.ndar
     """(nq, D) query views, (n, m, D) centroids -> (n,) mean over query views of the best centroid."""
     n, m, d = centroids.shape
     return (centroids.reshape(n * m, d) @ query.T).reshape(n, m, len(query)).max(1).mean(-1)  # one BLAS product
+
+
+def summarise_query(query: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """(nq, D) query vectors -> the first pass's probe vectors and their weights (summing to 1):
+    the vectors themselves, 1/nq each, or with ``m`` (0 < m < nq) the :func:`summarise` centroids,
+    each weighted by the share of vectors nearest it (s~ then approximates the mean of best matches)."""
+    if not m or len(query) <= m:
+        return query, np.full(len(query), 1 / len(query), dtype=np.float32)
+    c = summarise(query, m)
+    share = np.bincount((query @ c.T).argmax(1), minlength=m) / len(query)
+    return c, share.astype(np.float32)
 
 
 class MemoryIndex:
@@ -157,9 +170,10 @@ class MemoryIndex:
         if self.faiss is None:
             scored = [(np.arange(len(self)), late_interaction_scores(q, self.centroids)) for q in queries]
         else:
-            sims, vids = self.faiss.search(np.concatenate(queries), min(self.settings.fanout, self.faiss.ntotal))
-            cuts = np.cumsum([len(q) for q in queries])[:-1]
-            scored = [self._aggregate(s, v) for s, v in zip(np.split(sims, cuts), np.split(vids, cuts))]
+            probes = [summarise_query(q, self.settings.query_vectors) for q in queries]
+            sims, vids = self.faiss.search(np.concatenate([p for p, _ in probes]), min(self.settings.fanout, self.faiss.ntotal))
+            cuts = np.cumsum([len(p) for p, _ in probes])[:-1]
+            scored = [self._aggregate(s, v, w) for s, v, (_, w) in zip(np.split(sims, cuts), np.split(vids, cuts), probes)]
             if self.coder is not None:
                 scored = [self._rescore(q, rows, s, k) for q, (rows, s) in zip(queries, scored)]
         ids = self.ids
@@ -176,18 +190,20 @@ class MemoryIndex:
             out.append(pairs[:k])
         return out
 
-    def _aggregate(self, sims: np.ndarray, vids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One query's FAISS hits (per view: similarities and vector ids) -> (rows, s~ per row)."""
+    def _aggregate(self, sims: np.ndarray, vids: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One query's FAISS hits (per query vector: similarities, best first, and vector ids) and
+        the vectors' weights -> (rows, s~ per row): each vector's floor (its last similarity),
+        raised by its best centroid of each trajectory it reached."""
         m = self.settings.per_trajectory
         found = vids >= 0
-        floor = np.where(found, sims, np.inf).min(1)  # per view: the last similarity it reached
-        keys = np.unique(vids[found] // m)
-        best = np.tile(floor[:, None], (1, len(keys)))  # a view that did not reach a trajectory: its floor
-        col = np.searchsorted(keys, vids // m)
-        for a in range(len(sims)):
-            ok = found[a]
-            np.maximum.at(best[a], col[a][ok], sims[a][ok])
-        return np.searchsorted(self.keys, keys), best.mean(0)  # keys only grow: the rows are in key order
+        floor = np.where(found, sims, np.inf).min(1)
+        vec = np.broadcast_to(np.arange(len(sims))[:, None], sims.shape)[found]
+        key, sim = vids[found] // m, sims[found]
+        _, first = np.unique(vec * self.next_key + key, return_index=True)  # hits come best first: a pair's first is its best
+        keys, col = np.unique(key[first], return_inverse=True)
+        gain = weights[vec[first]] * (sim[first] - floor[vec[first]])
+        scores = float(weights @ floor) + np.bincount(col, weights=gain, minlength=len(keys))
+        return np.searchsorted(self.keys, keys), scores  # keys only grow: the rows are in key order
 
     def _rescore(self, query: np.ndarray, rows: np.ndarray, scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``rescore`` (at least ``k``) best rows by s~, scored by late interaction over their decoded centroids."""
