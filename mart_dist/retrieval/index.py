@@ -12,19 +12,19 @@ A query's score for a trajectory is late interaction over the centroids::
     s~(q, r) = 1/|q| * sum_{a in q} max_j <e_a, c_rj>
 
 and :meth:`MemoryIndex.search` returns the ``k`` best trajectories by it. Below ``exact_below``
-trajectories the centroids are kept as float32 and scanned exactly. Above it they live in a FAISS
-index (``factory``, e.g. IVF with 4-bit scalar quantisation): each query view asks it for its
-``fanout`` nearest centroids, and a trajectory that a view did not reach is given that view's
-last returned similarity, an upper bound of what the view would have found (as ColBERTv2's
-candidate generation does). With ``query_vectors`` the first pass asks with that many k-means
-centroids of the query's vectors instead, each weighted by the share of vectors nearest it: a
-query of 4 views x 9 regions costs 36 FAISS searches without it. With ``rescore``, the ``rescore`` best trajectories by s~ are then
-scored again by the same late interaction over their own centroids, decoded from compact codes
-kept beside FAISS (``rescore_codes``, e.g. 4-bit scalar quantisation): the floor is an upper
-bound, so partly reached trajectories crowd the top of s~, and this second pass puts each of
-them back where its centroids say (as PLAID's second stage does). The retriever then re-scores
-the candidates with the full late interaction, so the index decides only which trajectories are
-looked at.
+trajectories the centroids are kept as float32 and scanned exactly. Above it they live in a
+FAISS index (``factory``, e.g. IVF with 4-bit scalar quantisation): each query view asks it for
+its ``fanout`` nearest centroids, and a trajectory that a view did not reach is given that
+view's last returned similarity, an upper bound of what the view would have found (as
+ColBERTv2's candidate generation does). With ``query_vectors`` the first pass asks with that
+many k-means centroids of the query's vectors instead, each weighted by the share of vectors
+nearest it: a query of 4 views x 9 regions costs 36 FAISS searches without it. With
+``rescore``, the ``rescore`` best trajectories by s~ are then scored again by the same late
+interaction over their own centroids, decoded from compact codes kept beside FAISS
+(``rescore_codes``, e.g. 4-bit scalar quantisation): the floor is an upper bound, so partly
+reached trajectories crowd the top of s~, and this second pass puts each of them back where its
+centroids say (as PLAID's second stage does). The retriever then re-scores the candidates with
+the full late interaction, so the index decides only which trajectories are looked at.
 
 Entries carry the trajectory id, its task, scene and split; ids are unique. :meth:`add` appends
 without a rebuild (an exact index that grows past ``exact_below`` is moved to FAISS then), and
@@ -179,7 +179,7 @@ class MemoryIndex:
         ids = self.ids
         out = []
         for rows, scores in scored:
-            top = np.argsort(-scores, kind="stable")
+            top = _best(scores, k + len(exclude))
             pairs = []
             for r in top:  # best first; a few more than k, for the ties and the excluded
                 if ids[rows[r]] not in exclude:
@@ -207,7 +207,7 @@ class MemoryIndex:
 
     def _rescore(self, query: np.ndarray, rows: np.ndarray, scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``rescore`` (at least ``k``) best rows by s~, scored by late interaction over their decoded centroids."""
-        keep = np.argsort(-scores, kind="stable")[: max(self.settings.rescore, k)]
+        keep = _best(scores, max(self.settings.rescore, k))[: max(self.settings.rescore, k)]
         rows = rows[keep]
         m = self.settings.per_trajectory
         decoded = self.coder.sa_decode(self.codes[rows].reshape(len(rows) * m, -1)).reshape(len(rows), m, self.dim)
@@ -301,6 +301,16 @@ def load_for(path: Path, memory_ids) -> MemoryIndex:
             f"{len(extra)} in it not in the memory, e.g. {sorted(missing or extra)[:3]}): rerun `mart index-memory`"
         )
     return index
+
+
+def _best(scores: np.ndarray, n: int) -> np.ndarray:
+    """Positions of the ``n`` best scores and of any tied with the n-th, best first (ties in
+    position order): a stable sort of the whole array, cut there, without sorting the rest."""
+    if n < len(scores):
+        cut = np.partition(scores, len(scores) - n)[len(scores) - n]
+        (pos,) = np.nonzero(scores >= cut)
+        return pos[np.argsort(-scores[pos], kind="stable")]
+    return np.argsort(-scores, kind="stable")
 
 
 def _vector_ids(keys: np.ndarray, m: int) -> np.ndarray:
