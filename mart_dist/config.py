@@ -503,15 +503,17 @@ class IndexConfig(_Strict):
 
     per_trajectory: int = Field(4, ge=1, le=64)  # centroids kept per trajectory
     exact_below: int = Field(50_000, ge=0)  # trajectories: below this, exact search
-    factory: str = "IVF{nlist},SQ6"  # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 6-bit codes: 224 B/trajectory
-    nprobe: int = Field(64, ge=1)  # inverted lists a query visits
-    fanout: int = Field(2048, ge=1)  # centroids each query vector asks FAISS for
+    # FAISS index factory ({nlist}: about 4 sqrt(vectors)); 16-byte product codes, 98 B/trajectory with the
+    # ids; np: no polysemous training (its Hamming order is unused here, and it was 80% of the build)
+    factory: str = "IVF{nlist},PQ16np"
+    nprobe: int = Field(32, ge=1)  # inverted lists a query visits
+    fanout: int = Field(1024, ge=1)  # centroids each query vector asks FAISS for
     # FAISS mode: the first pass asks with this many k-means centroids of the query's vectors
     # (weighted by their clusters' sizes), the second pass with all of them; 0: every vector
-    query_vectors: int = Field(0, ge=0)
+    query_vectors: int = Field(6, ge=0)
     # FAISS mode: this many best trajectories by the first pass are scored again on their own
     # centroids, decoded from rescore_codes (a FAISS factory string: SQ4 is 32 B a centroid); 0: no second pass
-    rescore: int = Field(0, ge=0)
+    rescore: int = Field(2048, ge=0)
     rescore_codes: str = "SQ4"
 
 

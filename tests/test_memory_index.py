@@ -94,7 +94,7 @@ def test_faiss_without_approximation_ranks_exactly_like_the_exact_scan():
     then exact, so the rankings equal the exact scan's (ids, order and scores)."""
     entries, cents = _memory(300, 12)
     exact = _build(entries, cents)
-    flat = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=300 * M)
+    flat = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=300 * M, rescore=0)
     assert exact.mode == "exact" and flat.mode == "faiss"
     for a, b in zip(_results(exact, _queries(20), 300), _results(flat, _queries(20), 300)):
         assert [i for i, _ in a] == [i for i, _ in b]
@@ -111,7 +111,9 @@ def test_a_summarised_query_probes_with_its_centroids_weighted_by_their_shares()
     probe, w = summarise_query(q, 3)
     assert probe.shape == (3, DIM) and w.sum() == pytest.approx(1) and (w > 0).all()
     entries, cents = _memory(200, 8)
-    flat = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=200 * M, query_vectors=3)
+    flat = _build(
+        entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=200 * M, query_vectors=3, rescore=0
+    )
     got = dict(flat.search(q, 200))
     want = (np.einsum("cd,tjd->tcj", probe, cents).max(-1) * w).sum(-1)
     assert np.allclose([got[e["traj_id"]] for e in entries], want, atol=1e-5)
@@ -122,7 +124,7 @@ def test_a_view_that_missed_a_trajectory_counts_its_last_similarity():
     its best reached centroid, or of the vector's floor (its last hit) where it was not reached;
     the candidates are the trajectories some vector reached."""
     entries, cents = _memory(300, 12)
-    index = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=40)
+    index = _build(entries, cents, exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=40, rescore=0)
     for q in _queries(5):
         sims = np.einsum("ad,td->at", q, cents.reshape(-1, DIM))  # every query vector against every centroid
         hit = np.argsort(-sims, axis=1)[:, :40]
@@ -145,8 +147,8 @@ def test_the_second_pass_scores_reached_trajectories_on_their_own_centroids():
     and it finds at least as much of the exact top-10 as the first pass alone."""
     entries, cents = _memory(800, 30)
     exact = _build(entries, cents)
-    coarse = dict(exact_below=0, factory="IVF{nlist},PQ4", fanout=64)
-    first = _build(entries, cents, **coarse)
+    coarse = dict(exact_below=0, factory="IVF{nlist},PQ4np", fanout=64)
+    first = _build(entries, cents, **coarse, rescore=0)
     second = _build(entries, cents, **coarse, rescore=200, rescore_codes="SQfp16")
     found = {"first": 0, "second": 0}
     for q in _queries(20):
@@ -303,7 +305,10 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
     entries = [{f: getattr(t, f) for f in ENTRY_FIELDS} for t in memory]
     exact = MemoryIndex(cents.shape[-1])
     exact.add(entries, cents)
-    flat = MemoryIndex(cents.shape[-1], IndexConfig(exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=10_000))
+    flat = MemoryIndex(
+        cents.shape[-1],
+        IndexConfig(exact_below=0, factory="IVF{nlist},Flat", nprobe=10_000, fanout=10_000, query_vectors=0, rescore=0),
+    )
     flat.add(entries, cents)
     queries = [embedder.query(decode_png(t.steps[0].image)).numpy() for t in memory]
     for q in queries:  # float32 sums in another order: the same ranking up to ties within 1e-5

@@ -84,7 +84,7 @@ def summarise_query(query: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     each weighted by the share of vectors nearest it (s~ then approximates the mean of best matches)."""
     if not m or len(query) <= m:
         return query, np.full(len(query), 1 / len(query), dtype=np.float32)
-    c = summarise(query, m)
+    c = summarise(query, m, iterations=4)  # the first pass only: the second and the retriever score the query whole
     share = np.bincount((query @ c.T).argmax(1), minlength=m) / len(query)
     return c, share.astype(np.float32)
 
@@ -203,7 +203,14 @@ class MemoryIndex:
         keys, col = np.unique(key[first], return_inverse=True)
         gain = weights[vec[first]] * (sim[first] - floor[vec[first]])
         scores = float(weights @ floor) + np.bincount(col, weights=gain, minlength=len(keys))
-        return np.searchsorted(self.keys, keys), scores  # keys only grow: the rows are in key order
+        return self._rows(keys), scores
+
+    def _rows(self, keys: np.ndarray) -> np.ndarray:
+        """Rows of sorted keys: keys only grow, so the rows are in key order; with no gap (nothing
+        removed) a key's row is its offset from the first."""
+        if len(self.keys) and self.keys[-1] - self.keys[0] == len(self.keys) - 1:
+            return keys - self.keys[0]
+        return np.searchsorted(self.keys, keys)
 
     def _rescore(self, query: np.ndarray, rows: np.ndarray, scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``rescore`` (at least ``k``) best rows by s~, scored by late interaction over their decoded centroids."""
