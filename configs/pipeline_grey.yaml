@@ -5,7 +5,7 @@ output_dir: runs/pipeline_grey
 ray: {num_cpus: 2, num_actors: 2}
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: false}
-scene_encoder: {seed: 0, steps: 600, batch_scenes: 48, images: all, regions: 3, eval_every: 200, final_distractors: [2000]}
+scene_encoder: {seed: 0, steps: 300, batch_scenes: 48, images: all}
 # the re-ranker's pretraining on interaction with generated homes (issue 30): 200 homes of their own
 # seed (no layout shared with a benchmark split), stage 1's candidates rolled out by the collect
 # section's agent and plan, the measured SRs as Bradley-Terry labels; the rollouts are cached by
