@@ -201,7 +201,8 @@ class MemoryIndex:
         key, sim = vids[found] // m, sims[found]
         _, first = np.unique(vec * self.next_key + key, return_index=True)  # hits come best first: a pair's first is its best
         keys, col = np.unique(key[first], return_inverse=True)
-        gain = weights[vec[first]] * (sim[first] - floor[vec[first]])
+        v = vec[first]
+        gain = weights[v] * (sim[first] - floor[v])
         scores = float(weights @ floor) + np.bincount(col, weights=gain, minlength=len(keys))
         return self._rows(keys), scores
 
@@ -214,8 +215,8 @@ class MemoryIndex:
 
     def _rescore(self, query: np.ndarray, rows: np.ndarray, scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``rescore`` (at least ``k``) best rows by s~, scored by late interaction over their decoded centroids."""
-        keep = _best(scores, max(self.settings.rescore, k))[: max(self.settings.rescore, k)]
-        rows = rows[keep]
+        n = max(self.settings.rescore, k)
+        rows = rows[_best(scores, n)[:n]]
         m = self.settings.per_trajectory
         decoded = self.coder.sa_decode(self.codes[rows].reshape(len(rows) * m, -1)).reshape(len(rows), m, self.dim)
         return rows, late_interaction_scores(query, decoded)
