@@ -13,8 +13,9 @@ split is the default one), or pretrain-scene-encoder's distractor memory
 (``<cache_dir>/distractors/<hash>/``, generated homes of their own seeds). Every part writes ``runs/memory_scale/<part>.json``.
 
 * quality: the test memory plus 0, 2,000 and 20,000 of those homes' expert trajectories; for
-  each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART, the default
-  run's settings with a two-reference probe: the probe's PA episodes give o_1). Also
+  each, ``mart index-memory`` and ``mart evaluate`` (PA, RAP, Scene encoder, MART or ``--methods``,
+  the default run's settings with a two-reference probe: the probe's PA episodes give o_1;
+  ``python bench/compare_runs.py runs/memory_scale/d0 runs/memory_scale/d20000`` pairs them). Also
   stage 1 through a FAISS index of the same memory against its exact scan (in this process).
 * pooling: what each summary of a trajectory (a mean-pooled vector, 2/4/8 k-means centroids)
   costs stage 1 once its shortlist is re-scored by the full late interaction.
@@ -89,7 +90,7 @@ def _mart(*args: str) -> None:
 
 
 # ---------------------------------------------------------------- quality
-def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
+def quality(run: Path, distractors: Path, sizes: list[int], methods: list[str] = METHODS) -> dict:
     out: dict = {}
     test = _memory(run / "memory" / "test.parquet")
     for d in sizes:
@@ -105,11 +106,11 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
         index_s = time.perf_counter() - t0
         evaluation = root / "evaluation"
         t0 = time.perf_counter()
-        _mart("evaluate", "--config", str(_evaluate_config(run, root)))
+        _mart("evaluate", "--config", str(_evaluate_config(run, root, methods)))
         row = {"trajectories": len(test) + d, "index_s": index_s, "evaluate_s": time.perf_counter() - t0}
         results = json.loads((evaluation / "results.json").read_text())
         for p in ("with_own", "novel_task"):
-            row[p] = {m: {"sr": results[p][m]["sr"], **results["retrieval"][p].get(m, {})} for m in METHODS if m in results[p]}
+            row[p] = {m: {"sr": results[p][m]["sr"], **results["retrieval"][p].get(m, {})} for m in methods if m in results[p]}
         # "none" (late interaction over the whole memory, padded at once) needs about 1 GB per
         # 1,000 trajectories: only the index variants here
         row["faiss_stage1"] = _stage1_variants(run, root, ("exact", "faiss")) if d else None
@@ -119,7 +120,7 @@ def quality(run: Path, distractors: Path, sizes: list[int]) -> dict:
     return out
 
 
-def _evaluate_config(run: Path, root: Path) -> Path:
+def _evaluate_config(run: Path, root: Path, methods: list[str]) -> Path:
     import yaml
 
     default = json.loads((run / "stages" / "evaluate.json").read_text())["config"]
@@ -133,7 +134,7 @@ def _evaluate_config(run: Path, root: Path) -> Path:
         "scene_encoder": default["scene_encoder"],
         "memory_index": str(root / "index" / "test"),
         "output_dir": str(root / "evaluation"),
-        "methods": METHODS,
+        "methods": methods,
         "mlflow": {"enabled": False},
     }
     path = root / "evaluate.yaml"
@@ -533,6 +534,7 @@ def main() -> None:
     p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
+    p.add_argument("--methods", default=",".join(METHODS), help="quality: the methods evaluated (PA gives o_1)")
     p.add_argument("--no-lancedb", action="store_true", help="cost: skip the LanceDB comparison")
     p.add_argument("--encoder", type=Path, default=None, help="cost: embed with this encoder, not the run's")
     p.add_argument("--index", nargs="*", default=[], help="cost: IndexConfig fields (key=value), e.g. rescore=1024")
@@ -541,7 +543,7 @@ def main() -> None:
 
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
     if a.part == "quality":
-        quality(a.run, a.distractors, sizes or [0, 2000, 20000])
+        quality(a.run, a.distractors, sizes or [0, 2000, 20000], a.methods.split(","))
     elif a.part == "pooling":
         pooling(a.run)
     elif a.part == "embed":
