@@ -72,6 +72,18 @@ class Ai2ThorConfig(ThorSettings):
         return self.model_dump(mode="json", exclude={"tasks_file"})
 
 
+class FaultConfig(_Strict):
+    """How simulator failures are contained; none of them is ever an agent's task failure."""
+
+    step_timeout_s: float = Field(30.0, gt=0)  # one simulator call (a backend's start has its own timeout)
+    episode_timeout_s: float = Field(600.0, gt=0)  # one whole episode
+    max_attempts: int = Field(3, ge=1, le=100)  # per episode, the simulator restarted in between
+    max_actor_deaths: int = Field(3, ge=1, le=100)  # per episode, before it is an infra_error
+    # with no live actor left (every node lost), how long to wait for a replacement to be placed
+    # before the job stops (exit 1, episodes kept; a rerun resumes)
+    no_capacity_timeout_s: float = Field(600.0, gt=0)
+
+
 class BuildMemoryConfig(_Strict):
     """Job ``build-memory``: the benchmark's task tables and the planner's expert memory per split."""
 
@@ -80,6 +92,7 @@ class BuildMemoryConfig(_Strict):
     benchmark: BenchmarkConfig = BenchmarkConfig()  # babyai: the generated benchmark
     ai2thor: Ai2ThorConfig | None = None  # ai2thor: the task file and controller settings
     planner: PlannerConfig = PlannerConfig()  # the expert planner's limits
+    faults: FaultConfig = FaultConfig()  # simulator failures: retried, then the task's episode is an infra_error
     ray: RayConfig = RayConfig()
     store_images: bool = True  # keep every observation's PNG in the memory (the MLLM and the scorer read them)
 
@@ -177,18 +190,6 @@ class PlanConfig(_Strict):
     random_references: int = Field(2, ge=0, le=256)  # stage1: of the K, drawn uniformly from the rest of the memory
     seed: int = 0  # reference choice and start seeds
     max_tasks: int | None = Field(None, ge=1)  # a quick subset
-
-
-class FaultConfig(_Strict):
-    """How simulator failures are contained; none of them is ever an agent's task failure."""
-
-    step_timeout_s: float = Field(30.0, gt=0)  # one simulator call (a backend's start has its own timeout)
-    episode_timeout_s: float = Field(600.0, gt=0)  # one whole episode
-    max_attempts: int = Field(3, ge=1, le=100)  # per episode, the simulator restarted in between
-    max_actor_deaths: int = Field(3, ge=1, le=100)  # per episode, before it is an infra_error
-    # with no live actor left (every node lost), how long to wait for a replacement to be placed
-    # before the job stops (exit 1, episodes kept; a rerun resumes)
-    no_capacity_timeout_s: float = Field(600.0, gt=0)
 
 
 class MlflowConfig(_Strict):

@@ -50,19 +50,28 @@ def test_reference_effect_on_missing_memory_fails_cleanly(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_a_looping_planner_drops_its_task_and_the_runner_goes_on(smoke_benchmark):
+def test_a_looping_planner_drops_its_task_and_the_runner_goes_on(smoke_benchmark, tmp_path):
     """A planner that never returns (BabyAIBot's drop-position search once looped for minutes) is
-    stopped at planner.timeout_s: that task is dropped, the next one is solved on a fresh simulator."""
+    stopped at planner.timeout_s: that task is dropped (a failure with its reason, not an infra
+    error), the next one is solved on a fresh simulator."""
     import time
 
-    from mart_dist.config import BenchmarkConfig
-    from mart_dist.jobs.build_memory import ExpertRunner, env_kwargs
+    from mart_dist.config import BenchmarkConfig, PlannerConfig
+    from mart_dist.jobs.build_memory import env_kwargs
+    from mart_dist.rollout.plan import expert_plan
+    from mart_dist.rollout.spec import RolloutSpec
+    from mart_dist.rollout.worker import EpisodeRunner
 
-    runner = ExpertRunner("babyai", env_kwargs(BenchmarkConfig()), 256, False, timeout_s=0.3)
-    solve, stuck = runner.rollout, lambda *a: time.sleep(30)
-    runner.rollout = stuck
+    tasks = smoke_benchmark["train"][:2]
+    spec = RolloutSpec(memory_dir=tmp_path, split="train", form="expert", planner=PlannerConfig(timeout_s=0.3))
+    runner = EpisodeRunner(spec, "babyai", env_kwargs(BenchmarkConfig()), tasks, [], 0)
+    solve, stuck = runner.planner, lambda *a: time.sleep(30)
+    runner.planner = stuck
+    first, second = expert_plan(tasks)
     t0 = time.monotonic()
-    task_id, traj, err = runner.collect(smoke_benchmark["train"][0])
-    assert traj is None and "planner.timeout_s" in err and time.monotonic() - t0 < 5
-    runner.rollout = solve
-    assert runner.collect(smoke_benchmark["train"][1])[1] is not None
+    record, traj = runner.run_expert(first)
+    assert traj is None and record.status.value == "failure" and "planner.timeout_s" in record.error
+    assert time.monotonic() - t0 < 5 and runner.env.restarts == 1
+    runner.planner = solve
+    record, traj = runner.run_expert(second)
+    assert record.success and traj is not None and traj.task_id == second.task_id and traj.abstraction

@@ -58,6 +58,11 @@ class FaultInjectingEnv:
         self._mode: str | None = None
         self._steps = 0
 
+    def __getattr__(self, name: str):  # an expert planner reads its simulator's own state (level, controller)
+        if name == "inner":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
     def _choose(self) -> str | None:
         f, a = self.faults, self.attempt
         first = a.number == 1

@@ -3,86 +3,44 @@
 Layout of ``output_dir``::
 
     tasks/{train,test}.parquet     the tasks table
-    memory/{train,test}.parquet    the memory table (one expert trajectory per solved task)
-    manifest.json                  the benchmark config and the summary figures
+    memory/{train,test}.parquet    the memory table (one expert trajectory per solved task, in task order)
+    expert/{train,test}/           the planner's episodes through the rollout pool: plan.json,
+                                   episodes/ (each task's outcome, a dropped task's reason)
+    manifest.json                  the backend and its settings (first), then the summary figures
+
+The planner is a policy of the rollout service (``RolloutSpec.form: expert``): episodes land in
+shards as they finish, a rerun after a driver kill runs only the missing tasks, and a lost actor's
+or node's tasks go back to the queue. When a split's episodes are all in, its memory table is
+written from the trajectory shards in task order (a window at a time) and the shards removed.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import ray
-from ray.util import ActorPool
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from .. import schemas
-from ..abstraction import MilestoneAbstractor, compression
 from ..config import BenchmarkConfig, BuildMemoryConfig
-from ..console import progress
-from ..envs import make_env
 from ..envs.babyai.benchmark import generate_benchmark, instruction_overlap
-from ..envs.capabilities import expert_planner
-from ..errors import PlannerGaveUp, SimulatorError, SimulatorUnavailable
-from ..images import encode_png
-from ..ray_runtime import actor_count, actor_options, init_ray
-from ..records import Step, Task, Trajectory
-from ..rollout.guarded_env import SimulatorTimeout, time_limited
-from ..seeds import stable_seed
+from ..records import Task
+from ..rollout.plan import expert_plan
+from ..rollout.pool import RolloutPool
+from ..rollout.spec import RolloutSpec
+from ..storage import atomic_path
 
 SPLITS = ("train", "test")
+ROLLOUTS = "expert"  # <output_dir>/expert/<split>/: the planner's episodes (the rollout pool's layout)
 
 
 def env_kwargs(bench: BenchmarkConfig) -> dict:
     return {"tile_size": bench.tile_size, "first_observation": bench.first_observation, "view_size": bench.view_size}
-
-
-class ExpertRunner:
-    """Holds one simulator and rolls the expert planner out on the tasks it is given."""
-
-    def __init__(self, env_name: str, kwargs: dict, max_steps: int, store_images: bool, timeout_s: float = 60.0):
-        self.env_name, self.env_kwargs = env_name, kwargs
-        self.env = make_env(env_name, **kwargs)
-        self.rollout, self.source = expert_planner(env_name)
-        self.max_steps, self.store_images, self.timeout_s = max_steps, store_images, timeout_s
-        self.abstractor = MilestoneAbstractor()
-
-    def collect(self, task: Task) -> tuple[str, Trajectory | None, str | None]:
-        seed = stable_seed(task.task_id, "expert")
-        try:
-            observations, actions, success = time_limited(self.timeout_s, self.rollout, self.env, task, seed, self.max_steps)
-        except SimulatorTimeout as e:  # the planner looping: its simulator state is unknown, so a fresh one
-            self.env.close()
-            self.env = make_env(self.env_name, **self.env_kwargs)
-            return task.task_id, None, f"planner ran past planner.timeout_s: {e}"
-        except (PlannerGaveUp, SimulatorError) as e:  # reported per task, counted as dropped; anything else is a bug
-            return task.task_id, None, f"{type(e).__name__}: {e}"
-        if not success:
-            return task.task_id, None, f"planner did not finish within {self.max_steps} steps"
-        steps = [
-            Step(
-                index=i,
-                feedback=obs.feedback,
-                action=actions[i] if i < len(actions) else "",
-                metadata=obs.metadata_json(),
-                image=encode_png(obs.image) if self.store_images else None,
-            )
-            for i, obs in enumerate(observations)
-        ]
-        traj = Trajectory(
-            traj_id=f"{task.task_id}-{self.source}",
-            task_id=task.task_id,
-            split=task.split,
-            scene_id=task.scene_id,
-            instruction=task.instruction,
-            source=self.source,
-            steps=steps,
-        )
-        traj.abstraction = self.abstractor(traj, task)
-        return task.task_id, traj, None
-
-
-PlannerWorker = ray.remote(ExpertRunner)  # the same, as a Ray actor
 
 
 @dataclass
@@ -113,64 +71,79 @@ def backend(cfg: BuildMemoryConfig) -> tuple[str, dict, dict[str, list[Task]]]:
 def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
     out = Path(cfg.output_dir)
     env_name, kwargs, benchmark = backend(cfg)
-    init_ray(cfg.ray)
-    summaries = []
-    for split in SPLITS:
-        tasks = benchmark[split]
-        schemas.write_records("tasks", tasks, out / "tasks" / f"{split}.parquet")
-        trajectories, errors = _collect(cfg, env_name, kwargs, tasks, split)
-        schemas.write_records("memory", trajectories, out / "memory" / f"{split}.parquet")
-        by_id = {t.task_id: t for t in tasks}
-        steps, milestones = compression(trajectories, MilestoneAbstractor(), by_id)
-        summaries.append(
-            SplitSummary(split, len(tasks), len(trajectories), len(errors), steps, milestones, instruction_overlap(tasks))
-        )
-        for task_id, err in sorted(errors.items())[:10]:
-            print(f"dropped {task_id}: {err}")
     manifest = {
         "benchmark": cfg.benchmark.model_dump(mode="json") if env_name == "babyai" else None,
         "env": env_name,
         "env_kwargs": kwargs,
-        "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries],
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    _write_manifest(out, manifest)  # the rollout pool reads the backend from it
+    summaries = []
+    for split in SPLITS:
+        tasks = benchmark[split]
+        schemas.write_records("tasks", tasks, out / "tasks" / f"{split}.parquet")
+        summaries.append(_build_split(cfg, out, split, tasks))
+    _write_manifest(out, {**manifest, "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries]})
     return summaries
 
 
-def _collect(
-    cfg: BuildMemoryConfig, env_name: str, kwargs: dict, tasks: list[Task], split: str
-) -> tuple[list[Trajectory], dict[str, str]]:
-    if not tasks:
-        return [], {}
-    n = actor_count(cfg.ray, len(tasks))
-    workers = [
-        PlannerWorker.options(**actor_options(cfg.ray)).remote(
-            env_name, kwargs, cfg.planner.max_steps, cfg.store_images, cfg.planner.timeout_s
-        )
-        for _ in range(n)
-    ]
-    pool = ActorPool(workers)
-    results: dict[str, Trajectory] = {}
-    errors: dict[str, str] = {}
-    bar = progress(total=len(tasks), desc=f"expert memory ({split})", unit="task")
-    try:
-        for task_id, traj, err in pool.map_unordered(lambda w, t: w.collect.remote(t), tasks):
-            if traj is None:
-                errors[task_id] = err
-            else:
-                results[task_id] = traj
-            bar.update(1)
-            bar.set_postfix(solved=len(results), dropped=len(errors), refresh=False)
-    except ray.exceptions.RayTaskError as e:
-        if isinstance(e.cause, SimulatorUnavailable):  # a setup problem: its message says what to do
-            raise type(e.cause)(f"{env_name}: {e.cause}") from None
-        raise
-    finally:
-        bar.close()
-        for w in workers:
-            ray.kill(w)
-    order = [t.task_id for t in tasks if t.task_id in results]
-    return [results[i] for i in order], errors
+def _write_manifest(out: Path, manifest: dict) -> None:
+    with atomic_path(out / "manifest.json") as tmp:
+        Path(tmp).write_text(json.dumps(manifest, indent=2))
+
+
+def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, tasks: list[Task]) -> SplitSummary:
+    """The split's expert episodes through the rollout pool (resumable, node-proof), then its
+    memory table from their trajectory shards, in task order."""
+    rollouts, table = out / ROLLOUTS / split, out / "memory" / f"{split}.parquet"
+    spec = RolloutSpec(
+        memory_dir=out, split=split, form="expert", planner=cfg.planner, faults=cfg.faults, ray=cfg.ray,
+        store_images=cfg.store_images,
+    )  # fmt: skip
+    records, _ = RolloutPool(spec).run(expert_plan(tasks), rollouts, desc=f"expert memory ({split})")
+    shards = rollouts / "trajectories"
+    if any(shards.glob("*.parquet")) or not table.exists():  # else: written by an earlier run, shards removed
+        write_memory_table(shards, [t.task_id for t in tasks], table)
+        shutil.rmtree(shards, ignore_errors=True)
+    dropped = sorted((r.task_id, r.error) for r in records if not r.success)
+    for task_id, err in dropped[:10]:
+        print(f"dropped {task_id}: {err}")
+    solved = [r for r in records if r.success]
+    steps, milestones = 0.0, 0.0
+    if solved:
+        steps = sum(r.steps for r in solved) / len(solved)
+        milestones = pc.mean(pc.list_value_length(schemas.read_columns("memory", table, ["abstraction"]).column(0))).as_py()
+    return SplitSummary(split, len(tasks), len(solved), len(dropped), steps, milestones, instruction_overlap(tasks))
+
+
+def write_memory_table(shards: Path, order: list[str], path: Path, window: int = 2048) -> int:
+    """The memory table ``path`` (atomically) from the trajectory shards of ``shards``, in the
+    order of ``order`` (task ids), ``window`` rows at a time: the driver never holds a whole
+    split. Returns the rows written."""
+    files = sorted(shards.glob("*.parquet"))
+    position = {task_id: i for i, task_id in enumerate(order)}
+    where = sorted(
+        (position[task_id], f, row)
+        for f, file in enumerate(files)
+        for row, task_id in enumerate(schemas.read_columns("memory", file, ["task_id"]).column(0).to_pylist())
+    )
+    repeated = [order[a] for (a, _, _), (b, _, _) in zip(where, where[1:]) if a == b]
+    if repeated:
+        raise schemas.SchemaError(f"{shards}: {len(repeated)} tasks have more than one trajectory, e.g. {repeated[0]}")
+    with atomic_path(path) as tmp, pq.ParquetWriter(tmp, schemas.spec("memory").with_metadata()) as writer:
+        for a in range(0, len(where), window):
+            part = where[a : a + window]
+            used = sorted({f for _, f, _ in part})
+            taken = [schemas.read_table("memory", files[f]).take([r for _, g, r in part if g == f]) for f in used]
+            offset = dict(zip(used, np.cumsum([0] + [len(t) for t in taken[:-1]])))
+            seen: dict[int, int] = {}
+            index = []
+            for _, f, _ in part:  # each row's place in the concatenation, in task order
+                index.append(offset[f] + seen.get(f, 0))
+                seen[f] = seen.get(f, 0) + 1
+            writer.write_table(pa.concat_tables(taken).take(index))
+        if not where:
+            writer.write_table(schemas.to_arrow("memory", []))
+    return len(where)
 
 
 def format_summary(summaries: list[SplitSummary]) -> str:

@@ -61,7 +61,7 @@ PARENT_RUN_FILE = "mlflow_run_id.txt"  # the pipeline's parent MLflow run
 # the fixed stages in order: (the stages each reads, what it writes under output_dir); rounds of
 # the interactive loop are inserted between train and evaluate by _with_rounds
 STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "memory": ((), ("manifest.json", "memory", "tasks")),
+    "memory": ((), ("manifest.json", "memory", "tasks", "expert")),
     # its identity is its own config: trained once per config, cached across runs
     "encoder": ((), (ENCODER,)),
     "index": (("memory", "encoder"), (INDEX_DIR,)),

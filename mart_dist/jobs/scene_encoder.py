@@ -59,12 +59,17 @@ def expert_chunk(
 ) -> tuple[list[Trajectory], dict[str, list[str]]]:
     """One chunk's expert trajectories (train split of its generated benchmark) and their targets."""
     from ..envs.babyai.benchmark import generate_benchmark
-    from .build_memory import ExpertRunner, env_kwargs
+    from ..rollout.plan import expert_plan
+    from ..rollout.spec import RolloutSpec
+    from ..rollout.worker import EpisodeRunner
+    from .build_memory import env_kwargs
 
     bench = chunk_config(cfg, index, stream)
     tasks: list[Task] = generate_benchmark(bench)["train"]
-    runner = ExpertRunner("babyai", env_kwargs(bench), cfg.planner.max_steps, True, cfg.planner.timeout_s)
-    trajs = [traj for traj in (runner.collect(t)[1] for t in tasks) if traj is not None]
+    # the rollout actor's own class, in this task's process: a chunk is one task's work
+    spec = RolloutSpec(memory_dir=Path(cfg.cache_dir), split="train", form="expert", planner=cfg.planner, store_images=True)
+    plan = expert_plan(tasks)
+    _, trajs = EpisodeRunner(spec, "babyai", env_kwargs(bench), tasks, [], 0).run_batch(plan, [0] * len(plan))
     return trajs, {t.task_id: t.targets for t in tasks}
 
 

@@ -135,3 +135,9 @@ def make_plan(
             for ref in refs:
                 plan.append(PlannedEpisode(episode_id(task.task_id, ref, repeat, seed), task.task_id, ref, repeat, seed))
     return plan
+
+
+def expert_plan(tasks: list[Task]) -> list[PlannedEpisode]:
+    """Build-memory's plan: one expert-planner episode per task, at the task's own seed."""
+    seeds = [(t.task_id, stable_seed(t.task_id, "expert")) for t in tasks]
+    return [PlannedEpisode(episode_id(i, None, 0, s, "expert"), i, None, 0, s, "expert") for i, s in seeds]

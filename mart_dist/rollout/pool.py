@@ -6,6 +6,8 @@ records as atomic Parquet shards. Layout of an ``output_dir``::
 
     plan.json                   size and identity of the plan (a rerun must match it)
     episodes/part-*.parquet     episode records, written as work completes
+    trajectories/part-*.parquet form expert: the solved episodes' memory trajectories (written
+                                before the episode shard of the same name, which commits them)
 
 Rerunning with the same ``output_dir`` skips every episode already on disk, so a job killed at
 any point and rerun ends with exactly one record per planned episode. A dead actor is replaced
@@ -51,15 +53,20 @@ class RunStats:
     seconds: float  # since the actors were up
 
 
-def load_inputs(memory_dir: Path, split: str, with_images: bool) -> tuple[dict, list[Task], list[Trajectory]]:
+def load_inputs(
+    memory_dir: Path, split: str, with_images: bool, expert: bool = False
+) -> tuple[dict, list[Task], list[Trajectory]]:
     """(manifest, the split's tasks the planner solved, the split's memory). Without images the
-    trajectories' pixels are dropped: the explorer needs poses and feedback, the MLLM the images."""
+    trajectories' pixels are dropped: the explorer needs poses and feedback, the MLLM the images.
+    ``expert``: the memory being built, so (manifest, every task of the split, no memory)."""
     root = Path(memory_dir)
     manifest_path = root / "manifest.json"
     if not manifest_path.exists():
         raise schemas.SchemaError(f"{manifest_path}: no such file (run build-memory first)")
     manifest = json.loads(manifest_path.read_text())
     tasks = schemas.read_records("tasks", root / "tasks" / f"{split}.parquet", Task)
+    if expert:
+        return manifest, tasks, []
     memory = schemas.read_records("memory", root / "memory" / f"{split}.parquet", Trajectory)
     if not with_images:
         for traj in memory:
@@ -90,35 +97,49 @@ def usage_totals(records: list[EpisodeRecord]) -> dict[str, int]:
 
 
 class ShardWriter:
-    """Buffers episode records and writes them as atomic Parquet shards."""
+    """Buffers episode records (and an expert's trajectories) and writes them as atomic Parquet
+    shards: ``<out>/trajectories/part-N`` first, then ``<out>/episodes/part-N``, which commits them.
+    A trajectory shard without its episode shard (a job killed in between) is removed at start."""
 
-    def __init__(self, directory: Path, every: int):
-        self.dir, self.every = directory, every
+    def __init__(self, out: Path, every: int):
+        self.dir, self.traj_dir, self.every = out / "episodes", out / "trajectories", every
         self.records: list[EpisodeRecord] = []
+        self.trajectories: list[Trajectory] = []
         self.last = time.monotonic()
         self.dir.mkdir(parents=True, exist_ok=True)
-        for stale in self.dir.glob(".*.tmp"):  # left by a job killed mid-write
+        for stale in [*self.dir.glob(".*.tmp"), *self.traj_dir.glob(".*.tmp")]:  # left by a job killed mid-write
             stale.unlink()
+        for orphan in self.traj_dir.glob("*.parquet"):
+            if not (self.dir / orphan.name).exists():
+                orphan.unlink()
 
-    def add(self, record: EpisodeRecord) -> None:
-        self.records.append(record)
+    def add(self, records: list[EpisodeRecord], trajectories: list[Trajectory] = ()) -> None:
+        self.records.extend(records)
+        self.trajectories.extend(trajectories)
         if len(self.records) >= self.every or time.monotonic() - self.last > FLUSH_SECONDS:
             self.flush()
 
     def flush(self) -> None:
         if self.records:
-            schemas.write_records("episodes", self.records, self.dir / f"part-{time.time_ns()}.parquet")
-            self.records = []
+            name = f"part-{time.time_ns()}.parquet"
+            if self.trajectories:
+                schemas.write_records("memory", self.trajectories, self.traj_dir / name)
+            schemas.write_records("episodes", self.records, self.dir / name)
+            self.records, self.trajectories = [], []
         self.last = time.monotonic()
 
 
 class RolloutPool:
     def __init__(self, spec: RolloutSpec):
         self.spec = spec
-        self.manifest, self.tasks, self.memory = load_inputs(spec.memory_dir, spec.split, spec.agent.uses_mllm())
+        expert = spec.form == "expert"
+        self.manifest, self.tasks, self.memory = load_inputs(spec.memory_dir, spec.split, spec.agent.uses_mllm(), expert)
         self.env = self.manifest["env"]
         self.budget = None  # the job's MLLM BudgetActor, made at the first run that needs it
-        capabilities(self.env).check_policy(spec.agent.policy, f"{Path(spec.memory_dir) / 'manifest.json'} (env '{self.env}')")
+        if not expert:  # every backend has its planner
+            capabilities(self.env).check_policy(
+                spec.agent.policy, f"{Path(spec.memory_dir) / 'manifest.json'} (env '{self.env}')"
+            )
 
     def action_templates(self) -> list[str]:
         from ..envs import make_env
@@ -208,7 +229,7 @@ class RolloutPool:
         inflight: dict = {}  # ObjectRef -> (actor index, generation, batch of episodes)
         queue: deque[PlannedEpisode] = deque(todo)
         deaths: Counter = Counter()
-        writer = ShardWriter(out / "episodes", spec.shard_episodes)
+        writer = ShardWriter(out, spec.shard_episodes)
         progress = _Progress(console.progress(total=planned, initial=skipped, desc=desc, unit="ep", smoothing=0.05))
         try:
             while queue or inflight:
@@ -229,10 +250,10 @@ class RolloutPool:
                         continue
                     i, gen, batch = inflight.pop(ref)
                     try:
-                        records = ray.get(ref)
+                        records, trajectories = ray.get(ref)
                     except RayActorError as e:
                         slots.died(i, gen)
-                        records = []
+                        records, trajectories = [], []
                         for ep in reversed(batch):  # back to the front of the queue, in plan order
                             deaths[ep.episode_id] += 1
                             if deaths[ep.episode_id] < spec.faults.max_actor_deaths:
@@ -243,8 +264,8 @@ class RolloutPool:
                         if isinstance(e.cause, SimulatorUnavailable):  # a setup problem: say what to do, no traceback
                             raise type(e.cause)(f"{self.env}: {e.cause} (episodes so far are kept in {out})") from None
                         raise  # a bug in the worker or the agent: stop, with the worker's traceback
+                    writer.add(records, trajectories)  # a batch goes to one shard with its trajectories
                     for record in records:
-                        writer.add(record)
                         progress.add(record)
         finally:
             writer.flush()  # whatever completed is kept, also on Ctrl-C or a bug
@@ -276,7 +297,8 @@ class RolloutPool:
 
     def _died(self, ep: PlannedEpisode, n_subtasks: int, deaths: int, e: Exception) -> EpisodeRecord:
         error = f"actor died {deaths} times: {type(e).__name__}"
-        return EpisodeRecord.no_outcome(ep, n_subtasks, error, 0, self.spec.agent.policy, self.env, "driver")
+        policy = "expert" if self.spec.form == "expert" else self.spec.agent.policy
+        return EpisodeRecord.no_outcome(ep, n_subtasks, error, 0, policy, self.env, "driver")
 
 
 class _Progress:

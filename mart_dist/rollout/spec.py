@@ -1,8 +1,8 @@
 """What a rollout pool runs: the typed spec every job that rolls out episodes builds.
 
-Collection, the evaluation's probe and rollouts, the reference-effect study and the benchmarks
-all describe their rollouts with a :class:`RolloutSpec` and hand it to
-:class:`~mart_dist.rollout.pool.RolloutPool`; none of them builds another job's config.
+Build-memory (the expert planner), collection, the evaluation's probe and rollouts, the
+reference-effect study and the benchmarks all describe their rollouts with a :class:`RolloutSpec`
+and hand it to :class:`~mart_dist.rollout.pool.RolloutPool`; none of them builds another job's config.
 """
 
 from __future__ import annotations
@@ -12,15 +12,21 @@ from typing import Literal
 
 from pydantic import Field
 
-from ..config import AgentSettings, EpisodeConfig, FaultConfig, FaultInjection, RayConfig, _Strict
+from ..config import AgentSettings, EpisodeConfig, FaultConfig, FaultInjection, PlannerConfig, RayConfig, _Strict
 
 
 class RolloutSpec(_Strict):
     """The memory to roll out against, who acts, how episodes are shaped and contained, and where
-    the actors run. The simulator backend and its settings come from the memory's manifest."""
+    the actors run. The simulator backend and its settings come from the memory's manifest.
+
+    ``form`` 'expert': the backend's expert planner acts, one episode per task, and each solved
+    episode also yields its memory trajectory (build-memory; ``memory_dir`` is the memory being
+    built, whose manifest and tasks are written first). 'agent': ``agent`` acts, against the memory."""
 
     memory_dir: Path
     split: Literal["train", "test"]
+    form: Literal["agent", "expert"] = "agent"
+    planner: PlannerConfig = PlannerConfig()  # form expert: the planner's limits
     agent: AgentSettings = AgentSettings()
     episode: EpisodeConfig = EpisodeConfig()
     faults: FaultConfig = FaultConfig()
@@ -41,6 +47,9 @@ class RolloutSpec(_Strict):
     def identity(self) -> dict:
         """What shapes an episode's outcome: episodes on disk are reused only under the same one.
         Explorer plans keep the identity they always had; MLLM budgets and retries may change."""
+        if self.form == "expert":
+            return {"form": "expert", "split": self.split, "planner": self.planner.model_dump(mode="json"),
+                    "store_images": self.store_images}  # fmt: skip
         ident = {
             "split": self.split,
             "memory_dir": str(self.memory_dir),

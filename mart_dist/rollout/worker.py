@@ -1,5 +1,11 @@
 """The rollout actor: one long-lived simulator and one policy, episodes in, episode records out.
 
+Under ``form: expert`` the policy is the backend's expert planner (build-memory): a solved episode
+also yields its memory trajectory (milestones abstracted), and an episode the planner cannot
+finish (it gave up, ran past ``planner.max_steps`` or ``planner.timeout_s``) is a ``failure``
+with its reason: a dropped task. A looping planner leaves the simulator in an unknown state, so it
+is rebuilt; simulator errors are retried and then ``infra_error``, as for every policy.
+
 Errors by kind (:mod:`mart_dist.errors`): a :class:`~mart_dist.errors.SimulatorError` (a crash,
 a hang past its timeout) restarts the simulator inside the actor and retries the episode, up to
 ``faults.max_attempts``; an episode that still fails is recorded as ``infra_error`` with the
@@ -24,18 +30,18 @@ from typing import Any
 
 import ray
 
-from ..abstraction import ABSTRACTORS
+from ..abstraction import ABSTRACTORS, MilestoneAbstractor
 from ..agents.base import Reference
 from ..agents.explorer import ReferenceFollowingExplorer
 from ..config import AgentSettings
 from ..envs import make_env
-from ..envs.capabilities import Capabilities, capabilities
+from ..envs.capabilities import Capabilities, capabilities, expert_planner
 from ..envs.faults import Attempt, FaultInjectingEnv
 from ..episode import EpisodeResult, run_episode
-from ..errors import EndpointError, SimulatorError
+from ..errors import EndpointError, PlannerGaveUp, SimulatorError
 from ..images import encode_png
-from ..records import EpisodeRecord, EpisodeStatus, MllmUsage, Task, Trajectory
-from .guarded_env import GuardedEnv
+from ..records import EpisodeRecord, EpisodeStatus, MllmUsage, Step, Task, Trajectory
+from .guarded_env import GuardedEnv, SimulatorTimeout, time_limited
 from .plan import PlannedEpisode
 from .spec import RolloutSpec
 
@@ -106,7 +112,12 @@ class EpisodeRunner:
 
         f = spec.faults
         self.env = GuardedEnv(factory, f.step_timeout_s, f.episode_timeout_s, caps.start_timeout_s(env_kwargs))
-        self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir, budget)
+        if spec.form == "expert":
+            self.planner, self.policy_name = expert_planner(env_name)
+            self.agent = Agent(None)
+        else:
+            self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir, budget)
+            self.policy_name = self.agent.policy.name
         self.policy = self.agent.policy
         self._abstractions: dict[tuple[str, str, str], Reference] = {}
 
@@ -126,9 +137,75 @@ class EpisodeRunner:
             self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.agent.reference_images)
         return self._abstractions[key]
 
-    def run_batch(self, episodes: list[PlannedEpisode], actor_deaths: list[int]) -> list[EpisodeRecord]:
-        """Several episodes in one call (one driver round trip for the batch)."""
-        return [self.run(ep, d) for ep, d in zip(episodes, actor_deaths)]
+    def run_batch(self, episodes: list[PlannedEpisode], actor_deaths: list[int]) -> tuple[list[EpisodeRecord], list[Trajectory]]:
+        """Several episodes in one call (one driver round trip for the batch): their records, and
+        under ``form: expert`` the trajectories of the solved ones."""
+        if self.spec.form == "expert":
+            done = [self.run_expert(ep, d) for ep, d in zip(episodes, actor_deaths)]
+            return [r for r, _ in done], [t for _, t in done if t is not None]
+        return [self.run(ep, d) for ep, d in zip(episodes, actor_deaths)], []
+
+    def run_expert(self, ep: PlannedEpisode, actor_deaths: int = 0) -> tuple[EpisodeRecord, Trajectory | None]:
+        task, p = self.tasks[ep.task_id], self.spec.planner
+        start, errors = time.monotonic(), []
+        for attempt in range(1, self.spec.faults.max_attempts + 1):
+            self.attempt.episode_id, self.attempt.number, self.attempt.actor_deaths = ep.episode_id, attempt, actor_deaths
+            try:
+                obs, actions, success = time_limited(p.timeout_s, self.planner, self.env.env, task, ep.seed, p.max_steps)
+            except SimulatorTimeout as e:  # the planner looping (BabyAIBot was seen to): state unknown, rebuilt
+                self.env.restart()
+                return self._expert_record(ep, task, attempt, start, [], f"planner ran past planner.timeout_s: {e}"), None
+            except PlannerGaveUp as e:
+                return self._expert_record(ep, task, attempt, start, [], f"PlannerGaveUp: {e}"), None
+            except SimulatorError as e:
+                errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
+                self.env.restart()
+                continue
+            if not success:
+                return self._expert_record(
+                    ep, task, attempt, start, actions, f"planner did not finish within {p.max_steps} steps"
+                ), None
+            return self._expert_record(ep, task, attempt, start, actions, None), self._trajectory(task, obs, actions)
+        wall = time.monotonic() - start
+        n = len(task.subtasks)
+        return EpisodeRecord.no_outcome(
+            ep, n, "; ".join(errors), len(errors), self.policy_name, self.env_name, self.worker_id, wall
+        ), None
+
+    def _trajectory(self, task: Task, observations: list, actions: list[str]) -> Trajectory:
+        steps = [
+            Step(
+                i,
+                o.feedback,
+                actions[i] if i < len(actions) else "",
+                o.metadata_json(),
+                encode_png(o.image) if self.spec.store_images else None,
+            )
+            for i, o in enumerate(observations)
+        ]
+        traj = Trajectory(
+            f"{task.task_id}-{self.policy_name}",
+            task.task_id,
+            task.split,
+            task.scene_id,
+            task.instruction,
+            self.policy_name,
+            steps,
+        )
+        traj.abstraction = MilestoneAbstractor()(traj, task)
+        return traj
+
+    def _expert_record(
+        self, ep: PlannedEpisode, task: Task, attempts: int, start: float, actions: list[str], dropped: str | None
+    ) -> EpisodeRecord:
+        """A planner episode's record: lean (its steps live in the trajectory), the reason when dropped."""
+        ok, n = dropped is None, len(task.subtasks)
+        status = EpisodeStatus.SUCCESS if ok else EpisodeStatus.FAILURE
+        wall = time.monotonic() - start
+        return EpisodeRecord(
+            ep.episode_id, ep.task_id, None, None, ep.repeat, ep.seed, status, ok, [ok] * n, len(actions), None, [], [],
+            None, None, self.policy_name, self.env_name, attempts, dropped, wall, self.worker_id,
+        )  # fmt: skip
 
     def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> EpisodeRecord:
         task = self.tasks[ep.task_id]
@@ -159,7 +236,7 @@ class EpisodeRunner:
             len(task.subtasks),
             "; ".join(errors),
             len(errors),
-            self.policy.name,
+            self.policy_name,
             self.env_name,
             self.worker_id,
             wall,
@@ -192,7 +269,7 @@ class EpisodeRunner:
             result.feedback,
             encode_png(frames[0]) if frames else None,
             [encode_png(f) for f in frames] if self.spec.store_images else None,
-            self.policy.name,
+            self.policy_name,
             self.env_name,
             attempts,
             error,
