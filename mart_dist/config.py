@@ -84,7 +84,19 @@ class FaultConfig(_Strict):
     no_capacity_timeout_s: float = Field(600.0, gt=0)
 
 
-class BuildMemoryConfig(_Strict):
+class PoolSettings(_Strict):
+    """How a job's rollout pool batches and writes its episodes (and the test-only fault injection)."""
+
+    fault_injection: FaultInjection | None = None
+    shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
+    max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
+    episodes_per_call: int = Field(8, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
+
+    def pool_settings(self) -> dict:
+        return {name: getattr(self, name) for name in PoolSettings.model_fields}
+
+
+class BuildMemoryConfig(PoolSettings):
     """Job ``build-memory``: the benchmark's task tables and the planner's expert memory per split."""
 
     output_dir: Path  # tasks/, memory/, manifest.json
@@ -201,7 +213,7 @@ class MlflowConfig(_Strict):
     run_name: str | None = None  # default: <job>-<folder name>
 
 
-class CollectConfig(AgentSettings):
+class CollectConfig(AgentSettings, PoolSettings):
     """Job ``collect-preferences``: K-reference rollouts -> episodes, SR table, preference pairs."""
 
     memory_dir: Path  # build-memory's output_dir
@@ -211,14 +223,10 @@ class CollectConfig(AgentSettings):
     episode: EpisodeConfig = EpisodeConfig()  # how long an episode may run
     ray: RayConfig = RayConfig()
     faults: FaultConfig = FaultConfig()
-    fault_injection: FaultInjection | None = None
     mlflow: MlflowConfig = MlflowConfig()
     # JSON {task_id: [reference ids]}: exactly these references instead of plan.strategy (a round of
     # the interactive loop rolls out the current scorer's top-k); no no-reference episodes
     references_file: Path | None = None
-    shard_episodes: int = Field(200, ge=1)  # rows per Parquet shard (also flushed every 30 s)
-    max_in_flight_per_actor: int = Field(2, ge=1, le=64)  # actor calls queued per actor
-    episodes_per_call: int = Field(8, ge=1, le=256)  # episodes in one actor call (fewer driver round trips)
     store_images: bool = False  # keep every observation's PNG in the episode rows (o_1's is always kept)
     scene_encoder: Path | None = None  # plan.strategy stage1: the stage-1 encoder that picks the candidates
     # index-memory's index of this split (<memory_dir>/index/<split>): stage 1 scores only its

@@ -96,9 +96,15 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, tasks: list[Task
     memory table from their trajectory shards, in task order."""
     rollouts, table = out / ROLLOUTS / split, out / "memory" / f"{split}.parquet"
     spec = RolloutSpec(
-        memory_dir=out, split=split, form="expert", planner=cfg.planner, faults=cfg.faults, ray=cfg.ray,
+        memory_dir=out,
+        split=split,
+        form="expert",
+        planner=cfg.planner,
+        faults=cfg.faults,
+        ray=cfg.ray,
         store_images=cfg.store_images,
-    )  # fmt: skip
+        **cfg.pool_settings(),
+    )
     records, _ = RolloutPool(spec).run(expert_plan(tasks), rollouts, desc=f"expert memory ({split})")
     shards = rollouts / "trajectories"
     if any(shards.glob("*.parquet")) or not table.exists():  # else: written by an earlier run, shards removed

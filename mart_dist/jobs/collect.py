@@ -64,14 +64,7 @@ class CollectSummary:
 
 
 def rollout_spec(cfg: CollectConfig) -> RolloutSpec:
-    return RolloutSpec.of_job(
-        cfg,
-        fault_injection=cfg.fault_injection,
-        store_images=cfg.store_images,
-        shard_episodes=cfg.shard_episodes,
-        max_in_flight_per_actor=cfg.max_in_flight_per_actor,
-        episodes_per_call=cfg.episodes_per_call,
-    )
+    return RolloutSpec.of_job(cfg, store_images=cfg.store_images, **cfg.pool_settings())
 
 
 def dry_run(cfg: CollectConfig) -> str:

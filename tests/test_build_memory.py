@@ -1,0 +1,89 @@
+"""Build-memory on the rollout service: a driver kill and a lost node end in the memory an
+uninterrupted build gives (same trajectory ids, same steps, same order)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+
+import pytest
+import yaml
+from node_loss import run_drill
+
+from mart_dist import schemas
+from mart_dist.config import BuildMemoryConfig
+from mart_dist.jobs.build_memory import ROLLOUTS, build_memory, write_memory_table
+from mart_dist.records import Trajectory
+from mart_dist.rollout.pool import existing_episodes
+
+BENCH = {"train_scenes": 3, "test_scenes": 2, "tasks_per_scene": 3}  # small_memory's
+
+
+def _cfg(out, **kw) -> dict:
+    base = {"output_dir": str(out), "benchmark": BENCH, "store_images": False, "ray": {"num_actors": 2, "actor_num_cpus": 0.5}}
+    return BuildMemoryConfig.model_validate({**base, **kw}).model_dump(mode="json")
+
+
+def _memory(root) -> dict[str, list[dict]]:
+    return {
+        s: [asdict(t) for t in schemas.read_records("memory", root / "memory" / f"{s}.parquet", Trajectory)]
+        for s in ("train", "test")
+    }
+
+
+def test_a_driver_killed_mid_split_reruns_to_the_same_memory(small_memory, tmp_path, ray_local):
+    out = tmp_path / "mem"
+    cfg = _cfg(out, fault_injection={"slow_step_s": 0.01}, shard_episodes=1, episodes_per_call=1)
+    path = tmp_path / "job.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    env = dict(os.environ, RAY_ADDRESS=ray_local.get_runtime_context().gcs_address)
+    cmd = [sys.executable, "-m", "mart_dist", "build-memory", "--config", str(path)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    shards = out / ROLLOUTS / "train" / "episodes"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(shards.glob("part-*.parquet"))) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = existing_episodes(shards)
+    assert 0 < len(partial) < 9 and not (out / "memory" / "train.parquet").exists()  # killed mid-split
+    build_memory(BuildMemoryConfig.model_validate(dict(cfg, fault_injection=None)))
+    episodes = existing_episodes(shards)
+    assert len(episodes) == 9 and len({e.episode_id for e in episodes}) == 9  # the rest ran, nothing twice
+    assert {e.episode_id: e.worker_id for e in episodes if e.episode_id in {p.episode_id for p in partial}} == {
+        p.episode_id: p.worker_id for p in partial
+    }  # the killed run's episodes were kept, not rerun
+    assert _memory(out) == _memory(small_memory)
+    assert not (out / ROLLOUTS / "train" / "trajectories").exists()  # merged into the table, then removed
+
+
+@pytest.mark.slow
+def test_a_lost_node_mid_split_gives_the_same_memory(small_memory, tmp_path):
+    """The worker node (and the actor on it, mid-episode) removed on a 2-node cluster of 1 CPU
+    each: its tasks go back to the queue and the survivor finishes the split."""
+    out = tmp_path / "mem"
+    cfg = _cfg(out, ray={"num_actors": 2, "actor_num_cpus": 1.0}, fault_injection={"slow_step_s": 0.02})
+    cfg.update(shard_episodes=1, episodes_per_call=1)
+    drill = run_drill("build-memory", cfg, f"{ROLLOUTS}/train/episodes/part-*.parquet+0.5", tmp_path, node_returns=False)
+    assert "ray::EpisodeRunner.run_batch" in drill["lost"]  # an actor went with the node, mid-episode
+    episodes = existing_episodes(out / ROLLOUTS / "train" / "episodes")
+    assert len(episodes) == 9 and all(e.valid for e in episodes)  # a lost node is no task's failure
+    assert _memory(out) == _memory(small_memory)
+
+
+def test_the_memory_table_is_written_in_task_order_from_shards_and_refuses_a_task_twice(small_memory, tmp_path):
+    memory = schemas.read_records("memory", small_memory / "memory" / "train.parquet", Trajectory)
+    order = [t.task_id for t in memory]
+    shards = tmp_path / "shards"
+    scrambled = [memory[5:], memory[2:5][::-1], memory[:2]]
+    for i, part in enumerate(scrambled):
+        schemas.write_records("memory", part, shards / f"part-{i}.parquet")
+    path = tmp_path / "memory.parquet"
+    assert write_memory_table(shards, order, path, window=2) == len(memory)  # windows smaller than a shard
+    assert [asdict(t) for t in schemas.read_records("memory", path, Trajectory)] == [asdict(t) for t in memory]
+    schemas.write_records("memory", memory[:1], shards / "part-9.parquet")
+    with pytest.raises(schemas.SchemaError, match=f"more than one trajectory, e.g. {order[0]}"):
+        write_memory_table(shards, order, tmp_path / "other.parquet")
+    assert not (tmp_path / "other.parquet").exists()
