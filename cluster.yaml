@@ -2,7 +2,7 @@
 # Then, from the repo root on your laptop:
 #   ray dashboard cluster.yaml            # forwards the dashboard to http://127.0.0.1:8265
 #   ray job submit --address http://127.0.0.1:8265 --working-dir . -- \
-#       mart pipeline --config configs/pipeline.yaml
+#       mart pipeline --config jobs/pipeline.yaml
 # Point output_dir / memory_dir at shared storage (/mnt/shared below, or an s3:// / gs:// URI)
 # so every node reads and writes the same files. Validated against ray/autoscaler/ray-schema.json
 # by tests/test_cluster.py.

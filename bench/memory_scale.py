@@ -102,7 +102,7 @@ def quality(run: Path, distractors: Path, sizes: list[int], methods: list[str] =
         shutil.copy(run / "manifest.json", root / "manifest.json")  # the benchmark the episodes run on
         t0 = time.perf_counter()
         encoder = f"scene_encoder={run / 'scene_encoder'}"
-        _mart("index-memory", "--config", "configs/index_memory.yaml", f"memory_dir={root}", encoder, "splits=[test]")
+        _mart("index-memory", "--config", "jobs/index_memory.yaml", f"memory_dir={root}", encoder, "splits=[test]")
         index_s = time.perf_counter() - t0
         evaluation = root / "evaluation"
         t0 = time.perf_counter()

@@ -3,7 +3,7 @@
     python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 [--variants base steps900 ...]
     python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 --report
 
-Every variant is ``configs/pretrain_scene_encoder.yaml`` with one change (``VARIANTS``), trained by
+Every variant is ``jobs/pretrain_scene_encoder.yaml`` with one change (``VARIANTS``), trained by
 the job itself into ``runs/scene_encoders/<config hash>/`` (a variant already there, or shipped,
 trains nothing and keeps the time it took). Each is measured without rollouts on the test memory
 of every ``--runs`` pipeline run (benchmark seeds 0 and 1 in the default runs): each trajectory's
@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 OUT = Path("runs/scene_encoder_levers")
-BASE = Path("configs/pretrain_scene_encoder.yaml")
+BASE = Path("jobs/pretrain_scene_encoder.yaml")
 VARIANTS: dict[str, list[str]] = {
     "base": [],
     "steps600": ["steps=600"],

@@ -1,6 +1,6 @@
 """mart: MART (MLLM as ReTriever) at cluster scale.
 
-Every job reads one YAML config (configs/<job>.yaml) and validates it before any work; dotted
+Every job reads one YAML config (jobs/<job>.yaml) and validates it before any work; dotted
 key=value arguments override its fields (plan.repeats=2), validated exactly like the file.
 
   mart pipeline --preset smoke           every stage on a tiny benchmark (about 2 minutes)
@@ -255,9 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
             description=plain(job.config.__doc__),
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-        p.add_argument(
-            "--config", required=True, type=Path, help=f"the job's YAML config (configs/{name.replace('-', '_')}.yaml)"
-        )
+        p.add_argument("--config", required=True, type=Path, help=f"the job's YAML config (jobs/{name.replace('-', '_')}.yaml)")
         p.add_argument("overrides", **overrides)
         p.add_argument("--verbose", action="store_true", help=VERBOSE)
         if job.dry_run:
@@ -272,8 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--config", type=Path, help="the pipeline's YAML config (default configs/pipeline.yaml)")
-    which.add_argument("--preset", help="configs/pipeline_<preset>.yaml, e.g. smoke")
+    which.add_argument("--config", type=Path, help="the pipeline's YAML config (default jobs/pipeline.yaml)")
+    which.add_argument("--preset", help="jobs/pipeline_<preset>.yaml, e.g. smoke")
     p.add_argument("--fresh", action="store_true", help="delete the output folder (one this pipeline made) and start over")
     p.add_argument("--verbose", action="store_true", help=VERBOSE)
     p.add_argument("overrides", **{**overrides, "help": "override a field of the pipeline's config, e.g. collect.plan.repeats=2"})
@@ -314,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "pipeline":
         cls, run = PipelineConfig, _pipeline
-        path = args.config or Path(f"configs/pipeline_{args.preset}.yaml" if args.preset else "configs/pipeline.yaml")
+        path = args.config or Path(f"jobs/pipeline_{args.preset}.yaml" if args.preset else "jobs/pipeline.yaml")
     else:
         job = JOBS[args.command]
         cls, run, path = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config

@@ -282,7 +282,7 @@ def test_task_file_default_decompositions_and_errors(tmp_path):
 
 
 def test_example_task_file_loads():
-    tasks = load_tasks("configs/ai2thor_tasks.yaml")
+    tasks = load_tasks("jobs/ai2thor_tasks.yaml")
     assert {t.family for t in tasks} >= {
         "pick_and_place",
         "pick_clean_then_place",
@@ -326,7 +326,7 @@ def test_interaction_scripts():
 def test_live_planner_solves_an_example_task():
     from mart_dist.envs.ai2thor.planner import run_planner
 
-    task = next(t for t in load_tasks("configs/ai2thor_tasks.yaml") if t.family == "pick_and_place")
+    task = next(t for t in load_tasks("jobs/ai2thor_tasks.yaml") if t.family == "pick_and_place")
     env = ThorEnv(platform=os.environ.get("MART_AI2THOR_PLATFORM", "CloudRendering"))
     try:
         _, actions, success = run_planner(env, task, seed=0, max_steps=200)
@@ -346,7 +346,7 @@ def test_build_memory_without_a_build_stops_with_the_message(tmp_path):
 
     cfg = tmp_path / "m.yaml"
     cfg.write_text(
-        f"output_dir: {tmp_path / 'out'}\nenv: ai2thor\nai2thor: {{tasks_file: configs/ai2thor_tasks.yaml}}\n"
+        f"output_dir: {tmp_path / 'out'}\nenv: ai2thor\nai2thor: {{tasks_file: jobs/ai2thor_tasks.yaml}}\n"
         "ray: {num_cpus: 2, num_actors: 1}\n"
     )
     out = subprocess.run(
@@ -360,7 +360,7 @@ def test_build_memory_without_a_build_stops_with_the_message(tmp_path):
 def test_controller_settings_come_from_config(monkeypatch):
     from mart_dist.config import Ai2ThorConfig
 
-    cfg = Ai2ThorConfig(tasks_file="configs/ai2thor_tasks.yaml", width=224, grid_size=0.5, local_executable_path="/opt/thor/thor")
+    cfg = Ai2ThorConfig(tasks_file="jobs/ai2thor_tasks.yaml", width=224, grid_size=0.5, local_executable_path="/opt/thor/thor")
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,5")  # what Ray sets for an actor given GPU 3
     kw = ThorEnv(**cfg.env_kwargs()).controller_kwargs
     assert kw["width"] == 224 and kw["gridSize"] == 0.5 and kw["rotateStepDegrees"] == 90 and kw["snapToGrid"] is True

@@ -62,7 +62,7 @@ def test_job_entry_point_exit_code(tmp_path):
 
 
 def test_every_shipped_config_is_valid():
-    """Each configs/*.yaml validates against its job's config class (the 7B one included)."""
+    """Each jobs/*.yaml validates against its job's config class (the 7B one included)."""
     from pathlib import Path
 
     from mart_dist.cli import JOBS
@@ -70,7 +70,7 @@ def test_every_shipped_config_is_valid():
     from mart_dist.jobs.pipeline import PipelineConfig
 
     by_prefix = {name.replace("-", "_"): job.config for name, job in JOBS.items()} | {"pipeline": PipelineConfig}
-    files = sorted(Path("configs").glob("*.yaml"))
+    files = sorted(Path("jobs").glob("*.yaml"))
     assert len(files) >= 5
     for f in files:
         if f.stem == "ai2thor_tasks":  # a task file, not a job config
@@ -100,8 +100,8 @@ def test_overrides_are_typed_and_validated_like_the_file(tmp_path):
 def test_pipeline_overrides_reach_the_stage_configs():
     from mart_dist.jobs.pipeline import PipelineConfig, stage_configs
 
-    cfg = load_config("configs/pipeline_smoke.yaml", PipelineConfig, ["collect.plan.repeats=3", "train.optim.epochs=2"])
+    cfg = load_config("jobs/pipeline_smoke.yaml", PipelineConfig, ["collect.plan.repeats=3", "train.optim.epochs=2"])
     stages = stage_configs(cfg)
     assert stages["collect"].plan.repeats == 3 and stages["train"].optim.epochs == 2
     with pytest.raises(ConfigError, match=r"section 'collect':\n  field 'plan.repeatz'"):
-        load_config("configs/pipeline_smoke.yaml", PipelineConfig, ["collect.plan.repeatz=3"])
+        load_config("jobs/pipeline_smoke.yaml", PipelineConfig, ["collect.plan.repeatz=3"])

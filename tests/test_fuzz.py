@@ -49,7 +49,7 @@ CASES = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
-JOB_OF = {  # configs/<prefix>*.yaml -> its job
+JOB_OF = {  # jobs/<prefix>*.yaml -> its job
     "build_memory": "build-memory",
     "collect_preferences": "collect-preferences",
     "evaluate": "evaluate",
@@ -69,9 +69,7 @@ def _flags() -> set[str]:
 
 
 FLAGS = _flags()
-CONFIGS = sorted(
-    (job, p) for p in (REPO / "configs").glob("*.yaml") for prefix, job in JOB_OF.items() if p.stem.startswith(prefix)
-)
+CONFIGS = sorted((job, p) for p in (REPO / "jobs").glob("*.yaml") for prefix, job in JOB_OF.items() if p.stem.startswith(prefix))
 
 
 def test_every_shipped_config_is_fuzzed_and_valid():
@@ -137,7 +135,7 @@ def mutated_configs(draw):
     return job, yaml.safe_dump(raw), overrides
 
 
-BUILD_MEMORY = (REPO / "configs" / "build_memory.yaml").read_text()
+BUILD_MEMORY = (REPO / "jobs" / "build_memory.yaml").read_text()
 
 
 @CASES

@@ -96,3 +96,13 @@ def test_only_the_env_layer_imports_a_simulator():
             )
             offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] in SIMULATORS]
     assert offenders == []
+
+
+def test_the_top_level_is_the_project_cards_and_jobs_holds_only_job_definitions():
+    """pyproject.toml, mart_dist, jobs, cluster.yaml, tests, README.md; jobs/ is YAML a user
+    submits (``mart <job> --config jobs/<job>.yaml``), never a second copy of code."""
+    root = PACKAGE.parent
+    assert {"pyproject.toml", "mart_dist", "jobs", "cluster.yaml", "tests", "README.md"} <= {p.name for p in root.iterdir()}
+    assert not (root / "configs").exists()
+    files = list((root / "jobs").iterdir())
+    assert files and all(p.suffix == ".yaml" for p in files), [p.name for p in files if p.suffix != ".yaml"]

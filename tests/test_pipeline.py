@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _smoke_config(tmp_path: Path, **more) -> Path:
-    cfg = yaml.safe_load((REPO / "configs" / "pipeline_smoke.yaml").read_text())
+    cfg = yaml.safe_load((REPO / "jobs" / "pipeline_smoke.yaml").read_text())
     cfg.update(output_dir=str(tmp_path / "run"), **more)
     path = tmp_path / "pipeline.yaml"
     path.write_text(yaml.safe_dump(cfg))

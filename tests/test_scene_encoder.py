@@ -51,7 +51,7 @@ def test_pretraining_homes_share_no_layout_with_any_benchmark_split(benchmark_se
     assert not first & heldout
 
 
-@pytest.mark.parametrize("pipeline_file", ["configs/pipeline.yaml", "configs/pipeline_grey.yaml"])
+@pytest.mark.parametrize("pipeline_file", ["jobs/pipeline.yaml", "jobs/pipeline_grey.yaml"])
 def test_interaction_homes_share_no_layout_with_any_benchmark_split_or_the_encoder_stream(pipeline_file):
     """The generated homes the re-ranker's interaction is collected on (the shipped pipelines'
     pretrain section) are disjoint from the benchmark's train and test homes at seeds 0 and 1, and
@@ -350,7 +350,7 @@ def test_shipped_encoders_match_their_config_hash_and_the_default_pipeline_uses_
         meta = json.loads((path / META_FILE).read_text())
         assert path.name == meta["config_hash"] == config_hash(meta["config"])
         assert SceneEncoderConfig.model_validate(meta["config"]).identity() == meta["config"]
-    root = Path(__file__).resolve().parent.parent / "configs"
+    root = Path(__file__).resolve().parent.parent / "jobs"
     for name in ("pipeline.yaml", "pipeline_grey.yaml", "pipeline_smoke.yaml"):
         encoder = stage_configs(load_config(root / name, PipelineConfig))["encoder"]
         assert config_hash(encoder.identity()) in {p.name for p in shipped}, name
@@ -363,7 +363,7 @@ def test_the_pretraining_command_exports_the_shipped_encoder(tmp_path):
 
     from mart_dist.cli import main
 
-    config = Path(__file__).resolve().parent.parent / "configs" / "pretrain_scene_encoder.yaml"
+    config = Path(__file__).resolve().parent.parent / "jobs" / "pretrain_scene_encoder.yaml"
     run = tmp_path / "run"
     argv = ["pretrain-scene-encoder", "--config", str(config), f"cache_dir={tmp_path / 'cache'}"]
     assert main([*argv, f"export_dir={run / 'scene_encoder'}"]) == 0

@@ -1,6 +1,6 @@
 """AI2-THOR task files (YAML or JSON) -> :class:`~mart_dist.records.Task` records.
 
-Format (``configs/ai2thor_tasks.yaml`` is an example)::
+Format (``jobs/ai2thor_tasks.yaml`` is an example)::
 
     tasks:
       - id: fp1-mug-coffeemachine        # unique

@@ -51,6 +51,6 @@ class BenchmarkConfig(Strict):
     first_observation: Literal["panorama", "egocentric"] = "panorama"
     # homes with a visual identity (the default since issue 20): each room's floor has a colour
     # fixed by the scene seed, as AI2-THOR homes differ in their floors and walls; false: the grey
-    # BabyAI rooms, alike across scenes (configs/pipeline_grey.yaml). A benchmark change, not a
+    # BabyAI rooms, alike across scenes (jobs/pipeline_grey.yaml). A benchmark change, not a
     # method change: every method, RAP included, sees the same renders
     room_colours: bool = True

@@ -1,8 +1,8 @@
 # The main job (README's first command): build memory -> scene encoder (stage 1, cached) ->
 # collect -> train -> evaluate, in Ray local mode on 2 cores. Each section takes the fields of
-# that stage's job config (configs/<job>.yaml) except the paths, which derive from output_dir.
+# that stage's job config (jobs/<job>.yaml) except the paths, which derive from output_dir.
 # Rerun: finished stages are skipped. Homes have coloured floors (benchmark.room_colours, the
-# default); configs/pipeline_grey.yaml is the same on the grey benchmark.
+# default); jobs/pipeline_grey.yaml is the same on the grey benchmark.
 output_dir: runs/pipeline
 ray: {num_cpus: 2, num_actors: 2}
 build_memory:

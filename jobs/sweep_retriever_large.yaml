@@ -1,5 +1,5 @@
 # Issue 5, data size: the scorer on 600 train tasks with trap pairs.
-base: configs/train_retriever.yaml
+base: jobs/train_retriever.yaml
 output_dir: runs/large/sweep
 experiments:
   - name: text_only

@@ -1,5 +1,5 @@
 # Issue 5, second round: fused object tokens (the compact input that moved the synthetic experiment).
-base: configs/train_retriever.yaml
+base: jobs/train_retriever.yaml
 output_dir: runs/local/sweep2
 experiments:
   - name: fused_text_only_32ep

@@ -1,4 +1,4 @@
-# configs/pipeline.yaml plus one round of the interactive loop (the scorer's top-2 over the whole
+# jobs/pipeline.yaml plus one round of the interactive loop (the scorer's top-2 over the whole
 # train memory rolled out, training continued warm on all collections). Same output_dir: memory,
 # encoder, collection and first training are reused; the round and the evaluation run.
 output_dir: runs/pipeline

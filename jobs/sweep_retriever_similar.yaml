@@ -1,5 +1,5 @@
 # Issue 5: the scorer on data with trap pairs (collect_preferences_similar.yaml).
-base: configs/train_retriever.yaml
+base: jobs/train_retriever.yaml
 output_dir: runs/local/sweep_similar
 experiments:
   - name: text_only

@@ -1,7 +1,7 @@
 # The paper's MLLM agent on the embedded benchmark through GPT-4o: planning + self-reflection,
 # success detection by the model (recorded success stays the verifier's), the MLLM trajectory
 # abstraction. 20 train tasks x (K=8 references + 1 none) x R=4 = 720 episodes: run
-# `mart collect-preferences --config configs/collect_preferences_gpt4o.yaml --dry-run` first.
+# `mart collect-preferences --config jobs/collect_preferences_gpt4o.yaml --dry-run` first.
 # The key comes from $OPENAI_API_KEY only (never from this file, logs or MLflow).
 memory_dir: runs/local
 output_dir: runs/local/collect_gpt4o

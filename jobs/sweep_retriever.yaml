@@ -1,5 +1,5 @@
 # Issue 5's experiment programme, first round: input design and model size on the default data.
-base: configs/train_retriever.yaml
+base: jobs/train_retriever.yaml
 output_dir: runs/local/sweep
 experiments:
   - name: default

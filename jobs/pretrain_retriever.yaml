@@ -1,6 +1,6 @@
 # Pretraining of the local scorer on 400 generated scenes (seed 1000003: disjoint from the
 # benchmark's), labelled by the generator (same scene and saw a target). Fine-tune from
-# runs/pretrain/pretrain_retriever/scorer with model.init_from. Reproduce: mart pretrain-retriever --config configs/pretrain_retriever.yaml
+# runs/pretrain/pretrain_retriever/scorer with model.init_from. Reproduce: mart pretrain-retriever --config jobs/pretrain_retriever.yaml
 output_dir: runs/pretrain
 benchmark: {seed: 1000003, train_scenes: 400, test_scenes: 1, tasks_per_scene: 4}
 references_per_task: 8

@@ -1,7 +1,7 @@
 # Issue 5, data size: the same scorer (text only, trap-pair data) on 105, 326 and ~1000 train
 # tasks (runs/local, runs/large, runs/xl: 200, 600 and 1800 train tasks collected with
 # stratified_similar references).
-base: configs/train_retriever.yaml
+base: jobs/train_retriever.yaml
 output_dir: runs/xl/sweep_scaling
 experiments:
   - name: tasks_200
