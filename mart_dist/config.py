@@ -594,7 +594,7 @@ class EvaluateConfig(AgentSettings):
     """
 
     memory_dir: Path  # build-memory's output_dir
-    scorer_dir: Path  # a trained scorer (train-retriever's output_dir/scorer)
+    scorer_dir: Path  # a trained scorer: train-retriever's output_dir/scorer, or models:/<name>/<version> (the registry)
     output_dir: Path  # probe/, retrievals.parquet, rollouts/, results.*, plots
     split: Literal["train", "test"] = "test"  # the unseen tasks and their memory
     # see mart_dist/methods.py; default: every method (those of stage 1 only with a scene_encoder)

@@ -100,7 +100,7 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
 
 # (where, a path under output_dir whose first appearance in a run triggers the kill, then seconds)
 KILL_POINTS = [
-    ("build-memory, between the splits", "tasks/train.parquet", 0.0),
+    ("build-memory, the planner's episodes running", "expert/train/plan.json", 0.3),
     ("collection, episodes running", "collect/plan.json", 0.5),
     ("training, after its first checkpoint", "retriever/ray_train/train/checkpoint_*", 0.3),
     ("round 1, its collection", "collect_round1/plan.json", 0.5),
@@ -154,6 +154,30 @@ def test_the_driver_killed_anywhere_reruns_to_the_same_results(smoke, tmp_path):
     for table in ("collect", "collect_round1", "evaluation/probe", "evaluation/rollouts"):
         ids = [r.episode_id for r in existing_episodes(out / table / "episodes")]
         assert len(ids) == len(set(ids)), table
+
+
+@pytest.mark.slow
+def test_a_moved_run_folder_evaluates_to_the_same_results(smoke, tmp_path):
+    """The smoke run copied elsewhere and the original hidden (renamed) while ``mart evaluate``
+    runs on the copy, with its config's paths moved: the same ``results.json``."""
+    import shutil
+
+    root = smoke[0] / "run"
+    reference = json.loads((root / "evaluation" / "results.json").read_text())
+    moved, hidden = tmp_path / "elsewhere" / "run", root.with_name("run.hidden")
+    shutil.copytree(root, moved)
+    stage = json.loads((moved / "stages" / "evaluate.json").read_text())["config"]
+    cfg = json.loads(json.dumps(stage).replace(str(root), str(moved)))
+    cfg.update(output_dir=str(moved / "evaluation_moved"), mlflow={"enabled": False})
+    path = tmp_path / "evaluate.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    root.rename(hidden)  # nothing may reach the original
+    try:
+        done = _run(["evaluate", "--config", str(path)], tmp_path)
+    finally:
+        hidden.rename(root)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads((moved / "evaluation_moved" / "results.json").read_text()) == reference
 
 
 def test_pipeline_config_errors_name_the_section_and_field(tmp_path):

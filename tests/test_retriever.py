@@ -209,8 +209,7 @@ def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, coll
     assert run.data.params["optim.loss"] == "listwise" and run.data.params["distributed.num_workers"] == "2"
     assert [m.step for m in client.get_metric_history(run_id, "val_decisive_acc")] == [0, 1]  # untrained, epoch 1
     assert "text_sim_val_pair_acc" in run.data.metrics
-    arts = {a.path for a in client.list_artifacts(run_id, "scorer")}
-    assert {"scorer/adapter", "scorer/score_head.safetensors", "scorer/processor", "scorer/scorer.json"} <= arts
+    _check_the_logged_model(s1["model_uri"], run_id, uri, cfg, tmp_path / "retriever" / "scorer")
     # rerun with more epochs: Ray Train resumes from the epoch-1 checkpoint, same MLflow run
     s2 = train_retriever(cfg.model_copy(update={"optim": cfg.optim.model_copy(update={"epochs": 2})}))
     assert s2["mlflow_run_id"] == run_id
@@ -218,6 +217,26 @@ def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, coll
     assert s2["final"]["step"] == 2 * s1["final"]["step"]
     loaded, _, _ = load_scorer(tmp_path / "retriever" / "scorer")
     assert loaded is not None
+
+
+def _check_the_logged_model(model_uri, run_id, uri, cfg, scorer_dir):
+    """The scorer as an MLflow pyfunc model of the run that trained it: a signature, an input
+    example, and the scores the MART retriever gives the same query and candidates."""
+    import mlflow
+
+    from mart_dist.images import decode_png
+    from mart_dist.jobs.train import _example_query
+    from mart_dist.retrieval.registry import query_rows
+    from mart_dist.retrieval.retrievers import MartRetriever, Query
+
+    mlflow.set_tracking_uri(uri)
+    info = mlflow.models.get_model_info(model_uri)
+    assert info.run_id == run_id and {i.name for i in info.signature.inputs} == {"task", "feedback", "start_image", "reference"}
+    assert info.saved_input_example_info is not None
+    task, feedback, image, refs = _example_query(cfg)
+    scores = mlflow.pyfunc.load_model(model_uri).predict(query_rows(task, feedback, image, refs))["score"].tolist()
+    expected = dict(MartRetriever(scorer_dir).rank(Query(task, feedback, decode_png(image) if image else None), refs))
+    assert len(refs) == 2 and scores == [expected[t.traj_id] for t in refs]
 
 
 def test_two_worker_ddp_full_fine_tuning(ray_local, small_memory, collected, tmp_path):

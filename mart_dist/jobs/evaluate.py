@@ -52,6 +52,7 @@ from ..tracking import mlflow_run
 def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
     """{protocol: {method: metrics}}; also writes results.json with the paired differences."""
     out = Path(cfg.output_dir)
+    cfg = registered_scorer(cfg)
     params = cfg.model_dump(mode="json")
     with mlflow_run(cfg.mlflow, out.parent, params, default_name=f"evaluate-{out.parent.name}") as run:
         pool = RolloutPool(rollout_spec(cfg))
@@ -176,6 +177,19 @@ def mean_steps(rows: list[EpisodeRecord], horizon: int) -> dict[tuple[str, str],
         if r.valid:
             acc.setdefault((r.task_id, r.reference_id), []).append(r.steps_or_limit(horizon))
     return {k: float(np.mean(v)) for k, v in acc.items()}
+
+
+def registered_scorer(cfg: EvaluateConfig) -> EvaluateConfig:
+    """``scorer_dir: models:/<name>/<version>``: the registered scorer, fetched from the tracking
+    store's registry into ``<output_dir>/registered_scorer/`` (once); a folder is kept as it is."""
+    uri = str(cfg.scorer_dir)
+    if not uri.startswith("models:/"):
+        return cfg
+    from ..retrieval.registry import fetch_scorer
+    from ..tracking import tracking_uri
+
+    store = tracking_uri(cfg.mlflow, Path(cfg.output_dir).parent)
+    return cfg.model_copy(update={"scorer_dir": fetch_scorer(uri, store, Path(cfg.output_dir) / "registered_scorer")})
 
 
 def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe_steps: dict, out: Path) -> dict:

@@ -57,6 +57,7 @@ from .index_memory import INDEX_DIR, index_path
 
 MARKER = "pipeline.json"
 ENCODER = "scene_encoder"  # stage 1's encoder, copied from the encoder cache
+REGISTERED_TAG, REGISTERED_FROM_TAG = "mart.registered_model", "mart.registered_from"  # on the pipeline's run
 PARENT_RUN_FILE = "mlflow_run_id.txt"  # the pipeline's parent MLflow run
 # the fixed stages in order: (the stages each reads, what it writes under output_dir); rounds of
 # the interactive loop are inserted between train and evaluate by _with_rounds
@@ -97,6 +98,9 @@ class PipelineConfig(_Strict):
     storage_uri: str | None = None
     ray: RayConfig = RayConfig()  # for every stage that does not set its own
     mlflow: MlflowConfig = MlflowConfig()
+    # the evaluated scorer, logged as an MLflow model by its training run, becomes a version of this
+    # registered model (one per pipeline run; `mart evaluate` takes scorer_dir: models:/<name>/<version>); null: none
+    registered_model: str | None = "mart-scorer"
     build_memory: dict[str, Any] = Field(default_factory=dict)
     # pretrain-scene-encoder's fields (stage 1 of retrieval); its benchmark takes the rendering of
     # build_memory's (room colours, tiles, layout) and its own stream seeds; cache_dir defaults to
@@ -341,6 +345,8 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
                 results = value
     if parent is not None:
         _log_parent(parent, stages, timings)
+        if cfg.registered_model:
+            _register(parent, stages, cfg.registered_model, log)
     return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].config.output_dir}
 
 
@@ -369,6 +375,28 @@ def _log_parent(parent, stages: dict[str, Stage], timings: dict[str, float]) -> 
         if path.exists():
             client.log_artifact(parent.run_id, str(path))
     client.set_terminated(parent.run_id)
+
+
+def _register(parent, stages: dict[str, Stage], name: str, log: Callable[[str], None]) -> None:
+    """The evaluated scorer (logged as a model by the run that trained it) as a version of
+    registered model ``name``, once per pipeline run; the pipeline's run links the version."""
+    from mlflow import MlflowClient
+
+    from ..retrieval.registry import register
+
+    client = MlflowClient(parent.uri)
+    tags = client.get_run(parent.run_id).data.tags
+    summary = Path(stages["evaluate"].config.scorer_dir).parent / "summary.json"
+    model_uri = json.loads(summary.read_text()).get("model_uri") if summary.exists() else None
+    if model_uri is None or tags.get(REGISTERED_FROM_TAG) == model_uri:
+        return
+    version = register(parent.uri, model_uri, name, {"pipeline_run_id": parent.run_id})
+    uri = f"models:/{name}/{version}"
+    client.set_tag(parent.run_id, REGISTERED_TAG, uri)
+    client.set_tag(parent.run_id, REGISTERED_FROM_TAG, model_uri)
+    note = f"The evaluated scorer: registered model [{name} version {version}](#/models/{name}/versions/{version}) (`{uri}`)."
+    client.set_tag(parent.run_id, "mlflow.note.content", note)
+    log(f"scorer registered as {uri} (mart evaluate takes it as scorer_dir)")
 
 
 def remove_output(out: Path) -> None:

@@ -18,13 +18,15 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 
+from .. import schemas
 from ..config import TrainRetrieverConfig
 from ..console import progress
 from ..errors import InputError, JobFailed
+from ..records import Task, Trajectory
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
 from ..retrieval.scene_encoder import stage1_prior
-from ..retrieval.scorer import init_base
+from ..retrieval.scorer import init_base, make_portable
 from ..tracking import create_run, log_once
 from ..train.loop import (
     FAILURE_FILE,
@@ -162,6 +164,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     with result.checkpoint.as_directory() as ckpt:
         chosen = selected_scorer(cfg, read_history(Path(ckpt))) or Path(ckpt) / "scorer"
         shutil.copytree(chosen, final)
+        make_portable(final)  # the run folder may move: its local paths relative to the scorer
         epochs = read_history(Path(ckpt))  # rank 0's metrics of every epoch, carried across resumes
         resumes = read_resumes(Path(ckpt))
     history = {k: [(int(e["epoch"]), e[k]) for e in epochs if k in e] for k in HISTORY_KEYS}
@@ -180,12 +183,23 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     if run:
         from mlflow import MlflowClient
 
+        from ..retrieval.registry import log_scorer
+
         client = MlflowClient(run["uri"])
-        client.log_artifacts(run["run_id"], str(final), "scorer")
+        summary["model_uri"] = log_scorer(run["run_id"], run["uri"], final, _example_query(cfg))
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
         if plot:
             client.log_artifact(run["run_id"], str(plot))
         client.set_terminated(run["run_id"])
     return summary
+
+
+def _example_query(cfg: TrainRetrieverConfig) -> tuple:
+    """The logged model's input example: a memory task's o_1 and two references."""
+    memory = schemas.read_records("memory", Path(cfg.memory_dir) / "memory" / "train.parquet", Trajectory)[:2]
+    tasks = {t.task_id: t for t in schemas.read_records("tasks", Path(cfg.memory_dir) / "tasks" / "train.parquet", Task)}
+    first = memory[0].steps[0]
+    return tasks[memory[0].task_id], first.feedback, first.image, memory
 
 
 def selected_scorer(cfg: TrainRetrieverConfig, history: list[dict]) -> Path | None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..config import EvaluateConfig, ScorerModelConfig
@@ -21,15 +20,12 @@ from .retrievers import (
     SimilarityRetriever,
 )
 from .scene_encoder import SceneEncoderRetriever
-from .scorer import SCORER_FILE
+from .scorer import read_meta
 
 
 def scorer_meta(scorer_dir: Path) -> tuple[str, ScorerModelConfig]:
     """(base model, model config) a trained scorer was built from."""
-    path = Path(scorer_dir) / SCORER_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no trained scorer here (run train-retriever; scorer_dir is its output_dir/scorer)")
-    meta = json.loads(path.read_text())
+    meta = read_meta(scorer_dir)
     return meta["base_model"], ScorerModelConfig.model_validate(meta["model"])
 
 

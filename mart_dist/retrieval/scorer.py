@@ -12,12 +12,15 @@ A trained scorer is saved as ``adapter/`` (peft) + ``score_head.safetensors`` (+
 + the processor + ``scorer.json`` (base model and prompt settings), and, when it sees through
 stage 1 (the prior, ``model.eye: scene_encoder``), a copy of that encoder in ``scene_encoder/``
 (+ ``eye_projector.safetensors``); :func:`load_scorer` needs only that directory and the base
-model, not the training code.
+model, not the training code. A finished training's scorer records its local paths (the base
+model, ``init_from``, ``warm_start``) relative to its own folder (:func:`make_portable`), so a run
+folder moved or mounted elsewhere as a whole still loads; :func:`read_meta` resolves them.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +36,8 @@ HEAD_FILE = "score_head.safetensors"
 PROJECTOR_FILE = "projector.safetensors"
 BACKBONE_FILE = "backbone.safetensors"  # full fine-tuning only
 PRIOR_FILE = "stage1_prior.json"  # model.stage1_prior: the weight a, the encoder (path, config hash)
+LOCAL_PATHS = ("base_model", "model.init_from", "model.warm_start")  # scorer.json's fields that may be folders
+RELATIVE = "relative_to_scorer"  # scorer.json: which of them are relative to the scorer's folder
 ENCODER_DIR = "scene_encoder"  # a copy of stage 1's encoder, for the prior and the eye
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -103,21 +108,61 @@ def init_base(cfg: ScorerModelConfig) -> str | None:
     """The base model of the scorer training starts from (``warm_start`` or ``init_from``; None
     without one): the same tokenizer and architecture."""
     if cfg.warm_start is not None:
-        path = Path(cfg.warm_start) / SCORER_FILE
-        if not path.exists():
-            raise FileNotFoundError(f"model.warm_start: {path} not found (a scorer directory of an earlier round)")
-        return json.loads(path.read_text())["base_model"]
+        _check_scorer_dir(cfg.warm_start, "model.warm_start", "a scorer directory of an earlier round")
+        return read_meta(cfg.warm_start)["base_model"]
     if cfg.init_from is None:
         return None
-    path = Path(cfg.init_from) / SCORER_FILE
-    if not path.exists():
-        raise FileNotFoundError(
-            f"model.init_from: {path} not found (a pretrained scorer: pretrain-retriever's output_dir/retriever/scorer)"
-        )
-    meta = json.loads(path.read_text())
+    _check_scorer_dir(cfg.init_from, "model.init_from", "a pretrained scorer: pretrain-retriever's output_dir/retriever/scorer")
+    meta = read_meta(cfg.init_from)
     if meta["model"]["lora"]["enabled"]:
         raise InputError(f"model.init_from: {cfg.init_from} was trained with LoRA; a pretrained scorer is a full fine-tuning")
     return meta["base_model"]
+
+
+def _check_scorer_dir(path: Path, field: str, what: str) -> None:
+    if not (Path(path) / SCORER_FILE).exists():
+        raise FileNotFoundError(f"{field}: {Path(path) / SCORER_FILE} not found ({what})")
+
+
+def read_meta(scorer_dir: str | Path) -> dict:
+    """A saved scorer's ``scorer.json`` with its relative local paths resolved against its folder;
+    a recorded folder that is not there is an :class:`~mart_dist.errors.InputError` naming it."""
+    root = Path(scorer_dir)
+    path = root / SCORER_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no trained scorer here (run train-retriever; scorer_dir is its output_dir/scorer)")
+    meta = json.loads(path.read_text())
+    for key in meta.pop(RELATIVE, []):
+        holder, name = _field(meta, key)
+        full = (root / holder[name]).resolve()
+        if not full.exists():
+            raise InputError(
+                f"{path}: {key} {holder[name]!r} is {full}, which does not exist (was the run folder moved in part?)"
+            )
+        holder[name] = str(full)
+    return meta
+
+
+def _field(meta: dict, key: str) -> tuple[dict, str]:
+    """The dict that holds dotted ``key`` in ``meta``, and the key's last part."""
+    *parents, name = key.split(".")
+    for p in parents:
+        meta = meta[p]
+    return meta, name
+
+
+def make_portable(scorer_dir: str | Path) -> None:
+    """Rewrite ``scorer.json`` with its local folders (``LOCAL_PATHS``) relative to ``scorer_dir``."""
+    root = Path(scorer_dir).resolve()
+    meta = read_meta(root)
+    relative = []
+    for key in LOCAL_PATHS:
+        holder, name = _field(meta, key)
+        value = holder.get(name)
+        if value and Path(value).is_absolute() and Path(value).exists():
+            holder[name] = os.path.relpath(value, root)
+            relative.append(key)
+    (root / SCORER_FILE).write_text(json.dumps({**meta, RELATIVE: relative}, indent=2))
 
 
 def _load_pretrained(backbone: nn.Module, head: nn.Linear, cfg: ScorerModelConfig) -> None:
@@ -273,7 +318,7 @@ def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
     from safetensors.torch import load_file
 
     path = Path(path)
-    meta = json.loads((path / SCORER_FILE).read_text())
+    meta = read_meta(path)
     cfg = ScorerModelConfig.model_validate(meta["model"])
     backbone, _, hidden = load_backbone(meta["base_model"], cfg)
     _load_pretrained(backbone, nn.Linear(hidden, 1), cfg)  # LoRA adapts the pretrained weights
