@@ -180,6 +180,29 @@ def test_a_moved_run_folder_evaluates_to_the_same_results(smoke, tmp_path):
     assert json.loads((moved / "evaluation_moved" / "results.json").read_text()) == reference
 
 
+@pytest.mark.slow
+def test_the_registered_scorer_evaluates_to_the_same_results(smoke, tmp_path):
+    """The pipeline registered its evaluated scorer (one version, linked from its run): ``mart
+    evaluate`` with ``scorer_dir: models:/mart-scorer/1`` gives the run's ``results.json``."""
+    from mlflow import MlflowClient
+
+    root = smoke[0] / "run"
+    client = MlflowClient(f"sqlite:///{root / 'mlflow.db'}")
+    [version] = client.search_model_versions("name='mart-scorer'")
+    parent = client.get_run((root / "mlflow_run_id.txt").read_text().strip())
+    assert parent.data.tags["mart.registered_model"] == "models:/mart-scorer/1" == f"models:/mart-scorer/{version.version}"
+    assert "#/models/mart-scorer/versions/1" in parent.data.tags["mlflow.note.content"]
+    assert client.get_run(version.run_id).info.run_name.startswith("train-")  # logged by the run that trained it
+    cfg = json.loads((root / "stages" / "evaluate.json").read_text())["config"]
+    cfg.update(scorer_dir="models:/mart-scorer/1", output_dir=str(root / "evaluation_registered"), mlflow={"enabled": False})
+    path = tmp_path / "evaluate.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    done = _run(["evaluate", "--config", str(path)], tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    reference = json.loads((root / "evaluation" / "results.json").read_text())
+    assert json.loads((root / "evaluation_registered" / "results.json").read_text()) == reference
+
+
 def test_pipeline_config_errors_name_the_section_and_field(tmp_path):
     path = tmp_path / "p.yaml"
     path.write_text("collect:\n  plan: {repeats: 0}\n")

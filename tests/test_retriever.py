@@ -381,8 +381,9 @@ def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, sma
     init = pretrained_scorer(tmp_path / "pre")
     fine = _train_cfg(small_memory, collected, tmp_path / "ft", model={"init_from": str(init), "local": tiny})
     s = train_retriever(fine)
-    meta = json.loads((tmp_path / "ft" / "scorer" / "scorer.json").read_text())
-    assert meta["base_model"] == json.loads((init / "scorer.json").read_text())["base_model"]  # the pretrained tokenizer
+    from mart_dist.retrieval.scorer import read_meta
+
+    assert read_meta(tmp_path / "ft" / "scorer")["base_model"] == read_meta(init)["base_model"]  # the pretrained tokenizer
     pre_model, _, _ = load_scorer(init)
     ft_model, _, _ = load_scorer(tmp_path / "ft" / "scorer")
     pre_w = dict(pre_model.backbone.named_parameters())
@@ -549,3 +550,32 @@ def test_training_with_the_scene_encoder_eye_learns_its_projector_on_two_workers
     fresh, _ = build_scorer(summary["base_model"], cfg.model, encoder)
     assert any(not torch.equal(trained[k], v) for k, v in fresh.eye.projector.state_dict().items())
     assert all(torch.equal(trained[k], v) for k, v in model.eye.projector.state_dict().items())
+
+
+def test_a_portable_scorer_resolves_its_folders_wherever_its_run_is_and_names_a_missing_one(tmp_path):
+    import shutil
+
+    from mart_dist.errors import InputError
+    from mart_dist.retrieval.scorer import make_portable, read_meta
+
+    run = tmp_path / "run"
+    (run / "base_model").mkdir(parents=True)
+    (run / "pre" / "scorer").mkdir(parents=True)
+    model = {"init_from": str(run / "pre" / "scorer"), "warm_start": None}
+    scorer = run / "retriever" / "scorer"
+    scorer.mkdir(parents=True)
+    (scorer / "scorer.json").write_text(json.dumps({"base_model": str(run / "base_model"), "model": model}))
+    make_portable(scorer)
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.move(str(run), str(moved))
+    meta = read_meta(moved / "retriever" / "scorer")
+    assert meta["base_model"] == str(moved / "base_model") and meta["model"]["init_from"] == str(moved / "pre" / "scorer")
+    assert meta["model"]["warm_start"] is None
+    shutil.rmtree(moved / "base_model")
+    with pytest.raises(InputError, match="base_model '../../base_model'"):
+        read_meta(moved / "retriever" / "scorer")
+    hub = tmp_path / "hub"
+    hub.mkdir()
+    (hub / "scorer.json").write_text(json.dumps({"base_model": "llava-hf/llava-v1.6-mistral-7b-hf", "model": model}))
+    make_portable(hub)  # a hub id is not a folder: kept as it is
+    assert read_meta(hub)["base_model"] == "llava-hf/llava-v1.6-mistral-7b-hf"
