@@ -1,11 +1,11 @@
-# configs/pipeline.yaml on the grey benchmark (benchmark.room_colours: false): BabyAI rooms that
+# jobs/pipeline.yaml on the grey benchmark (benchmark.room_colours: false): BabyAI rooms that
 # look alike across homes. Kept to report every method on both variants of the benchmark; the
 # scene encoder is pretrained on grey homes too (its stream takes this benchmark's rendering).
 output_dir: runs/pipeline_grey
 ray: {num_cpus: 2, num_actors: 2}
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: false}
-scene_encoder: {seed: 0, steps: 300, batch_scenes: 48, images: all}
+scene_encoder: {seed: 0, steps: 600, batch_scenes: 48, images: all, regions: 3, eval_every: 200, final_distractors: [2000]}
 # the re-ranker's pretraining on interaction with generated homes (issue 30): 200 homes of their own
 # seed (no layout shared with a benchmark split), stage 1's candidates rolled out by the collect
 # section's agent and plan, the measured SRs as Bradley-Terry labels; the rollouts are cached by
