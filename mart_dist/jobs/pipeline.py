@@ -384,11 +384,11 @@ def _register(parent, stages: dict[str, Stage], name: str, log: Callable[[str], 
 
     from ..retrieval.registry import register
 
-    client = MlflowClient(parent.uri)
+    client = MlflowClient(parent.uri, registry_uri=parent.uri)
     tags = client.get_run(parent.run_id).data.tags
     summary = Path(stages["evaluate"].config.scorer_dir).parent / "summary.json"
     model_uri = json.loads(summary.read_text()).get("model_uri") if summary.exists() else None
-    if model_uri is None or tags.get(REGISTERED_FROM_TAG) == model_uri:
+    if model_uri is None or (tags.get(REGISTERED_FROM_TAG) == model_uri and _registered(client, tags[REGISTERED_TAG])):
         return
     version = register(parent.uri, model_uri, name, {"pipeline_run_id": parent.run_id})
     uri = f"models:/{name}/{version}"
@@ -397,6 +397,15 @@ def _register(parent, stages: dict[str, Stage], name: str, log: Callable[[str], 
     note = f"The evaluated scorer: registered model [{name} version {version}](#/models/{name}/versions/{version}) (`{uri}`)."
     client.set_tag(parent.run_id, "mlflow.note.content", note)
     log(f"scorer registered as {uri} (mart evaluate takes it as scorer_dir)")
+
+
+def _registered(client, uri: str) -> bool:
+    name, version = uri[len("models:/") :].rsplit("/", 1)
+    try:
+        client.get_model_version(name, version)
+    except Exception:  # noqa: BLE001 - mlflow's RestException: not there
+        return False
+    return True
 
 
 def remove_output(out: Path) -> None:

@@ -159,7 +159,7 @@ def register(tracking_uri: str, model_uri: str, name: str, tags: dict[str, str])
     """A new version of registered model ``name`` (made if absent) from ``model_uri``."""
     from mlflow import MlflowClient
 
-    client = MlflowClient(tracking_uri)
+    client = MlflowClient(tracking_uri, registry_uri=tracking_uri)
     try:
         client.get_registered_model(name)
     except Exception:  # noqa: BLE001 - mlflow raises its RestException for a missing name
@@ -170,6 +170,7 @@ def register(tracking_uri: str, model_uri: str, name: str, tags: dict[str, str])
 
 def fetch_scorer(uri: str, tracking_uri: str, dst: Path) -> Path:
     """``models:/<name>/<version>`` downloaded into ``dst`` (once); returns its scorer folder."""
+    from mlflow import MlflowClient
     from mlflow.artifacts import download_artifacts
 
     done = dst / BUNDLE / "scorer" / SCORER_FILE
@@ -177,7 +178,9 @@ def fetch_scorer(uri: str, tracking_uri: str, dst: Path) -> Path:
         tmp = dst.with_name(dst.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         try:
-            path = Path(download_artifacts(artifact_uri=uri, dst_path=str(tmp), tracking_uri=tracking_uri))
+            name, version = uri[len("models:/") :].rsplit("/", 1)
+            source = MlflowClient(tracking_uri, registry_uri=tracking_uri).get_model_version_download_uri(name, version)
+            path = Path(download_artifacts(artifact_uri=source, dst_path=str(tmp), tracking_uri=tracking_uri))
         except Exception as e:  # noqa: BLE001 - mlflow's errors for an unknown name or version
             raise InputError(f"scorer_dir {uri}: not in the model registry at {tracking_uri} ({type(e).__name__}: {e})") from None
         shutil.rmtree(dst, ignore_errors=True)
