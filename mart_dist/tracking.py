@@ -165,12 +165,23 @@ def mlflow_run(cfg: MlflowConfig, run_root: Path, params: dict[str, Any], defaul
         return
     import mlflow
 
-    exported = os.environ.get("MLFLOW_TRACKING_URI")  # set_tracking_uri exports it: undo that after the run
-    mlflow.set_tracking_uri(ref.uri)
+    with tracking_store(ref.uri), mlflow.start_run(run_id=ref.run_id) as run:
+        yield run
+
+
+@contextmanager
+def tracking_store(uri: str) -> Iterator[None]:
+    """mlflow's fluent API (and the registry, which resolves a logged model's ``models:/m-...``
+    through it) on ``uri`` inside the block; the process's own setting after it."""
+    import mlflow
+
+    exported = os.environ.get("MLFLOW_TRACKING_URI")  # set_tracking_uri exports it: undo that after the block
+    before = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(uri)
     try:
-        with mlflow.start_run(run_id=ref.run_id) as run:
-            yield run
+        yield
     finally:
+        mlflow.set_tracking_uri(before)
         if exported is None:
             os.environ.pop("MLFLOW_TRACKING_URI", None)
         else:

@@ -347,6 +347,8 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
         _log_parent(parent, stages, timings)
         if cfg.registered_model:
             _register(parent, stages, cfg.registered_model, log)
+        if cfg.storage_uri:  # the run's final tags, the registry: a restored run has them too
+            storage.upload(out, cfg.storage_uri)
     return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].config.output_dir}
 
 

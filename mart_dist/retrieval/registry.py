@@ -32,6 +32,7 @@ import mlflow.pyfunc
 
 from ..errors import InputError
 from ..records import Task, Trajectory, from_row, to_row
+from ..tracking import tracking_store
 from .scorer import LOCAL_PATHS, RELATIVE, SCORER_FILE, _field, read_meta
 
 BUNDLE = "bundle"  # the model's one artifact: bundle/scorer/ (+ bundle/base_model/, bundle/init_from/)
@@ -131,8 +132,7 @@ def log_scorer(run_id: str, tracking_uri: str, scorer_dir: Path, example: tuple 
 
     from .. import __version__
 
-    mlflow.set_tracking_uri(tracking_uri)
-    with tempfile.TemporaryDirectory() as tmp, mlflow.start_run(run_id=run_id):
+    with tracking_store(tracking_uri), tempfile.TemporaryDirectory() as tmp, mlflow.start_run(run_id=run_id):
         folder = bundle(scorer_dir, Path(tmp) / BUNDLE)
         inputs = query_rows(*example) if example else None
         signature = None
@@ -164,7 +164,8 @@ def register(tracking_uri: str, model_uri: str, name: str, tags: dict[str, str])
         client.get_registered_model(name)
     except Exception:  # noqa: BLE001 - mlflow raises its RestException for a missing name
         client.create_registered_model(name, description="MART's Bradley-Terry scorer (mart-dist), one version per pipeline run")
-    version = client.create_model_version(name, model_uri, tags=tags)
+    with tracking_store(tracking_uri):  # the registry finds the logged model through the fluent store
+        version = client.create_model_version(name, model_uri, tags=tags)
     return int(version.version)
 
 
