@@ -1,6 +1,7 @@
 """How stage 1's memory index holds as the memory grows (issue 22). Run by hand, in this order:
 
     python bench/memory_scale.py quality --run runs/final21 --distractors runs/distractors
+    python bench/memory_scale.py stage1  --run runs/final21 --distractors runs/scene_encoders/distractors/<hash>
     python bench/memory_scale.py pooling --run runs/final21
     python bench/memory_scale.py embed   --distractors runs/distractors --n 4000
     python bench/memory_scale.py cost    --run runs/final21 --distractors runs/distractors
@@ -17,6 +18,12 @@ split is the default one), or pretrain-scene-encoder's distractor memory
   the default run's settings with a two-reference probe: the probe's PA episodes give o_1;
   ``python bench/compare_runs.py runs/memory_scale/d0 runs/memory_scale/d20000`` pairs them). Also
   stage 1 through a FAISS index of the same memory against its exact scan (in this process).
+* stage1: stage 1 alone (no rollouts) through the memory index as evaluate uses it, at each
+  distractor size: ``mart index-memory`` of the test memory plus the distractors, then the Scene
+  encoder retriever (index shortlist of 256, re-scored) on each test trajectory's start panorama
+  against every other trajectory (novel_task): top-1 same home and recall@8. ``--run`` needs only
+  a memory (``memory/test.parquet``, tasks, manifest); ``--encoder`` (default the run's) and
+  ``--tag`` (a suffix of the folders and the JSON) compare encoders on the same distractors.
 * pooling: what each summary of a trajectory (a mean-pooled vector, 2/4/8 k-means centroids)
   costs stage 1 once its shortlist is re-scored by the full late interaction.
 * embed: the index-memory job's Ray Data embedding of ``--n`` trajectories with 1 and 2 actors.
@@ -87,6 +94,57 @@ def _distractors(distractors: Path, n: int):
 
 def _mart(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "mart_dist", *args], check=True)
+
+
+# ---------------------------------------------------------------- stage 1
+def stage1(run: Path, distractors: Path, sizes: list[int], encoder: Path | None, tag: str = "") -> dict:
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.index import MemoryIndex
+    from mart_dist.retrieval.retrievers import Query
+    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+
+    sys.path.insert(0, "tests")
+    from test_scene_encoder import _task_of
+
+    encoder = encoder or run / "scene_encoder"
+    test, out = _memory(run / "memory" / "test.parquet"), {}
+    for d in sizes:
+        root = OUT / f"stage1_d{d}{tag}"
+        memory = test + (_distractors(distractors, d) if d else [])
+        _write_memory(memory, root / "memory" / "test.parquet")
+        shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
+        shutil.copy(run / "manifest.json", root / "manifest.json")
+        t0 = time.perf_counter()
+        _mart(
+            "index-memory",
+            "--config",
+            "jobs/index_memory.yaml",
+            f"memory_dir={root}",
+            f"scene_encoder={encoder}",
+            "splits=[test]",
+        )
+        index_s, t0 = time.perf_counter() - t0, time.perf_counter()
+        retriever = SceneEncoderRetriever(load_stage1(encoder), MemoryIndex.load(root / "index" / "test"), 256)
+        scene = {t.traj_id: t.scene_id for t in memory}
+        top1, recall = [], []
+        for traj in test:
+            if sum(t.scene_id == traj.scene_id for t in test) < 2:  # no sibling to find
+                continue
+            cands = [t for t in memory if t.traj_id != traj.traj_id]
+            top = retriever.rank(Query(_task_of(traj), "", decode_png(traj.steps[0].image)), cands)[:8]
+            top1.append(scene[top[0][0]] == traj.scene_id)
+            recall.append(any(scene[i] == traj.scene_id for i, _ in top))
+        out[str(d)] = {
+            "trajectories": len(memory),
+            "top1_same_scene": float(np.mean(top1)),
+            "recall_at_8": float(np.mean(recall)),
+            "n_queries": len(top1),
+            "index_s": index_s,
+            "rank_s": time.perf_counter() - t0,
+        }
+        print(json.dumps({d: out[str(d)]}))
+        _save(f"stage1{tag}", out)
+    return out
 
 
 # ---------------------------------------------------------------- quality
@@ -529,14 +587,15 @@ def _plot(quality_rows, cost_rows) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("part", choices=["quality", "pooling", "embed", "cost", "report"])
+    p.add_argument("part", choices=["quality", "stage1", "pooling", "embed", "cost", "report"])
     p.add_argument("--run", type=Path, default=Path("runs/final21"))
     p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
     p.add_argument("--methods", default=",".join(METHODS), help="quality: the methods evaluated (PA gives o_1)")
     p.add_argument("--no-lancedb", action="store_true", help="cost: skip the LanceDB comparison")
-    p.add_argument("--encoder", type=Path, default=None, help="cost: embed with this encoder, not the run's")
+    p.add_argument("--encoder", type=Path, default=None, help="cost, stage1: embed with this encoder, not the run's")
+    p.add_argument("--tag", default="", help="stage1: a suffix for its folders and JSON (another encoder)")
     p.add_argument("--index", nargs="*", default=[], help="cost: IndexConfig fields (key=value), e.g. rescore=1024")
     a = p.parse_args()
     import yaml
@@ -544,6 +603,8 @@ def main() -> None:
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
     if a.part == "quality":
         quality(a.run, a.distractors, sizes or [0, 2000, 20000], a.methods.split(","))
+    elif a.part == "stage1":
+        stage1(a.run, a.distractors, sizes or [0, 2000, 20000], a.encoder, a.tag)
     elif a.part == "pooling":
         pooling(a.run)
     elif a.part == "embed":
