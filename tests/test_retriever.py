@@ -228,13 +228,15 @@ def _check_the_logged_model(model_uri, run_id, uri, cfg, scorer_dir):
     from mart_dist.jobs.train import _example_query
     from mart_dist.retrieval.registry import query_rows
     from mart_dist.retrieval.retrievers import MartRetriever, Query
+    from mart_dist.tracking import tracking_store
 
-    mlflow.set_tracking_uri(uri)
-    info = mlflow.models.get_model_info(model_uri)
+    task, feedback, image, refs = _example_query(cfg)
+    with tracking_store(uri):  # not mlflow.set_tracking_uri: it would leave the store to later tests
+        info = mlflow.models.get_model_info(model_uri)
+        model = mlflow.pyfunc.load_model(model_uri)
     assert info.run_id == run_id and {i.name for i in info.signature.inputs} == {"task", "feedback", "start_image", "reference"}
     assert info.saved_input_example_info is not None
-    task, feedback, image, refs = _example_query(cfg)
-    scores = mlflow.pyfunc.load_model(model_uri).predict(query_rows(task, feedback, image, refs))["score"].tolist()
+    scores = model.predict(query_rows(task, feedback, image, refs))["score"].tolist()
     expected = dict(MartRetriever(scorer_dir).rank(Query(task, feedback, decode_png(image) if image else None), refs))
     assert len(refs) == 2 and scores == [expected[t.traj_id] for t in refs]
 

@@ -101,6 +101,7 @@ def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
         else:
             path = cached
             _replay(path, cfg, log)
+        print(f"scene encoder {path.name}: {'cached (nothing trained)' if cached else 'trained now'}, in {path}")  # the job's log
         if run is not None:
             import mlflow
 
