@@ -402,8 +402,10 @@ def _register(parent, stages: dict[str, Stage], name: str, log: Callable[[str], 
 
 
 def _registered(client, uri: str) -> bool:
-    name, version = uri[len("models:/") :].rsplit("/", 1)
+    from ..retrieval.registry import model_version
+
     try:
+        name, version = model_version(uri)
         client.get_model_version(name, version)
     except Exception:  # noqa: BLE001 - mlflow's RestException: not there
         return False

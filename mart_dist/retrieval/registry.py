@@ -169,6 +169,12 @@ def register(tracking_uri: str, model_uri: str, name: str, tags: dict[str, str])
     return int(version.version)
 
 
+def model_version(uri: str) -> tuple[str, str]:
+    """``models:/<name>/<version>`` -> (name, version)."""
+    name, _, version = uri.removeprefix("models:/").rpartition("/")
+    return name, version
+
+
 def fetch_scorer(uri: str, tracking_uri: str, dst: Path) -> Path:
     """``models:/<name>/<version>`` downloaded into ``dst`` (once); returns its scorer folder."""
     from mlflow import MlflowClient
@@ -179,7 +185,7 @@ def fetch_scorer(uri: str, tracking_uri: str, dst: Path) -> Path:
         tmp = dst.with_name(dst.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         try:
-            name, version = uri[len("models:/") :].rsplit("/", 1)
+            name, version = model_version(uri)
             source = MlflowClient(tracking_uri, registry_uri=tracking_uri).get_model_version_download_uri(name, version)
             path = Path(download_artifacts(artifact_uri=source, dst_path=str(tmp), tracking_uri=tracking_uri))
         except Exception as e:  # noqa: BLE001 - mlflow's errors for an unknown name or version

@@ -297,7 +297,7 @@ class RolloutPool:
 
     def _died(self, ep: PlannedEpisode, n_subtasks: int, deaths: int, e: Exception) -> EpisodeRecord:
         error = f"actor died {deaths} times: {type(e).__name__}"
-        policy = "expert" if self.spec.form == "expert" else self.spec.agent.policy
+        policy = capabilities(self.env).planner_source if self.spec.form == "expert" else self.spec.agent.policy
         return EpisodeRecord.no_outcome(ep, n_subtasks, error, 0, policy, self.env, "driver")
 
 

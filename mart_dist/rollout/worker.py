@@ -114,7 +114,7 @@ class EpisodeRunner:
         self.env = GuardedEnv(factory, f.step_timeout_s, f.episode_timeout_s, caps.start_timeout_s(env_kwargs))
         if spec.form == "expert":
             self.planner, self.policy_name = expert_planner(env_name)
-            self.agent = Agent(None)
+            self.agent, self.abstractor = Agent(None), MilestoneAbstractor()
         else:
             self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir, budget)
             self.policy_name = self.agent.policy.name
@@ -192,7 +192,7 @@ class EpisodeRunner:
             self.policy_name,
             steps,
         )
-        traj.abstraction = MilestoneAbstractor()(traj, task)
+        traj.abstraction = self.abstractor(traj, task)
         return traj
 
     def _expert_record(
