@@ -528,7 +528,7 @@ class IndexConfig(_Strict):
 
 class IndexMemoryConfig(_Strict):
     """Job ``index-memory``: stage 1's index of a memory, embedded with Ray Data (``map_batches``
-    on an actor pool that loads the scene encoder once per actor) and written beside the memory
+    in tasks that load the scene encoder once per worker process) and written beside the memory
     (``<memory_dir>/index/<split>/``). Rerun on a memory that changed, it embeds only the new
     trajectories and drops the deleted ones; a new encoder rebuilds it."""
 
@@ -537,8 +537,8 @@ class IndexMemoryConfig(_Strict):
     splits: list[Literal["train", "test"]] = Field(default_factory=lambda: ["train", "test"], min_length=1)
     images: Literal["first", "milestones2", "milestones", "all"] | None = None  # default: the encoder's own
     index: IndexConfig = IndexConfig()
-    workers: int = Field(2, ge=1, le=10_000)  # Ray Data actors that embed (one encoder each)
-    worker_num_cpus: float = Field(1.0, gt=0)  # CPUs per actor; torch runs that many threads (at least 1)
+    workers: int = Field(2, ge=1, le=10_000)  # Ray Data tasks that embed at once
+    worker_num_cpus: float = Field(1.0, gt=0)  # CPUs per task; torch runs that many threads (at least 1)
     batch_size: int = Field(16, ge=1, le=100_000)  # trajectories per map_batches call
     ray: RayConfig = RayConfig()
 

@@ -5,8 +5,9 @@
 It starts Ray's own multi-node harness (``ray.cluster_utils.Cluster``): a head node with 1 CPU,
 where this driver runs, and a worker node with 1 CPU, each with its own raylet. It runs ``mart
 JOB --config CONFIG.yaml`` (the CLI, in this process, on that cluster), and when ``TRIGGER`` is
-met (a glob under the config's ``output_dir`` matches, or ``busy:Class.method``: a call of that
-actor method runs on the worker node; ``A&B``: both at once; optionally ``+SECONDS`` after that) it
+met (a glob under the config's ``output_dir`` (or ``memory_dir``) matches, or ``busy:NAME``: a
+process titled ``ray::NAME`` runs on the worker node, NAME a glob such as ``Class.method`` for a
+call of that actor method or ``MapBatches(*`` for a Ray Data task; ``A&B``: both at once; optionally ``+SECONDS`` after that) it
 removes the worker node: every actor and Ray Train worker on it dies with its raylet. With
 ``--node-returns`` a fresh worker node joins 2 s later, as an autoscaler replaces a preempted
 instance; without it the job must finish on what is left. RESULT.json gets the exit status, when
@@ -17,6 +18,7 @@ The tests run it as a subprocess: its cluster must not meet the test session's l
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import sys
@@ -56,11 +58,11 @@ def _node_processes(node) -> list:
 def _met(condition: str, root: Path, node) -> bool:
     if "&" in condition:  # every part at once
         return all(_met(part, root, node) for part in condition.split("&"))
-    if condition.startswith("busy:"):  # a call of that actor method runs on the node
+    if condition.startswith("busy:"):  # a process of that title runs on the node
         import psutil
 
         try:
-            return any(p.name() == f"ray::{condition[5:]}" for p in _node_processes(node))
+            return any(fnmatch.fnmatchcase(p.name(), f"ray::{condition[5:]}") for p in _node_processes(node))
         except psutil.NoSuchProcess:
             return False
     return any(root.glob(condition))
@@ -106,7 +108,8 @@ def main(job: str, config: str, trigger: str, result: str, returns: bool) -> int
     cluster = Cluster(initialize_head=True, connect=True, head_node_args={"num_cpus": 1, "_system_config": health})
     worker = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
-    root = Path(yaml.safe_load(Path(config).read_text())["output_dir"])
+    job_cfg = yaml.safe_load(Path(config).read_text())
+    root = Path(job_cfg.get("output_dir") or job_cfg["memory_dir"])
     events = {"t0": time.monotonic()}
     from mart_dist.cli import main as mart
 

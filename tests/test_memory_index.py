@@ -328,3 +328,27 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
         assert len(ranking) == 32 and all(abs(full[i] - s) < 1e-6 for i, s in ranking)
         if protocol == "novel_task":
             assert not any(i.startswith(task_id + "-") for i, _ in ranking)
+
+
+@pytest.mark.slow
+def test_index_memory_on_two_nodes_survives_the_worker_node_and_builds_the_one_node_index(default_test_memory, tmp_path):
+    """On a 2-node cluster of 1 CPU each, the worker node removed while an embedding task runs on
+    it: the job finishes on the head node, and its index is the one a single node builds."""
+    import shutil
+
+    from node_loss import run_drill
+
+    from mart_dist.jobs.index_memory import index_memory, index_path
+
+    memory_dir, encoder = default_test_memory
+    one, two = tmp_path / "one", tmp_path / "two"
+    for root in (one, two):
+        (root / "memory").mkdir(parents=True)
+        shutil.copy(memory_dir / "memory" / "test.parquet", root / "memory")
+    index_memory(_index_cfg(one, encoder).model_copy(update={"batch_size": 4}))
+    cfg = _index_cfg(two, encoder).model_copy(update={"batch_size": 4}).model_dump(mode="json")
+    drill = run_drill("index-memory", cfg, "busy:MapBatches(embed_centroids)*", tmp_path, node_returns=False)
+    assert drill["rc"] == 0 and any(p.startswith("ray::MapBatches(embed_centroids)") for p in drill["lost"]), drill
+    a, b = MemoryIndex.load(index_path(one, "test")), MemoryIndex.load(index_path(two, "test"))
+    assert a.ids == b.ids and len(a) == 160 and a.entries == b.entries
+    assert np.array_equal(a.centroids, b.centroids)  # same batches, same float sums

@@ -376,9 +376,9 @@ def test_the_pretraining_command_exports_the_shipped_encoder(tmp_path):
 
 def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views_are_embedded(small_memory_images, tmp_path):
     """regions 2: a view becomes 4 unit vectors, a view's together, in the query, the memory's sets,
-    the index job's actor and the scorer's eye; a saved encoder keeps its regions."""
+    the index job's task and the scorer's eye; a saved encoder keeps its regions."""
     from mart_dist import schemas
-    from mart_dist.jobs.index_memory import CentroidEmbedder
+    from mart_dist.jobs.index_memory import embed_centroids
     from mart_dist.records import Trajectory
     from mart_dist.retrieval.eye import SceneEye
     from mart_dist.retrieval.scene_encoder import EncoderShape, load_stage1, save_encoder, trajectory_views
@@ -399,12 +399,11 @@ def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views
     q = embedder.query(panorama)
     assert q.shape == (4 * len(split_views(panorama, 56)), 64)
     assert torch.allclose(q, sets[0][: len(q)], atol=1e-5)  # the start panorama's views come first in its set
-    actor = CentroidEmbedder(str(tmp_path / "enc"), "all", 4, 1)
     import pyarrow as pa
 
     from mart_dist.records import to_row
 
-    out = actor(pa.Table.from_pylist([to_row(t) for t in memory]))
+    out = embed_centroids(pa.Table.from_pylist([to_row(t) for t in memory]), str(tmp_path / "enc"), "all", "r2", 4, 1)
     assert out["centroids"].shape == (3, 4 * 64)
     eye = SceneEye(tmp_path / "enc", hidden=8)
     assert eye.tokens(panorama) == len(q) and eye([panorama])[0].shape == (len(q), 8)

@@ -1,10 +1,11 @@
 """Job ``index-memory``: stage 1's memory index, embedded with Ray Data.
 
-The memory's Parquet is read with ``ray.data.read_parquet`` and embedded by ``map_batches`` on a
-pool of actors (:class:`CentroidEmbedder`, the scene encoder loaded once per actor): each batch of
+The memory's Parquet is read with ``ray.data.read_parquet`` and embedded by ``map_batches`` in
+tasks (:func:`embed_centroids`, the scene encoder loaded once per worker process): each batch of
 trajectories becomes their views' embeddings and then ``index.per_trajectory`` centroids. The
 driver gathers the centroids and writes :class:`~mart_dist.retrieval.index.MemoryIndex` to
-``<memory_dir>/index/<split>/``. On a cluster the actors spread over the nodes.
+``<memory_dir>/index/<split>/``. On a cluster the tasks spread over the nodes, and those on a
+lost node run again on the others.
 
 A rerun updates the index in place: trajectories new to the memory are embedded and appended,
 those no longer in it are removed, and nothing else is embedded again. An index built by another
@@ -13,6 +14,7 @@ encoder, another image set or other index settings is rebuilt.
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -31,31 +33,36 @@ def index_path(memory_dir: Path, split: str) -> Path:
     return Path(memory_dir) / INDEX_DIR / split
 
 
-class CentroidEmbedder:
-    """A Ray Data actor: a batch of memory rows (pyarrow) -> their entries and flattened centroids."""
+@functools.lru_cache(maxsize=2)
+def _stage1(encoder: str, images: str | None, identity: str):
+    """The encoder, loaded once per worker process (``identity`` keys it: a retrained file at
+    the same path is loaded anew)."""
+    from ..retrieval.scene_encoder import load_stage1
 
-    def __init__(self, encoder: str, images: str | None, per_trajectory: int, threads: int):
-        import torch
+    return load_stage1(Path(encoder), images)
 
-        from ..retrieval.scene_encoder import load_stage1
 
-        torch.set_num_threads(threads)
-        self.embedder, self.m = load_stage1(Path(encoder), images), per_trajectory
+def embed_centroids(batch, encoder: str, images: str | None, identity: str, per_trajectory: int, threads: int):
+    """A Ray Data task: a batch of memory rows (pyarrow) -> their entries and flattened centroids.
 
-    def __call__(self, batch) -> dict[str, np.ndarray]:
-        from ..records import Trajectory, from_row
-        from ..retrieval.index import summarise
-        from ..retrieval.scene_encoder import trajectory_views
+    A task, not an actor: a task on a lost node is rerun wherever a CPU is free, while a
+    restarted actor waits for its own CPU, which a small cluster may never have again."""
+    import torch
 
-        trajs = [from_row(Trajectory, r) for r in batch.to_pylist()]
-        e = self.embedder
-        sets = [
-            s.numpy().astype(np.float32)
-            for s in e.embed_sets([trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs])
-        ]
-        out = {f: np.array([getattr(t, f) for t in trajs]) for f in ENTRY_FIELDS}
-        out["centroids"] = np.stack([summarise(s, self.m).ravel() for s in sets])
-        return out
+    from ..records import Trajectory, from_row
+    from ..retrieval.index import summarise
+    from ..retrieval.scene_encoder import trajectory_views
+
+    torch.set_num_threads(threads)
+    e = _stage1(encoder, images, identity)
+    trajs = [from_row(Trajectory, r) for r in batch.to_pylist()]
+    sets = [
+        s.numpy().astype(np.float32)
+        for s in e.embed_sets([trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs])
+    ]
+    out = {f: np.array([getattr(t, f) for t in trajs]) for f in ENTRY_FIELDS}
+    out["centroids"] = np.stack([summarise(s, per_trajectory).ravel() for s in sets])
+    return out
 
 
 def encoder_identity(cfg: IndexMemoryConfig) -> tuple[str, int]:
@@ -73,15 +80,14 @@ def embed(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) 
 
     init_ray(cfg.ray)
     ds = ray.data.read_parquet([str(f) for f in memory_files]).filter(expr=col("traj_id").is_in(sorted(traj_ids)))
-    # one block per batch: the actors share the file (a single block would go to one of them).
-    # Read before the actors start: an actor pool holding every CPU of a small cluster would leave
-    # none to the read tasks, and both would wait for ever
-    ds = ds.repartition(max(cfg.workers, -(-len(traj_ids) // cfg.batch_size))).materialize()
+    # one block per batch: the tasks share the file (a single block would go to one of them)
+    ds = ds.repartition(max(cfg.workers, -(-len(traj_ids) // cfg.batch_size)))
     ds = ds.map_batches(
-        CentroidEmbedder,
-        fn_constructor_kwargs={
+        embed_centroids,
+        fn_kwargs={
             "encoder": str(cfg.scene_encoder),
             "images": cfg.images,
+            "identity": encoder_identity(cfg)[0],
             "per_trajectory": cfg.index.per_trajectory,
             "threads": max(1, int(cfg.worker_num_cpus)),
         },
