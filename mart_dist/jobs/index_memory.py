@@ -57,8 +57,7 @@ def embed_centroids(batch, encoder: str, images: str | None, identity: str, per_
     e = _stage1(encoder, images, identity)
     trajs = [from_row(Trajectory, r) for r in batch.to_pylist()]
     sets = [
-        s.numpy().astype(np.float32)
-        for s in e.embed_sets([trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs])
+        s.numpy().astype(np.float32) for s in e.embed_sets([trajectory_views(t, e.images, e.model.shape.view_px) for t in trajs])
     ]
     out = {f: np.array([getattr(t, f) for t in trajs]) for f in ENTRY_FIELDS}
     out["centroids"] = np.stack([summarise(s, per_trajectory).ravel() for s in sets])
