@@ -1,0 +1,92 @@
+"""Build-memory at scale on this machine: tasks/s by actor count, the driver's peak RSS, bytes on disk.
+
+  1. tasks/s with 2 actors vs 1 actor, the same tasks            (goal >= 1.8x on 2 cores)
+  2. the driver's peak RSS at each task count                     (goal < 1 GB, not growing with the tasks)
+  3. bytes per trajectory of memory/train.parquet                 (no goal: what 10^5 tasks cost on disk)
+
+Each run is ``mart build-memory --config CONFIG`` in a subprocess on a fresh output folder, with
+``benchmark.train_scenes`` set to tasks / tasks_per_scene; its RSS (the driver only: Ray's own
+processes and the actors are other processes) is sampled every 0.2 s. tasks/s is the train
+split's tasks over the split's time: from its plan written (``expert/train/plan.json``, before
+the actors start) to its memory table written (after the merge), so Ray's start and the test
+split are left out; the job's whole wall time is printed beside it.
+
+Usage: python bench/memory_build_scale.py [--config jobs/build_memory_100k.yaml] [--tasks 1000,8000] [--actors 1,2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pyarrow.parquet as pq
+import yaml
+
+
+def _peak_rss(proc: subprocess.Popen, peak: list[int]) -> None:
+    p = psutil.Process(proc.pid)
+    while proc.poll() is None:
+        try:
+            peak[0] = max(peak[0], p.memory_info().rss)
+        except psutil.NoSuchProcess:
+            return
+        time.sleep(0.2)
+
+
+def build(config: Path, tasks: int, actors: int, root: Path) -> dict:
+    """One build of ``tasks`` train tasks on ``actors`` actors: its wall time, peak driver RSS, disk."""
+    per_scene = yaml.safe_load(config.read_text())["benchmark"].get("tasks_per_scene", 4)
+    out = root / f"{tasks}x{actors}"
+    argv = [sys.executable, "-m", "mart_dist", "build-memory", "--config", str(config), f"output_dir={out}"]
+    argv += [f"benchmark.train_scenes={-(-tasks // per_scene)}", f"ray.num_actors={actors}"]
+    start, peak = time.perf_counter(), [0]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    sampler = threading.Thread(target=_peak_rss, args=(proc, peak), daemon=True)
+    sampler.start()
+    _, err = proc.communicate()
+    seconds = time.perf_counter() - start
+    sampler.join()
+    if proc.returncode:
+        raise SystemExit(f"build-memory failed ({proc.returncode}):\n{err[-3000:]}")
+    table = out / "memory" / "train.parquet"
+    rows = pq.ParquetFile(table).metadata.num_rows
+    split_s = table.stat().st_mtime - (out / "expert" / "train" / "plan.json").stat().st_mtime
+    return {"tasks": tasks, "actors": actors, "seconds": split_s, "wall": seconds, "rows": rows, "rss": peak[0], "bytes": table.stat().st_size}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", type=Path, default=Path("jobs/build_memory_100k.yaml"))
+    ap.add_argument("--tasks", default="1000,8000")
+    ap.add_argument("--actors", default="1,2")
+    args = ap.parse_args()
+    sizes, actors = [int(x) for x in args.tasks.split(",")], [int(x) for x in args.actors.split(",")]
+    runs = []
+    with tempfile.TemporaryDirectory() as d:
+        for n in sizes:
+            for a in actors if n == sizes[0] else actors[-1:]:  # the ratio on the smallest size only
+                runs.append(build(args.config, n, a, Path(d)))
+                r = runs[-1]
+                print(
+                    f"{r['tasks']:>7} tasks, {r['actors']} actor(s): {r['seconds']:7.1f} s, {r['tasks'] / r['seconds']:5.2f} tasks/s "
+                    f"(job {r['wall']:.0f} s), "
+                    f"peak driver RSS {r['rss'] / 2**20:6.0f} MB, {r['bytes'] / r['rows']:7.0f} B/trajectory ({r['rows']} rows)",
+                    flush=True,
+                )
+    one = [r for r in runs if r["actors"] == actors[0] and r["tasks"] == sizes[0]]
+    two = [r for r in runs if r["actors"] == actors[-1] and r["tasks"] == sizes[0]]
+    if len(actors) > 1 and one and two:
+        ratio = one[0]["seconds"] / two[0]["seconds"]
+        print(f"{actors[-1]} actors / {actors[0]} actor = {ratio:.2f}x tasks/s  (goal >= 1.8x) {'OK' if ratio >= 1.8 else 'MISSED'}")
+    peak = max(r["rss"] for r in runs) / 2**30
+    print(f"peak driver RSS {peak:.2f} GB  (goal < 1 GB) {'OK' if peak < 1 else 'MISSED'}")
+
+
+if __name__ == "__main__":
+    main()
