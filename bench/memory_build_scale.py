@@ -57,7 +57,8 @@ def build(config: Path, tasks: int, actors: int, root: Path) -> dict:
     table = out / "memory" / "train.parquet"
     rows = pq.ParquetFile(table).metadata.num_rows
     split_s = table.stat().st_mtime - (out / "expert" / "train" / "plan.json").stat().st_mtime
-    return {"tasks": tasks, "actors": actors, "seconds": split_s, "wall": seconds, "rows": rows, "rss": peak[0], "bytes": table.stat().st_size}
+    size = table.stat().st_size
+    return {"tasks": tasks, "actors": actors, "seconds": split_s, "wall": seconds, "rows": rows, "rss": peak[0], "bytes": size}
 
 
 def main() -> None:
@@ -74,8 +75,8 @@ def main() -> None:
                 runs.append(build(args.config, n, a, Path(d)))
                 r = runs[-1]
                 print(
-                    f"{r['tasks']:>7} tasks, {r['actors']} actor(s): {r['seconds']:7.1f} s, {r['tasks'] / r['seconds']:5.2f} tasks/s "
-                    f"(job {r['wall']:.0f} s), "
+                    f"{r['tasks']:>7} tasks, {r['actors']} actor(s): {r['seconds']:7.1f} s, "
+                    f"{r['tasks'] / r['seconds']:5.2f} tasks/s (job {r['wall']:.0f} s), "
                     f"peak driver RSS {r['rss'] / 2**20:6.0f} MB, {r['bytes'] / r['rows']:7.0f} B/trajectory ({r['rows']} rows)",
                     flush=True,
                 )
@@ -83,7 +84,8 @@ def main() -> None:
     two = [r for r in runs if r["actors"] == actors[-1] and r["tasks"] == sizes[0]]
     if len(actors) > 1 and one and two:
         ratio = one[0]["seconds"] / two[0]["seconds"]
-        print(f"{actors[-1]} actors / {actors[0]} actor = {ratio:.2f}x tasks/s  (goal >= 1.8x) {'OK' if ratio >= 1.8 else 'MISSED'}")
+        verdict = "OK" if ratio >= 1.8 else "MISSED"
+        print(f"{actors[-1]} actors / {actors[0]} actor = {ratio:.2f}x tasks/s  (goal >= 1.8x) {verdict}")
     peak = max(r["rss"] for r in runs) / 2**30
     print(f"peak driver RSS {peak:.2f} GB  (goal < 1 GB) {'OK' if peak < 1 else 'MISSED'}")
 

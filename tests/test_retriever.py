@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -477,7 +478,7 @@ def test_pretraining_on_interaction_with_generated_homes_is_cached_and_keeps_the
     from conftest import untrained_scene_encoder
 
     from mart_dist.jobs import pretrain
-    from mart_dist.retrieval.scorer import prior_meta
+    from mart_dist.retrieval.scorer import prior_meta, read_meta
     from mart_dist.train.loop import SELECTED_FILE
 
     cfg = _interaction_cfg(tmp_path, untrained_scene_encoder(tmp_path / "encoder"))
@@ -505,6 +506,9 @@ def test_pretraining_on_interaction_with_generated_homes_is_cached_and_keeps_the
     assert pretrain.interaction_data(cfg) == folder  # the same config: found in the cache
     again = pretrain.pretrain_retriever(cfg.model_copy(update={"output_dir": tmp_path / "pre2"}))  # and its scorer
     assert again["selected"] == summary["selected"] and (pretrain.pretrained_scorer(tmp_path / "pre2") / "scorer.json").exists()
+    shutil.rmtree(tmp_path / "cache")  # the run's copy stands alone: its base model came with it
+    for run in ("pre", "pre2"):
+        assert Path(read_meta(pretrain.pretrained_scorer(tmp_path / run))["base_model"]).is_relative_to(tmp_path / run)
     other = _interaction_cfg(tmp_path, tmp_path / "encoder", collect={"plan": {"repeats": 3}})
     assert pretrain.interaction_identity(other) != pretrain.interaction_identity(cfg)
 

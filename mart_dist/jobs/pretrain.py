@@ -73,7 +73,8 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
         print(f"pretrained scorer: cached in {cached}")
     shutil.rmtree(out / RETRIEVER, ignore_errors=True)
     (out / RETRIEVER).mkdir(parents=True)
-    for name in ("scorer", "learning_curve.png", "summary.json"):
+    # the scorer records its base model relative to itself (a movable run): the base goes with it
+    for name in ("scorer", "base_model", "learning_curve.png", "summary.json"):
         if (cached / name).is_dir():
             shutil.copytree(cached / name, out / RETRIEVER / name)
         elif (cached / name).exists():
