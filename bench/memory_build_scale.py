@@ -12,6 +12,9 @@ the actors start) to its memory table written (after the merge), so Ray's start 
 split are left out; the job's whole wall time is printed beside it.
 
 Usage: python bench/memory_build_scale.py [--config jobs/build_memory_100k.yaml] [--tasks 1000,8000] [--actors 1,2]
+                                         [--out DIR]
+``--out`` keeps the builds in DIR/<tasks>x<actors> (else a temporary folder): a rerun resumes an
+interrupted build there, and then only its RSS and bytes mean anything, not its tasks/s.
 """
 
 from __future__ import annotations
@@ -66,10 +69,12 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=Path("jobs/build_memory_100k.yaml"))
     ap.add_argument("--tasks", default="1000,8000")
     ap.add_argument("--actors", default="1,2")
+    ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     sizes, actors = [int(x) for x in args.tasks.split(",")], [int(x) for x in args.actors.split(",")]
     runs = []
     with tempfile.TemporaryDirectory() as d:
+        d = args.out or d
         for n in sizes:
             for a in actors if n == sizes[0] else actors[-1:]:  # the ratio on the smallest size only
                 runs.append(build(args.config, n, a, Path(d)))
