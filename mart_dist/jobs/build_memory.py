@@ -121,10 +121,14 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, tasks: list[Task
     return SplitSummary(split, len(tasks), len(solved), len(dropped), steps, milestones, instruction_overlap(tasks))
 
 
-def write_memory_table(shards: Path, order: list[str], path: Path, window: int = 2048) -> int:
+def write_memory_table(shards: Path, order: list[str], path: Path, window: int = 256) -> int:
     """The memory table ``path`` (atomically) from the trajectory shards of ``shards``, in the
     order of ``order`` (task ids), ``window`` rows at a time: the driver never holds a whole
-    split. Returns the rows written."""
+    split. Returns the rows written.
+
+    Each window's Arrow memory is handed back to the OS before the next one: Arrow's allocator
+    keeps freed pages, and with 2,048-row windows of image trajectories (about 23 KB a row) the
+    driver's RSS rose from 0.29 to 0.89 GB in the merge of 4,000 tasks."""
     files = sorted(shards.glob("*.parquet"))
     position = {task_id: i for i, task_id in enumerate(order)}
     where = sorted(
@@ -147,6 +151,8 @@ def write_memory_table(shards: Path, order: list[str], path: Path, window: int =
                 index.append(offset[f] + seen.get(f, 0))
                 seen[f] = seen.get(f, 0) + 1
             writer.write_table(pa.concat_tables(taken).take(index))
+            del taken
+            pa.default_memory_pool().release_unused()
         if not where:
             writer.write_table(schemas.to_arrow("memory", []))
     return len(where)
