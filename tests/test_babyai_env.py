@@ -113,6 +113,26 @@ def test_episodes_are_deterministic_given_seed(env, smoke_benchmark):
     assert len(starts) > 1  # the start pose is random per episode seed
 
 
+def test_a_planner_move_no_text_action_says_drops_the_task(env, smoke_benchmark, monkeypatch):
+    """The bot picking up while facing nothing (a no-op in minigrid, seen in a 8,000-task build):
+    the planner gives up on that task (dropped with its reason), not a bug that stops the build."""
+    from mart_dist.envs.babyai import planner
+    from mart_dist.errors import PlannerGaveUp
+
+    class FacingNothingBot:
+        def __init__(self, level):
+            self.level = level
+
+        def replan(self):
+            lv = self.level
+            return lv.actions.left if lv.grid.get(*lv.front_pos) is not None else lv.actions.pickup
+
+    task = smoke_benchmark["train"][0]
+    monkeypatch.setattr(planner, "BabyAIBot", FacingNothingBot)
+    with pytest.raises(PlannerGaveUp, match=f"{task.task_id}: the planner chose 'pickup'"):
+        run_bot(env, task, 3, 256)
+
+
 def test_planner_trajectory_replays_to_verifier_success(env, smoke_benchmark):
     """A recorded planner trajectory, replayed as text in a fresh env, succeeds by BabyAI's verifier
     at exactly its last action and not before."""

@@ -393,8 +393,9 @@ class BabyAIEnv:
         )
         return obs, info
 
-    def action_text(self, primitive: int, prefer_next_to: str | None = None) -> str:
-        """The text action for a minigrid primitive (how planner trajectories are recorded)."""
+    def action_text(self, primitive: int, prefer_next_to: str | None = None) -> str | None:
+        """The text action for a minigrid primitive (how planner trajectories are recorded); None
+        for a primitive that no text action says here (minigrid's no-ops: pickup facing nothing)."""
         lv = self.level
         A = lv.actions
         front = lv.grid.get(*lv.front_pos)
@@ -420,7 +421,7 @@ class BabyAIEnv:
                 name = next((n for n in near if prefer_next_to and n.startswith(prefer_next_to + " ")), near[0])
                 return f"Put {held} next to {name}"
             return f"Put {held}"
-        raise ValueError(f"no text action for primitive {primitive!r} here")
+        return None
 
     def mission_surface(self) -> str:
         """BabyAI's own rendering of the sub-tasks (a check that our instruction text agrees)."""

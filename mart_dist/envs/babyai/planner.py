@@ -32,6 +32,8 @@ def run_bot(env: BabyAIEnv, task: Task, seed: int, max_steps: int) -> tuple[list
             break  # the bot believes it is done but the verifier disagrees
         fixed = subs[k].get("fixed")
         text = env.action_text(primitive, prefer_next_to=f"{fixed[1]} {fixed[0]}" if fixed else None)
+        if text is None:  # seen once in 8,000 generated tasks: a trajectory the agent could not say
+            raise PlannerGaveUp(f"{task.task_id}: the planner chose {primitive.name!r}, which no text action says here")
         obs, info = env.step(text)
         observations.append(obs)
         actions.append(text)
