@@ -77,11 +77,10 @@ def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
         "env_kwargs": kwargs,
     }
     _write_manifest(out, manifest)  # the rollout pool reads the backend from it
-    summaries = []
     for split in SPLITS:
-        tasks = benchmark[split]
-        schemas.write_records("tasks", tasks, out / "tasks" / f"{split}.parquet")
-        summaries.append(_build_split(cfg, out, split, tasks))
+        schemas.write_records("tasks", benchmark[split], out / "tasks" / f"{split}.parquet")
+    del benchmark  # each split's rollout pool reads its tasks back: one split's tasks in the driver at a time
+    summaries = [_build_split(cfg, out, split) for split in SPLITS]
     _write_manifest(out, {**manifest, "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries]})
     return summaries
 
@@ -91,7 +90,7 @@ def _write_manifest(out: Path, manifest: dict) -> None:
         Path(tmp).write_text(json.dumps(manifest, indent=2))
 
 
-def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, tasks: list[Task]) -> SplitSummary:
+def _build_split(cfg: BuildMemoryConfig, out: Path, split: str) -> SplitSummary:
     """The split's expert episodes through the rollout pool (resumable, node-proof), then its
     memory table from their trajectory shards, in task order."""
     rollouts, table = out / ROLLOUTS / split, out / "memory" / f"{split}.parquet"
@@ -105,7 +104,9 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, tasks: list[Task
         store_images=cfg.store_images,
         **cfg.pool_settings(),
     )
-    records, _ = RolloutPool(spec).run(expert_plan(tasks), rollouts, desc=f"expert memory ({split})")
+    pool = RolloutPool(spec)
+    tasks = pool.tasks
+    records, _ = pool.run(expert_plan(tasks), rollouts, desc=f"expert memory ({split})")
     shards = rollouts / "trajectories"
     if any(shards.glob("*.parquet")) or not table.exists():  # else: written by an earlier run, shards removed
         write_memory_table(shards, [t.task_id for t in tasks], table)
