@@ -78,13 +78,13 @@ def main() -> None:
     tasks, mem = ray.put(pool.tasks), ray.put(pool.memory)
     env, kwargs = pool.env, pool.manifest["env_kwargs"]
     actors = [
-        RolloutWorker.options(num_cpus=2 / args.actors).remote(spec, env, kwargs, tasks, mem, i, None, budget)
+        RolloutWorker.options(num_cpus=2 / args.actors).remote(spec, env, kwargs, mem, i, None, budget)
         for i in range(args.actors)
     ]
     ray.get([a.ready.remote() for a in actors])
     start = time.monotonic()
     shares = [plan[i :: args.actors] for i in range(args.actors)]
-    records = [r for batch in ray.get([a.run_batch.remote(s, [0] * len(s)) for a, s in zip(actors, shares)]) for r in batch]
+    records = [r for batch in ray.get([a.run_batch.remote(s, tasks) for a, s in zip(actors, shares)]) for r in batch]
     seconds = time.monotonic() - start
     latencies = [x for u in ray.get([a.mllm_usage.remote() for a in actors]) for x in u.call_latencies_s]
     stats = ray.get(budget.stats.remote())

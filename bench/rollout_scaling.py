@@ -65,14 +65,14 @@ def bare_loop(pool: RolloutPool, plan) -> tuple[float, float]:
 
 
 def _runner(pool: RolloutPool) -> EpisodeRunner:
-    return EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.tasks, pool.memory, 0)
+    return EpisodeRunner(pool.spec, pool.env, pool.manifest["env_kwargs"], pool.memory, 0)
 
 
 def in_process(pool: RolloutPool, plan) -> tuple[float, float]:
     """The plan on one rollout actor's class, called in a plain loop (no Ray)."""
     runner = _runner(pool)
     start = time.perf_counter()
-    records, _ = runner.run_batch(plan, [0] * len(plan))
+    records, _ = runner.run_batch(plan, pool.tasks)
     elapsed = time.perf_counter() - start
     return sum(r.steps for r in records) / elapsed, elapsed
 
@@ -81,7 +81,7 @@ def _process_half(pool: RolloutPool, plan, barrier, results) -> None:
     runner = _runner(pool)
     barrier.wait()  # both processes start their clocks together, after their setup
     start = time.perf_counter()
-    records, _ = runner.run_batch(plan, [0] * len(plan))
+    records, _ = runner.run_batch(plan, pool.tasks)
     results.put((sum(r.steps for r in records), time.perf_counter() - start))
 
 

@@ -245,6 +245,35 @@ def write_records(name: str, records: Iterable[Any], path: str | Path) -> Path:
     return write_table(name, (to_row(r) for r in records), path)
 
 
+def write_batches(name: str, tables: Iterable[pa.Table], path: str | Path) -> int:
+    """Write a table of kind ``name`` from ``tables`` (each its own row group) atomically, without
+    holding the whole table: for tables too large for the driver. Returns the rows written."""
+    path, rows = Path(path), 0
+    schema = spec(name).with_metadata()
+    with atomic_path(path) as tmp, pq.ParquetWriter(tmp, schema) as writer:
+        for table in tables:
+            _check_schema(name, table.schema, str(path))
+            writer.write_table(table.replace_schema_metadata(schema.metadata))
+            rows += len(table)
+        if not rows:
+            writer.write_table(to_arrow(name, []))
+    return rows
+
+
+def read_row_group(name: str, path: str | Path, group: int) -> pa.Table:
+    """Row group ``group`` of one file, validated as :func:`read_table` validates a whole file."""
+    path = Path(path)
+    try:
+        table = pq.ParquetFile(path).read_row_group(group)
+        table.validate(full=True)
+        table = _upgrade(name, table)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise SchemaError(f"{path}: not a readable Parquet file ({type(e).__name__}: {e})") from None
+    _check_schema(name, table.schema, str(path))
+    _check_nulls(name, table, str(path))
+    return table
+
+
 def read_table(name: str, path: str | Path) -> pa.Table:
     """Read one file, or every ``*.parquet`` shard of a directory, validating each."""
     path = Path(path)

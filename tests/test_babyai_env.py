@@ -96,7 +96,7 @@ def test_benchmark_is_deterministic_and_seed_dependent():
 
 def test_instructions_repeat_across_scenes():
     tasks = generate_benchmark(BenchmarkConfig(train_scenes=30, test_scenes=1))["train"]
-    assert instruction_overlap(tasks) > 0.3
+    assert instruction_overlap([t.instruction for t in tasks], [t.scene_id for t in tasks]) > 0.3
     per_scene = {}
     for t in tasks:
         per_scene.setdefault(t.scene_id, []).append(t)

@@ -87,3 +87,27 @@ def test_the_memory_table_is_written_in_task_order_from_shards_and_refuses_a_tas
     with pytest.raises(schemas.SchemaError, match=f"more than one trajectory, e.g. {order[0]}"):
         write_memory_table(shards, order, tmp_path / "other.parquet")
     assert not (tmp_path / "other.parquet").exists()
+
+
+def test_the_tasks_table_is_the_benchmark_written_and_read_a_row_group_at_a_time(small_memory, tmp_path, monkeypatch):
+    """build-memory writes the generated tasks a group at a time and the rollout pool reads back
+    only the groups a batch needs: the same tasks as the whole benchmark, in any order asked."""
+    from mart_dist.config import BenchmarkConfig
+    from mart_dist.envs.babyai.benchmark import generate_benchmark, scene_tasks
+    from mart_dist.records import Task
+    from mart_dist.rollout.task_table import TaskTable, task_groups
+
+    cfg = BenchmarkConfig(**BENCH)
+    train = generate_benchmark(cfg)["train"]
+    assert schemas.read_records("tasks", small_memory / "tasks" / "train.parquet", Task) == train
+    path = tmp_path / "tasks.parquet"
+    assert schemas.write_batches("tasks", task_groups(scene_tasks(cfg, "train"), rows=4), path) == 9
+    reads = []
+    read = schemas.read_row_group
+    monkeypatch.setattr(schemas, "read_row_group", lambda *a: reads.append(a[2]) or read(*a))
+    table = TaskTable(path)
+    assert table.ids == [t.task_id for t in train] and table.n_subtasks[train[0].task_id] == len(train[0].subtasks)
+    assert table.take([train[i].task_id for i in (1, 0, 3)]) == [train[1], train[0], train[3]]
+    assert reads == [0]  # rows 0-3 are the first group, read once
+    assert table.take([train[8].task_id, train[4].task_id]) == [train[8], train[4]]
+    assert reads == [0, 2, 1]

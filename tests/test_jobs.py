@@ -64,14 +64,14 @@ def test_a_looping_planner_drops_its_task_and_the_runner_goes_on(smoke_benchmark
 
     tasks = smoke_benchmark["train"][:2]
     spec = RolloutSpec(memory_dir=tmp_path, split="train", form="expert", planner=PlannerConfig(timeout_s=0.3))
-    runner = EpisodeRunner(spec, "babyai", env_kwargs(BenchmarkConfig()), tasks, [], 0)
+    runner = EpisodeRunner(spec, "babyai", env_kwargs(BenchmarkConfig()), [], 0)
     solve, stuck = runner.planner, lambda *a: time.sleep(30)
     runner.planner = stuck
-    first, second = expert_plan(tasks)
+    first, second = expert_plan(t.task_id for t in tasks)
     t0 = time.monotonic()
-    record, traj = runner.run_expert(first)
+    record, traj = runner.run_expert(first, tasks[0])
     assert traj is None and record.status.value == "failure" and "planner.timeout_s" in record.error
     assert time.monotonic() - t0 < 5 and runner.env.restarts == 1
     runner.planner = solve
-    record, traj = runner.run_expert(second)
+    record, traj = runner.run_expert(second, tasks[1])
     assert record.success and traj is not None and traj.task_id == second.task_id and traj.abstraction

@@ -2,7 +2,7 @@
 
 Layout of ``output_dir``::
 
-    tasks/{train,test}.parquet     the tasks table
+    tasks/{train,test}.parquet     the tasks table (row groups of 1,024 tasks: read a batch at a time)
     memory/{train,test}.parquet    the memory table (one expert trajectory per solved task, in task order)
     expert/{train,test}/           the planner's episodes through the rollout pool: plan.json,
                                    episodes/ (each task's outcome, a dropped task's reason)
@@ -18,21 +18,23 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from .. import schemas
 from ..config import BenchmarkConfig, BuildMemoryConfig
-from ..envs.babyai.benchmark import generate_benchmark, instruction_overlap
+from ..envs.babyai.benchmark import instruction_overlap, scene_tasks
 from ..records import Task
 from ..rollout.plan import expert_plan
 from ..rollout.pool import RolloutPool
 from ..rollout.spec import RolloutSpec
+from ..rollout.task_table import task_groups
 from ..storage import atomic_path
 
 SPLITS = ("train", "test")
@@ -58,28 +60,27 @@ class SplitSummary:
         return self.solved / self.tasks if self.tasks else 0.0
 
 
-def backend(cfg: BuildMemoryConfig) -> tuple[str, dict, dict[str, list[Task]]]:
-    """(env name, env kwargs, tasks per split) of the configured backend."""
+def backend(cfg: BuildMemoryConfig) -> tuple[str, dict, Callable[[str], Iterable[list[Task]]]]:
+    """(env name, env kwargs, the tasks of a split as an iterable of lists) of the configured backend."""
     if cfg.env == "ai2thor":
         from ..envs.ai2thor.tasks import load_tasks
 
         tasks = load_tasks(cfg.ai2thor.tasks_file)
-        return "ai2thor", cfg.ai2thor.env_kwargs(), {s: [t for t in tasks if t.split == s] for s in SPLITS}
-    return "babyai", env_kwargs(cfg.benchmark), generate_benchmark(cfg.benchmark)
+        return "ai2thor", cfg.ai2thor.env_kwargs(), lambda split: [[t for t in tasks if t.split == split]]
+    return "babyai", env_kwargs(cfg.benchmark), partial(scene_tasks, cfg.benchmark)
 
 
 def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
     out = Path(cfg.output_dir)
-    env_name, kwargs, benchmark = backend(cfg)
+    env_name, kwargs, split_tasks = backend(cfg)
     manifest = {
         "benchmark": cfg.benchmark.model_dump(mode="json") if env_name == "babyai" else None,
         "env": env_name,
         "env_kwargs": kwargs,
     }
     _write_manifest(out, manifest)  # the rollout pool reads the backend from it
-    for split in SPLITS:
-        schemas.write_records("tasks", benchmark[split], out / "tasks" / f"{split}.parquet")
-    del benchmark  # each split's rollout pool reads its tasks back: one split's tasks in the driver at a time
+    for split in SPLITS:  # generated and written a row group at a time: the driver never holds a split
+        schemas.write_batches("tasks", task_groups(split_tasks(split)), out / "tasks" / f"{split}.parquet")
     summaries = [_build_split(cfg, out, split) for split in SPLITS]
     _write_manifest(out, {**manifest, "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries]})
     return summaries
@@ -105,11 +106,11 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str) -> SplitSummary:
         **cfg.pool_settings(),
     )
     pool = RolloutPool(spec)
-    tasks = pool.tasks
-    records, _ = pool.run(expert_plan(tasks), rollouts, desc=f"expert memory ({split})")
+    task_ids = pool.task_table.ids
+    records, _ = pool.run(expert_plan(task_ids), rollouts, desc=f"expert memory ({split})")
     shards = rollouts / "trajectories"
     if any(shards.glob("*.parquet")) or not table.exists():  # else: written by an earlier run, shards removed
-        write_memory_table(shards, [t.task_id for t in tasks], table)
+        write_memory_table(shards, task_ids, table)
         shutil.rmtree(shards, ignore_errors=True)
     dropped = sorted((r.task_id, r.error) for r in records if not r.success)
     for task_id, err in dropped[:10]:
@@ -119,7 +120,9 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str) -> SplitSummary:
     if solved:
         steps = sum(r.steps for r in solved) / len(solved)
         milestones = pc.mean(pc.list_value_length(schemas.read_columns("memory", table, ["abstraction"]).column(0))).as_py()
-    return SplitSummary(split, len(tasks), len(solved), len(dropped), steps, milestones, instruction_overlap(tasks))
+    text = schemas.read_columns("tasks", pool.task_table.path, ["instruction", "scene_id"])
+    overlap = instruction_overlap(text.column("instruction").to_pylist(), text.column("scene_id").to_pylist())
+    return SplitSummary(split, len(task_ids), len(solved), len(dropped), steps, milestones, overlap)
 
 
 def write_memory_table(shards: Path, order: list[str], path: Path, window: int = 256) -> int:
@@ -140,7 +143,8 @@ def write_memory_table(shards: Path, order: list[str], path: Path, window: int =
     repeated = [order[a] for (a, _, _), (b, _, _) in zip(where, where[1:]) if a == b]
     if repeated:
         raise schemas.SchemaError(f"{shards}: {len(repeated)} tasks have more than one trajectory, e.g. {repeated[0]}")
-    with atomic_path(path) as tmp, pq.ParquetWriter(tmp, schemas.spec("memory").with_metadata()) as writer:
+
+    def windows():
         for a in range(0, len(where), window):
             part = where[a : a + window]
             used = sorted({f for _, f, _ in part})
@@ -151,12 +155,11 @@ def write_memory_table(shards: Path, order: list[str], path: Path, window: int =
             for _, f, _ in part:  # each row's place in the concatenation, in task order
                 index.append(offset[f] + seen.get(f, 0))
                 seen[f] = seen.get(f, 0) + 1
-            writer.write_table(pa.concat_tables(taken).take(index))
+            yield pa.concat_tables(taken).take(index)
             del taken
             pa.default_memory_pool().release_unused()
-        if not where:
-            writer.write_table(schemas.to_arrow("memory", []))
-    return len(where)
+
+    return schemas.write_batches("memory", windows(), path)
 
 
 def format_summary(summaries: list[SplitSummary]) -> str:

@@ -68,8 +68,8 @@ def expert_chunk(
     tasks: list[Task] = generate_benchmark(bench)["train"]
     # the rollout actor's own class, in this task's process: a chunk is one task's work
     spec = RolloutSpec(memory_dir=Path(cfg.cache_dir), split="train", form="expert", planner=cfg.planner, store_images=True)
-    plan = expert_plan(tasks)
-    _, trajs = EpisodeRunner(spec, "babyai", env_kwargs(bench), tasks, [], 0).run_batch(plan, [0] * len(plan))
+    plan = expert_plan(t.task_id for t in tasks)
+    _, trajs = EpisodeRunner(spec, "babyai", env_kwargs(bench), [], 0).run_batch(plan, tasks)
     return trajs, {t.task_id: t.targets for t in tasks}
 
 

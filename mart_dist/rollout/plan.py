@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,7 +138,7 @@ def make_plan(
     return plan
 
 
-def expert_plan(tasks: list[Task]) -> list[PlannedEpisode]:
+def expert_plan(task_ids: Iterable[str]) -> list[PlannedEpisode]:
     """Build-memory's plan: one expert-planner episode per task, at the task's own seed."""
-    seeds = [(t.task_id, stable_seed(t.task_id, "expert")) for t in tasks]
+    seeds = [(i, stable_seed(i, "expert")) for i in task_ids]
     return [PlannedEpisode(episode_id(i, None, 0, s, "expert"), i, None, 0, s, "expert") for i, s in seeds]

@@ -34,6 +34,7 @@ from ..ray_runtime import ActorSlots, actor_count, actor_options, init_ray
 from ..records import EpisodeRecord, MllmUsage, Task, Trajectory
 from .plan import PlannedEpisode
 from .spec import RolloutSpec
+from .task_table import TaskTable
 from .worker import RolloutWorker
 
 FLUSH_SECONDS = 30.0
@@ -55,25 +56,26 @@ class RunStats:
 
 def load_inputs(
     memory_dir: Path, split: str, with_images: bool, expert: bool = False
-) -> tuple[dict, list[Task], list[Trajectory]]:
-    """(manifest, the split's tasks the planner solved, the split's memory). Without images the
-    trajectories' pixels are dropped: the explorer needs poses and feedback, the MLLM the images.
-    ``expert``: the memory being built, so (manifest, every task of the split, no memory)."""
+) -> tuple[dict, TaskTable, list[Task], list[Trajectory]]:
+    """(manifest, the split's tasks table, the tasks the planner solved, the split's memory).
+    Without images the trajectories' pixels are dropped: the explorer needs poses and feedback,
+    the MLLM the images. ``expert``: the memory being built, so no solved tasks and no memory
+    (the tasks are read from the table a batch at a time)."""
     root = Path(memory_dir)
     manifest_path = root / "manifest.json"
     if not manifest_path.exists():
         raise schemas.SchemaError(f"{manifest_path}: no such file (run build-memory first)")
     manifest = json.loads(manifest_path.read_text())
-    tasks = schemas.read_records("tasks", root / "tasks" / f"{split}.parquet", Task)
+    table = TaskTable(root / "tasks" / f"{split}.parquet")
     if expert:
-        return manifest, tasks, []
+        return manifest, table, [], []
     memory = schemas.read_records("memory", root / "memory" / f"{split}.parquet", Trajectory)
     if not with_images:
         for traj in memory:
             for s in traj.steps:
                 s.image = None
     solved = {t.task_id for t in memory}
-    return manifest, [t for t in tasks if t.task_id in solved], memory
+    return manifest, table, [t for t in table.all() if t.task_id in solved], memory
 
 
 def existing_episodes(directory: Path) -> list[EpisodeRecord]:
@@ -133,7 +135,9 @@ class RolloutPool:
     def __init__(self, spec: RolloutSpec):
         self.spec = spec
         expert = spec.form == "expert"
-        self.manifest, self.tasks, self.memory = load_inputs(spec.memory_dir, spec.split, spec.agent.uses_mllm(), expert)
+        self.manifest, self.task_table, self.tasks, self.memory = load_inputs(
+            spec.memory_dir, spec.split, spec.agent.uses_mllm(), expert
+        )
         self.env = self.manifest["env"]
         self.budget = None  # the job's MLLM BudgetActor, made at the first run that needs it
         if not expert:  # every backend has its planner
@@ -212,16 +216,14 @@ class RolloutPool:
         survivors finish the queue; when it does, the replacement joins."""
         spec = self.spec
         init_ray(spec.ray)
-        used = {e.task_id for e in todo}
-        tasks = [t for t in self.tasks if t.task_id in used]
-        n_sub = {t.task_id: len(t.subtasks) for t in tasks}
-        tasks_ref, memory_ref = ray.put(tasks), ray.put(self.memory)
+        n_sub = self.task_table.n_subtasks
+        memory_ref = ray.put(self.memory)
         cache_dir = out / "abstractions"
         budget = self._budget(spent)
 
         def spawn(i: int):
             return RolloutWorker.options(**actor_options(spec.ray)).remote(
-                spec, self.env, self.manifest["env_kwargs"], tasks_ref, memory_ref, i, cache_dir, budget
+                spec, self.env, self.manifest["env_kwargs"], memory_ref, i, cache_dir, budget
             )
 
         f = spec.faults
@@ -240,7 +242,8 @@ class RolloutPool:
                     actor, gen = slots.actors[i]
                     while queue and sum(1 for v in inflight.values() if v[0] == i) < spec.max_in_flight_per_actor:
                         batch = [queue.popleft() for _ in range(self._batch_size(len(queue), len(live)))]
-                        inflight[actor.run_batch.remote(batch, [deaths[e.episode_id] for e in batch])] = (i, gen, batch)
+                        tasks = self.task_table.take(list(dict.fromkeys(e.task_id for e in batch)))
+                        inflight[actor.run_batch.remote(batch, tasks, [deaths[e.episode_id] for e in batch])] = (i, gen, batch)
                 ready, _ = ray.wait(list(inflight) + slots.starting(), num_returns=1, timeout=1.0)
                 for ref in ready:
                     if ref not in inflight:

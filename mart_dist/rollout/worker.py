@@ -11,9 +11,9 @@ a hang past its timeout) restarts the simulator inside the actor and retries the
 ``faults.max_attempts``; an episode that still fails is recorded as ``infra_error`` with the
 errors of its attempts. An :class:`~mart_dist.errors.EndpointError` (the MLLM failed past its
 client's retries, or the budget is spent) records ``infra_error`` at once: a restart cannot
-help. Anything else is a bug and propagates: the job stops with its traceback. The memory and
-tasks are shipped once per actor (object store), and abstractions are cached per (reference,
-task). With an MLLM agent each record's ``mllm`` holds that episode's share of the actor's
+help. Anything else is a bug and propagates: the job stops with its traceback. The memory is
+shipped once per actor (object store), each batch's tasks with the batch, and abstractions are
+cached per (reference, task). With an MLLM agent each record's ``mllm`` holds that episode's share of the actor's
 requests and tokens, and its judge's disagreements with the verifier. Every actor of a job draws its MLLM requests
 from the job's one budget and rate limit (:mod:`mart_dist.agents.mllm.budget`).
 """
@@ -90,7 +90,6 @@ class EpisodeRunner:
         spec: RolloutSpec,
         env_name: str,
         env_kwargs: dict,
-        tasks: list[Task],
         memory: list[Trajectory],
         index: int,
         cache_dir: Path | None = None,
@@ -98,7 +97,6 @@ class EpisodeRunner:
     ):
         self.spec = spec
         self.env_name = env_name
-        self.tasks = {t.task_id: t for t in tasks}
         self.memory = {t.traj_id: t for t in memory}
         self.worker_id = f"w{index}@{socket.gethostname()}:{os.getpid()}"
         self.attempt = Attempt()
@@ -137,16 +135,20 @@ class EpisodeRunner:
             self._abstractions[key] = Reference.of(traj, self.agent.abstractors[form](traj, task), self.agent.reference_images)
         return self._abstractions[key]
 
-    def run_batch(self, episodes: list[PlannedEpisode], actor_deaths: list[int]) -> tuple[list[EpisodeRecord], list[Trajectory]]:
-        """Several episodes in one call (one driver round trip for the batch): their records, and
-        under ``form: expert`` the trajectories of the solved ones."""
+    def run_batch(
+        self, episodes: list[PlannedEpisode], tasks: list[Task], actor_deaths: list[int] | None = None
+    ) -> tuple[list[EpisodeRecord], list[Trajectory]]:
+        """Several episodes in one call (one driver round trip for the batch), shipped with their
+        ``tasks``: their records, and under ``form: expert`` the trajectories of the solved ones."""
+        of = {t.task_id: t for t in tasks}
+        deaths = actor_deaths or [0] * len(episodes)
         if self.spec.form == "expert":
-            done = [self.run_expert(ep, d) for ep, d in zip(episodes, actor_deaths)]
+            done = [self.run_expert(ep, of[ep.task_id], d) for ep, d in zip(episodes, deaths)]
             return [r for r, _ in done], [t for _, t in done if t is not None]
-        return [self.run(ep, d) for ep, d in zip(episodes, actor_deaths)], []
+        return [self.run(ep, of[ep.task_id], d) for ep, d in zip(episodes, deaths)], []
 
-    def run_expert(self, ep: PlannedEpisode, actor_deaths: int = 0) -> tuple[EpisodeRecord, Trajectory | None]:
-        task, p = self.tasks[ep.task_id], self.spec.planner
+    def run_expert(self, ep: PlannedEpisode, task: Task, actor_deaths: int = 0) -> tuple[EpisodeRecord, Trajectory | None]:
+        p = self.spec.planner
         start, errors = time.monotonic(), []
         for attempt in range(1, self.spec.faults.max_attempts + 1):
             self.attempt.episode_id, self.attempt.number, self.attempt.actor_deaths = ep.episode_id, attempt, actor_deaths
@@ -207,8 +209,7 @@ class EpisodeRunner:
             None, None, self.policy_name, self.env_name, attempts, dropped, wall, self.worker_id,
         )  # fmt: skip
 
-    def run(self, ep: PlannedEpisode, actor_deaths: int = 0) -> EpisodeRecord:
-        task = self.tasks[ep.task_id]
+    def run(self, ep: PlannedEpisode, task: Task, actor_deaths: int = 0) -> EpisodeRecord:
         start, errors, usage = time.monotonic(), [], _UsageMeter(self.agent.client)
         for attempt in range(1, self.spec.faults.max_attempts + 1):
             self.attempt.episode_id, self.attempt.number, self.attempt.actor_deaths = ep.episode_id, attempt, actor_deaths

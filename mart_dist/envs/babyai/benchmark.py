@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter, deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -210,17 +211,17 @@ def _adjacent(a, b) -> bool:
 
 def generate_benchmark(cfg: BenchmarkConfig) -> dict[str, list[Task]]:
     """Train and test tasks on disjoint scenes; deterministic in ``cfg`` (and only in it)."""
-    root = np.random.SeedSequence([cfg.seed, 0xBAB1])
-    train_seq, test_seq = root.spawn(2)
-    out = {}
-    for split, seq, n in (("train", train_seq, cfg.train_scenes), ("test", test_seq, cfg.test_scenes)):
-        tasks: list[Task] = []
-        for k, child in enumerate(seq.spawn(n)):
-            scene_seed, task_seed = (int(s.generate_state(1)[0]) for s in child.spawn(2))
-            scene = generate_scene(f"{split}-scene{k:04d}", scene_seed, cfg)
-            tasks.extend(_scene_tasks(scene, split, np.random.default_rng(task_seed), cfg))
-        out[split] = tasks
-    return out
+    return {split: [t for scene in scene_tasks(cfg, split) for t in scene] for split in ("train", "test")}
+
+
+def scene_tasks(cfg: BenchmarkConfig, split: str) -> Iterator[list[Task]]:
+    """The tasks of ``split``, one scene's list at a time (a benchmark too large to hold at once)."""
+    train_seq, test_seq = np.random.SeedSequence([cfg.seed, 0xBAB1]).spawn(2)
+    seq, n = (train_seq, cfg.train_scenes) if split == "train" else (test_seq, cfg.test_scenes)
+    for k, child in enumerate(seq.spawn(n)):
+        scene_seed, task_seed = (int(s.generate_state(1)[0]) for s in child.spawn(2))
+        scene = generate_scene(f"{split}-scene{k:04d}", scene_seed, cfg)
+        yield _scene_tasks(scene, split, np.random.default_rng(task_seed), cfg)
 
 
 def _scene_tasks(scene: Scene, split: str, rng: np.random.Generator, cfg: BenchmarkConfig) -> list[Task]:
@@ -258,9 +259,10 @@ def _scene_tasks(scene: Scene, split: str, rng: np.random.Generator, cfg: Benchm
     return tasks
 
 
-def instruction_overlap(tasks: list[Task]) -> float:
-    """Fraction of tasks whose instruction text also occurs in another scene of the same list."""
+def instruction_overlap(instructions: list[str], scene_ids: list[str]) -> float:
+    """Fraction of tasks (an instruction and its scene each) whose instruction text also occurs in
+    another scene of the same lists."""
     scenes_of: dict[str, set[str]] = {}
-    for t in tasks:
-        scenes_of.setdefault(t.instruction, set()).add(t.scene_id)
-    return float(np.mean([len(scenes_of[t.instruction]) > 1 for t in tasks])) if tasks else 0.0
+    for instruction, scene in zip(instructions, scene_ids):
+        scenes_of.setdefault(instruction, set()).add(scene)
+    return float(np.mean([len(scenes_of[i]) > 1 for i in instructions])) if instructions else 0.0
