@@ -1,7 +1,7 @@
 """Build-memory at scale on this machine: tasks/s by actor count, the driver's peak RSS, bytes on disk.
 
   1. tasks/s with 2 actors vs 1 actor, the same tasks            (goal >= 1.8x on 2 cores)
-  2. the driver's peak RSS at each task count                     (goal < 1 GB, not growing with the tasks)
+  2. the driver's peak RSS at each task count, and its course      (goal < 1 GB, not growing with the tasks)
   3. bytes per trajectory of memory/train.parquet                 (no goal: what 10^5 tasks cost on disk)
 
 Each run is ``mart build-memory --config CONFIG`` in a subprocess on a fresh output folder, with
@@ -12,7 +12,7 @@ the actors start) to its memory table written (after the merge), so Ray's start 
 split are left out; the job's whole wall time is printed beside it.
 
 Usage: python bench/memory_build_scale.py [--config jobs/build_memory_100k.yaml] [--tasks 1000,8000] [--actors 1,2]
-                                         [--out DIR]
+                                         [--out DIR] [--plot PNG]
 ``--out`` keeps the builds in DIR/<tasks>x<actors> (else a temporary folder): a rerun resumes an
 interrupted build there, and then only its RSS and bytes mean anything, not its tasks/s.
 """
@@ -32,13 +32,17 @@ import pyarrow.parquet as pq
 import yaml
 
 
-def _peak_rss(proc: subprocess.Popen, peak: list[int]) -> None:
-    p = psutil.Process(proc.pid)
+def _sample_rss(proc: subprocess.Popen, peak: list[int], trace: list[tuple[float, int]]) -> None:
+    """The driver's peak RSS, and a sample every 5 s (its course over the build) into ``trace``."""
+    p, start = psutil.Process(proc.pid), time.perf_counter()
     while proc.poll() is None:
         try:
-            peak[0] = max(peak[0], p.memory_info().rss)
+            rss = p.memory_info().rss
         except psutil.NoSuchProcess:
             return
+        peak[0] = max(peak[0], rss)
+        if not trace or time.perf_counter() - start - trace[-1][0] >= 5:
+            trace.append((time.perf_counter() - start, rss))
         time.sleep(0.2)
 
 
@@ -48,9 +52,9 @@ def build(config: Path, tasks: int, actors: int, root: Path) -> dict:
     out = root / f"{tasks}x{actors}"
     argv = [sys.executable, "-m", "mart_dist", "build-memory", "--config", str(config), f"output_dir={out}"]
     argv += [f"benchmark.train_scenes={-(-tasks // per_scene)}", f"ray.num_actors={actors}"]
-    start, peak = time.perf_counter(), [0]
+    start, peak, trace = time.perf_counter(), [0], []
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    sampler = threading.Thread(target=_peak_rss, args=(proc, peak), daemon=True)
+    sampler = threading.Thread(target=_sample_rss, args=(proc, peak, trace), daemon=True)
     sampler.start()
     _, err = proc.communicate()
     seconds = time.perf_counter() - start
@@ -61,7 +65,30 @@ def build(config: Path, tasks: int, actors: int, root: Path) -> dict:
     rows = pq.ParquetFile(table).metadata.num_rows
     split_s = table.stat().st_mtime - (out / "expert" / "train" / "plan.json").stat().st_mtime
     size = table.stat().st_size
-    return {"tasks": tasks, "actors": actors, "seconds": split_s, "wall": seconds, "rows": rows, "rss": peak[0], "bytes": size}
+    return {
+        **{"tasks": tasks, "actors": actors, "seconds": split_s, "wall": seconds, "rows": rows},
+        **{"rss": peak[0], "trace": trace, "bytes": size},
+    }
+
+
+def plot(runs: list[dict], path: Path) -> None:
+    """The driver's RSS over each build's wall time: flat lines are the goal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for r in runs:
+        t, rss = zip(*r["trace"]) if r["trace"] else ((), ())
+        ax.plot([x / 60 for x in t], [x / 2**20 for x in rss], label=f"{r['tasks']:,} tasks, {r['actors']} actor(s)")
+    ax.axhline(1024, color="grey", linestyle="--", linewidth=1, label="goal: 1 GB")
+    ax.set(xlabel="minutes since the job started", ylabel="driver RSS (MB)", title="mart build-memory: driver memory")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
 
 
 def main() -> None:
@@ -70,6 +97,7 @@ def main() -> None:
     ap.add_argument("--tasks", default="1000,8000")
     ap.add_argument("--actors", default="1,2")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--plot", type=Path, default=None, help="a PNG of each build's driver RSS over time")
     args = ap.parse_args()
     sizes, actors = [int(x) for x in args.tasks.split(",")], [int(x) for x in args.actors.split(",")]
     runs = []
@@ -85,12 +113,16 @@ def main() -> None:
                     f"peak driver RSS {r['rss'] / 2**20:6.0f} MB, {r['bytes'] / r['rows']:7.0f} B/trajectory ({r['rows']} rows)",
                     flush=True,
                 )
+                course = [r["trace"][int(q * (len(r["trace"]) - 1))][1] / 2**20 for q in (0.1, 0.5, 0.9)] if r["trace"] else []
+                print("    driver RSS at 10% / 50% / 90% of the job: " + " / ".join(f"{x:.0f}" for x in course) + " MB")
     one = [r for r in runs if r["actors"] == actors[0] and r["tasks"] == sizes[0]]
     two = [r for r in runs if r["actors"] == actors[-1] and r["tasks"] == sizes[0]]
     if len(actors) > 1 and one and two:
         ratio = one[0]["seconds"] / two[0]["seconds"]
         verdict = "OK" if ratio >= 1.8 else "MISSED"
         print(f"{actors[-1]} actors / {actors[0]} actor = {ratio:.2f}x tasks/s  (goal >= 1.8x) {verdict}")
+    if args.plot:
+        plot(runs, args.plot)
     peak = max(r["rss"] for r in runs) / 2**30
     print(f"peak driver RSS {peak:.2f} GB  (goal < 1 GB) {'OK' if peak < 1 else 'MISSED'}")
 
