@@ -540,6 +540,9 @@ class IndexMemoryConfig(_Strict):
     workers: int = Field(2, ge=1, le=10_000)  # Ray Data tasks that embed at once
     worker_num_cpus: float = Field(1.0, gt=0)  # CPUs per task; torch runs that many threads (at least 1)
     batch_size: int = Field(16, ge=1, le=100_000)  # trajectories per map_batches call
+    # fewer new trajectories than this are embedded in the driver's process, batch by batch with the
+    # same function: a Ray Data pipeline's start-up (about 10 s) outweighs embedding a few hundred
+    in_process_below: int = Field(1000, ge=0)
     ray: RayConfig = RayConfig()
 
 

@@ -237,10 +237,14 @@ def default_test_memory(tmp_path_factory, ray_local):
     return out, untrained_scene_encoder(out / "encoder")
 
 
-def _index_cfg(memory, encoder, **index):
+def _index_cfg(memory, encoder, in_process_below=0, **index):
+    """The job's config on ``memory``; Ray Data embeds unless ``in_process_below`` says otherwise."""
     from mart_dist.config import IndexConfig, IndexMemoryConfig
 
-    return IndexMemoryConfig(memory_dir=memory, scene_encoder=encoder, splits=["test"], index=IndexConfig(**index), workers=2)
+    return IndexMemoryConfig(
+        memory_dir=memory, scene_encoder=encoder, splits=["test"], index=IndexConfig(**index), workers=2,
+        in_process_below=in_process_below,
+    )  # fmt: skip
 
 
 def _stage1_rankings(retriever, memory):
@@ -288,6 +292,30 @@ def test_index_memory_job_grows_and_shrinks_with_the_memory(default_test_memory)
     assert index_memory(_index_cfg(memory_dir, encoder))[0]["added"] == 0  # nothing new: nothing embedded
 
 
+def test_a_small_memory_is_embedded_in_process_into_the_index_ray_data_builds(default_test_memory, tmp_path, monkeypatch):
+    """Under ``in_process_below`` the job embeds in the driver's process (no Ray Data dataset is
+    made) with the same function and batches: the same index, bitwise; torch's threads restored."""
+    import shutil
+
+    import ray.data
+    import torch
+
+    from mart_dist.jobs.index_memory import index_memory, index_path
+
+    memory_dir, encoder = default_test_memory
+    here, there = tmp_path / "here", tmp_path / "there"
+    for root in (here, there):
+        (root / "memory").mkdir(parents=True)
+        shutil.copy(memory_dir / "memory" / "test.parquet", root / "memory")
+    ray_data = index_memory(_index_cfg(there, encoder))  # 160 trajectories, in_process_below 0
+    threads = torch.get_num_threads()
+    monkeypatch.setattr(ray.data, "read_parquet", lambda *a, **k: pytest.fail("Ray Data used for 160 trajectories"))
+    small = index_memory(_index_cfg(here, encoder, in_process_below=161))
+    assert torch.get_num_threads() == threads and small[0]["added"] == ray_data[0]["added"] == 160
+    a, b = MemoryIndex.load(index_path(there, "test")), MemoryIndex.load(index_path(here, "test"))
+    assert a.ids == b.ids and a.entries == b.entries and np.array_equal(a.centroids, b.centroids)
+
+
 def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_test_memory):
     """On the default benchmark's 160 test trajectories: (1) FAISS over raw centroids, nothing
     approximated, gives the exact scan's rankings; (2) stage 1 through a FAISS index with the
@@ -333,7 +361,7 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
 @pytest.mark.slow
 def test_index_memory_on_two_nodes_survives_the_worker_node_and_builds_the_one_node_index(default_test_memory, tmp_path):
     """On a 2-node cluster of 1 CPU each, the worker node removed while an embedding task runs on
-    it: the job finishes on the head node, and its index is the one a single node builds."""
+    it: the job finishes on the head node, and its index is the one a single process builds."""
     import shutil
 
     from node_loss import run_drill
@@ -345,7 +373,7 @@ def test_index_memory_on_two_nodes_survives_the_worker_node_and_builds_the_one_n
     for root in (one, two):
         (root / "memory").mkdir(parents=True)
         shutil.copy(memory_dir / "memory" / "test.parquet", root / "memory")
-    index_memory(_index_cfg(one, encoder).model_copy(update={"batch_size": 4}))
+    index_memory(_index_cfg(one, encoder, in_process_below=1000).model_copy(update={"batch_size": 4}))  # in-process
     cfg = _index_cfg(two, encoder).model_copy(update={"batch_size": 4}).model_dump(mode="json")
     drill = run_drill("index-memory", cfg, "busy:MapBatches(embed_centroids)*", tmp_path, node_returns=False)
     assert drill["rc"] == 0 and any(p.startswith("ray::MapBatches(embed_centroids)") for p in drill["lost"]), drill

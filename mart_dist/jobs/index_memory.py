@@ -5,7 +5,8 @@ tasks (:func:`embed_centroids`, the scene encoder loaded once per worker process
 trajectories becomes their views' embeddings and then ``index.per_trajectory`` centroids. The
 driver gathers the centroids and writes :class:`~mart_dist.retrieval.index.MemoryIndex` to
 ``<memory_dir>/index/<split>/``. On a cluster the tasks spread over the nodes, and those on a
-lost node run again on the others.
+lost node run again on the others. Fewer new trajectories than ``in_process_below`` are embedded
+by the same function in the driver's process: no Ray Data start-up for a small memory.
 
 A rerun updates the index in place: trajectories new to the memory are embedded and appended,
 those no longer in it are removed, and nothing else is embedded again. An index built by another
@@ -19,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from .. import schemas
 from ..config import IndexMemoryConfig
@@ -73,7 +75,44 @@ def encoder_identity(cfg: IndexMemoryConfig) -> tuple[str, int]:
 
 
 def embed(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) -> dict[str, np.ndarray]:
-    """The centroids of ``traj_ids`` (rows of ``memory_files``) in one Ray Data pass; columns sorted by traj_id."""
+    """The centroids of ``traj_ids`` (rows of ``memory_files``), columns sorted by traj_id: in one
+    Ray Data pass, or under ``in_process_below`` trajectories in this process."""
+    embedding = _embed_here if len(traj_ids) < cfg.in_process_below else _embed_with_ray_data
+    parts = embedding(cfg, memory_files, traj_ids)
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in (*ENTRY_FIELDS, "centroids")} if parts else {}
+    if not parts or len(set(cols["traj_id"])) != len(traj_ids):
+        raise InputError(f"{memory_files}: embedded {len(cols.get('traj_id', []))} of {len(traj_ids)} trajectories")
+    order = np.argsort(cols["traj_id"])
+    return {k: v[order] for k, v in cols.items()}
+
+
+def _embed_kwargs(cfg: IndexMemoryConfig) -> dict:
+    return {
+        "encoder": str(cfg.scene_encoder),
+        "images": cfg.images,
+        "identity": encoder_identity(cfg)[0],
+        "per_trajectory": cfg.index.per_trajectory,
+        "threads": max(1, int(cfg.worker_num_cpus)),
+    }
+
+
+def _embed_here(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) -> list[dict]:
+    """:func:`embed_centroids` on ``batch_size`` rows at a time, in this process (its torch
+    threads as a Ray Data task's, then restored)."""
+    import pyarrow.compute as pc
+    import torch
+
+    wanted = sorted(traj_ids)
+    tables = [schemas.read_table("memory", f) for f in memory_files]
+    rows = [t.filter(pc.is_in(t.column("traj_id"), value_set=pa.array(wanted))) for t in tables]
+    kwargs, threads = _embed_kwargs(cfg), torch.get_num_threads()
+    try:
+        return [embed_centroids(t.slice(a, cfg.batch_size), **kwargs) for t in rows for a in range(0, len(t), cfg.batch_size)]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _embed_with_ray_data(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) -> list[dict]:
     import ray
     from ray.data.expressions import col
 
@@ -83,24 +122,13 @@ def embed(cfg: IndexMemoryConfig, memory_files: list[Path], traj_ids: set[str]) 
     ds = ds.repartition(max(cfg.workers, -(-len(traj_ids) // cfg.batch_size)))
     ds = ds.map_batches(
         embed_centroids,
-        fn_kwargs={
-            "encoder": str(cfg.scene_encoder),
-            "images": cfg.images,
-            "identity": encoder_identity(cfg)[0],
-            "per_trajectory": cfg.index.per_trajectory,
-            "threads": max(1, int(cfg.worker_num_cpus)),
-        },
+        fn_kwargs=_embed_kwargs(cfg),
         batch_size=cfg.batch_size,
         batch_format="pyarrow",
         concurrency=cfg.workers,
         num_cpus=cfg.worker_num_cpus,
     )
-    parts = list(ds.iter_batches(batch_size=None, batch_format="numpy"))
-    cols = {k: np.concatenate([p[k] for p in parts]) for k in (*ENTRY_FIELDS, "centroids")} if parts else {}
-    if not parts or len(set(cols["traj_id"])) != len(traj_ids):
-        raise InputError(f"{memory_files}: embedded {len(cols.get('traj_id', []))} of {len(traj_ids)} trajectories")
-    order = np.argsort(cols["traj_id"])
-    return {k: v[order] for k, v in cols.items()}
+    return list(ds.iter_batches(batch_size=None, batch_format="numpy"))
 
 
 def index_memory(cfg: IndexMemoryConfig) -> list[dict]:
