@@ -14,6 +14,7 @@ from ray.exceptions import RayActorError
 from .config import RayConfig
 from .console import capture_native_output
 from .errors import JobFailed
+from .profiling import phase
 
 
 def init_ray(cfg: RayConfig) -> None:
@@ -22,11 +23,12 @@ def init_ray(cfg: RayConfig) -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     capture_native_output()  # Ray's C++ core prints on fd 2 (its auth-token line, core_worker warnings)
     address = cfg.address or os.environ.get("RAY_ADDRESS")
-    if address:
-        ray.init(address=address)
-    else:
-        # "local": a new Ray, never one found in /tmp/ray (a `ray start` or test cluster left behind)
-        ray.init(address="local", num_cpus=cfg.num_cpus, include_dashboard=False)
+    with phase("ray start"):
+        if address:
+            ray.init(address=address)
+        else:
+            # "local": a new Ray, never one found in /tmp/ray (a `ray start` or test cluster left behind)
+            ray.init(address="local", num_cpus=cfg.num_cpus, include_dashboard=False)
 
 
 def actor_count(cfg: RayConfig, n_items: int) -> int:

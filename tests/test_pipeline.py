@@ -74,6 +74,11 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     (parent,) = [r for r in runs if r.info.run_name.startswith("pipeline")]  # one run per pipeline, the stages nested
     assert all(r.data.tags.get("mlflow.parentRunId") == parent.info.run_id for r in runs if r is not parent)
     assert {"stage_seconds.memory", "stage_seconds.evaluate"} <= set(parent.data.metrics)
+    # where each stage's time went (mart_dist.profiling), in its marker and on the pipeline's run
+    phases = {s: json.loads((tmp_path / "run" / "stages" / f"{s}.json").read_text())["phases"] for s in ("evaluate", "train")}
+    assert {"probe", "probe/actor start-up", "probe/rollouts", "retrieval", "method rollouts"} <= set(phases["evaluate"])
+    assert 0 < phases["train"]["Ray Train fit/training steps"] < phases["train"]["Ray Train fit"]
+    assert "phase_seconds.evaluate.retrieval" in parent.data.metrics
     parent_artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert {
         "results_table.json",
@@ -201,6 +206,25 @@ def test_the_registered_scorer_evaluates_to_the_same_results(smoke, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     reference = json.loads((root / "evaluation" / "results.json").read_text())
     assert json.loads((root / "evaluation_registered" / "results.json").read_text()) == reference
+
+
+def test_phases_nest_under_the_open_one_and_are_taken_once():
+    import time
+
+    from mart_dist import profiling
+
+    profiling.take()
+    with profiling.phase("probe"):
+        with profiling.phase("rollouts"):
+            time.sleep(0.02)
+        profiling.add("actor start-up", 1.5)
+    with profiling.phase("probe"):  # a phase opened again sums
+        pass
+    profiling.add("training steps", 2.0)
+    got = profiling.take()
+    assert set(got) == {"probe", "probe/rollouts", "probe/actor start-up", "training steps"}
+    assert got["probe"] >= got["probe/rollouts"] >= 0.02 and got["probe/actor start-up"] == 1.5
+    assert profiling.take() == {}
 
 
 def test_pipeline_config_errors_name_the_section_and_field(tmp_path):

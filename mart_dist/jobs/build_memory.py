@@ -30,6 +30,7 @@ import pyarrow.compute as pc
 from .. import schemas
 from ..config import BenchmarkConfig, BuildMemoryConfig
 from ..envs.babyai.benchmark import instruction_overlap, scene_tasks
+from ..profiling import phase
 from ..records import Task
 from ..rollout.plan import expert_plan
 from ..rollout.pool import RolloutPool
@@ -79,8 +80,9 @@ def build_memory(cfg: BuildMemoryConfig) -> list[SplitSummary]:
         "env_kwargs": kwargs,
     }
     _write_manifest(out, manifest)  # the rollout pool reads the backend from it
-    for split in SPLITS:  # generated and written a row group at a time: the driver never holds a split
-        schemas.write_batches("tasks", task_groups(split_tasks(split)), out / "tasks" / f"{split}.parquet")
+    with phase("tasks"):
+        for split in SPLITS:  # generated and written a row group at a time: the driver never holds a split
+            schemas.write_batches("tasks", task_groups(split_tasks(split)), out / "tasks" / f"{split}.parquet")
     summaries = [_build_split(cfg, out, split) for split in SPLITS]
     _write_manifest(out, {**manifest, "summary": [dict(s.__dict__, planner_success=s.planner_success) for s in summaries]})
     return summaries
@@ -110,7 +112,8 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str) -> SplitSummary:
     records, _ = pool.run(expert_plan(task_ids), rollouts, desc=f"expert memory ({split})")
     shards = rollouts / "trajectories"
     if any(shards.glob("*.parquet")) or not table.exists():  # else: written by an earlier run, shards removed
-        write_memory_table(shards, task_ids, table)
+        with phase("memory table"):
+            write_memory_table(shards, task_ids, table)
         shutil.rmtree(shards, ignore_errors=True)
     dropped = sorted((r.task_id, r.error) for r in records if not r.success)
     for task_id, err in dropped[:10]:

@@ -26,6 +26,7 @@ from .. import schemas
 from ..config import CollectConfig
 from ..errors import InputError
 from ..preferences import preference_pairs, sr_spread, sr_table
+from ..profiling import phase
 from ..records import EpisodeRecord
 from ..rollout.plan import make_plan
 from ..rollout.pool import RolloutPool, RunStats, usage_totals
@@ -116,7 +117,8 @@ def _references(cfg: CollectConfig) -> dict[str, list[str]] | None:
 
 def collect_preferences(cfg: CollectConfig) -> CollectSummary:
     pool = RolloutPool(rollout_spec(cfg))
-    plan = plan_of(cfg, pool)
+    with phase("plan"):  # stage 1's candidates for strategy stage1
+        plan = plan_of(cfg, pool)
     out = Path(cfg.output_dir)
     with mlflow_run(cfg.mlflow, out.parent, cfg.model_dump(mode="json"), default_name=f"collect-{out.parent.name}") as run:
         records, stats = pool.run(plan, out)

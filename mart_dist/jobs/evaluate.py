@@ -37,6 +37,7 @@ from ..config import EvaluateConfig
 from ..methods import COMPARED, METHODS, PROPOSED
 from ..metrics import paired_difference, per_task, summarise
 from ..preferences import sr_table
+from ..profiling import phase
 from ..records import EpisodeRecord, Task, Trajectory
 from ..retrieval.actors import TaskQueries, rank_all
 from ..retrieval.data import start_observations
@@ -57,13 +58,16 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
     with mlflow_run(cfg.mlflow, out.parent, params, default_name=f"evaluate-{out.parent.name}") as run:
         pool = RolloutPool(rollout_spec(cfg))
         tasks = pool.tasks[: cfg.max_tasks]
-        probe_rows, _ = pool.run(probe_plan(cfg, tasks, pool.memory), out / "probe", desc="probe")
+        with phase("probe"):
+            probe_rows, _ = pool.run(probe_plan(cfg, tasks, pool.memory), out / "probe", desc="probe")
         measured = [r for r in probe_rows if r.reference_id is not None]
         probe_sr = sr_table(measured)
         schemas.write_table("sr", probe_sr, out / "probe" / "sr.parquet")
-        rankings = retrieve(cfg, tasks, probe_sr, mean_steps(measured, cfg.episode.horizon_per_subtask), out)
+        with phase("retrieval"):
+            rankings = retrieve(cfg, tasks, probe_sr, mean_steps(measured, cfg.episode.horizon_per_subtask), out)
         plan, assigned = rollout_plan(cfg, tasks, rankings)
-        rows, _ = pool.run(plan, out / "rollouts") if plan else ([], None)
+        with phase("method rollouts"):
+            rows, _ = pool.run(plan, out / "rollouts") if plan else ([], None)
         by_id = {r.episode_id: r for r in [*probe_rows, *rows]}
         horizon = cfg.episode.horizon_per_subtask
         episodes = {p: {m: [by_id[e] for e in ids if e in by_id] for m, ids in by_m.items()} for p, by_m in assigned.items()}

@@ -25,6 +25,7 @@ import pyarrow as pa
 from .. import schemas
 from ..config import IndexMemoryConfig
 from ..errors import InputError
+from ..profiling import phase
 from ..ray_runtime import init_ray
 from ..retrieval.index import ENTRY_FIELDS, META_FILE, MemoryIndex
 
@@ -147,7 +148,8 @@ def index_memory(cfg: IndexMemoryConfig) -> list[dict]:
         removed = index.remove(sorted(set(index.ids) - set(ids)))
         todo[split] = (index, memory_file, sorted(set(ids) - set(index.ids)), removed)
     new = {i for _, _, n, _ in todo.values() for i in n}
-    cols = embed(cfg, sorted({f for _, f, n, _ in todo.values() if n}), new) if new else {}
+    with phase("embedding"):
+        cols = embed(cfg, sorted({f for _, f, n, _ in todo.values() if n}), new) if new else {}
     out = []
     for split, (index, _, ids, removed) in todo.items():
         if ids:

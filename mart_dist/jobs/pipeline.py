@@ -36,7 +36,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from .. import storage
+from .. import profiling, storage
 from ..config import (
     BuildMemoryConfig,
     CollectConfig,
@@ -319,6 +319,7 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     # one parent run per pipeline folder: every stage's run nests under it
     parent = create_run(cfg.mlflow, out, cfg.model_dump(mode="json"), f"pipeline-{out.name}", resume_file=out / PARENT_RUN_FILE)
     timings: dict[str, float] = {}
+    phases: dict[str, dict[str, float]] = {}
     results = None
     idents: dict[str, str] = {}
     with run_context(parent):
@@ -333,10 +334,12 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
                 continue
             _start(out, stage, node.writes, ident, log)
             log(f"[{stage}] running")
+            profiling.take()  # what the stage's phases hold is this stage's only
             t0 = time.monotonic()
             value = RUNNERS[node.job](stage_cfg)
             timings[stage] = time.monotonic() - t0
-            _mark(out, stage, stage_cfg, ident, timings[stage])
+            phases[stage] = profiling.take()
+            _mark(out, stage, stage_cfg, ident, timings[stage], phases[stage])
             log(f"[{stage}] done in {timings[stage]:.0f} s")
             if cfg.storage_uri:
                 storage.upload(out, cfg.storage_uri)
@@ -344,7 +347,7 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
             if stage == "evaluate":
                 results = value
     if parent is not None:
-        _log_parent(parent, stages, timings)
+        _log_parent(parent, stages, timings, phases)
         if cfg.registered_model:
             _register(parent, stages, cfg.registered_model, log)
         if cfg.storage_uri:  # the run's final tags, the registry: a restored run has them too
@@ -352,14 +355,16 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     return {"timings": timings, "results": results, "evaluation_dir": stages["evaluate"].config.output_dir}
 
 
-def _log_parent(parent, stages: dict[str, Stage], timings: dict[str, float]) -> None:
+def _log_parent(parent, stages: dict[str, Stage], timings: dict[str, float], phases: dict[str, dict[str, float]]) -> None:
     """The pipeline's run: stage times, the results table (rendered by the UI) and the plots."""
     from mlflow import MlflowClient
 
     from ..tracking import metric_batch
 
     client = MlflowClient(parent.uri)
-    client.log_batch(parent.run_id, metrics=metric_batch({f"stage_seconds.{k}": v for k, v in timings.items()}, 0))
+    seconds = {f"stage_seconds.{k}": v for k, v in timings.items()}
+    seconds |= {f"phase_seconds.{s}.{p}": v for s, by_phase in phases.items() for p, v in by_phase.items()}
+    client.log_batch(parent.run_id, metrics=metric_batch(seconds, 0))
     evaluation = Path(stages["evaluate"].config.output_dir)
     last_train = [s.config for s in stages.values() if s.job in ("train", "round")][-1]
     training = Path(getattr(last_train, "train", last_train).output_dir)
@@ -451,9 +456,10 @@ def _start(out: Path, stage: str, writes: tuple[str, ...], ident: str, log: Call
     started.write_text(json.dumps({"identity": ident}))
 
 
-def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float) -> None:
+def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float, phases: dict[str, float]) -> None:
     path = _marker(out, stage)
-    path.write_text(json.dumps({"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds}, indent=2))
+    record = {"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds, "phases": phases}
+    path.write_text(json.dumps(record, indent=2))
 
 
 def _index(cfg: IndexMemoryConfig):

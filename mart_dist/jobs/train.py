@@ -18,10 +18,11 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 
-from .. import schemas
+from .. import profiling, schemas
 from ..config import TrainRetrieverConfig
 from ..console import progress
 from ..errors import InputError, JobFailed
+from ..profiling import phase
 from ..records import Task, Trajectory
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
@@ -108,7 +109,8 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         }
     )
     load_template(cfg.model.template)  # a bad template name fails here, not in a worker
-    train, val, _ = training_data(cfg, stage1_prior(cfg))
+    with phase("data"):
+        train, val, _ = training_data(cfg, stage1_prior(cfg))
     if not train or not any(g.pairs for g in train):
         raise DataError(f"{cfg.collect_dir}: no training pairs after the scene split")
     out = Path(cfg.output_dir)
@@ -145,7 +147,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     failure = out / FAILURE_FILE
     failure.unlink(missing_ok=True)
     try:
-        with _epoch_bar(Path(_checkpoint_storage(cfg)) / "train", cfg.optim.epochs):
+        with _epoch_bar(Path(_checkpoint_storage(cfg)) / "train", cfg.optim.epochs), phase("Ray Train fit"):
             result = trainer.fit()
         _raise_recorded_failure(failure, cfg)
     except TrainingFailedError as e:
@@ -166,6 +168,8 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         shutil.copytree(chosen, final)
         make_portable(final)  # the run folder may move: its local paths relative to the scorer
         epochs = read_history(Path(ckpt))  # rank 0's metrics of every epoch, carried across resumes
+        # of fit's time, rank 0's training steps (the rest: workers' start-up, validation, checkpoints)
+        profiling.add("Ray Train fit/training steps", sum(e.get("train_seconds", 0.0) for e in epochs))
         resumes = read_resumes(Path(ckpt))
     history = {k: [(int(e["epoch"]), e[k]) for e in epochs if k in e] for k in HISTORY_KEYS}
     last = {**(result.metrics or {}), **(epochs[-1] if epochs else {})}

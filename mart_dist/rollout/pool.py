@@ -27,7 +27,7 @@ from pathlib import Path
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
-from .. import console, schemas
+from .. import console, profiling, schemas
 from ..envs.capabilities import capabilities
 from ..errors import InputError, SimulatorUnavailable
 from ..ray_runtime import ActorSlots, actor_count, actor_options, init_ray
@@ -179,7 +179,10 @@ class RolloutPool:
         spent = usage_totals(done)["mllm_requests"]  # what this output_dir's episodes already asked the MLLM
         ran, replacements, steps, seconds = (0, 0, 0, 0.0)
         if todo:
+            t0 = time.perf_counter()
             ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), spent, desc)
+            profiling.add("actor start-up", time.perf_counter() - t0 - seconds)
+            profiling.add("rollouts", seconds)
         return existing_episodes(out / "episodes"), RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
 
     def _check_plan(self, out: Path, plan: list[PlannedEpisode]) -> None:

@@ -262,6 +262,7 @@ def _train(config: dict[str, Any]) -> None:
             "train_loss": _global_sum(pair_loss_sum, world) / n_pairs,  # mean over every pair of the epoch
             "lr": float(scheduler.get_last_lr()[0]),
             "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
+            "train_seconds": time.monotonic() - t0,  # this epoch's training steps on this rank
         }
         state = (optimizer, scheduler, engine, config, resumes, prior)
         _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history, keep)
