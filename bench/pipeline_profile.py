@@ -45,11 +45,14 @@ def run(commit: str, args, out: Path) -> float:
             subprocess.run([*git, "remove", "--force", str(tree)], check=False)
 
 
+ORDER = ("memory", "encoder", "index", "pretrain", "collect", "train", "round", "evaluate")  # the pipeline's
+
+
 def stages(out: Path) -> dict[str, dict]:
-    """stage -> {"seconds", "phases"} from a finished run's stage markers, in the run's order."""
-    done = sorted((out / "stages").glob("*.json"), key=lambda p: p.stat().st_mtime)
-    marks = {p.stem: json.loads(p.read_text()) for p in done if not p.stem.endswith(".started")}
-    return {s: {"seconds": m["seconds"], "phases": m.get("phases")} for s, m in marks.items()}
+    """stage -> {"seconds", "phases"} from a finished run's stage markers, in the pipeline's order."""
+    marks = {p.stem: json.loads(p.read_text()) for p in (out / "stages").glob("*.json") if not p.stem.endswith(".started")}
+    rank = lambda s: (ORDER.index(s.rstrip("0123456789")) if s.rstrip("0123456789") in ORDER else len(ORDER), s)  # noqa: E731
+    return {s: {"seconds": marks[s]["seconds"], "phases": marks[s].get("phases")} for s in sorted(marks, key=rank)}
 
 
 def rows(runs: dict[str, dict[str, dict]]) -> list[tuple[str, list[float | None]]]:

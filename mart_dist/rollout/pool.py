@@ -179,6 +179,7 @@ class RolloutPool:
         spent = usage_totals(done)["mllm_requests"]  # what this output_dir's episodes already asked the MLLM
         ran, replacements, steps, seconds = (0, 0, 0, 0.0)
         if todo:
+            init_ray(self.spec.ray)  # its own phase, "ray start", when this starts Ray
             t0 = time.perf_counter()
             ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), spent, desc)
             profiling.add("actor start-up", time.perf_counter() - t0 - seconds)
@@ -218,7 +219,6 @@ class RolloutPool:
         replacement is asked for but never waited on: when no capacity returns (a lost node), the
         survivors finish the queue; when it does, the replacement joins."""
         spec = self.spec
-        init_ray(spec.ray)
         n_sub = self.task_table.n_subtasks
         memory_ref = ray.put(self.memory)
         cache_dir = out / "abstractions"
