@@ -263,15 +263,7 @@ def write_batches(name: str, tables: Iterable[pa.Table], path: str | Path) -> in
 def read_row_group(name: str, path: str | Path, group: int) -> pa.Table:
     """Row group ``group`` of one file, validated as :func:`read_table` validates a whole file."""
     path = Path(path)
-    try:
-        table = pq.ParquetFile(path).read_row_group(group)
-        table.validate(full=True)
-        table = _upgrade(name, table)
-    except (pa.ArrowException, OSError, ValueError) as e:
-        raise SchemaError(f"{path}: not a readable Parquet file ({type(e).__name__}: {e})") from None
-    _check_schema(name, table.schema, str(path))
-    _check_nulls(name, table, str(path))
-    return table
+    return _validated(name, path, lambda: pq.ParquetFile(path).read_row_group(group))
 
 
 def read_table(name: str, path: str | Path) -> pa.Table:
@@ -311,8 +303,13 @@ def read_columns(name: str, path: str | Path, columns: list[str]) -> pa.Table:
 def _read_one(name: str, path: Path) -> pa.Table:
     if not path.exists():
         raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
+    return _validated(name, path, lambda: pq.read_table(path))
+
+
+def _validated(name: str, path: Path, read: Callable[[], pa.Table]) -> pa.Table:
+    """``read()``'s table, validated and brought up to the current version of table ``name``."""
     try:
-        table = pq.read_table(path)
+        table = read()
         table.validate(full=True)  # e.g. a string that is not UTF-8 after a flipped byte
         table = _upgrade(name, table)
     except (pa.ArrowException, OSError, ValueError) as e:  # truncated, corrupt, or its metadata garbled
