@@ -336,6 +336,10 @@ class DistributedConfig(_Strict):
     # restarts of the worker group after a worker or node failure, each from the latest checkpoint
     # (Ray Train's FailureConfig; -1: unlimited). A non-finite loss or bad data is never retried.
     max_failures: int = Field(3, ge=-1, le=1000)
+    # fewer training tasks than this (ddp on CPU): every rank runs in the driver's process, one after
+    # the other, equal to the worker group's run (train/loop.py): a worker group's start-up (about
+    # 20-40 s) outweighs a few hundred small steps
+    in_process_below: int = Field(64, ge=0)
 
 
 class TrainRetrieverConfig(_Strict):

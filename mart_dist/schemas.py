@@ -270,11 +270,15 @@ def read_table(name: str, path: str | Path) -> pa.Table:
     """Read one file, or every ``*.parquet`` shard of a directory, validating each."""
     path = Path(path)
     if path.is_dir():
-        shards = sorted(p for p in path.glob("*.parquet"))
-        if not shards:
-            raise SchemaError(f"{path}: directory holds no '{name}' shards (*.parquet)")
-        return pa.concat_tables([_read_one(name, p) for p in shards])
+        return pa.concat_tables([_read_one(name, p) for p in _shards(name, path)])
     return _read_one(name, path)
+
+
+def _shards(name: str, directory: Path) -> list[Path]:
+    shards = sorted(directory.glob("*.parquet"))
+    if not shards:
+        raise SchemaError(f"{directory}: directory holds no '{name}' shards (*.parquet)")
+    return shards
 
 
 def read_records(name: str, path: str | Path, cls: type) -> list[Any]:
@@ -286,8 +290,11 @@ def read_records(name: str, path: str | Path, cls: type) -> list[Any]:
 
 
 def read_columns(name: str, path: str | Path, columns: list[str]) -> pa.Table:
-    """Only ``columns`` of one file (e.g. a memory's ids without its images), its whole schema checked."""
+    """Only ``columns`` of one file or of every shard of a directory (e.g. a memory's ids without its
+    images), the whole schema checked."""
     path = Path(path)
+    if path.is_dir():
+        return pa.concat_tables([read_columns(name, p, columns) for p in _shards(name, path)])
     if not path.exists():
         raise SchemaError(f"{path}: no such file (expected a '{name}' table)")
     try:

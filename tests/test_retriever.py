@@ -17,7 +17,7 @@ from mart_dist.records import Task
 from mart_dist.retrieval.data import DataError, encode, load_groups
 from mart_dist.retrieval.local_model import build_local_model
 from mart_dist.retrieval.scorer import build_scorer, last_token_index, load_scorer, save_scorer
-from mart_dist.train.loop import NonFiniteLoss, _check_finite, batch_loss, evaluate
+from mart_dist.train.loop import NonFiniteLoss, Ranks, _check_finite, batch_loss, evaluate
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def _train_cfg(small_memory, collected, out, **over) -> TrainRetrieverConfig:
         "output_dir": str(out),
         "model": {"lora": {"dropout": 0.0}, "local": {"hidden": 32, "intermediate": 64, "layers": 1}},
         "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.34},
-        "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
+        "distributed": {"num_workers": 2, "cpus_per_worker": 0.5, "in_process_below": 0},  # Ray Train's worker group
         "mlflow": {"enabled": False},
         "similarity_baseline": False,
     }
@@ -177,9 +177,9 @@ def test_evaluate_metrics():
 
 
 def test_non_finite_loss_is_an_error():
-    _check_finite(torch.tensor(0.3), 1, 0, 0)
+    _check_finite(torch.tensor(0.3), Ranks([0], 1, None), 0, 0)
     with pytest.raises(NonFiniteLoss, match="non-finite loss at epoch 2, step 5"):
-        _check_finite(torch.tensor(float("nan")), 1, 1, 5)
+        _check_finite(torch.tensor(float("nan")), Ranks([0, 1], 2, None), 1, 5)
 
 
 def test_degenerate_pairs_fail_before_any_worker(small_memory, collected, tmp_path):
@@ -218,6 +218,32 @@ def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, coll
     assert s2["final"]["step"] == 2 * s1["final"]["step"]
     loaded, _, _ = load_scorer(tmp_path / "retriever" / "scorer")
     assert loaded is not None
+
+
+def test_in_process_training_equals_the_two_worker_group_and_resumes(ray_local, small_memory, collected, tmp_path):
+    """``distributed.in_process_below``: both ranks of a 2-worker DDP run in the driver's process,
+    each on its own RNG stream (LoRA dropout on), their gradients averaged as DDP's all-reduce does:
+    the same scorer, bit for bit, and the same validation history as Ray Train's worker group. A
+    rerun with more epochs resumes from the in-process checkpoint and still equals it."""
+    from safetensors.torch import load_file
+
+    over = {"model": {"lora": {"dropout": 0.1}}, "optim": {"epochs": 2, "scheduler": "constant", "warmup_ratio": 0.0}}
+    group = train_retriever(_train_cfg(small_memory, collected, tmp_path / "group", **over))
+    here_cfg = _train_cfg(small_memory, collected, tmp_path / "here", distributed={"in_process_below": 10_000}, **over)
+    first = train_retriever(here_cfg.model_copy(update={"optim": here_cfg.optim.model_copy(update={"epochs": 1})}))
+    here = train_retriever(here_cfg)
+    assert not (tmp_path / "here" / "ray_train" / "train").exists()  # no worker group ran
+    assert first["final"]["epoch"] == 1 and here["resumed_from_epochs"] == [1]
+    timing = {"items_per_s", "train_seconds"}
+    assert {k: v for k, v in here["final"].items() if k not in timing} == {
+        k: group["final"][k] for k in here["final"] if k not in timing
+    }
+    assert {k: v for k, v in here["history"].items() if k not in timing} == {
+        k: v for k, v in group["history"].items() if k not in timing
+    }
+    for f in sorted((tmp_path / "group" / "scorer").glob("*.safetensors")):
+        a, b = load_file(f), load_file(tmp_path / "here" / "scorer" / f.name)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), f.name
 
 
 def _check_the_logged_model(model_uri, run_id, uri, cfg, scorer_dir):

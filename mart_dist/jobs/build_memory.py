@@ -109,19 +109,21 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str) -> SplitSummary:
     )
     pool = RolloutPool(spec)
     task_ids = pool.task_table.ids
-    records, _ = pool.run(expert_plan(task_ids), rollouts, desc=f"expert memory ({split})")
+    pool.run(expert_plan(task_ids), rollouts, desc=f"expert memory ({split})", records=False)
     shards = rollouts / "trajectories"
     if any(shards.glob("*.parquet")) or not table.exists():  # else: written by an earlier run, shards removed
         with phase("memory table"):
             write_memory_table(shards, task_ids, table)
         shutil.rmtree(shards, ignore_errors=True)
-    dropped = sorted((r.task_id, r.error) for r in records if not r.success)
+    outcomes = schemas.read_columns("episodes", rollouts / "episodes", ["task_id", "success", "error", "steps"])
+    failed = outcomes.filter(pc.invert(outcomes.column("success")))
+    dropped = sorted(zip(failed.column("task_id").to_pylist(), failed.column("error").to_pylist()))
     for task_id, err in dropped[:10]:
         print(f"dropped {task_id}: {err}")
-    solved = [r for r in records if r.success]
+    solved = outcomes.filter(outcomes.column("success"))
     steps, milestones = 0.0, 0.0
-    if solved:
-        steps = sum(r.steps for r in solved) / len(solved)
+    if len(solved):
+        steps = pc.mean(solved.column("steps")).as_py()
         milestones = pc.mean(pc.list_value_length(schemas.read_columns("memory", table, ["abstraction"]).column(0))).as_py()
     text = schemas.read_columns("tasks", pool.task_table.path, ["instruction", "scene_id"])
     overlap = instruction_overlap(text.column("instruction").to_pylist(), text.column("scene_id").to_pylist())

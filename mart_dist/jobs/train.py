@@ -38,6 +38,7 @@ from ..train.loop import (
     evaluate,
     read_history,
     read_resumes,
+    train_in_process,
 )
 
 RUN_ID_FILE = "mlflow_run_id.txt"
@@ -126,13 +127,22 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         from mlflow import MlflowClient
 
         log_once(MlflowClient(run["uri"]), run["run_id"], {f"text_sim_{k}": v for k, v in baseline.items()}, 0)
+    d = cfg.distributed
+    failure = out / FAILURE_FILE
+    failure.unlink(missing_ok=True)
+    loop_config = {"cfg": cfg.model_dump(mode="json"), "base_model": base, "mlflow": run}
+    if in_process(cfg, len(train)):
+        storage = Path(_checkpoint_storage(cfg)) / "in_process"
+        with _epoch_bar(storage, cfg.optim.epochs), phase("in-process fit"):
+            latest = train_in_process(loop_config, storage, threads=max(int(d.cpus_per_worker), 1))
+        _raise_recorded_failure(failure, cfg)
+        return _finish(cfg, out, run, baseline, base, train, val, latest, {}, "in-process fit")
     from ..ray_runtime import init_ray
 
     init_ray(cfg.ray)
-    d = cfg.distributed
     trainer = TorchTrainer(
         _train_loop_entry,
-        train_loop_config={"cfg": cfg.model_dump(mode="json"), "base_model": base, "mlflow": run},
+        train_loop_config=loop_config,
         scaling_config=ScalingConfig(
             num_workers=d.num_workers, use_gpu=d.use_gpu, resources_per_worker={"CPU": d.cpus_per_worker}
         ),
@@ -144,8 +154,6 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         ),
         torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
     )
-    failure = out / FAILURE_FILE
-    failure.unlink(missing_ok=True)
     try:
         with _epoch_bar(Path(_checkpoint_storage(cfg)) / "train", cfg.optim.epochs), phase("Ray Train fit"):
             result = trainer.fit()
@@ -160,19 +168,30 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
                 f"{cause} (checkpoints kept in {_checkpoint_storage(cfg)}; a rerun resumes)"
             ) from None
         raise  # a bug: Ray's error carries the worker's traceback
+    with result.checkpoint.as_directory() as ckpt:
+        return _finish(cfg, out, run, baseline, base, train, val, Path(ckpt), result.metrics or {}, "Ray Train fit")
+
+
+def in_process(cfg: TrainRetrieverConfig, train_tasks: int) -> bool:
+    """Whether the training runs in the driver's process (``distributed.in_process_below``)."""
+    d = cfg.distributed
+    return train_tasks < d.in_process_below and d.strategy == "ddp" and not d.use_gpu
+
+
+def _finish(cfg, out: Path, run, baseline, base: str, train, val, ckpt: Path, metrics: dict, fit: str) -> dict:
+    """The scorer kept from the final checkpoint ``ckpt``, the summary, the curve and the MLflow model."""
     final = out / "scorer"
     if final.exists():
         shutil.rmtree(final)
-    with result.checkpoint.as_directory() as ckpt:
-        chosen = selected_scorer(cfg, read_history(Path(ckpt))) or Path(ckpt) / "scorer"
-        shutil.copytree(chosen, final)
-        make_portable(final)  # the run folder may move: its local paths relative to the scorer
-        epochs = read_history(Path(ckpt))  # rank 0's metrics of every epoch, carried across resumes
-        # of fit's time, rank 0's training steps (the rest: workers' start-up, validation, checkpoints)
-        profiling.add("Ray Train fit/training steps", sum(e.get("train_seconds", 0.0) for e in epochs))
-        resumes = read_resumes(Path(ckpt))
+    chosen = selected_scorer(cfg, read_history(ckpt)) or ckpt / "scorer"
+    shutil.copytree(chosen, final)
+    make_portable(final)  # the run folder may move: its local paths relative to the scorer
+    epochs = read_history(ckpt)  # rank 0's metrics of every epoch, carried across resumes
+    # of the fit's time, rank 0's training steps (the rest: workers' start-up, validation, checkpoints)
+    profiling.add(f"{fit}/training steps", sum(e.get("train_seconds", 0.0) for e in epochs))
+    resumes = read_resumes(ckpt)
     history = {k: [(int(e["epoch"]), e[k]) for e in epochs if k in e] for k in HISTORY_KEYS}
-    last = {**(result.metrics or {}), **(epochs[-1] if epochs else {})}
+    last = {**metrics, **(epochs[-1] if epochs else {})}
     summary = {"train_tasks": len(train), "val_tasks": len(val), "base_model": base, "final": last, "text_similarity": baseline}
     summary["resumed_from_epochs"] = resumes  # restarts after a lost worker or node, and reruns
     if (final / SELECTED_FILE).exists():  # optim.select: which epoch's scorer this is

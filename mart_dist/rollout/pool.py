@@ -24,6 +24,8 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.compute as pc
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
@@ -82,6 +84,13 @@ def existing_episodes(directory: Path) -> list[EpisodeRecord]:
     if not directory.exists() or not any(directory.glob("*.parquet")):
         return []
     return schemas.read_records("episodes", directory, EpisodeRecord)
+
+
+def _done_episodes(directory: Path) -> pa.Table:
+    """The ids and MLLM usage of the episodes already in ``directory``."""
+    if not directory.exists() or not any(directory.glob("*.parquet")):
+        return schemas.to_arrow("episodes", []).select(["episode_id", "mllm"])
+    return schemas.read_columns("episodes", directory, ["episode_id", "mllm"])
 
 
 def usage_totals(records: list[EpisodeRecord]) -> dict[str, int]:
@@ -166,17 +175,23 @@ class RolloutPool:
             )
         return estimate(plan, self.tasks, self.memory, self.spec.episode.horizon_per_subtask, self.action_templates(), a)
 
-    def run(self, plan: list[PlannedEpisode], output_dir: Path, desc: str = "rollouts") -> tuple[list[EpisodeRecord], RunStats]:
-        """Run the episodes of ``plan`` not yet in ``output_dir``; returns (every record on disk, stats)."""
+    def run(
+        self, plan: list[PlannedEpisode], output_dir: Path, desc: str = "rollouts", records: bool = True
+    ) -> tuple[list[EpisodeRecord], RunStats]:
+        """Run the episodes of ``plan`` not yet in ``output_dir``; returns (every record on disk, stats).
+        ``records=False`` returns no records: at 10^5 episodes they take a few hundred MB of the
+        driver, so a caller that needs a few columns reads them from ``<output_dir>/episodes``."""
         out = Path(output_dir)
         self._check_plan(out, plan)
-        done = existing_episodes(out / "episodes")
-        done_ids = {r.episode_id for r in done}
+        done = _done_episodes(out / "episodes")
+        done_ids = set(done.column("episode_id").to_pylist())
         strangers = done_ids - {e.episode_id for e in plan}
         if strangers:
             raise PlanMismatch(f"{out / 'episodes'}: {len(strangers)} episodes are not in this plan (another config wrote here)")
         todo = [e for e in plan if e.episode_id not in done_ids]
-        spent = usage_totals(done)["mllm_requests"]  # what this output_dir's episodes already asked the MLLM
+        # what this output_dir's episodes already asked the MLLM
+        spent = pc.sum(pc.struct_field(done.column("mllm"), "requests")).as_py() or 0
+        del done
         ran, replacements, steps, seconds = (0, 0, 0, 0.0)
         if todo:
             init_ray(self.spec.ray)  # its own phase, "ray start", when this starts Ray
@@ -184,7 +199,8 @@ class RolloutPool:
             ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), spent, desc)
             profiling.add("actor start-up", time.perf_counter() - t0 - seconds)
             profiling.add("rollouts", seconds)
-        return existing_episodes(out / "episodes"), RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
+        stats = RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
+        return existing_episodes(out / "episodes") if records else [], stats
 
     def _check_plan(self, out: Path, plan: list[PlannedEpisode]) -> None:
         """Episodes on disk are reused only for the same plan under the same spec identity."""

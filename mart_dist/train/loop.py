@@ -16,6 +16,7 @@ output dir, the workers end, and the driver raises it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -173,25 +174,131 @@ def deepspeed_config(cfg: TrainRetrieverConfig) -> dict[str, Any]:
 
 
 def train_loop(config: dict[str, Any]) -> None:
+    """One Ray Train worker: its own rank of the run."""
     import ray.train
 
+    ctx = ray.train.get_context()
+    _run_recording_failures(config, Ranks([ctx.get_world_rank()], ctx.get_world_size(), ray.train))
+
+
+def train_in_process(config: dict[str, Any], storage: Path, threads: int) -> Path | None:
+    """Every rank of a ``distributed.num_workers``-rank DDP run, one after the other in this process,
+    with ``threads`` torch threads (a Ray worker's): no worker group to start. Each step runs each
+    rank's batch on its own torch RNG state and sums the ranks' gradients scaled by 1/world, in rank
+    order, as DDP's all-reduce does; so the run equals the distributed one. Checkpoints go to
+    ``storage`` (a rerun resumes from the latest); returns the latest."""
+    session = LocalSession(Path(storage))
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        world = TrainRetrieverConfig.model_validate(config["cfg"]).distributed.num_workers
+        _run_recording_failures(config, Ranks(list(range(world)), world, session))
+    finally:
+        torch.set_num_threads(before)
+    return session.latest()
+
+
+def _run_recording_failures(config: dict[str, Any], ranks: Ranks) -> None:
     from ..errors import InputError
 
     try:
-        _train(config)
+        _train(config, ranks)
     except (NonFiniteLoss, InputError) as e:  # on every rank at once (all-reduced check, the same data)
-        if ray.train.get_context().get_world_rank() == 0:
+        if 0 in ranks.mine:
             kind = "input" if isinstance(e, InputError) else "diverged"
             failure = {"kind": kind, "error": f"{type(e).__name__}: {e}"}
             (Path(config["cfg"]["output_dir"]) / FAILURE_FILE).write_text(json.dumps(failure))
 
 
-def _train(config: dict[str, Any]) -> None:
-    import ray.train
+class Ranks:
+    """The ranks this process runs (one under Ray Train, all of them in-process), the world size,
+    and the session that takes reports and gives the checkpoint to resume from (``ray.train`` or a
+    :class:`LocalSession`). Collectives cross processes only when there is more than one."""
 
+    def __init__(self, mine: list[int], world: int, session):
+        self.mine, self.world, self.session = mine, world, session
+        self.across = world > len(mine)  # other ranks live in other processes
+        self.rng: dict[int, torch.Tensor] = {}
+
+    def global_sum(self, values: list[float]) -> float:
+        """The sum over every rank of each local rank's value (``values`` in ``mine``'s order)."""
+        t = torch.tensor([sum(float(v) for v in values)], dtype=torch.float64)
+        if self.across:
+            torch.distributed.all_reduce(t)
+        return float(t.item())
+
+    def any_true(self, flag: bool) -> bool:
+        bad = torch.tensor([1.0 if flag else 0.0])
+        if self.across:
+            torch.distributed.all_reduce(bad)
+        return bool(bad.item())
+
+    def start_rng(self) -> None:
+        self.rng = {r: torch.get_rng_state() for r in self.mine}
+
+    @contextlib.contextmanager
+    def on(self, rank: int):
+        """Runs on ``rank``'s torch RNG stream (LoRA dropout), as if in its own process."""
+        torch.set_rng_state(self.rng[rank])
+        try:
+            yield
+        finally:
+            self.rng[rank] = torch.get_rng_state()
+
+    def rng_states(self) -> list[torch.Tensor]:
+        """Every rank's torch RNG state, by rank (across processes a collective: every rank calls it)."""
+        if not self.across:
+            return [self.rng[r] for r in range(self.world)]
+        states: list = [None] * self.world
+        torch.distributed.all_gather_object(states, self.rng[self.mine[0]])
+        return states
+
+
+class LocalSession:
+    """What ``ray.train`` gives a worker (``report``, ``get_checkpoint``), for the in-process run:
+    each reported checkpoint is copied to ``<storage>/checkpoint_<epoch>`` (a temp folder, then a
+    rename), and the two latest are kept, as ``CheckpointConfig(num_to_keep=2)`` does."""
+
+    def __init__(self, storage: Path):
+        self.storage = storage
+
+    def _all(self) -> list[Path]:
+        return sorted(self.storage.glob("checkpoint_[0-9]*"))
+
+    def latest(self) -> Path | None:
+        found = self._all()
+        return found[-1] if found else None
+
+    def get_checkpoint(self):
+        latest = self.latest()
+        return _LocalCheckpoint(latest) if latest else None
+
+    def report(self, metrics: dict, checkpoint: Path | None = None) -> None:
+        if checkpoint is None:
+            return
+        epoch = int(metrics["epoch"])
+        self.storage.mkdir(parents=True, exist_ok=True)
+        tmp, final = self.storage / f".checkpoint_{epoch:06d}.tmp", self.storage / f"checkpoint_{epoch:06d}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(checkpoint, tmp)
+        shutil.rmtree(final, ignore_errors=True)
+        tmp.rename(final)
+        for old in self._all()[:-2]:
+            shutil.rmtree(old)
+
+
+class _LocalCheckpoint:
+    def __init__(self, path: Path):
+        self.path = path
+
+    @contextlib.contextmanager
+    def as_directory(self):
+        yield str(self.path)
+
+
+def _train(config: dict[str, Any], ranks: Ranks) -> None:
     cfg = TrainRetrieverConfig.model_validate(config["cfg"])
-    ctx = ray.train.get_context()
-    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    world, lead = ranks.world, 0 in ranks.mine  # lead: this process runs rank 0 (validation, logs, checkpoints)
     torch.manual_seed(cfg.optim.seed)
     prior = stage1_prior(cfg)
     train, val, starts = training_data(cfg, prior)
@@ -210,7 +317,7 @@ def _train(config: dict[str, Any]) -> None:
         num_warmup_steps=math.ceil(cfg.optim.warmup_ratio * total),
         num_training_steps=total,
     )
-    start_epoch, step, history, resumes = _restore(model, optimizer, scheduler, cfg, rank)
+    start_epoch, step, history, resumes = _restore(model, optimizer, scheduler, cfg, ranks)
     engine = None
     if cfg.distributed.strategy == "deepspeed":
         import deepspeed
@@ -219,53 +326,76 @@ def _train(config: dict[str, Any]) -> None:
             model=model, optimizer=optimizer, lr_scheduler=scheduler, config=deepspeed_config(cfg), dist_init_required=False
         )
         runner = engine
+    elif ranks.across:
+        import ray.train.torch
+
+        runner = ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False})
     else:
-        runner = (
-            ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": False})
-            if world > 1
-            else model
-        )
-    logger = _MlflowLogger(config.get("mlflow")) if rank == 0 else None
-    deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model, prior) if rank == 0 else []
-    keep = _selection(model, processor, cfg, config["base_model"], prior) if rank == 0 else None
+        runner = model
+    logger = _MlflowLogger(config.get("mlflow")) if lead else None
+    deploy = deployment_groups(cfg.memory_dir, starts, val, cfg.model, prior) if lead else []
+    keep = _selection(model, processor, cfg, config["base_model"], prior) if lead else None
     if start_epoch == 0:
         untrained = {"train_loss": float("nan"), "lr": 0.0, "items_per_s": 0.0}
-        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, untrained, rank, logger, None, history, keep)
+        _end_of_epoch(model, processor, (val, deploy), cfg, 0, step, untrained, ranks, logger, None, history, keep)
+    trainable = [p for p in model.parameters() if p.requires_grad]
     for epoch in range(start_epoch, cfg.optim.epochs):
         model.train()
         order = np.random.default_rng([cfg.optim.seed, epoch]).permutation(len(train))
-        mine = [train[order[(rank + world * i) % len(train)]] for i in range(per_rank)]
-        batches = [
-            mine[b * cfg.optim.tasks_per_batch : (b + 1) * cfg.optim.tasks_per_batch] or mine[: cfg.optim.tasks_per_batch]
-            for b in range(steps_per_epoch)
-        ]
-        n_pairs = _global_sum(sum(len(g.pairs) for batch in batches for g in batch), world)
+        batches = {
+            r: _rank_batches(train, order, r, world, per_rank, steps_per_epoch, cfg.optim.tasks_per_batch) for r in ranks.mine
+        }
+        n_pairs = ranks.global_sum([sum(len(g.pairs) for batch in batches[r] for g in batch) for r in ranks.mine])
         scale = steps_per_epoch * world / n_pairs  # the epoch optimises the mean over all its pairs (losses.py)
-        pair_loss_sum, items, t0 = 0.0, 0, time.monotonic()
-        for b, batch in enumerate(batches):
-            loss_sum, n = batch_loss(runner, processor, batch, cfg, reduction="sum")
-            pair_loss_sum += float(loss_sum.detach())
-            loss = loss_sum * scale
-            _check_finite(loss, world, epoch, b)
-            if engine is not None:
-                engine.backward(loss)
-                engine.step()
-            else:
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.optim.max_grad_norm)
+        pair_loss_sum, items, t0 = dict.fromkeys(ranks.mine, 0.0), 0, time.monotonic()
+        for b in range(steps_per_epoch):
+            grads = None
+            for r in ranks.mine:
+                with ranks.on(r):
+                    loss_sum, n = batch_loss(runner, processor, batches[r][b], cfg, reduction="sum")
+                pair_loss_sum[r] += float(loss_sum.detach())
+                loss = loss_sum * scale
+                _check_finite(loss, ranks, epoch, b)
+                if engine is not None:
+                    engine.backward(loss)
+                    engine.step()
+                else:
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if not ranks.across and world > 1:  # DDP's all-reduce, in this process: sum of grad * (1 / world)
+                        scaled = [p.grad * (1.0 / world) for p in trainable]
+                        grads = scaled if grads is None else [g + x for g, x in zip(grads, scaled)]
+                items += n
+            if engine is None:
+                if grads is not None:
+                    for p, g in zip(trainable, grads):
+                        p.grad = g
+                torch.nn.utils.clip_grad_norm_(trainable, cfg.optim.max_grad_norm)
                 optimizer.step()
                 scheduler.step()
-            items += n
             step += 1
         train_metrics = {
-            "train_loss": _global_sum(pair_loss_sum, world) / n_pairs,  # mean over every pair of the epoch
+            "train_loss": ranks.global_sum(list(pair_loss_sum.values())) / n_pairs,  # mean over every pair of the epoch
             "lr": float(scheduler.get_last_lr()[0]),
-            "items_per_s": items * world / max(time.monotonic() - t0, 1e-9),
-            "train_seconds": time.monotonic() - t0,  # this epoch's training steps on this rank
+            "items_per_s": items * (world // len(ranks.mine)) / max(time.monotonic() - t0, 1e-9),
+            "train_seconds": time.monotonic() - t0,  # this epoch's training steps on this process
         }
         state = (optimizer, scheduler, engine, config, resumes, prior)
-        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, rank, logger, state, history, keep)
+        _end_of_epoch(model, processor, (val, deploy), cfg, epoch + 1, step, train_metrics, ranks, logger, state, history, keep)
+
+
+def _check_finite(loss: torch.Tensor, ranks: Ranks, epoch: int, step: int) -> None:
+    if ranks.any_true(not bool(torch.isfinite(loss.detach()).all())):
+        raise NonFiniteLoss(
+            f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept"
+        )
+
+
+def _rank_batches(train: list[Group], order, rank: int, world: int, per_rank: int, steps: int, size: int) -> list[list[Group]]:
+    """``rank``'s shard of this epoch's order, in ``steps`` batches of ``size`` tasks (a short shard
+    padded from its start, so that every rank takes the same number of steps)."""
+    mine = [train[order[(rank + world * i) % len(train)]] for i in range(per_rank)]
+    return [mine[b * size : (b + 1) * size] or mine[:size] for b in range(steps)]
 
 
 def best_epoch(history: list[dict], metric: str) -> int | None:
@@ -296,34 +426,16 @@ def _selection(model: BTScorer, processor, cfg: TrainRetrieverConfig, base_model
     return keep
 
 
-def _global_sum(value: float, world: int) -> float:
-    t = torch.tensor([float(value)], dtype=torch.float64)
-    if world > 1:
-        torch.distributed.all_reduce(t)
-    return float(t.item())
-
-
-def _check_finite(loss: torch.Tensor, world: int, epoch: int, step: int) -> None:
-    bad = torch.tensor([0.0 if torch.isfinite(loss.detach()).all() else 1.0])
-    if world > 1:
-        torch.distributed.all_reduce(bad)
-    if bad.item():
-        raise NonFiniteLoss(
-            f"non-finite loss at epoch {epoch + 1}, step {step}: training stopped, the last reported checkpoint is kept"
-        )
-
-
 def _end_of_epoch(
-    model, processor, val_sets, cfg, epoch, step, train_metrics, rank, logger, state, history: list[dict], keep=None
+    model, processor, val_sets, cfg, epoch, step, train_metrics, ranks: Ranks, logger, state, history: list[dict], keep=None
 ) -> None:
     """Rank 0 validates, logs, and (``keep``: ``optim.select``) saves a new best scorer before the
     checkpoint is reported, so a resumed run never misses an epoch's selection."""
-    import ray.train
-
+    lead = 0 in ranks.mine
     metrics = {"epoch": epoch, "step": step, **train_metrics}
     if model.prior_weight is not None:  # how much of stage 1's logit the score keeps
         metrics["prior_weight"] = float(model.prior_weight.detach())
-    if rank == 0:
+    if lead:
         val, deploy = val_sets
         metrics.update(evaluate(score_groups(model, processor, val, cfg.model.max_length), val, cfg.optim.decisive_margin))
         if deploy:
@@ -334,12 +446,12 @@ def _end_of_epoch(
         if keep is not None:
             keep(history)
     if state is None:
-        ray.train.report(metrics)
+        ranks.session.report(metrics)
         return
     optimizer, scheduler, engine, config, resumes, prior = state
-    rng = _gather_rng_states()
+    rng = ranks.rng_states()
     with tempfile.TemporaryDirectory() as d:
-        if rank == 0:
+        if lead:
             torch.save(
                 {
                     "epoch": epoch,
@@ -354,27 +466,22 @@ def _end_of_epoch(
             save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model, prior)
             (Path(d) / HISTORY_FILE).write_text(json.dumps(history))
             (Path(d) / RESUMES_FILE).write_text(json.dumps(resumes))
-            ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d))
+            ranks.session.report(metrics, checkpoint=_checkpoint(ranks.session, d))
         else:
-            ray.train.report(metrics)
+            ranks.session.report(metrics)
 
 
-def _gather_rng_states() -> list[torch.Tensor]:
-    """Every rank's torch RNG state, by rank (a collective: every rank calls it)."""
-    state = torch.get_rng_state()
-    if not torch.distributed.is_initialized() or torch.distributed.get_world_size() == 1:
-        return [state]
-    states: list = [None] * torch.distributed.get_world_size()
-    torch.distributed.all_gather_object(states, state)
-    return states
+def _checkpoint(session, folder: str):
+    """``folder`` as the session takes a checkpoint: Ray Train's ``Checkpoint``, or the path."""
+    return Path(folder) if isinstance(session, LocalSession) else session.Checkpoint.from_directory(folder)
 
 
-def _restore(model, optimizer, scheduler, cfg, rank: int) -> tuple[int, int, list[dict], list[int]]:
-    """Resume from Ray Train's latest checkpoint, if this run has one: (epoch, step, history, the
-    epochs resumed from). (With DeepSpeed only the weights come back; optimizer moments restart.)"""
-    import ray.train
-
-    ckpt = ray.train.get_checkpoint()
+def _restore(model, optimizer, scheduler, cfg, ranks: Ranks) -> tuple[int, int, list[dict], list[int]]:
+    """Resume from the session's latest checkpoint, if this run has one: (epoch, step, history, the
+    epochs resumed from). Each rank's RNG starts from here (the state now, or the checkpoint's).
+    (With DeepSpeed only the weights come back; optimizer moments restart.)"""
+    ranks.start_rng()
+    ckpt = ranks.session.get_checkpoint()
     if ckpt is None:
         return 0, 0, [], []
     with ckpt.as_directory() as d:
@@ -382,8 +489,8 @@ def _restore(model, optimizer, scheduler, cfg, rank: int) -> tuple[int, int, lis
         history = read_history(Path(d))
         resumes = read_resumes(Path(d)) + [int(state["epoch"])]
     rng = state.get("rng") or []
-    if rank < len(rng):  # the same world size: this rank's dropout masks go on as if never stopped
-        torch.set_rng_state(rng[rank])
+    # each rank's dropout masks go on as if never stopped (a rank new to the run keeps its own)
+    ranks.rng.update({r: rng[r] for r in ranks.mine if r < len(rng)})
     params = dict(model.named_parameters())
     with torch.no_grad():
         for name, value in state["trainable"].items():
