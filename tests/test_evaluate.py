@@ -8,6 +8,7 @@ from conftest import episode_record, untrained_scene_encoder
 
 from mart_dist import schemas
 from mart_dist.config import EvaluateConfig, LocalModelConfig, ScorerModelConfig
+from mart_dist.images import image_key
 from mart_dist.jobs.evaluate import evaluate
 from mart_dist.metrics import episode_metrics, summarise
 from mart_dist.records import Step, Task, Trajectory
@@ -24,7 +25,7 @@ from mart_dist.retrieval.retrievers import (
     ranked,
 )
 from mart_dist.retrieval.scorer import build_scorer, save_scorer
-from mart_dist.retrieval.scoring import image_key, naive_scores
+from mart_dist.retrieval.scoring import naive_scores
 
 TINY = {"hidden": 32, "intermediate": 64, "layers": 1}
 TEXT = "task go to the red ball now <image> red_ball_1 ref go to the blue key m <image> start do MoveAhead x3 score"

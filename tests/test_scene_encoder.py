@@ -174,6 +174,44 @@ def test_two_stage_ranking_is_stage1_order_when_the_reranker_is_off(small_memory
     assert [i for i, _ in on[3:]] == [i for i, _ in first[3:]]
 
 
+def test_memoised_stage1_scores_equal_a_fresh_embedders_and_follow_the_query_and_the_set(small_memory_images):
+    """The embedder keeps the last query's views and the last candidate sets' padding, and
+    RankingMemo the rankings of one query by set: every call still equals a fresh embedder's, for
+    a new o_1 (same task), for another set, and for a set of other trajectory objects; a ranking
+    handed out cannot change the memo."""
+    from dataclasses import replace
+
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval.retrievers import Query, RankingMemo
+
+    memory = _encoder_memory(small_memory_images)
+    model = ViewEncoder().eval()
+    kept = SceneEmbedder(model, "all")
+    task = _task_of(memory[0])
+    images = [decode_png(t.steps[0].image) for t in memory[:2]]
+    copies = [replace(t, steps=[replace(t.steps[0], image=memory[-1].steps[0].image), *t.steps[1:]]) for t in memory]
+    for image in [images[0], images[1], images[0]]:
+        for cands in [memory, memory[1:], memory, copies]:
+            fresh = SceneEmbedder(model, "all").scores(image, cands)
+            assert np.array_equal(kept.scores(image, cands), fresh)
+    calls = []
+
+    class Counting(SceneEncoderRetriever):
+        def rank(self, query, trajs):
+            calls.append(len(trajs))
+            return super().rank(query, trajs)
+
+    memo = RankingMemo(Counting(kept))
+    first, other = Query(task, "", images[0]), Query(task, "", images[1])
+    a = memo.rank(first, memory)
+    a.clear()
+    assert memo.rank(first, memory) == SceneEncoderRetriever(SceneEmbedder(model, "all")).rank(first, memory)
+    memo.rank(first, memory[1:])
+    memo.rank(other, memory)
+    memo.rank(first, memory)
+    assert calls == [len(memory), len(memory) - 1, len(memory), len(memory)]
+
+
 def _task_of(traj):
     from mart_dist.records import Task
 

@@ -65,6 +65,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         schemas.write_table("sr", probe_sr, out / "probe" / "sr.parquet")
         with phase("retrieval"):
             rankings = retrieve(cfg, tasks, probe_sr, mean_steps(measured, cfg.episode.horizon_per_subtask), out)
+        if not (out / "abstention.json").exists():  # rankings kept from a run before it was written
+            calibration(cfg, out)
         plan, assigned = rollout_plan(cfg, tasks, rankings)
         with phase("method rollouts"):
             rows, _ = pool.run(plan, out / "rollouts") if plan else ([], None)
@@ -75,7 +77,6 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         differences = {p: mart_differences(by_m, horizon) for p, by_m in episodes.items()}
         corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
         quality = retrieval_quality(cfg, tasks, pool.memory, rankings)
-        _save_calibration(cfg, out)
         save_results(results, differences, corr, out, untrained_base(cfg), quality)
         usage = usage_totals([*probe_rows, *rows])
         if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
@@ -85,12 +86,16 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
     return results
 
 
-def _save_calibration(cfg: EvaluateConfig, out: Path) -> None:
-    """MART+Abstain's threshold and what it was chosen on (the actors compute the same)."""
-    if "MART+Abstain" in cfg.methods and cfg.abstain_calibration_dir is not None:
-        from ..retrieval.factory import abstention, stage1_embedder
+def calibration(cfg: EvaluateConfig, out: Path) -> dict | None:
+    """MART+Abstain's threshold and what it was chosen on, computed once here for every ranking
+    actor and kept in ``abstention.json`` (None: no calibrated abstention)."""
+    if "MART+Abstain" not in cfg.methods or cfg.abstain_calibration_dir is None:
+        return None
+    from ..retrieval.factory import abstention, stage1_embedder
 
-        (out / "abstention.json").write_text(json.dumps(abstention(cfg, stage1_embedder(cfg)), indent=2))
+    found = abstention(cfg, stage1_embedder(cfg))
+    (out / "abstention.json").write_text(json.dumps(found, indent=2))
+    return found
 
 
 def retrieval_quality(cfg: EvaluateConfig, tasks: list[Task], memory: list[Trajectory], rankings) -> dict:
@@ -230,7 +235,7 @@ def retrieve(cfg: EvaluateConfig, tasks: list[Task], probe_sr: list[dict], probe
         load_for(cfg.memory_index, [t.traj_id for t in memory])  # a stale index fails here, not in an actor
     starts = start_observations(out / "probe", per_repeat=True)  # a repeat without o_1: its PA episode was an infra error
     items = [TaskQueries(t, [_query(t, starts.get((t.task_id, r))) for r in range(cfg.repeats)]) for t in tasks]
-    rankings = rank_all(cfg, needed, probe_sr, probe_steps, memory, items)
+    rankings = rank_all(cfg, needed, probe_sr, probe_steps, memory, items, calibration(cfg, out))
     rows = [
         {"protocol": p, "method": m, "task_id": t, "repeat": rep, "reference_id": ref, "rank": i, "score": s}
         for p, by_m in rankings.items()

@@ -44,7 +44,7 @@ def protocol_candidates(protocol: str, task: Task, memory: list[Trajectory]) -> 
 
 @ray.remote
 class RankingWorker:
-    def __init__(self, cfg: EvaluateConfig, methods, probe_sr, probe_steps, memory: list[Trajectory]):
+    def __init__(self, cfg: EvaluateConfig, methods, probe_sr, probe_steps, memory: list[Trajectory], calibration=None):
         import torch
         from transformers.utils import logging as hf_logging
 
@@ -55,7 +55,7 @@ class RankingWorker:
         # the loading bars of its models would land under the results table
         hf_logging.disable_progress_bar()
         self.protocols, self.memory, self.keep = cfg.protocols, memory, cfg.keep_ranks
-        self.retrievers = build_retrievers(cfg, methods, probe_sr, probe_steps)
+        self.retrievers = build_retrievers(cfg, methods, probe_sr, probe_steps, calibration)
 
     def ready(self) -> bool:
         return True
@@ -71,8 +71,11 @@ class RankingWorker:
         return out
 
 
-def rank_all(cfg: EvaluateConfig, methods: list[str], probe_sr, probe_steps, memory, items: list[TaskQueries]) -> dict:
-    """protocol -> method -> (task, repeat) -> ranking, over Ray actors (a progress bar per query).
+def rank_all(
+    cfg: EvaluateConfig, methods: list[str], probe_sr, probe_steps, memory, items: list[TaskQueries], calibration=None
+) -> dict:
+    """protocol -> method -> (task, repeat) -> ranking, over Ray actors (a progress bar per query);
+    ``calibration``: MART+Abstain's threshold, calibrated once by the caller.
 
     A task whose actor died (its process or its node lost) goes back to the queue; the actor's
     replacement is asked for, not waited on (:class:`~mart_dist.ray_runtime.ActorSlots`)."""
@@ -81,7 +84,7 @@ def rank_all(cfg: EvaluateConfig, methods: list[str], probe_sr, probe_steps, mem
     options = {"num_cpus": cfg.retrieval.num_cpus}
 
     def spawn(_: int):
-        return RankingWorker.options(**options).remote(cfg, methods, probe_sr, probe_steps, memory_ref)
+        return RankingWorker.options(**options).remote(cfg, methods, probe_sr, probe_steps, memory_ref, calibration)
 
     n = max(1, min(cfg.retrieval.num_actors, len(items)))
     slots = ActorSlots(spawn, n, cfg.faults.max_actor_deaths, cfg.faults.no_capacity_timeout_s)

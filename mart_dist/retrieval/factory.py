@@ -14,6 +14,7 @@ from .retrievers import (
     MartRetriever,
     OracleRetriever,
     PlainRetriever,
+    RankingMemo,
     Rerank,
     Retriever,
     ScoreMemo,
@@ -30,13 +31,18 @@ def scorer_meta(scorer_dir: Path) -> tuple[str, ScorerModelConfig]:
 
 
 def build_retrievers(
-    cfg: EvaluateConfig, methods: list[str], probe_sr: list[dict], probe_steps: dict | None = None
+    cfg: EvaluateConfig,
+    methods: list[str],
+    probe_sr: list[dict],
+    probe_steps: dict | None = None,
+    calibration: dict | None = None,
 ) -> dict[str, Retriever]:
+    """``calibration``: MART+Abstain's :func:`abstention`, when the caller has it (else computed here)."""
     cache: dict[str, Retriever] = {}
 
     def get(name: str) -> Retriever:
         if name not in cache:
-            cache[name] = _make(name, cfg, probe_sr, probe_steps, get)
+            cache[name] = _make(name, cfg, probe_sr, probe_steps, get, calibration)
         return cache[name]
 
     return {m: get(m) for m in methods}
@@ -65,7 +71,7 @@ def abstention(cfg: EvaluateConfig, embedder) -> dict:
     return calibrate_threshold(embedder.scores, memory, sr_rows)
 
 
-def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get) -> Retriever:
+def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get, calibration=None) -> Retriever:
     # MART, LP and RAP score each candidate on its own: memoised per query (protocols, re-rankers)
     if name == "MART scorer":
         # a stage-1 prior reads the encoder the scorer was trained with, whatever stage 1 is here
@@ -76,15 +82,15 @@ def _make(name: str, cfg: EvaluateConfig, probe_sr: list[dict], probe_steps, get
     if name == "Scene encoder":
         if cfg.memory_index is None:
             return ScoreMemo(SceneEncoderRetriever(stage1_embedder(cfg)))
-        # not memoised: the index hands each candidate set its own shortlist
-        return SceneEncoderRetriever(stage1_embedder(cfg), load_index(cfg.memory_index), cfg.stage1_candidates)
+        # memoised by candidate set: the index hands each set its own shortlist
+        return RankingMemo(SceneEncoderRetriever(stage1_embedder(cfg), load_index(cfg.memory_index), cfg.stage1_candidates))
     if name == "MART":
         return Rerank("MART", get("Scene encoder"), get("MART scorer"), cfg.rerank_k)
     if name == "Scene encoder + RAP":  # the same candidate set as MART's, ordered by similarity
         return Rerank("Scene encoder + RAP", get("Scene encoder"), get("RAP"), cfg.rerank_k)
     if name == "MART+Abstain":
         if cfg.abstain_calibration_dir is not None:
-            threshold = abstention(cfg, stage1_embedder(cfg))["threshold"]
+            threshold = (calibration or abstention(cfg, stage1_embedder(cfg)))["threshold"]
             return ConfidenceAbstaining(get("MART"), get("Scene encoder"), threshold)
         _, model_cfg = scorer_meta(cfg.scorer_dir)
         if not model_cfg.no_reference_item:

@@ -25,12 +25,12 @@ import torch
 
 from ..abstraction import MilestoneAbstractor
 from ..errors import InputError
-from ..images import decode_png
+from ..images import decode_png, image_key
 from ..records import Task, Trajectory
 from .data import no_reference_prompt, query_prompt, reference_part
 from .prompting import PLAIN_QUESTION, Prompt, ReferencePart, load_template
 from .ranking import Ranking, ranked
-from .scoring import ScoringEngine, image_key
+from .scoring import ScoringEngine
 
 
 @dataclass(frozen=True)
@@ -242,7 +242,7 @@ class ScoreMemo:
         self._key, self._scores = None, {}
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
-        key = (query.task.task_id, query.feedback, image_key(query.image) if query.image is not None else None)
+        key = _query_key(query)
         if key != self._key:
             self._key, self._scores = key, {}
         todo = [t for t in memory if t.traj_id not in self._scores]
@@ -252,6 +252,29 @@ class ScoreMemo:
 
     def forget(self) -> None:
         self._key, self._scores = None, {}
+
+
+class RankingMemo:
+    """Rankings of one query by candidate set, for a retriever whose ranking of a set is not made
+    of per-candidate scores (stage 1 with an index: each set gets its own shortlist). MART, its
+    abstention and stage 1 + RAP all start from stage 1's ranking of the same set: one computation."""
+
+    def __init__(self, inner: Retriever):
+        self.inner, self.name = inner, inner.name
+        self._key, self._rankings = None, {}
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        key = _query_key(query)
+        if key != self._key:
+            self._key, self._rankings = key, {}
+        ids = tuple(t.traj_id for t in memory)
+        if ids not in self._rankings:
+            self._rankings[ids] = self.inner.rank(query, memory)
+        return list(self._rankings[ids])
+
+
+def _query_key(query: Query) -> tuple:
+    return (query.task.task_id, query.feedback, image_key(query.image) if query.image is not None else None)
 
 
 class Abstaining:

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
-from ..images import decode_png
+from ..images import decode_png, image_key
 from ..records import Trajectory
 
 WEIGHTS_FILE, META_FILE = "scene_encoder.safetensors", "scene_encoder.json"
@@ -214,13 +214,17 @@ def stage1_prior(cfg) -> Stage1Prior | None:
 
 class SceneEmbedder:
     """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
-    memory's view sets by trajectory object, so a memory is embedded once."""
+    memory's view sets by trajectory object, so a memory is embedded once, the last query's views
+    (every method and protocol of a query scores the same o_1), and the padded view sets of the
+    last few candidate sets (a task's protocols, over its repeats)."""
 
     def __init__(self, model: ViewEncoder, images: str = "milestones", batch: int = 256):
         if images not in IMAGE_SETS:
             raise InputError(f"scene encoder: images must be one of {IMAGE_SETS}, got {images!r}")
         self.model, self.images, self.batch = model.eval(), images, batch
         self._memory: dict[int, tuple[Trajectory, torch.Tensor]] = {}
+        self._query: tuple[str, torch.Tensor] | None = None
+        self._padded: dict[tuple[int, ...], tuple[list[Trajectory], torch.Tensor, torch.Tensor]] = {}
 
     @torch.no_grad()
     def embed(self, views: np.ndarray) -> torch.Tensor:
@@ -233,7 +237,10 @@ class SceneEmbedder:
         return list(emb.split([len(v) * self.model.per_view for v in view_sets]))
 
     def query(self, image: np.ndarray) -> torch.Tensor:
-        return self.embed(np.stack(split_views(image, self.model.shape.view_px)))
+        key = image_key(image)
+        if self._query is None or self._query[0] != key:
+            self._query = (key, self.embed(np.stack(split_views(image, self.model.shape.view_px))))
+        return self._query[1]
 
     def memory(self, memory: list[Trajectory]) -> list[torch.Tensor]:
         todo = [t for t in memory if self._memory.get(id(t), (None,))[0] is not t]
@@ -245,10 +252,19 @@ class SceneEmbedder:
     def scores(self, image: np.ndarray, memory: list[Trajectory]) -> np.ndarray:
         return self.view_scores(self.query(image), memory)
 
+    def _padded_sets(self, memory: list[Trajectory]) -> tuple[torch.Tensor, torch.Tensor]:
+        key = tuple(id(t) for t in memory)
+        hit = self._padded.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], memory)):
+            if len(self._padded) >= 4:
+                self._padded.pop(next(iter(self._padded)))
+            hit = self._padded[key] = (list(memory), *pad_sets(self.memory(memory)))
+        return hit[1], hit[2]
+
     def view_scores(self, views: torch.Tensor, memory: list[Trajectory]) -> np.ndarray:
         """:meth:`scores` for a query already cut into embedded views."""
         q = views[None]
-        r, rmask = pad_sets(self.memory(memory))
+        r, rmask = self._padded_sets(memory)
         return late_interaction(q, torch.ones(q.shape[:2], dtype=torch.bool), r, rmask)[0].double().numpy()
 
 

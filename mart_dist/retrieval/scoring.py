@@ -23,7 +23,6 @@ language-model head's p(Yes) / (p(Yes) + p(No)) (LLaVA-Plain).
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable
 from typing import Any
 
@@ -34,30 +33,11 @@ from transformers import DynamicCache
 from transformers.modeling_outputs import BaseModelOutputWithPooling
 
 from ..errors import InputError
+from ..images import image_key
 from .data import encode
 from .prompting import IMAGE_TOKEN, Prompt
 
 Head = Callable[[torch.Tensor], torch.Tensor]
-
-
-def image_key(image: np.ndarray) -> str:
-    """The content key of an image. A read-only array cannot change, so its key is kept (by
-    identity, holding the array so its id is not reused): prompts share their arrays."""
-    if image.flags.writeable:
-        return _content_key(image)
-    hit = _KEYS.get(id(image))
-    if hit is None or hit[0] is not image:
-        if len(_KEYS) > 100_000:
-            _KEYS.clear()
-        hit = _KEYS[id(image)] = (image, _content_key(image))
-    return hit[1]
-
-
-_KEYS: dict[int, tuple[np.ndarray, str]] = {}
-
-
-def _content_key(image: np.ndarray) -> str:
-    return hashlib.blake2b(image.tobytes() + str(image.shape).encode(), digest_size=12).hexdigest()
 
 
 def _inner(backbone: nn.Module) -> nn.Module:
