@@ -183,3 +183,38 @@ def test_room_colours_tint_the_floor_and_leave_the_layout_alone():
     assert not (plain.reshape(-1, 3) == start_colour).all(axis=1).any()
     changed = (tinted != plain).any(axis=-1)
     assert changed.any() and (plain[changed] == 76).all()  # only lit floor pixels change; objects, walls, lines stay
+
+
+def _seen_by_view_coords(lv) -> list[tuple[int, int]]:
+    """What the agent sees, the slow and obvious way: every world cell near the agent asked for its
+    view coordinates (minigrid's get_view_coords) and kept when they are in view and visible."""
+    _, vis = lv.gen_obs_grid()
+    n, (ax, ay), out = lv.agent_view_size, lv.agent_pos, []
+    for y in range(max(0, ay - n), min(lv.grid.height, ay + n + 1)):
+        for x in range(max(0, ax - n), min(lv.grid.width, ax + n + 1)):
+            v = lv.get_view_coords(x, y)
+            if 0 <= v[0] < n and 0 <= v[1] < n and vis[v[0], v[1]]:
+                out.append((x, y))
+    return out
+
+
+@pytest.mark.parametrize("room_colours", [True, False])
+def test_what_the_agent_sees_and_its_render_are_minigrids_own(room_colours):
+    """The observation is built from one gen_obs_grid per view: the cells it lists are those
+    minigrid's get_view_coords finds, in row order, and the render is get_pov_render's (then
+    tinted), at every step of random walks through coloured and grey homes."""
+    from mart_dist.envs.babyai.env import BabyAIEnv
+
+    tasks = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=room_colours))["train"]
+    rng = np.random.default_rng(0)
+    env = BabyAIEnv()
+    for task in tasks[:4]:
+        env.reset(task, int(rng.integers(1000)))
+        for _ in range(40):
+            lv = env.level
+            view = lv.gen_obs_grid()
+            assert env._view_cells(view[1]) == _seen_by_view_coords(lv)
+            if not room_colours:
+                assert np.array_equal(env._pov(view), lv.get_pov_render(env.tile_size))
+            obs, _ = env.step(str(rng.choice(["MoveAhead", "RotateLeft_90", "RotateRight_90"])))
+            assert [c[:2] for c in obs.metadata["cells"]] == [list(c) for c in _seen_by_view_coords(lv)]

@@ -251,28 +251,36 @@ class BabyAIEnv:
     def _describe(self, obj) -> str:
         return self._ids.get(obj, f"{obj.color} {obj.type}")
 
-    def _visible(self) -> tuple[list[dict], list[list[int]]]:
+    def _view_cells(self, vis: np.ndarray) -> list[tuple[int, int]]:
+        """The world cells the agent sees (``vis``: gen_obs_grid's mask), in row order: each view
+        cell mapped to the world as minigrid's get_view_coords inverts it, off-grid ones dropped."""
         lv = self.level
-        _, vis = lv.gen_obs_grid()
+        n, half = lv.agent_view_size, lv.agent_view_size // 2
+        (dx, dy), (rx, ry) = (int(v) for v in lv.dir_vec), (int(v) for v in lv.right_vec)
+        ax, ay = (int(v) for v in lv.agent_pos)
+        tx, ty = ax + dx * (n - 1) - rx * half, ay + dy * (n - 1) - ry * half  # view (0, 0) in the world
+        w, h = lv.grid.width, lv.grid.height
+        seen = []
+        for vx, vy in zip(*np.nonzero(vis)):
+            x, y = tx + int(vx) * rx - int(vy) * dx, ty + int(vx) * ry - int(vy) * dy
+            if 0 <= x < w and 0 <= y < h:
+                seen.append((y, x))
+        return [(x, y) for y, x in sorted(seen)]
+
+    def _visible(self, vis: np.ndarray) -> tuple[list[dict], list[list[int]]]:
         objects, cells = [], []
-        n = lv.agent_view_size
-        ax, ay = lv.agent_pos
-        for y in range(max(0, ay - n), min(lv.grid.height, ay + n + 1)):
-            for x in range(max(0, ax - n), min(lv.grid.width, ax + n + 1)):
-                v = lv.get_view_coords(x, y)
-                if not (0 <= v[0] < n and 0 <= v[1] < n and vis[v[0], v[1]]):
-                    continue
-                cell = lv.grid.get(x, y)
-                if cell is None:
-                    cells.append([x, y, CELLS.floor])
-                elif cell.type == "wall":
-                    cells.append([x, y, CELLS.wall])
-                elif cell.type == "door":
-                    cells.append([x, y, CELLS.door_open if cell.is_open else CELLS.door_closed])
-                    objects.append(self._object_entry(cell, x, y))
-                else:
-                    cells.append([x, y, CELLS.object])
-                    objects.append(self._object_entry(cell, x, y))
+        for x, y in self._view_cells(vis):
+            cell = self.level.grid.get(x, y)
+            if cell is None:
+                cells.append([x, y, CELLS.floor])
+            elif cell.type == "wall":
+                cells.append([x, y, CELLS.wall])
+            elif cell.type == "door":
+                cells.append([x, y, CELLS.door_open if cell.is_open else CELLS.door_closed])
+                objects.append(self._object_entry(cell, x, y))
+            else:
+                cells.append([x, y, CELLS.object])
+                objects.append(self._object_entry(cell, x, y))
         return objects, cells
 
     def _object_entry(self, obj, x: int, y: int) -> dict:
@@ -321,15 +329,17 @@ class BabyAIEnv:
         c = self.level.carrying
         return f"You are holding {self._describe(c)}." if c is not None else "You are holding nothing."
 
-    def _pov(self) -> np.ndarray:
-        """The egocentric render; with the spec's ``floors`` (benchmark ``room_colours``) every
+    def _pov(self, view: tuple) -> np.ndarray:
+        """The egocentric render of ``view`` (gen_obs_grid's grid and mask, as minigrid's
+        get_pov_render draws it); with the spec's ``floors`` (benchmark ``room_colours``) every
         visible empty floor tile takes its room's colour."""
-        image = self.level.get_pov_render(self.tile_size)
-        floors = self.level.spec.get("floors")
+        lv, ts = self.level, self.tile_size
+        grid, visible = view
+        n = lv.agent_view_size
+        image = grid.render(ts, agent_pos=(n // 2, n - 1), agent_dir=3, highlight_mask=visible)
+        floors = lv.spec.get("floors")
         if not floors:
             return image
-        lv, ts = self.level, self.tile_size
-        grid, visible = lv.gen_obs_grid()
         (dx, dy), (rx, ry) = lv.dir_vec, lv.right_vec
         size, half = lv.agent_view_size, lv.agent_view_size // 2
         ax, ay = lv.agent_pos
@@ -346,8 +356,9 @@ class BabyAIEnv:
         return image
 
     def _observe(self, first_line: str) -> Observation:
-        objects, cells = self._visible()
-        image = self._pov()
+        view = self.level.gen_obs_grid()  # once: for what is seen and for the render
+        objects, cells = self._visible(view[1])
+        image = self._pov(view)
         facing = DIR_NAMES[self.level.agent_dir]
         feedback = f"{first_line} You face {facing}. {self._objects_text(objects)} {self._holding_text()}"
         return Observation(np.ascontiguousarray(image, dtype=np.uint8), feedback, self._metadata(objects, cells))
@@ -360,8 +371,9 @@ class BabyAIEnv:
         images, objects, cells = [], {}, {}
         for k in range(4):
             lv.agent_dir = (start_dir + k) % 4
-            images.append(self._pov())
-            objs, cs = self._visible()
+            view = lv.gen_obs_grid()
+            images.append(self._pov(view))
+            objs, cs = self._visible(view[1])
             objects.update({(o["x"], o["y"]): o for o in objs})
             cells.update({(c[0], c[1]): c for c in cs})
         lv.agent_dir = start_dir
