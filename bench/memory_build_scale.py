@@ -14,7 +14,8 @@ split are left out; the job's whole wall time is printed beside it.
 Usage: python bench/memory_build_scale.py [--config jobs/build_memory_100k.yaml] [--tasks 1000,8000] [--actors 1,2]
                                          [--out DIR] [--plot PNG]
 ``--out`` keeps the builds in DIR/<tasks>x<actors> (else a temporary folder): a rerun resumes an
-interrupted build there, and then only its RSS and bytes mean anything, not its tasks/s.
+interrupted build there, and then only its RSS and bytes mean anything, not its tasks/s. Each
+build's RSS samples are appended to DIR/<tasks>x<actors>/driver_rss.tsv as they are taken.
 """
 
 from __future__ import annotations
@@ -32,18 +33,22 @@ import pyarrow.parquet as pq
 import yaml
 
 
-def _sample_rss(proc: subprocess.Popen, peak: list[int], trace: list[tuple[float, int]]) -> None:
-    """The driver's peak RSS, and a sample every 5 s (its course over the build) into ``trace``."""
+def _sample_rss(proc: subprocess.Popen, peak: list[int], trace: list[tuple[float, int]], log: Path) -> None:
+    """The driver's peak RSS, and a sample every 5 s (its course over the build) into ``trace``
+    and, as it goes, onto ``log`` (unix time, RSS bytes): a build cut short keeps its course."""
     p, start = psutil.Process(proc.pid), time.perf_counter()
-    while proc.poll() is None:
-        try:
-            rss = p.memory_info().rss
-        except psutil.NoSuchProcess:
-            return
-        peak[0] = max(peak[0], rss)
-        if not trace or time.perf_counter() - start - trace[-1][0] >= 5:
-            trace.append((time.perf_counter() - start, rss))
-        time.sleep(0.2)
+    with log.open("a") as f:
+        while proc.poll() is None:
+            try:
+                rss = p.memory_info().rss
+            except psutil.NoSuchProcess:
+                return
+            peak[0] = max(peak[0], rss)
+            if not trace or time.perf_counter() - start - trace[-1][0] >= 5:
+                trace.append((time.perf_counter() - start, rss))
+                f.write(f"{time.time():.0f}\t{rss}\n")
+                f.flush()
+            time.sleep(0.2)
 
 
 def build(config: Path, tasks: int, actors: int, root: Path) -> dict:
@@ -54,7 +59,8 @@ def build(config: Path, tasks: int, actors: int, root: Path) -> dict:
     argv += [f"benchmark.train_scenes={-(-tasks // per_scene)}", f"ray.num_actors={actors}"]
     start, peak, trace = time.perf_counter(), [0], []
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    sampler = threading.Thread(target=_sample_rss, args=(proc, peak, trace), daemon=True)
+    out.mkdir(parents=True, exist_ok=True)
+    sampler = threading.Thread(target=_sample_rss, args=(proc, peak, trace, out / "driver_rss.tsv"), daemon=True)
     sampler.start()
     _, err = proc.communicate()
     seconds = time.perf_counter() - start

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from .. import schemas
 from ..config import BenchmarkConfig, BuildMemoryConfig
@@ -124,10 +125,20 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str) -> SplitSummary:
     steps, milestones = 0.0, 0.0
     if len(solved):
         steps = pc.mean(solved.column("steps")).as_py()
-        milestones = pc.mean(pc.list_value_length(schemas.read_columns("memory", table, ["abstraction"]).column(0))).as_py()
+        milestones = _mean_milestones(table)
     text = schemas.read_columns("tasks", pool.task_table.path, ["instruction", "scene_id"])
     overlap = instruction_overlap(text.column("instruction").to_pylist(), text.column("scene_id").to_pylist())
     return SplitSummary(split, len(task_ids), len(solved), len(dropped), steps, milestones, overlap)
+
+
+def _mean_milestones(table: Path) -> float:
+    """Milestones per trajectory of the memory table, 1,024 rows at a time: the abstraction column
+    of 10^5 trajectories alone is 0.5 GB in memory."""
+    total = rows = 0
+    for batch in pq.ParquetFile(table).iter_batches(batch_size=1024, columns=["abstraction"]):
+        total += pc.sum(pc.list_value_length(batch.column(0))).as_py() or 0
+        rows += batch.num_rows
+    return total / rows if rows else 0.0
 
 
 def write_memory_table(shards: Path, order: list[str], path: Path, window: int = 256) -> int:
