@@ -49,9 +49,10 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     repo = REPO
     assert first.returncode == 0, first.stderr[-3000:]
     assert first.stdout.count("| SR ↑ |") == 2 and "mart ui --root" in first.stdout and "stage times:" in first.stdout
-    # quiet by default: Ray Train's per-report lines are in the run's log, not on the console
-    assert "Reporting training result" not in first.stdout + first.stderr
-    assert "Reporting training result" in (tmp_path / "run" / "logs" / "pipeline.log").read_text()
+    # quiet by default: Ray's and MLflow's lines are in the run's log, not on the console
+    log = (tmp_path / "run" / "logs" / "pipeline.log").read_text()
+    for line in ("Started a local Ray instance", "mlflow.pyfunc: Validating input example"):
+        assert line not in first.stdout + first.stderr and line in log
     results = json.loads((tmp_path / "run" / "evaluation" / "results.json").read_text())
     assert set(results) == {"with_own", "novel_task", "differences", "retrieval"}
     ranked = {"LP", "SL", "RAP", "Scene encoder", "Scene encoder + RAP", "MART", "MART one-stage", "MART+Abstain", "Sim+FTM"}
@@ -77,7 +78,8 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     # where each stage's time went (mart_dist.profiling), in its marker and on the pipeline's run
     phases = {s: json.loads((tmp_path / "run" / "stages" / f"{s}.json").read_text())["phases"] for s in ("evaluate", "train")}
     assert {"probe", "probe/actor start-up", "probe/rollouts", "retrieval", "method rollouts"} <= set(phases["evaluate"])
-    assert 0 < phases["train"]["Ray Train fit/training steps"] < phases["train"]["Ray Train fit"]
+    # the smoke's training is small: every rank in the driver (distributed.in_process_below)
+    assert 0 < phases["train"]["in-process fit/training steps"] < phases["train"]["in-process fit"]
     assert "phase_seconds.evaluate.retrieval" in parent.data.metrics
     parent_artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert {
@@ -91,7 +93,7 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     assert "heldout.top1_same_scene" in encoder.data.metrics and "current.top1_same_scene" in encoder.data.metrics
     store = tmp_path / "store"
     assert json.loads((store / "evaluation" / "results.json").read_text()) == results
-    assert list((store / "retriever" / "ray_train").rglob("checkpoint_*")), "Ray Train checkpoints go to the storage URI"
+    assert list((store / "retriever" / "ray_train" / "in_process").glob("checkpoint_*")), "checkpoints go to the storage URI"
     import shutil
 
     shutil.rmtree(tmp_path / "run")  # a new head node: nothing local
@@ -107,9 +109,9 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
 KILL_POINTS = [
     ("build-memory, the planner's episodes running", "expert/train/plan.json", 0.3),
     ("collection, episodes running", "collect/plan.json", 0.5),
-    ("training, after its first checkpoint", "retriever/ray_train/train/checkpoint_*", 0.3),
+    ("training, after its first checkpoint", "retriever/ray_train/in_process/checkpoint_*", 0.3),
     ("round 1, its collection", "collect_round1/plan.json", 0.5),
-    ("round 1, its training starting", "retriever_round1/ray_train/train/.validate_storage_marker", 1.0),
+    ("round 1, its training's first checkpoint", "retriever_round1/ray_train/in_process/checkpoint_*", 0.0),
     ("evaluation, retrieval", "evaluation/probe/sr.parquet", 1.0),
     ("evaluation, the method rollouts", "evaluation/rollouts/plan.json", 0.3),
     ("evaluation, writing the results", "evaluation/figure2.png", 0.0),

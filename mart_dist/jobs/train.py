@@ -132,11 +132,12 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
     failure.unlink(missing_ok=True)
     loop_config = {"cfg": cfg.model_dump(mode="json"), "base_model": base, "mlflow": run}
     if in_process(cfg, len(train)):
-        storage = Path(_checkpoint_storage(cfg)) / "in_process"
+        storage = _checkpoint_storage(cfg).rstrip("/") + "/in_process"
         with _epoch_bar(storage, cfg.optim.epochs), phase("in-process fit"):
             latest = train_in_process(loop_config, storage, threads=max(int(d.cpus_per_worker), 1))
         _raise_recorded_failure(failure, cfg)
-        return _finish(cfg, out, run, baseline, base, train, val, latest, {}, "in-process fit")
+        with latest.as_directory() as ckpt:
+            return _finish(cfg, out, run, baseline, base, train, val, Path(ckpt), {}, "in-process fit")
     from ..ray_runtime import init_ray
 
     init_ray(cfg.ray)
@@ -155,7 +156,7 @@ def train_retriever(cfg: TrainRetrieverConfig) -> dict:
         torch_config=TorchConfig(backend="nccl" if d.use_gpu else "gloo"),
     )
     try:
-        with _epoch_bar(Path(_checkpoint_storage(cfg)) / "train", cfg.optim.epochs), phase("Ray Train fit"):
+        with _epoch_bar(_checkpoint_storage(cfg).rstrip("/") + "/train", cfg.optim.epochs), phase("Ray Train fit"):
             result = trainer.fit()
         _raise_recorded_failure(failure, cfg)
     except TrainingFailedError as e:
@@ -252,12 +253,13 @@ def _raise_recorded_failure(path: Path, cfg: TrainRetrieverConfig) -> None:
 
 
 @contextmanager
-def _epoch_bar(storage: Path, epochs: int):
+def _epoch_bar(storage: str, epochs: int):
     """A progress bar over epochs, fed by the history in each new checkpoint (a local storage path;
     with s3:// or gs:// storage there is no bar)."""
-    if "://" in str(storage):
+    if "://" in storage:
         yield
         return
+    storage = Path(storage)
     bar = progress(total=epochs, desc="training", unit="epoch")
     stop = threading.Event()
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import re
 import shutil
 import tempfile
 import time
@@ -181,13 +182,13 @@ def train_loop(config: dict[str, Any]) -> None:
     _run_recording_failures(config, Ranks([ctx.get_world_rank()], ctx.get_world_size(), ray.train))
 
 
-def train_in_process(config: dict[str, Any], storage: Path, threads: int) -> Path | None:
+def train_in_process(config: dict[str, Any], storage: str, threads: int):
     """Every rank of a ``distributed.num_workers``-rank DDP run, one after the other in this process,
     with ``threads`` torch threads (a Ray worker's): no worker group to start. Each step runs each
     rank's batch on its own torch RNG state and sums the ranks' gradients scaled by 1/world, in rank
     order, as DDP's all-reduce does; so the run equals the distributed one. Checkpoints go to
-    ``storage`` (a rerun resumes from the latest); returns the latest."""
-    session = LocalSession(Path(storage))
+    ``storage`` (a folder or URI; a rerun resumes from the latest); returns the latest."""
+    session = LocalSession(storage)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -195,7 +196,7 @@ def train_in_process(config: dict[str, Any], storage: Path, threads: int) -> Pat
         _run_recording_failures(config, Ranks(list(range(world)), world, session))
     finally:
         torch.set_num_threads(before)
-    return session.latest()
+    return session.get_checkpoint()
 
 
 def _run_recording_failures(config: dict[str, Any], ranks: Ranks) -> None:
@@ -257,43 +258,63 @@ class Ranks:
 class LocalSession:
     """What ``ray.train`` gives a worker (``report``, ``get_checkpoint``), for the in-process run:
     each reported checkpoint is copied to ``<storage>/checkpoint_<epoch>`` (a temp folder, then a
-    rename), and the two latest are kept, as ``CheckpointConfig(num_to_keep=2)`` does."""
+    move) and the two latest are kept, as ``CheckpointConfig(num_to_keep=2)`` does. ``storage`` is
+    a folder or a URI pyarrow's filesystems take (``s3://``, ``gs://``, ``file://``), as Ray Train's."""
 
-    def __init__(self, storage: Path):
-        self.storage = storage
+    def __init__(self, storage: str):
+        from pyarrow import fs
 
-    def _all(self) -> list[Path]:
-        return sorted(self.storage.glob("checkpoint_[0-9]*"))
+        if "://" in storage:
+            self.fs, self.root = fs.FileSystem.from_uri(storage)
+        else:
+            self.fs, self.root = fs.LocalFileSystem(), str(Path(storage).resolve())
 
-    def latest(self) -> Path | None:
-        found = self._all()
-        return found[-1] if found else None
+    def _all(self) -> list[str]:
+        from pyarrow import fs
+
+        found = self.fs.get_file_info(fs.FileSelector(self.root, allow_not_found=True))
+        return sorted(i.path for i in found if i.type == fs.FileType.Directory and _CHECKPOINT.fullmatch(i.base_name))
 
     def get_checkpoint(self):
-        latest = self.latest()
-        return _LocalCheckpoint(latest) if latest else None
+        found = self._all()
+        return _StoredCheckpoint(self.fs, found[-1]) if found else None
 
     def report(self, metrics: dict, checkpoint: Path | None = None) -> None:
+        from pyarrow import fs
+
         if checkpoint is None:
             return
         epoch = int(metrics["epoch"])
-        self.storage.mkdir(parents=True, exist_ok=True)
-        tmp, final = self.storage / f".checkpoint_{epoch:06d}.tmp", self.storage / f"checkpoint_{epoch:06d}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(checkpoint, tmp)
-        shutil.rmtree(final, ignore_errors=True)
-        tmp.rename(final)
+        tmp, final = f"{self.root}/.checkpoint_{epoch:06d}.tmp", f"{self.root}/checkpoint_{epoch:06d}"
+        for old in (tmp, final):
+            if self.fs.get_file_info(old).type != fs.FileType.NotFound:
+                self.fs.delete_dir(old)
+        self.fs.create_dir(tmp)
+        fs.copy_files(str(checkpoint), tmp, source_filesystem=fs.LocalFileSystem(), destination_filesystem=self.fs)
+        self.fs.move(tmp, final)
         for old in self._all()[:-2]:
-            shutil.rmtree(old)
+            self.fs.delete_dir(old)
 
 
-class _LocalCheckpoint:
-    def __init__(self, path: Path):
-        self.path = path
+_CHECKPOINT = re.compile(r"checkpoint_\d+")
+
+
+class _StoredCheckpoint:
+    """A checkpoint in a :class:`LocalSession`'s storage; ``as_directory`` gives a local folder."""
+
+    def __init__(self, filesystem, path: str):
+        self.fs, self.path = filesystem, path
 
     @contextlib.contextmanager
     def as_directory(self):
-        yield str(self.path)
+        from pyarrow import fs
+
+        if isinstance(self.fs, fs.LocalFileSystem):
+            yield self.path
+            return
+        with tempfile.TemporaryDirectory() as d:
+            fs.copy_files(self.path, d, source_filesystem=self.fs, destination_filesystem=fs.LocalFileSystem())
+            yield d
 
 
 def _train(config: dict[str, Any], ranks: Ranks) -> None:
