@@ -336,7 +336,7 @@ class BabyAIEnv:
         lv, ts = self.level, self.tile_size
         grid, visible = view
         n = lv.agent_view_size
-        image = grid.render(ts, agent_pos=(n // 2, n - 1), agent_dir=3, highlight_mask=visible)
+        image = _render(grid, ts, (n // 2, n - 1), 3, visible)
         floors = lv.spec.get("floors")
         if not floors:
             return image
@@ -442,3 +442,19 @@ class BabyAIEnv:
     @property
     def current_subtask(self) -> int:
         return self._current
+
+
+def _render(grid, tile_size: int, agent_pos: tuple[int, int], agent_dir: int, highlight: np.ndarray) -> np.ndarray:
+    """minigrid's ``Grid.render``, tile for tile from its cached ``render_tile``, without its
+    per-cell ``np.array_equal`` for the agent's cell (a tenth of a rollout's time)."""
+    from minigrid.core.grid import Grid
+
+    ts = tile_size
+    img = np.zeros((grid.height * ts, grid.width * ts, 3), dtype=np.uint8)
+    for j in range(grid.height):
+        for i in range(grid.width):
+            here = (i, j) == agent_pos
+            cell, seen = grid.get(i, j), highlight[i, j]
+            tile = Grid.render_tile(cell, agent_dir=agent_dir if here else None, highlight=seen, tile_size=ts)
+            img[j * ts : (j + 1) * ts, i * ts : (i + 1) * ts, :] = tile
+    return img
