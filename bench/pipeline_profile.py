@@ -21,28 +21,42 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run(commit: str, args, out: Path) -> float:
-    """``mart pipeline`` at ``commit`` into ``out``; its wall time."""
+@contextmanager
+def worktree(commit: str):
+    """A fresh checkout of ``commit`` (its own git worktree, removed after)."""
     with tempfile.TemporaryDirectory() as tmp:
         tree = Path(tmp) / "tree"
         git = ["git", "-C", str(REPO), "worktree"]
         subprocess.run([*git, "add", "--detach", str(tree), commit], check=True, capture_output=True)
         try:
-            argv = [sys.executable, "-m", "mart_dist", "pipeline", *(["--preset", args.preset] if args.preset else [])]
-            argv += [*(["--config", args.config] if args.config else []), f"output_dir={out}"]
-            env = dict(os.environ, PYTHONPATH=str(tree), RAY_USAGE_STATS_ENABLED="0")
-            t0 = time.perf_counter()
-            proc = subprocess.run(argv, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            if proc.returncode:
-                raise SystemExit(f"{commit}: mart pipeline failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-            return time.perf_counter() - t0
+            yield tree
         finally:
             subprocess.run([*git, "remove", "--force", str(tree)], check=False)
+
+
+def mart(tree: Path, argv: list[str], what: str) -> float:
+    """``mart <argv>`` with ``tree``'s code (from ``tree``); its wall time. A failure ends the bench."""
+    env = dict(os.environ, PYTHONPATH=str(tree), RAY_USAGE_STATS_ENABLED="0")
+    t0 = time.perf_counter()
+    argv = [sys.executable, "-m", "mart_dist", *argv]
+    proc = subprocess.run(argv, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if proc.returncode:
+        raise SystemExit(f"{what}: mart {argv[3]} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return time.perf_counter() - t0
+
+
+def run(commit: str, args, out: Path) -> float:
+    """``mart pipeline`` at ``commit`` into ``out``; its wall time."""
+    with worktree(commit) as tree:
+        argv = ["pipeline", *(["--preset", args.preset] if args.preset else [])]
+        argv += [*(["--config", args.config] if args.config else []), f"output_dir={out}"]
+        return mart(tree, argv, commit)
 
 
 ORDER = ("memory", "encoder", "index", "pretrain", "collect", "train", "round", "evaluate")  # the pipeline's
@@ -111,6 +125,10 @@ def main() -> None:
         (out / c).mkdir(parents=True, exist_ok=True)
         (out / c / "wall.json").write_text(json.dumps({"seconds": walls.get(c)}))
     print(table({c: stages(out / c) for c in commits}, walls))
+    found = [out / c / "evaluation" / "results.json" for c in commits]
+    results = [json.loads(p.read_text()) if p.exists() else None for p in found]
+    same = all(r is not None and r == results[0] for r in results)
+    print(f"results.json identical across {', '.join(commits)}: {same}")
 
 
 if __name__ == "__main__":
