@@ -232,45 +232,48 @@ class SimilarityRetriever:
         return ranked([t.traj_id for t in memory], self.similarities(query, memory))
 
 
-class ScoreMemo:
-    """Scores of one query, kept so that another candidate set of the same query (the other
-    memory protocol, a re-ranker's top-k) costs nothing. The wrapped retriever must score each
-    candidate on its own (MART, LP and RAP do); :meth:`forget` drops the memo."""
+class _QueryMemo:
+    """What a wrapped retriever gave the current query (a new query starts afresh); :meth:`forget`
+    drops it."""
 
     def __init__(self, inner: Retriever):
         self.inner, self.name = inner, inner.name
-        self._key, self._scores = None, {}
+        self.forget()
 
-    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+    def _of(self, query: Query) -> dict:
         key = _query_key(query)
         if key != self._key:
-            self._key, self._scores = key, {}
-        todo = [t for t in memory if t.traj_id not in self._scores]
-        if todo:
-            self._scores.update(self.inner.rank(query, todo))
-        return ranked([t.traj_id for t in memory], [self._scores[t.traj_id] for t in memory])
+            self._key, self._memo = key, {}
+        return self._memo
 
     def forget(self) -> None:
-        self._key, self._scores = None, {}
+        self._key, self._memo = None, {}
 
 
-class RankingMemo:
+class ScoreMemo(_QueryMemo):
+    """Scores of one query, kept so that another candidate set of the same query (the other
+    memory protocol, a re-ranker's top-k) costs nothing. The wrapped retriever must score each
+    candidate on its own (MART, LP and RAP do)."""
+
+    def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
+        scores = self._of(query)
+        todo = [t for t in memory if t.traj_id not in scores]
+        if todo:
+            scores.update(self.inner.rank(query, todo))
+        return ranked([t.traj_id for t in memory], [scores[t.traj_id] for t in memory])
+
+
+class RankingMemo(_QueryMemo):
     """Rankings of one query by candidate set, for a retriever whose ranking of a set is not made
     of per-candidate scores (stage 1 with an index: each set gets its own shortlist). MART, its
     abstention and stage 1 + RAP all start from stage 1's ranking of the same set: one computation."""
 
-    def __init__(self, inner: Retriever):
-        self.inner, self.name = inner, inner.name
-        self._key, self._rankings = None, {}
-
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:
-        key = _query_key(query)
-        if key != self._key:
-            self._key, self._rankings = key, {}
+        rankings = self._of(query)
         ids = tuple(t.traj_id for t in memory)
-        if ids not in self._rankings:
-            self._rankings[ids] = self.inner.rank(query, memory)
-        return list(self._rankings[ids])
+        if ids not in rankings:
+            rankings[ids] = self.inner.rank(query, memory)
+        return list(rankings[ids])
 
 
 def _query_key(query: Query) -> tuple:
