@@ -127,8 +127,27 @@ def main() -> None:
     print(table({c: stages(out / c) for c in commits}, walls))
     found = [out / c / "evaluation" / "results.json" for c in commits]
     results = [json.loads(p.read_text()) if p.exists() else None for p in found]
-    same = all(r is not None and r == results[0] for r in results)
-    print(f"results.json identical across {', '.join(commits)}: {same}")
+    print(f"results.json identical across {', '.join(commits)}: {all(r == results[0] for r in results)}")
+    if all(results):
+        shared = set.intersection(*(_methods(r) for r in results))
+        same = all(_only(r, shared) == _only(results[0], shared) for r in results)
+        other = sorted(set.union(*map(_methods, results)) - shared)
+        print(f"  on the {len(shared)} methods every commit has: {same}; not in every one: {other}")
+
+
+def _methods(results: dict) -> set[str]:
+    return {m for p, by_m in results.items() if p not in ("differences", "retrieval") for m in by_m}
+
+
+def _only(results: dict, methods: set[str]) -> dict:
+    """``results`` with only ``methods``: their metrics, retrieval quality and MART-X differences."""
+    keep = lambda key: key in methods or ("-" in key and key.split("-", 1)[1] in methods)  # noqa: E731
+    return {
+        p: {p2: {k: v for k, v in m.items() if keep(k)} for p2, m in by_p.items()}
+        if p in ("differences", "retrieval")
+        else {k: v for k, v in by_p.items() if keep(k)}
+        for p, by_p in results.items()
+    }
 
 
 if __name__ == "__main__":
