@@ -1,4 +1,6 @@
-"""The per-worker training loop (Ray Train), the evaluation metrics, and checkpoints.
+"""The per-worker training loop (Ray Train), the evaluation metrics, and checkpoints. The same
+loop runs every rank in one process for a small run (:func:`train_in_process`), equal to the
+worker group's run.
 
 Every worker loads the same groups and takes its shard of the train tasks each epoch; shards are
 padded to the same number of steps so that DDP/DeepSpeed collectives stay in lockstep. Rank 0
