@@ -253,9 +253,9 @@ class SceneEmbedder:
         return self.view_scores(self.query(image), memory)
 
     def _padded_sets(self, memory: list[Trajectory]) -> tuple[torch.Tensor, torch.Tensor]:
-        key = tuple(id(t) for t in memory)
+        key = tuple(id(t) for t in memory)  # by identity: the kept list holds the objects, so no id is reused
         hit = self._padded.get(key)
-        if hit is None or any(a is not b for a, b in zip(hit[0], memory)):
+        if hit is None:
             if len(self._padded) >= 4:
                 self._padded.pop(next(iter(self._padded)))
             hit = self._padded[key] = (list(memory), *pad_sets(self.memory(memory)))

@@ -263,6 +263,9 @@ class LocalSession:
     move) and the two latest are kept, as ``CheckpointConfig(num_to_keep=2)`` does. ``storage`` is
     a folder or a URI pyarrow's filesystems take (``s3://``, ``gs://``, ``file://``), as Ray Train's."""
 
+    class Checkpoint:  # what report() takes, as ``ray.train.Checkpoint.from_directory`` makes it
+        from_directory = staticmethod(Path)
+
     def __init__(self, storage: str):
         from pyarrow import fs
 
@@ -489,14 +492,9 @@ def _end_of_epoch(
             save_scorer(model, processor, Path(d) / "scorer", config["base_model"], cfg.model, prior)
             (Path(d) / HISTORY_FILE).write_text(json.dumps(history))
             (Path(d) / RESUMES_FILE).write_text(json.dumps(resumes))
-            ranks.session.report(metrics, checkpoint=_checkpoint(ranks.session, d))
+            ranks.session.report(metrics, checkpoint=ranks.session.Checkpoint.from_directory(d))
         else:
             ranks.session.report(metrics)
-
-
-def _checkpoint(session, folder: str):
-    """``folder`` as the session takes a checkpoint: Ray Train's ``Checkpoint``, or the path."""
-    return Path(folder) if isinstance(session, LocalSession) else session.Checkpoint.from_directory(folder)
 
 
 def _restore(model, optimizer, scheduler, cfg, ranks: Ranks) -> tuple[int, int, list[dict], list[int]]:
