@@ -85,6 +85,23 @@ def test_late_interaction_is_the_mean_of_best_matches():
             assert got[a, b].item() == pytest.approx(want, abs=1e-6)
 
 
+def test_set_scores_equal_the_padded_late_interaction_bit_for_bit_whatever_else_is_scored():
+    """Inference scores one query against ragged sets without padding: the numbers must be the
+    padded form's exactly (memory-sized sets), and a set's score must not depend on which sets
+    it is scored with, however few views they hold (the embedder memoises per trajectory)."""
+    from mart_dist.retrieval.scene_encoder import set_scores
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(36, 64, generator=g), dim=-1)
+    sets = [torch.nn.functional.normalize(torch.randn(n, 64, generator=g), dim=-1) for n in (45, 1260, 400, 90, 1, 2, 3, 7)]
+    rp, rm = pad_sets(sets[:4])
+    padded = late_interaction(q[None], torch.ones(1, 36, dtype=torch.bool), rp, rm)[0].double().numpy()
+    whole = set_scores(q, sets)
+    assert np.array_equal(whole[:4], padded)
+    for chosen in ([7], [4, 5], [6, 4, 0], [5, 1, 7, 3], list(range(8))[::-1]):
+        assert np.array_equal(set_scores(q, [sets[i] for i in chosen]), whole[chosen]), chosen
+
+
 def test_info_nce_is_cross_entropy_with_the_diagonal_positive():
     s = torch.tensor([[0.9, 0.1, 0.3], [0.2, 0.8, -0.1]])  # 2 queries, 2 positives + 1 hard negative
     tau = 0.1
@@ -175,7 +192,7 @@ def test_two_stage_ranking_is_stage1_order_when_the_reranker_is_off(small_memory
 
 
 def test_memoised_stage1_scores_equal_a_fresh_embedders_and_follow_the_query_and_the_set(small_memory_images):
-    """The embedder keeps the last query's views and the last candidate sets' padding, and
+    """The embedder keeps the last query's views and their score per trajectory, and
     RankingMemo the rankings of one query by set: every call still equals a fresh embedder's, for
     a new o_1 (same task), for another set, and for a set of other trajectory objects; a ranking
     handed out cannot change the memo."""

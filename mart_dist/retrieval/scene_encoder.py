@@ -143,6 +143,31 @@ def late_interaction(q: torch.Tensor, qmask: torch.Tensor, r: torch.Tensor, rmas
     return (sim * w).sum(-1) / w.sum(-1).clamp(min=1.0)
 
 
+MIN_PRODUCT_COLUMNS = 64
+
+
+def set_scores(q: torch.Tensor, sets: list[torch.Tensor]) -> np.ndarray:
+    """One query's (nq, D) views against variable-size sets (n_i, D) -> (len(sets),) float64:
+    :func:`late_interaction` without padding (one product over the sets' views back to back, a
+    maximum per set). The same numbers, bit for bit (tests hold it), at a quarter of the work on
+    a memory whose sets run from 45 to 1,260 views; the padded form stays for batches of queries
+    and for training, which needs its gradients.
+
+    A set's score must not depend on the sets scored with it (callers memoise per trajectory):
+    BLAS computes a product of under a few dozen columns another way, with other rounding, so
+    a short product is widened with zero rows that no set owns."""
+    if not sets:
+        return np.zeros(0)
+    starts = np.cumsum([0] + [s.shape[0] for s in sets[:-1]])
+    views = torch.cat(sets)
+    n = views.shape[0]
+    if n < MIN_PRODUCT_COLUMNS:
+        views = torch.cat([views, views.new_zeros(MIN_PRODUCT_COLUMNS - n, views.shape[1])])
+    sim = (q @ views.T).numpy()[:, :n]
+    best = torch.from_numpy(np.ascontiguousarray(np.maximum.reduceat(sim, starts, axis=1).T))
+    return (best.sum(-1) / float(q.shape[0])).double().numpy()
+
+
 def info_nce(scores: torch.Tensor, tau: float) -> torch.Tensor:
     """Cross-entropy of query i against all references of the batch, reference i the positive:
     -1/B * sum_i log softmax_j(s_ij / tau)_i. Columns beyond B are extra (hard) negatives."""
@@ -214,9 +239,9 @@ def stage1_prior(cfg) -> Stage1Prior | None:
 
 class SceneEmbedder:
     """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
-    memory's view sets by trajectory object, so a memory is embedded once, the last query's views
-    (every method and protocol of a query scores the same o_1), and the padded view sets of the
-    last few candidate sets (a task's protocols, over its repeats)."""
+    memory's view sets by trajectory object, so a memory is embedded once, and the last query's
+    views with their score per trajectory: every method and protocol of a query scores the same
+    o_1, against candidate sets that differ by a trajectory or two (or a re-ranker's top-k)."""
 
     def __init__(self, model: ViewEncoder, images: str = "milestones", batch: int = 256):
         if images not in IMAGE_SETS:
@@ -224,7 +249,7 @@ class SceneEmbedder:
         self.model, self.images, self.batch = model.eval(), images, batch
         self._memory: dict[int, tuple[Trajectory, torch.Tensor]] = {}
         self._query: tuple[str, torch.Tensor] | None = None
-        self._padded: dict[tuple[int, ...], tuple[list[Trajectory], torch.Tensor, torch.Tensor]] = {}
+        self._scored: tuple[torch.Tensor | None, dict[int, tuple[Trajectory, float]]] = (None, {})
 
     @torch.no_grad()
     def embed(self, views: np.ndarray) -> torch.Tensor:
@@ -252,20 +277,16 @@ class SceneEmbedder:
     def scores(self, image: np.ndarray, memory: list[Trajectory]) -> np.ndarray:
         return self.view_scores(self.query(image), memory)
 
-    def _padded_sets(self, memory: list[Trajectory]) -> tuple[torch.Tensor, torch.Tensor]:
-        key = tuple(id(t) for t in memory)  # by identity: the kept list holds the objects, so no id is reused
-        hit = self._padded.get(key)
-        if hit is None:
-            if len(self._padded) >= 4:
-                self._padded.pop(next(iter(self._padded)))
-            hit = self._padded[key] = (list(memory), *pad_sets(self.memory(memory)))
-        return hit[1], hit[2]
-
     def view_scores(self, views: torch.Tensor, memory: list[Trajectory]) -> np.ndarray:
-        """:meth:`scores` for a query already cut into embedded views."""
-        q = views[None]
-        r, rmask = self._padded_sets(memory)
-        return late_interaction(q, torch.ones(q.shape[:2], dtype=torch.bool), r, rmask)[0].double().numpy()
+        """:meth:`scores` for a query already cut into embedded views; a trajectory already scored
+        for these views (the same tensor) is not scored again."""
+        if self._scored[0] is not views:
+            self._scored = (views, {})
+        done = self._scored[1]  # by trajectory object, held: no id is reused while it is kept
+        todo = [t for t in memory if done.get(id(t), (None,))[0] is not t]
+        if todo:
+            done.update({id(t): (t, s) for t, s in zip(todo, set_scores(views, self.memory(todo)))})
+        return np.array([done[id(t)][1] for t in memory], dtype=np.float64)
 
 
 class SceneEncoderRetriever:
