@@ -145,9 +145,11 @@ def _pipeline(cfg) -> None:
     say(f"MLflow: one pipeline run, a nested run per stage, in {root / 'mlflow.db'}; open the UI with: mart ui --root {root}")
 
 
-def ui(root: Path, port: int, host: str = "127.0.0.1") -> int:
+def ui(root: Path, port: int, host: str = "127.0.0.1", workers: int = 1) -> int:
     """The MLflow UI against ``root``'s tracking store, opening on the runs. The server runs in
-    its own process group; SIGINT or SIGTERM stops that whole group (uvicorn workers included)."""
+    its own process group; SIGINT or SIGTERM stops that whole group (uvicorn workers included).
+    One uvicorn worker by default: one person reviews a run, and each of MLflow's default 4
+    imports the whole server (the UI came up in 13 s with 1, 23 s with 2, on 2 busy cores)."""
     from .tracking import mark_experiments_for_training, runs_url
 
     store = root / "mlflow.db"
@@ -157,7 +159,20 @@ def ui(root: Path, port: int, host: str = "127.0.0.1") -> int:
     uri = f"sqlite:///{store.resolve()}"
     experiment = mark_experiments_for_training(uri)
     print(f"MLflow UI: {runs_url(host, port, experiment)}  (store {uri}; Ctrl-C stops it)", flush=True)
-    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mlflow",
+        "ui",
+        "--backend-store-uri",
+        uri,
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--workers",
+        str(workers),
+    ]
     server = subprocess.Popen(cmd, start_new_session=True)
     stopping: list[int] = []
 
@@ -280,6 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--root", type=Path, default=Path("runs/pipeline"), help="the run folder holding mlflow.db (default runs/pipeline)"
     )
     p.add_argument("--port", type=int, default=5000, help="port (default 5000)")
+    p.add_argument("--workers", type=int, default=1, help="the server's uvicorn workers (default 1)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
     p = sub.add_parser(
         "config",
@@ -299,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # argparse printed a usage error (2: e.g. an override that looks like a flag) or --help (0)
         return int(e.code or 0)
     if args.command == "ui":
-        return ui(args.root, args.port, args.host)
+        return ui(args.root, args.port, args.host, args.workers)
     if args.command == "config":
         from .config_reference import document, reference
 

@@ -191,16 +191,30 @@ def test_degenerate_pairs_fail_before_any_worker(small_memory, collected, tmp_pa
     assert not (tmp_path / "out").exists()
 
 
-def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, collected, tmp_path):
+@pytest.fixture(scope="module")
+def ddp_run(ray_local, small_memory, collected, tmp_path_factory):
+    """One Ray Train run on a 2-worker group, tracked in MLflow: 1 epoch, then rerun with 2, which
+    resumes from the epoch-1 checkpoint. LoRA dropout is on and the learning rate constant, so
+    the resumed run is the 2-epoch run that the in-process path must equal bit for bit.
+    Returns (its folder, tracking URI, config, first summary, resumed summary)."""
+    tmp_path = tmp_path_factory.mktemp("ddp")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     cfg = _train_cfg(
         small_memory,
         collected,
         tmp_path / "retriever",
+        model={"lora": {"dropout": 0.1}},
+        optim={"scheduler": "constant", "warmup_ratio": 0.0},
         mlflow={"enabled": True, "tracking_uri": uri, "experiment": "r"},
         similarity_baseline=True,
     )
     s1 = train_retriever(cfg)
+    s2 = train_retriever(cfg.model_copy(update={"optim": cfg.optim.model_copy(update={"epochs": 2})}))
+    return tmp_path, uri, cfg, s1, s2
+
+
+def test_ddp_training_tracks_in_mlflow_and_resumes(ddp_run):
+    tmp_path, uri, cfg, s1, s2 = ddp_run
     run_id = (tmp_path / "retriever" / "mlflow_run_id.txt").read_text()
     assert s1["mlflow_run_id"] == run_id == (tmp_path / "retriever" / "scorer" / "mlflow_run_id.txt").read_text()
     import mlflow
@@ -208,32 +222,29 @@ def test_ddp_training_tracks_in_mlflow_and_resumes(ray_local, small_memory, coll
     client = mlflow.MlflowClient(uri)
     run = client.get_run(run_id)
     assert run.data.params["optim.loss"] == "listwise" and run.data.params["distributed.num_workers"] == "2"
-    assert [m.step for m in client.get_metric_history(run_id, "val_decisive_acc")] == [0, 1]  # untrained, epoch 1
     assert "text_sim_val_pair_acc" in run.data.metrics
-    _check_the_logged_model(s1["model_uri"], run_id, uri, cfg, tmp_path / "retriever" / "scorer")
-    # rerun with more epochs: Ray Train resumes from the epoch-1 checkpoint, same MLflow run
-    s2 = train_retriever(cfg.model_copy(update={"optim": cfg.optim.model_copy(update={"epochs": 2})}))
-    assert s2["mlflow_run_id"] == run_id
+    # the rerun with more epochs resumed from the epoch-1 checkpoint, in the same MLflow run
+    assert s2["mlflow_run_id"] == run_id and s2["resumed_from_epochs"] == [1]
+    assert [m.step for m in client.get_metric_history(run_id, "val_decisive_acc")] == [0, 1, 2]  # untrained, epochs 1-2
     assert [m.step for m in client.get_metric_history(run_id, "train_loss")] == [1, 2]  # epoch 1 not redone
     assert s2["final"]["step"] == 2 * s1["final"]["step"]
-    loaded, _, _ = load_scorer(tmp_path / "retriever" / "scorer")
-    assert loaded is not None
+    _check_the_logged_model(s2["model_uri"], run_id, uri, cfg, tmp_path / "retriever" / "scorer")
 
 
-def test_in_process_training_equals_the_two_worker_group_and_resumes(ray_local, small_memory, collected, tmp_path):
+def test_in_process_training_equals_the_two_worker_group_and_resumes(ddp_run, small_memory, collected, tmp_path):
     """``distributed.in_process_below``: both ranks of a 2-worker DDP run in the driver's process,
     each on its own RNG stream (LoRA dropout on), their gradients averaged as DDP's all-reduce does:
-    the same scorer, bit for bit, and the same validation history as Ray Train's worker group. A
-    rerun with more epochs resumes from the in-process checkpoint and still equals it."""
+    the same scorer, bit for bit, and the same validation history as Ray Train's worker group. Both
+    runs trained 1 epoch and were rerun with 2: each resumed from its own checkpoint."""
     from safetensors.torch import load_file
 
+    group_dir, _, _, _, group = ddp_run
     over = {"model": {"lora": {"dropout": 0.1}}, "optim": {"epochs": 2, "scheduler": "constant", "warmup_ratio": 0.0}}
-    group = train_retriever(_train_cfg(small_memory, collected, tmp_path / "group", **over))
     here_cfg = _train_cfg(small_memory, collected, tmp_path / "here", distributed={"in_process_below": 10_000}, **over)
     first = train_retriever(here_cfg.model_copy(update={"optim": here_cfg.optim.model_copy(update={"epochs": 1})}))
     here = train_retriever(here_cfg)
     assert not (tmp_path / "here" / "ray_train" / "train").exists()  # no worker group ran
-    assert first["final"]["epoch"] == 1 and here["resumed_from_epochs"] == [1]
+    assert first["final"]["epoch"] == 1 and here["resumed_from_epochs"] == [1] == group["resumed_from_epochs"]
     timing = {"items_per_s", "train_seconds"}
     assert {k: v for k, v in here["final"].items() if k not in timing} == {
         k: group["final"][k] for k in here["final"] if k not in timing
@@ -241,7 +252,7 @@ def test_in_process_training_equals_the_two_worker_group_and_resumes(ray_local, 
     assert {k: v for k, v in here["history"].items() if k not in timing} == {
         k: v for k, v in group["history"].items() if k not in timing
     }
-    for f in sorted((tmp_path / "group" / "scorer").glob("*.safetensors")):
+    for f in sorted((group_dir / "retriever" / "scorer").glob("*.safetensors")):
         a, b = load_file(f), load_file(tmp_path / "here" / "scorer" / f.name)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), f.name
 
@@ -433,7 +444,10 @@ def test_a_lost_node_restarts_training_from_its_checkpoint(ray_local, small_memo
     from node_loss import run_drill
 
     over = {"model": {"lora": {"dropout": 0.1}}, "optim": {"epochs": 3}}
-    clean = train_retriever(_train_cfg(small_memory, collected, tmp_path / "clean", **over))
+    # the uninterrupted reference in the driver: bit-equal to the worker group's (the test above)
+    clean = train_retriever(
+        _train_cfg(small_memory, collected, tmp_path / "clean", distributed={"in_process_below": 10_000}, **over)
+    )
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     cfg = _train_cfg(
         small_memory,

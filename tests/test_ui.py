@@ -28,13 +28,13 @@ def _table() -> list[tuple[int, int, int, str]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_mart_ui_serves_the_runs_and_stops_its_server(tmp_path, sig):
+@pytest.mark.parametrize("sig, workers", [(signal.SIGTERM, ["--workers", "2"]), (signal.SIGINT, [])])
+def test_mart_ui_serves_the_runs_and_stops_its_server(tmp_path, sig, workers):
     root = tmp_path / "run"
     create_run(MlflowConfig(tracking_uri=f"sqlite:///{root / 'mlflow.db'}"), root, {"a": 1}, "collect")
     port = _port()
     ui = subprocess.Popen(
-        [sys.executable, "-m", "mart_dist", "ui", "--root", str(root), "--port", str(port)],
+        [sys.executable, "-m", "mart_dist", "ui", "--root", str(root), "--port", str(port), *workers],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
