@@ -419,7 +419,13 @@ def test_pretraining_on_generated_scenes_then_fine_tuning_from_it(ray_local, sma
     assert not layouts(tmp_path / "pre" / "pretrain_memory" / "tasks" / "train.parquet") & bench  # disjoint scenes
     # fine-tune from it: epoch 0 (untrained by BT) already has the pretrained weights
     init = pretrained_scorer(tmp_path / "pre")
-    fine = _train_cfg(small_memory, collected, tmp_path / "ft", model={"init_from": str(init), "local": tiny})
+    fine = _train_cfg(
+        small_memory,
+        collected,
+        tmp_path / "ft",
+        model={"init_from": str(init), "local": tiny},
+        distributed={"in_process_below": 10_000},  # init_from is read by the loop that both paths run
+    )
     s = train_retriever(fine)
     from mart_dist.retrieval.scorer import read_meta
 
