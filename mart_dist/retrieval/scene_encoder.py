@@ -158,6 +158,8 @@ def set_scores(q: torch.Tensor, sets: list[torch.Tensor]) -> np.ndarray:
     a short product is widened with zero rows that no set owns."""
     if not sets:
         return np.zeros(0)
+    if any(s.shape[0] == 0 for s in sets):  # reduceat would hand an empty set its neighbour's view
+        raise ValueError("set_scores: a view set is empty")
     starts = np.cumsum([0] + [s.shape[0] for s in sets[:-1]])
     views = torch.cat(sets)
     n = views.shape[0]
