@@ -239,6 +239,12 @@ def stage1_prior(cfg) -> Stage1Prior | None:
     return Stage1Prior(cfg.scene_encoder) if cfg.model.stage1_prior else None
 
 
+def _missing(cache: dict[int, tuple], trajectories: list[Trajectory]) -> list[Trajectory]:
+    """The trajectories a cache keyed by object id (each entry holding its object, so no id is
+    reused while it is kept) does not hold yet."""
+    return [t for t in trajectories if cache.get(id(t), (None,))[0] is not t]
+
+
 class SceneEmbedder:
     """Embeds views with a (trained or untrained) encoder, without gradients; memoises the
     memory's view sets by trajectory object, so a memory is embedded once, and the last query's
@@ -270,7 +276,7 @@ class SceneEmbedder:
         return self._query[1]
 
     def memory(self, memory: list[Trajectory]) -> list[torch.Tensor]:
-        todo = [t for t in memory if self._memory.get(id(t), (None,))[0] is not t]
+        todo = _missing(self._memory, memory)
         if todo:
             emb = self.embed_sets([trajectory_views(t, self.images, self.model.shape.view_px) for t in todo])
             self._memory.update({id(t): (t, e) for t, e in zip(todo, emb)})
@@ -284,8 +290,8 @@ class SceneEmbedder:
         for these views (the same tensor) is not scored again."""
         if self._scored[0] is not views:
             self._scored = (views, {})
-        done = self._scored[1]  # by trajectory object, held: no id is reused while it is kept
-        todo = [t for t in memory if done.get(id(t), (None,))[0] is not t]
+        done = self._scored[1]
+        todo = _missing(done, memory)
         if todo:
             done.update({id(t): (t, s) for t, s in zip(todo, set_scores(views, self.memory(todo)))})
         return np.array([done[id(t)][1] for t in memory], dtype=np.float64)
