@@ -266,11 +266,34 @@ class LoraSettings(_Strict):
     target_modules: str = r"language_model\..*\.(q_proj|k_proj|v_proj|o_proj)"
 
 
-class ScorerModelConfig(_Strict):
-    """The retriever backbone. ``model_name_or_path: null`` builds the local tiny model."""
+class FusionSettings(_Strict):
+    """``backbone: text_fusion``: the trained fusion over the frozen towers (retrieval/fusion.py)."""
 
-    backbone: Literal["llava", "llava_next"] = "llava"  # LlavaForConditionalGeneration or LlavaNextForConditionalGeneration
+    dim: int = Field(128, ge=8)  # width of the fusion's tokens
+    heads: int = Field(4, ge=1)  # cross-attention heads (dim must divide by it)
+    layers: int = Field(1, ge=0, le=8)  # cross-attention blocks (0: the cosines and the pooled query only)
+    # the head's output in stage 1's units (1/tau of the scene encoder's InfoNCE): comparable to the prior
+    head_scale: float = Field(20.0, gt=0)
+    tower: Literal["pretrained", "random"] = "pretrained"  # random: the text tower's architecture untrained (ablation)
+    max_tokens: int = Field(128, ge=8, le=512)  # a segment's word pieces kept by the text tower
+    seed: int = 0  # the random tower's initialisation
+
+    @model_validator(mode="after")
+    def _heads_divide(self):
+        if self.dim % self.heads:
+            raise ValueError(f"fusion.dim {self.dim} is not a multiple of fusion.heads {self.heads}")
+        return self
+
+
+class ScorerModelConfig(_Strict):
+    """The retriever backbone. ``model_name_or_path: null`` builds the local tiny model (``llava``,
+    ``llava_next``) or takes the shipped all-MiniLM-L6-v2 as the text tower (``text_fusion``)."""
+
+    # LlavaForConditionalGeneration, LlavaNextForConditionalGeneration, or text_fusion: frozen
+    # pretrained towers with a trained fusion (retrieval/fusion.py)
+    backbone: Literal["llava", "llava_next", "text_fusion"] = "llava"
     model_name_or_path: str | None = None  # e.g. llava-hf/llava-v1.6-mistral-7b-hf or a local dir
+    fusion: FusionSettings = FusionSettings()  # backbone text_fusion only
     local: LocalModelConfig = LocalModelConfig()
     template: str = "compact"  # a built-in name (compact | paper) or a path to a template file
     max_milestone_images: int = Field(2, ge=0, le=64)  # milestone images in one prompt (after o_1)
@@ -298,6 +321,18 @@ class ScorerModelConfig(_Strict):
     dtype: Literal["float32", "bfloat16"] = "float32"  # bfloat16 on GPUs
     gradient_checkpointing: bool = False  # trade compute for memory (large models)
 
+    @model_validator(mode="after")
+    def _fusion_parts(self):
+        if self.backbone != "text_fusion":
+            return self
+        if self.lora.enabled:
+            raise ValueError("backbone text_fusion: its towers are frozen and its fusion trains in full; set lora.enabled: false")
+        if self.template in ("compact", "fused", "paper"):
+            raise ValueError(f"backbone text_fusion reads the 'fusion' template's segments, not template '{self.template}'")
+        if self.train_projector or self.gradient_checkpointing:
+            raise ValueError("backbone text_fusion has no vision-language projector or deep stack: train_projector and gradient_checkpointing are LLaVA's")
+        return self
+
 
 class OptimConfig(_Strict):
     epochs: int = Field(8, ge=1, le=10_000)  # passes over the training tasks
@@ -317,9 +352,13 @@ class OptimConfig(_Strict):
     decisive_margin: float = Field(0.5, gt=0, le=1)  # SR difference that makes a validation pair decisive
     seed: int = 0  # data order and initialisation
     # the scorer kept: the last epoch's, or the epoch (0 = untrained) best on this validation metric
-    # (novel_task ones rank the whole validation memory as retrieval does; ties keep the earlier epoch)
+    # (val_pick_sr: the measured SR of the pick among each validation task's rolled-out candidates,
+    # both protocols, every task counts; top1 ones rank the whole validation memory as retrieval
+    # does and count only tasks whose top-1 was rolled out; ties keep the earlier epoch)
     select: Literal[
         "last",
+        "val_pick_sr",
+        "val_novel_task_pick_sr",
         "val_novel_task_top1_probed_sr",
         "val_novel_task_top1_saw_target",
         "val_novel_task_top1_same_scene",

@@ -55,6 +55,9 @@ HISTORY_KEYS = (
     "val_trap_acc",
     "items_per_s",
     "prior_weight",
+    "val_pick_sr",
+    "val_with_own_pick_sr",
+    "val_novel_task_pick_sr",
     *DEPLOYMENT_KEYS,
 )
 
@@ -69,6 +72,10 @@ def base_model_path(cfg: TrainRetrieverConfig, texts: list[str]) -> str:
     pretrained = init_base(cfg.model)
     if pretrained:  # the pretrained scorer's base: the same tokenizer and architecture
         return pretrained
+    if cfg.model.backbone == "text_fusion":  # the package's all-MiniLM-L6-v2: nothing to build
+        from ..retrieval.fusion import SHIPPED_TOWER
+
+        return SHIPPED_TOWER
     out = (Path(cfg.output_dir) / "base_model").resolve()
     if not (out / "config.json").exists():
         from ..retrieval.local_model import build_local_model

@@ -340,7 +340,22 @@ def encode(processor, prompts: list[Prompt], max_length: int, prior: list[float]
     """Tokenise a batch (right padding) and preprocess its images, in prompt order; ``prior``: the
     items' stage-1 logits (``Group.prior``), passed on to the scorer as ``prior``. ``eye``: the
     scorer's :class:`~.eye.SceneEye`, which takes the raw images (``eye_images``) and gives each
-    image as many tokens as it has views, in place of the processor's pixels."""
+    image as many tokens as it has views, in place of the processor's pixels. A text_fusion
+    scorer's featurizer gives the frozen towers' vectors instead of tokens (:mod:`.fusion`)."""
+    from .fusion import FusionFeaturizer
+
+    if isinstance(processor, FusionFeaturizer):
+        batch = processor(prompts)
+        if eye is None:
+            batch.pop("eye_images", None)
+    else:
+        batch = _tokens(processor, prompts, max_length, eye)
+    if prior:
+        batch["prior"] = torch.tensor(prior, dtype=torch.float32)
+    return batch
+
+
+def _tokens(processor, prompts: list[Prompt], max_length: int, eye):
     images = [img for p in prompts for img in p.images]
     if eye is not None and images:
         texts = []
@@ -357,6 +372,4 @@ def encode(processor, prompts: list[Prompt], max_length: int, prior: list[float]
             f"a prompt is {batch['input_ids'].shape[1]} tokens, over model.max_length={max_length}; "
             "shorten the template or lower model.max_milestone_images"
         )
-    if prior:
-        batch["prior"] = torch.tensor(prior, dtype=torch.float32)
     return batch

@@ -100,7 +100,12 @@ class MartRetriever(_PromptScorer):
         def head(h: torch.Tensor) -> torch.Tensor:
             return scorer.score_head(h.to(scorer.score_head.weight.dtype)).squeeze(-1)
 
-        engine = ScoringEngine(scorer.backbone, head, processor, cfg.max_length, batch_size, prefix_cache, scorer.eye)
+        if cfg.backbone == "text_fusion":
+            from .fusion import FusionEngine
+
+            engine = FusionEngine(scorer, processor, batch_size)
+        else:
+            engine = ScoringEngine(scorer.backbone, head, processor, cfg.max_length, batch_size, prefix_cache, scorer.eye)
         super().__init__(engine, cfg)
 
     def rank(self, query: Query, memory: list[Trajectory]) -> Ranking:

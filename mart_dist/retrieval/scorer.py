@@ -89,6 +89,37 @@ class BTScorer(nn.Module):
         return _inner(self.backbone).multi_modal_projector
 
 
+class FusionScorer(BTScorer):
+    """The Bradley-Terry scorer over frozen towers (``model.backbone: text_fusion``,
+    :mod:`.fusion`): ``q = s * (w . h + b) + a * p`` with ``h`` the fusion's output, ``w, b`` zero at
+    the start (the untrained scorer ranks as stage 1) and ``s`` = ``model.fusion.head_scale``."""
+
+    def __init__(self, backbone: nn.Module, stage1_prior: bool, eye: nn.Module | None, head_scale: float):
+        super().__init__(backbone, backbone.hidden_size, stage1_prior, eye)
+        nn.init.zeros_(self.score_head.weight)
+        self.head_scale = head_scale
+
+    def head_scores(self, query, candidate, candidate_mask, eye_images=None) -> torch.Tensor:
+        """The score without the stage-1 term (what the retriever adds the prior to)."""
+        h = self.backbone(query, candidate, candidate_mask, eye_images, self.eye)
+        return self.head_scale * self.score_head(h.to(self.score_head.weight.dtype)).squeeze(-1)
+
+    def forward(self, query, candidate, candidate_mask, prior=None, eye_images=None) -> torch.Tensor:
+        return self.with_prior(self.head_scores(query, candidate, candidate_mask, eye_images), prior)
+
+    def projector(self) -> nn.Module:
+        return nn.ModuleList()  # no vision-language projector: the eye's is its own
+
+
+def _fusion_scorer(path: str, cfg: ScorerModelConfig, scene_encoder: Path | None) -> tuple[FusionScorer, Any]:
+    """An untrained fusion scorer over the tower ``path`` names, and its featurizer."""
+    from .fusion import FusionBackbone, load_featurizer
+
+    featurizer, f = load_featurizer(path, cfg), cfg.fusion
+    backbone = FusionBackbone(featurizer.tower.dim, f.dim, f.heads, f.layers)
+    return FusionScorer(backbone, cfg.stage1_prior, _eye(cfg, scene_encoder, f.dim), f.head_scale), featurizer
+
+
 def _inner(backbone: nn.Module) -> nn.Module:
     """The LlavaModel under a peft wrapper (or the model itself)."""
     return backbone.get_base_model() if hasattr(backbone, "get_base_model") else backbone
@@ -175,6 +206,12 @@ def _load_pretrained(backbone: nn.Module, head: nn.Linear, cfg: ScorerModelConfi
 
 def build_scorer(path: str, cfg: ScorerModelConfig, scene_encoder: Path | None = None) -> tuple[BTScorer, Any]:
     """``scene_encoder``: stage 1's encoder, for ``model.eye: scene_encoder``."""
+    if cfg.backbone == "text_fusion":
+        scorer, featurizer = _fusion_scorer(path, cfg, scene_encoder)
+        _load_pretrained(scorer.backbone, scorer.score_head, cfg)
+        if cfg.warm_start is not None:  # an earlier round's fusion and head: trained in full, as init_from's
+            _load_pretrained(scorer.backbone, scorer.score_head, cfg.model_copy(update={"init_from": cfg.warm_start}))
+        return _with_start(scorer, cfg), featurizer
     backbone, processor, hidden = load_backbone(path, cfg)
     head = nn.Linear(hidden, 1)
     _load_pretrained(backbone, head, cfg)
@@ -200,11 +237,7 @@ def build_scorer(path: str, cfg: ScorerModelConfig, scene_encoder: Path | None =
     scorer = BTScorer(backbone, hidden, cfg.stage1_prior, _eye(cfg, scene_encoder, hidden))
     if cfg.init_from is not None or cfg.warm_start is not None:
         scorer.score_head.load_state_dict(head.state_dict())
-    start = cfg.warm_start or cfg.init_from  # an earlier round's or the pretrained scorer's weight a and eye
-    if cfg.stage1_prior and start is not None and (Path(start) / PRIOR_FILE).exists():
-        _load_prior_weight(scorer, Path(start))
-    if scorer.eye is not None and start is not None:
-        _load_eye(scorer, Path(start))
+    _with_start(scorer, cfg)
     if cfg.lora.enabled:
         for p in scorer.projector().parameters():
             p.requires_grad_(cfg.train_projector)
@@ -213,6 +246,16 @@ def build_scorer(path: str, cfg: ScorerModelConfig, scene_encoder: Path | None =
         for p in [*inner.vision_tower.parameters(), *inner.multi_modal_projector.parameters()]:
             p.requires_grad_(False)
     return scorer, processor
+
+
+def _with_start(scorer: BTScorer, cfg: ScorerModelConfig) -> BTScorer:
+    """An earlier round's or the pretrained scorer's weight a and eye, where training starts from one."""
+    start = cfg.warm_start or cfg.init_from
+    if cfg.stage1_prior and start is not None and (Path(start) / PRIOR_FILE).exists():
+        _load_prior_weight(scorer, Path(start))
+    if scorer.eye is not None and start is not None:
+        _load_eye(scorer, Path(start))
+    return scorer
 
 
 def freeze_unused(scorer: BTScorer, batch: dict) -> list[str]:
@@ -320,6 +363,11 @@ def load_scorer(path: str | Path) -> tuple[BTScorer, Any, ScorerModelConfig]:
     path = Path(path)
     meta = read_meta(path)
     cfg = ScorerModelConfig.model_validate(meta["model"])
+    if cfg.backbone == "text_fusion":
+        fusion, featurizer = _fusion_scorer(meta["base_model"], cfg, path / ENCODER_DIR)
+        _load_pretrained(fusion.backbone, fusion.score_head, cfg.model_copy(update={"init_from": path}))
+        _with_start(fusion, cfg.model_copy(update={"init_from": path, "warm_start": None}))
+        return fusion.eval(), featurizer, cfg
     backbone, _, hidden = load_backbone(meta["base_model"], cfg)
     _load_pretrained(backbone, nn.Linear(hidden, 1), cfg)  # LoRA adapts the pretrained weights
     if cfg.lora.enabled:

@@ -70,7 +70,9 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
             if trap:
                 trap_right.append(ok)
         regrets.append(max(g.srs) - g.srs[int(np.argmax(s))])
+    picks = picked_srs(scores, groups)
     return {
+        **picks,
         "val_bt_loss": float(np.mean(losses)),
         "val_pair_acc": float(np.mean(right)),
         "val_decisive_acc": float(np.mean(dec_right)) if dec_right else float("nan"),
@@ -81,6 +83,23 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
         "val_trap_acc": float(np.mean(trap_right)) if trap_right else float("nan"),
         "val_trap_pairs": float(len(trap_right)),
     }
+
+
+def picked_srs(scores: list[np.ndarray], groups: list[Group]) -> dict[str, float]:
+    """The measured SR of the scorer's pick among each task's rolled-out candidates, under both
+    protocols (novel_task: the task's own trajectory left out): every task with a candidate counts,
+    so the untrained scorer's (stage 1's) order is judged on the same tasks. ``val_pick_sr`` is the
+    mean of the two protocols."""
+    out = {}
+    for protocol in ("with_own", "novel_task"):
+        srs = []
+        for s, g in zip(scores, groups):
+            keep = [i for i in range(len(s)) if protocol == "with_own" or not (g.own and g.own[i])]
+            if keep:
+                srs.append(g.srs[max(keep, key=lambda i: (s[i], -i))])
+        out[f"val_{protocol}_pick_sr"] = float(np.mean(srs)) if srs else math.nan
+    out["val_pick_sr"] = float(np.mean([out["val_with_own_pick_sr"], out["val_novel_task_pick_sr"]]))
+    return out
 
 
 def deployment_metrics(scores: list[np.ndarray], groups: list[Group]) -> dict[str, float]:

@@ -1,0 +1,154 @@
+"""The text_fusion scorer: frozen pretrained towers (the shipped all-MiniLM-L6-v2), a trained fusion."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mart_dist.config import ScorerModelConfig
+from mart_dist.errors import InputError
+from mart_dist.retrieval.data import Group, encode, load_groups
+from mart_dist.retrieval.fusion import SHIPPED_TOWER, FusionEngine, load_featurizer, segments
+from mart_dist.retrieval.prompting import Prompt
+from mart_dist.retrieval.scorer import build_scorer, load_scorer, save_scorer
+from mart_dist.train.loop import batch_loss, picked_srs
+
+FUSION = {"backbone": "text_fusion", "template": "fusion", "lora": {"enabled": False}, "no_reference_item": False}
+
+
+def _cfg(**over) -> ScorerModelConfig:
+    return ScorerModelConfig.model_validate({**FUSION, "use_images": False, **over})
+
+
+@pytest.fixture(scope="module")
+def fusion_groups(small_memory, collected_fusion):
+    train, val, _ = load_groups(small_memory, collected_fusion, _cfg(), 0, 0.34)
+    return train, val
+
+
+@pytest.fixture(scope="module")
+def collected_fusion(small_memory, tmp_path_factory):
+    from mart_dist.config import CollectConfig
+    from mart_dist.jobs.collect import collect_preferences
+
+    out = tmp_path_factory.mktemp("collected_fusion") / "collect"
+    cfg = {
+        "memory_dir": str(small_memory),
+        "output_dir": str(out),
+        "mlflow": {"enabled": False},
+        "plan": {"references_per_task": 4, "repeats": 2},
+        "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+    }
+    collect_preferences(CollectConfig.model_validate(cfg))
+    return out
+
+
+def _with_prior(groups: list[Group]) -> list[Group]:
+    rng = np.random.default_rng(0)
+    for g in groups:
+        g.prior = rng.normal(0, 3, len(g.prompts)).tolist()
+    return groups
+
+
+def test_the_fusion_template_splits_into_segments_and_other_prompts_are_named():
+    p = Prompt("<task> go to the red ball <obs> You see: red ball 1 <ref> go to the box <image> <m> Start. x <m> Take y", [])
+    assert segments(p) == ("go to the red ball", "You see: red ball 1", "go to the box", ["Start. x", "Take y"])
+    with pytest.raises(InputError, match="'fusion' template"):
+        segments(Prompt("task go to red_ball now ref go to box score", []))
+
+
+def test_config_refuses_what_the_fusion_cannot_do():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="set lora.enabled: false"):
+        ScorerModelConfig.model_validate({**FUSION, "lora": {"enabled": True}})
+    with pytest.raises(ValidationError, match="not template 'compact'"):
+        ScorerModelConfig.model_validate({**FUSION, "template": "compact"})
+    with pytest.raises(ValidationError, match="multiple of fusion.heads"):
+        ScorerModelConfig.model_validate({**FUSION, "fusion": {"dim": 30, "heads": 4}})
+
+
+def test_the_tower_is_the_shipped_minilm_and_embeds_each_text_once():
+    """The tower's vectors are what sentence-transformers gives for the same package (RAP's)."""
+    from mart_dist.retrieval.similarity import text_embeddings
+
+    tower = load_featurizer(SHIPPED_TOWER, _cfg()).tower
+    texts = ["go to the red ball", "open the grey door", "go to the red ball"]
+    calls = []
+    original = tower.model.forward
+    tower.model.forward = lambda *a, **k: calls.append(1) or original(*a, **k)
+    try:
+        first = tower.embed(texts)
+        again = tower.embed(texts[:2])
+    finally:
+        tower.model.forward = original
+    assert len(calls) == 1 and np.array_equal(first[:2], again) and np.array_equal(first[0], first[2])
+    reference = text_embeddings(texts)
+    assert np.allclose((first * reference).sum(-1), 1.0, atol=1e-4)
+
+
+def test_the_untrained_scorer_ranks_as_stage1_and_training_moves_the_fusion(fusion_groups, small_memory, collected_fusion):
+    train, _ = fusion_groups
+    train = _with_prior(train)
+    cfg = _cfg(stage1_prior=True)
+    torch.manual_seed(0)
+    scorer, featurizer = build_scorer(SHIPPED_TOWER, cfg)
+    g = train[0]
+    batch = encode(featurizer, g.prompts, cfg.max_length, g.prior)
+    assert torch.allclose(scorer(**batch), torch.tensor(g.prior), atol=1e-6)  # w = 0, a = 1: stage 1's logit
+    from mart_dist.config import TrainRetrieverConfig
+
+    tcfg = TrainRetrieverConfig.model_validate(
+        {"memory_dir": str(small_memory), "collect_dir": str(collected_fusion), "output_dir": "x", "model": cfg.model_dump()}
+        | {"scene_encoder": "enc", "mlflow": {"enabled": False}}
+    )
+    opt = torch.optim.Adam([p for p in scorer.parameters() if p.requires_grad], lr=1e-2)
+    fusion_before = scorer.backbone.query_in.weight.detach().clone()
+    for _ in range(3):
+        opt.zero_grad()
+        loss, _ = batch_loss(scorer, featurizer, train[:2], tcfg)
+        loss.backward()
+        opt.step()
+    assert not torch.equal(fusion_before, scorer.backbone.query_in.weight)  # the fusion trains once the head is non-zero
+    assert not torch.allclose(scorer(**batch), torch.tensor(g.prior), atol=1e-3)
+
+
+def test_a_saved_fusion_scorer_reloads_to_the_same_scores_without_the_tower_weights(fusion_groups, tmp_path):
+    train, _ = fusion_groups
+    cfg = _cfg()
+    torch.manual_seed(1)
+    scorer, featurizer = build_scorer(SHIPPED_TOWER, cfg)
+    with torch.no_grad():
+        torch.nn.init.normal_(scorer.score_head.weight, std=0.1)
+    out = save_scorer(scorer, featurizer, tmp_path / "scorer", SHIPPED_TOWER, cfg)
+    size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
+    assert size < 5e6, f"{size} bytes: the tower's 90 MB must not be in a scorer folder"
+    loaded, loaded_featurizer, loaded_cfg = load_scorer(out)
+    prompts = [p for g in train for p in g.prompts]
+    with torch.no_grad():
+        want = scorer.eval()(**encode(featurizer, prompts, cfg.max_length)).numpy()
+    got = FusionEngine(loaded, loaded_featurizer, batch_size=3).scores(prompts)  # the retriever's path, in batches
+    assert loaded_cfg.backbone == "text_fusion" and np.allclose(got, want, atol=1e-5) and np.ptp(want) > 0
+
+
+def test_a_random_tower_is_the_same_architecture_untrained():
+    pretrained = load_featurizer(SHIPPED_TOWER, _cfg()).tower
+    random = load_featurizer(SHIPPED_TOWER, _cfg(fusion={"tower": "random"})).tower
+    assert pretrained.identity != random.identity and pretrained.dim == random.dim
+    a, b = pretrained.embed(["go to the red ball"]), random.embed(["go to the red ball"])
+    assert a.shape == b.shape and not np.allclose(a, b, atol=1e-2)
+
+
+def test_the_pick_metric_counts_every_task_under_both_protocols():
+    def group(srs, own):
+        return Group("t", "s", [f"r{i}" for i in range(len(srs))], srs, [], own=own)
+
+    groups = [group([0.9, 0.2, 0.5], [True, False, False]), group([0.0, 1.0], [False, False])]
+    scores = [np.array([3.0, 1.0, 2.0]), np.array([0.5, 0.1])]
+    out = picked_srs(scores, groups)
+    assert out["val_with_own_pick_sr"] == pytest.approx((0.9 + 0.0) / 2)
+    assert out["val_novel_task_pick_sr"] == pytest.approx((0.5 + 0.0) / 2)  # own left out: the next best pick
+    assert out["val_pick_sr"] == pytest.approx((0.45 + 0.25) / 2)
+    assert math.isnan(picked_srs([np.zeros(1)], [group([0.3], [True])])["val_novel_task_pick_sr"])
