@@ -330,7 +330,7 @@ class ScorerModelConfig(_Strict):
         if self.template in ("compact", "fused", "paper"):
             raise ValueError(f"backbone text_fusion reads the 'fusion' template's segments, not template '{self.template}'")
         if self.train_projector or self.gradient_checkpointing:
-            raise ValueError("backbone text_fusion has no vision-language projector or deep stack: train_projector and gradient_checkpointing are LLaVA's")
+            raise ValueError("backbone text_fusion: train_projector and gradient_checkpointing are LLaVA's settings")
         return self
 
 
