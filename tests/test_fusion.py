@@ -152,3 +152,43 @@ def test_the_pick_metric_counts_every_task_under_both_protocols():
     assert out["val_novel_task_pick_sr"] == pytest.approx((0.5 + 0.0) / 2)  # own left out: the next best pick
     assert out["val_pick_sr"] == pytest.approx((0.45 + 0.25) / 2)
     assert math.isnan(picked_srs([np.zeros(1)], [group([0.3], [True])])["val_novel_task_pick_sr"])
+
+
+def test_the_eye_adds_stage1_views_to_both_sides_and_its_projector_learns(small_memory_images, tmp_path):
+    """model.eye scene_encoder: o_1's views join the query tokens, the milestone images' views the
+    candidate's; the projector gets a gradient once the head is non-zero, and the scorer saves it."""
+    from conftest import untrained_scene_encoder
+
+    from mart_dist import schemas
+    from mart_dist.abstraction import MilestoneAbstractor
+    from mart_dist.records import Task, Trajectory
+    from mart_dist.retrieval.data import reference_prompt, start_observations  # noqa: F401
+    from mart_dist.retrieval.prompting import load_template
+
+    encoder = untrained_scene_encoder(tmp_path / "encoder")
+    cfg = _cfg(use_images=True, eye="scene_encoder", max_milestone_images=2)
+    memory = schemas.read_records("memory", small_memory_images / "memory" / "train.parquet", Trajectory)
+    task = {t.task_id: t for t in schemas.read_records("tasks", small_memory_images / "tasks" / "train.parquet", Task)}[
+        memory[0].task_id
+    ]
+    from mart_dist.retrieval.data import read_only_image
+
+    o1 = read_only_image(memory[0].steps[0].image)
+    template, abstractor = load_template("fusion"), MilestoneAbstractor()
+    prompts = [reference_prompt(template, task, memory[0].steps[0].feedback, o1, r, abstractor, cfg) for r in memory[:4]]
+    torch.manual_seed(0)
+    scorer, featurizer = build_scorer(SHIPPED_TOWER, cfg, encoder)
+    batch = encode(featurizer, prompts, cfg.max_length, eye=scorer.eye)
+    assert len(batch["eye_images"]) == 4 and all(len(q) == 1 and len(c) == 2 for q, c in batch["eye_images"])
+    with torch.no_grad():
+        torch.nn.init.normal_(scorer.score_head.weight, std=0.1)
+    blind = scorer(**{k: v for k, v in batch.items() if k != "eye_images"})
+    seeing = scorer(**batch)
+    assert not torch.allclose(blind, seeing)
+    seeing.sum().backward()
+    assert scorer.eye.projector[0].weight.grad.abs().sum() > 0
+    out = save_scorer(scorer, featurizer, tmp_path / "scorer", SHIPPED_TOWER, cfg)
+    loaded, loaded_featurizer, _ = load_scorer(out)
+    with torch.no_grad():
+        again = loaded(**encode(loaded_featurizer, prompts, cfg.max_length, eye=loaded.eye))
+    assert torch.allclose(again, seeing.detach(), atol=1e-5)
