@@ -1,8 +1,11 @@
 import os
+import tempfile
 
 import pytest
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+# the fusion tower's vectors (retrieval/fusion.py) go to a per-session folder, not the user's cache
+os.environ.setdefault("MART_CACHE", tempfile.mkdtemp(prefix="mart-cache-"))
 
 
 @pytest.fixture(scope="session")

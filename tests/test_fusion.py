@@ -192,3 +192,20 @@ def test_the_eye_adds_stage1_views_to_both_sides_and_its_projector_learns(small_
     with torch.no_grad():
         again = loaded(**encode(loaded_featurizer, prompts, cfg.max_length, eye=loaded.eye))
     assert torch.allclose(again, seeing.detach(), atol=1e-5)
+
+
+def test_the_towers_vectors_persist_across_processes_in_whole_shards(tmp_path, monkeypatch):
+    """A second tower of the same identity embeds nothing its predecessor stored; a half-written
+    temp file is never read; another identity (a random tower) has its own folder."""
+    monkeypatch.setenv("MART_CACHE", str(tmp_path))
+    from mart_dist.retrieval.fusion import TextTower
+
+    first = TextTower(SHIPPED_TOWER)
+    texts = ["go to the red ball", "open the grey door"]
+    want = first.embed(texts)
+    first.store.flush()
+    (first.store.folder / ".junk.npz.123.tmp").write_bytes(b"half a shard")
+    second = TextTower(SHIPPED_TOWER)
+    second.model.forward = lambda *a, **k: pytest.fail("a stored vector was embedded again")
+    assert np.array_equal(second.embed(texts), want)
+    assert TextTower(SHIPPED_TOWER, init="random").store.folder != first.store.folder

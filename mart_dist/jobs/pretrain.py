@@ -30,6 +30,9 @@ from pathlib import Path
 from ..config import BuildMemoryConfig, IndexMemoryConfig, PretrainConfig, TrainRetrieverConfig
 
 MEMORY, RETRIEVER, INTERACTION = "pretrain_memory", "pretrain_retriever", "interaction"
+SUMMARY = "summary.json"  # in a finished pretraining's folder
+# pretrained scorers shipped with the package, named by shipped_name (a fresh clone pays no interaction)
+SHIPPED = Path(__file__).resolve().parent.parent / "assets" / "scorers"
 DONE_FILE = "interaction.json"  # in a finished interaction folder: its identity and the collection's summary
 
 
@@ -46,6 +49,9 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
     uri = tracking_uri(cfg.mlflow, out)
     cfg = cfg.model_copy(update={"mlflow": cfg.mlflow.model_copy(update={"tracking_uri": uri})})
     interaction = cfg.labels == "interaction"
+    cached = pretrained_dir(cfg) if interaction else None
+    if cached is not None and _from_shipped(cached):
+        return _hand_over(cached, out)
     memory = interaction_data(cfg) if interaction else _generated_memory(cfg, out / MEMORY)
     labelled = {"collect_dir": memory / "collect"} if interaction else {"collect_dir": memory, "data": "generated"}
     train = TrainRetrieverConfig(
@@ -62,15 +68,49 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
     )
     if not interaction:
         return train_retriever(train)
-    # trained once per (interaction, model, optimiser, workers): kept beside the cached rollouts
-    from ..retrieval.scene_encoder import config_hash
-
-    ident = {k: getattr(cfg, k).model_dump(mode="json") for k in ("model", "optim", "distributed")}
-    cached = memory / "pretrained" / config_hash(ident)
-    if not (cached / "summary.json").exists():
+    if not (cached / SUMMARY).exists():
         train_retriever(train.model_copy(update={"output_dir": cached}))
     else:
         print(f"pretrained scorer: cached in {cached}")
+    return _hand_over(cached, out)
+
+
+def pretrained_dir(cfg: PretrainConfig) -> Path:
+    """Where the scorer pretrained on this config's interaction lives: trained once per
+    (interaction, model, optimiser, workers), beside the cached rollouts."""
+    from ..retrieval.scene_encoder import config_hash
+
+    return interaction_folder(cfg) / "pretrained" / config_hash(training_identity(cfg))
+
+
+def training_identity(cfg: PretrainConfig) -> dict:
+    return {k: getattr(cfg, k).model_dump(mode="json") for k in ("model", "optim", "distributed")}
+
+
+def shipped_name(cached: Path) -> str:
+    """A shipped scorer's folder name: the interaction's hash, then the training's."""
+    return f"{cached.parent.parent.name}-{cached.name}"
+
+
+def _from_shipped(cached: Path) -> bool:
+    """The cache holds the pretrained scorer, or now a copy of the one shipped for its config
+    (copied into a temp folder, then renamed: a reader never sees half of it)."""
+    if (cached / SUMMARY).exists():
+        return True
+    shipped = SHIPPED / shipped_name(cached)
+    if not (shipped / SUMMARY).exists():
+        return False
+    tmp = cached.with_name(cached.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(shipped, tmp)
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    tmp.rename(cached)
+    print(f"pretrained scorer: shipped with the package ({shipped.name}), nothing collected or trained")
+    return True
+
+
+def _hand_over(cached: Path, out: Path) -> dict:
+    """The pretrained scorer of the cache, copied into this run's pretrain_retriever/."""
     shutil.rmtree(out / RETRIEVER, ignore_errors=True)
     (out / RETRIEVER).mkdir(parents=True)
     # the scorer records its base model relative to itself (a movable run): the base goes with it
@@ -107,16 +147,21 @@ def interaction_identity(cfg: PretrainConfig) -> dict:
     }
 
 
+def interaction_folder(cfg: PretrainConfig) -> Path:
+    from ..retrieval.scene_encoder import config_hash
+
+    return Path(cfg.cache_dir or Path(cfg.output_dir) / INTERACTION) / config_hash(interaction_identity(cfg))
+
+
 def interaction_data(cfg: PretrainConfig) -> Path:
     """The generated homes' memory, index and collection (``collect/``) for this config: found in
     the cache, else built there (an interrupted build resumes its collection)."""
-    from ..retrieval.scene_encoder import config_hash
     from .build_memory import build_memory
     from .collect import collect_preferences
     from .index_memory import index_memory, index_path
 
     ident = interaction_identity(cfg)
-    folder = Path(cfg.cache_dir or Path(cfg.output_dir) / INTERACTION) / config_hash(ident)
+    folder = interaction_folder(cfg)
     done = folder / DONE_FILE
     if done.exists() and json.loads(done.read_text())["identity"] == ident:
         print(f"interaction on generated homes: cached in {folder}")

@@ -150,6 +150,11 @@ class PlainRetriever(_PromptScorer):
     name = "LP"
 
     def __init__(self, base_model: str, model_cfg, batch_size: int = 32, prefix_cache: bool = True):
+        if model_cfg.backbone == "text_fusion":  # the frozen text tower's own judgement, zero-shot
+            from .fusion import ZeroShotEngine, load_featurizer
+
+            super().__init__(ZeroShotEngine(load_featurizer(base_model, model_cfg)), model_cfg)
+            return
         from transformers import AutoModelForImageTextToText, AutoProcessor
 
         from .scorer import _DTYPES
