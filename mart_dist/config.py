@@ -351,6 +351,9 @@ class OptimConfig(_Strict):
     val_fraction: float = Field(0.2, gt=0, lt=1)  # of scenes, held out
     decisive_margin: float = Field(0.5, gt=0, le=1)  # SR difference that makes a validation pair decisive
     seed: int = 0  # data order and initialisation
+    # model.stage1_prior: before training, set the prior's weight a to the value that fits the
+    # training pairs best with the rest of the score as it is (stage 1's 1/tau logit is over-confident)
+    calibrate_prior: bool = False
     # the scorer kept: the last epoch's, or the epoch (0 = untrained) best on this validation metric
     # (val_pick_sr: the measured SR of the pick among each validation task's rolled-out candidates,
     # both protocols, every task counts; top1 ones rank the whole validation memory as retrieval

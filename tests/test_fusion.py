@@ -209,3 +209,27 @@ def test_the_towers_vectors_persist_across_processes_in_whole_shards(tmp_path, m
     second.model.forward = lambda *a, **k: pytest.fail("a stored vector was embedded again")
     assert np.array_equal(second.embed(texts), want)
     assert TextTower(SHIPPED_TOWER, init="random").store.folder != first.store.folder
+
+
+def test_calibrating_the_prior_weight_lowers_the_training_loss_and_keeps_stage1s_order(fusion_groups):
+    from mart_dist.train.loop import calibrate_prior_weight, score_groups
+
+    import copy
+
+    rng = np.random.default_rng(3)
+    train = [copy.copy(g) for g in fusion_groups[0] + fusion_groups[1]]
+    for g in train:  # an over-confident prior: right in direction on most pairs, far too sharp
+        g.srs = rng.uniform(0, 1, len(g.prompts)).tolist()
+        g.pairs = [(i, j) for i, a in enumerate(g.srs) for j, b in enumerate(g.srs) if a > b]
+        g.prior = [10.0 * (sr + rng.normal(0, 0.4)) for sr in g.srs]
+    scorer, featurizer = build_scorer(SHIPPED_TOWER, _cfg(stage1_prior=True))
+
+    def loss(a):
+        return np.mean([np.logaddexp(0, -a * (g.prior[w] - g.prior[lo])) for g in train for w, lo in g.pairs])
+
+    before = score_groups(scorer, featurizer, train, 1024)
+    a = calibrate_prior_weight(scorer, featurizer, train, 1024)
+    after = score_groups(scorer, featurizer, train, 1024)
+    assert 0 < a < 1 and float(scorer.prior_weight) == pytest.approx(a)
+    assert loss(a) < loss(1.0) and loss(a) <= min(loss(a * 0.8), loss(a * 1.25))
+    assert all((np.argsort(x) == np.argsort(y)).all() for x, y in zip(before, after))

@@ -5,7 +5,8 @@ each milestone. Fields: ``{task}``, ``{ref_task}``, ``{feedback}``, ``{objects}`
 a feedback names, a compact stand-in for it; what an object ID looks like is the backend's
 :class:`~mart_dist.envs.capabilities.Vocabulary`), ``{task_fused}``/``{ref_task_fused}`` (instructions with each
 object name fused into one word, ``red_ball``), ``{objects_plain}`` (the IDs without their
-numbers), ``{image}`` (the image placeholder), and per
+numbers), ``{objects_words}`` (those names as plain words, ``blue ball, red ball``: what a
+pretrained text encoder reads), ``{image}`` (the image placeholder), and per
 milestone ``{index}``, ``{description}``, ``{kind}``, ``{actions}``. Images come in prompt order:
 the current observation, then one per milestone that has an image slot left
 (``max_milestone_images``); later milestones keep their text without an image.
@@ -70,6 +71,11 @@ def objects_in(feedback: str, vocab: Vocabulary, numbered: bool = True) -> str:
     return " ".join(dict.fromkeys(i.replace(" ", "_") for i in ids))
 
 
+def object_words(feedback: str, vocab: Vocabulary) -> str:
+    """The objects a feedback names, as plain words: 'blue ball, red ball, yellow door'."""
+    return ", ".join(i.replace("_", " ") for i in objects_in(feedback, vocab, numbered=False).split())
+
+
 @dataclass
 class Prompt:
     text: str
@@ -108,6 +114,7 @@ def render_reference(
                 feedback=m.feedback,
                 objects=objects_in(m.feedback, vocab),
                 objects_plain=objects_in(m.feedback, vocab, numbered=False),
+                objects_words=object_words(m.feedback, vocab),
                 actions=m.actions,
                 image=IMAGE_TOKEN if use else "",
             )
@@ -126,6 +133,7 @@ def render(
         feedback=feedback,
         objects=objects_in(feedback, vocab),
         objects_plain=objects_in(feedback, vocab, numbered=False),
+        objects_words=object_words(feedback, vocab),
         image=IMAGE_TOKEN if image is not None else "",
         milestones=reference.milestones,
     )

@@ -85,6 +85,31 @@ def evaluate(scores: list[np.ndarray], groups: list[Group], decisive_margin: flo
     }
 
 
+def calibrate_prior_weight(model: BTScorer, processor, train: list[Group], max_length: int) -> float:
+    """Set the stage-1 weight ``a`` to the value that fits the training pairs best with the rest of
+    the score held as it is: ``a* = argmin_a sum_pairs softplus(-(d_head + a * d_prior))``, a convex
+    function of ``a``, searched on a grid from 0 to twice the start. Stage 1's logit is 1/tau times a
+    cosine and is over-confident as a Bradley-Terry score (at ``a = 1`` the loss is above ln 2); at
+    ``a*`` it is calibrated, so the head's first gradients follow what stage 1 gets wrong, not its
+    scale. The ranking of the untrained scorer does not change (a positive ``a``)."""
+    start = float(model.prior_weight.detach())
+    full = score_groups(model, processor, train, max_length)
+    d_head, d_prior = [], []
+    for s, g in zip(full, train):
+        head = s - start * np.asarray(g.prior)
+        for w, lo in g.pairs:
+            d_head.append(head[w] - head[lo])
+            d_prior.append(g.prior[w] - g.prior[lo])
+    d_head, d_prior = np.asarray(d_head), np.asarray(d_prior)
+    grid = np.linspace(0.0, 2.0 * max(start, 1e-3), 401)[1:]
+    losses = [float(np.logaddexp(0.0, -(d_head + a * d_prior)).mean()) for a in grid]
+    best = float(grid[int(np.argmin(losses))])
+    with torch.no_grad():
+        model.prior_weight.fill_(best)
+    model.train()
+    return best
+
+
 def picked_srs(scores: list[np.ndarray], groups: list[Group]) -> dict[str, float]:
     """The measured SR of the scorer's pick among each task's rolled-out candidates, under both
     protocols (novel_task: the task's own trajectory left out): every task with a candidate counts,
@@ -350,6 +375,8 @@ def _train(config: dict[str, Any], ranks: Ranks) -> None:
     model, processor = build_scorer(config["base_model"], cfg.model, cfg.scene_encoder)
     first = encode(processor, train[0].prompts, cfg.model.max_length, train[0].prior, model.eye)
     freeze_unused(model, first)  # identical on every rank
+    if cfg.optim.calibrate_prior and model.prior_weight is not None:
+        calibrate_prior_weight(model, processor, train, cfg.model.max_length)  # the same on every rank: all of train
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), weight_decay=cfg.optim.weight_decay)
     per_rank = math.ceil(len(train) / world)
     steps_per_epoch = math.ceil(per_rank / cfg.optim.tasks_per_batch)
