@@ -354,6 +354,9 @@ class OptimConfig(_Strict):
     # model.stage1_prior: before training, set the prior's weight a to the value that fits the
     # training pairs best with the rest of the score as it is (stage 1's 1/tau logit is over-confident)
     calibrate_prior: bool = False
+    # model.stage1_prior: train only on the pairs within each task's top-k by stage 1 (what a
+    # re-ranker of stage 1's top-k sees, evaluate.rerank_k); null: every pair
+    pairs_within_stage1_top: int | None = Field(None, ge=2)
     # the scorer kept: the last epoch's, or the epoch (0 = untrained) best on this validation metric
     # (val_pick_sr: the measured SR of the pick among each validation task's rolled-out candidates,
     # both protocols, every task counts; top1 ones rank the whole validation memory as retrieval
@@ -412,6 +415,8 @@ class TrainRetrieverConfig(_Strict):
             raise ValueError("model.eye scene_encoder sees the prompt images with stage 1: set scene_encoder, model.use_images")
         if self.model.stage1_prior and self.scene_encoder is None:
             raise ValueError("model.stage1_prior needs scene_encoder (pretrain-scene-encoder's output)")
+        if self.optim.pairs_within_stage1_top is not None and not self.model.stage1_prior:
+            raise ValueError("optim.pairs_within_stage1_top ranks by stage 1's logit: set model.stage1_prior: true")
         if self.model.stage1_prior and self.model.no_reference_item:
             raise ValueError("model.stage1_prior: a 'no reference' item has no stage-1 score; set model.no_reference_item: false")
         return self

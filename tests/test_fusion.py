@@ -212,9 +212,9 @@ def test_the_towers_vectors_persist_across_processes_in_whole_shards(tmp_path, m
 
 
 def test_calibrating_the_prior_weight_lowers_the_training_loss_and_keeps_stage1s_order(fusion_groups):
-    from mart_dist.train.loop import calibrate_prior_weight, score_groups
-
     import copy
+
+    from mart_dist.train.loop import calibrate_prior_weight, score_groups
 
     rng = np.random.default_rng(3)
     train = [copy.copy(g) for g in fusion_groups[0] + fusion_groups[1]]
@@ -233,3 +233,21 @@ def test_calibrating_the_prior_weight_lowers_the_training_loss_and_keeps_stage1s
     assert 0 < a < 1 and float(scorer.prior_weight) == pytest.approx(a)
     assert loss(a) < loss(1.0) and loss(a) <= min(loss(a * 0.8), loss(a * 1.25))
     assert all((np.argsort(x) == np.argsort(y)).all() for x, y in zip(before, after))
+
+
+def test_pairs_within_stage1s_top_k_keep_only_what_the_reranker_sees():
+    from mart_dist.retrieval.data import within_stage1_top
+
+    g = Group("t", "s", ["a", "b", "c", "d"], [1.0, 0.5, 0.0, 0.2], [], pairs=[(0, 1), (0, 2), (1, 2), (3, 2), (0, 3)])
+    g.prior = [3.0, 1.0, 2.0, -5.0]  # top-3 by stage 1: a, c, b
+    assert within_stage1_top(g, 3).pairs == [(0, 1), (0, 2), (1, 2)]
+
+
+def test_pairs_within_stage1s_top_need_the_prior(tmp_path):
+    from pydantic import ValidationError
+
+    from mart_dist.config import TrainRetrieverConfig
+
+    base = {"memory_dir": "m", "collect_dir": "c", "output_dir": "o", "model": {**FUSION, "use_images": False}}
+    with pytest.raises(ValidationError, match="pairs_within_stage1_top ranks by stage 1"):
+        TrainRetrieverConfig.model_validate({**base, "optim": {"pairs_within_stage1_top": 6}})

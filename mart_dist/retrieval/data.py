@@ -174,7 +174,19 @@ def training_data(cfg, prior=None) -> tuple[list[Group], list[Group], dict]:
         if prior is None:
             raise ValueError("training_data: model.stage1_prior needs the config's prior (scene_encoder.stage1_prior)")
         add_stage1_prior(train + val, starts, _memory(Path(cfg.memory_dir)), prior)
+    if o.pairs_within_stage1_top is not None:
+        train = [g for g in train if within_stage1_top(g, o.pairs_within_stage1_top).pairs]
     return train, val, starts
+
+
+def within_stage1_top(group: Group, k: int) -> Group:
+    """Keep only the group's pairs whose two items are both among its ``k`` best by stage 1's
+    logit: the candidates a re-ranker of stage 1's top-k sees. Pairs against the collection's
+    random references teach what stage 1 already knows (the other homes lose) and, by the
+    text they share, to prefer another home's trajectory of a similar instruction."""
+    top = set(np.argsort(-np.asarray(group.prior), kind="stable")[:k].tolist())
+    group.pairs = [(w, lo) for w, lo in group.pairs if w in top and lo in top]
+    return group
 
 
 def add_stage1_prior(groups: list[Group], starts: dict, memory: dict[str, Trajectory], prior) -> None:
