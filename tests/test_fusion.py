@@ -251,3 +251,32 @@ def test_pairs_within_stage1s_top_need_the_prior(tmp_path):
     base = {"memory_dir": "m", "collect_dir": "c", "output_dir": "o", "model": {**FUSION, "use_images": False}}
     with pytest.raises(ValidationError, match="pairs_within_stage1_top ranks by stage 1"):
         TrainRetrieverConfig.model_validate({**base, "optim": {"pairs_within_stage1_top": 6}})
+
+
+def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash():
+    """The pretrain stage of jobs/pipeline.yaml finds its scorer in the package (a fresh clone
+    collects and trains nothing there): named by the interaction's and the training's hashes,
+    holding that model config and stage 1's encoder; `mart pretrain-retriever` on the same config
+    (with an empty cache) reproduces it."""
+    import json
+
+    from mart_dist.config import load_config
+    from mart_dist.jobs.pipeline import PipelineConfig, stage_configs
+    from mart_dist.jobs.pretrain import SHIPPED, pretrained_dir, shipped_name
+    from mart_dist.jobs.scene_encoder import SHIPPED as ENCODERS
+    from mart_dist.retrieval.scene_encoder import config_hash
+    from mart_dist.retrieval.scorer import PRIOR_FILE, read_meta
+
+    stages = stage_configs(load_config(Path(__file__).resolve().parent.parent / "jobs" / "pipeline.yaml", PipelineConfig))
+    encoder = config_hash(stages["encoder"].identity())
+    pretrain = stages["pretrain"].model_copy(update={"scene_encoder": ENCODERS / encoder})
+    shipped = SHIPPED / shipped_name(pretrained_dir(pretrain))
+    assert (shipped / "summary.json").exists(), f"{shipped.name} is not shipped"
+    assert read_meta(shipped / "scorer")["model"] == pretrain.model.model_dump(mode="json")
+    assert json.loads((shipped / "scorer" / PRIOR_FILE).read_text())["encoder_hash"] == encoder
+    size = sum(f.stat().st_size for f in shipped.rglob("*") if f.is_file())
+    assert size < 3e6, f"the shipped scorer is {size} bytes"
+    from mart_dist.config import PretrainConfig
+
+    job = load_config(Path(__file__).resolve().parent.parent / "jobs" / "pretrain_retriever_interaction.yaml", PretrainConfig)
+    assert shipped_name(pretrained_dir(job)) == shipped.name  # the job config reproduces the shipped scorer
