@@ -92,6 +92,25 @@ def shipped_name(cached: Path) -> str:
     return f"{cached.parent.parent.name}-{cached.name}"
 
 
+def ship(cached: Path) -> Path:
+    """Copy a finished pretraining (``pretrained_dir``) into the package's shipped scorers, without
+    what names this machine (its MLflow run, the prior's recorded encoder path: the scorer holds
+    its own copy of the encoder)."""
+    target = SHIPPED / shipped_name(cached)
+    tmp = target.with_name(target.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(cached / "scorer", tmp / "scorer", ignore=shutil.ignore_patterns("mlflow_run_id.txt"))
+    shutil.copy2(cached / "learning_curve.png", tmp / "learning_curve.png")
+    summary = {k: v for k, v in json.loads((cached / SUMMARY).read_text()).items() if k not in ("mlflow_run_id", "model_uri")}
+    (tmp / SUMMARY).write_text(json.dumps(summary, indent=2))
+    prior = tmp / "scorer" / "stage1_prior.json"
+    if prior.exists():
+        prior.write_text(json.dumps({**json.loads(prior.read_text()), "scene_encoder": "scene_encoder"}, indent=2))
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.rename(target)
+    return target
+
+
 def _from_shipped(cached: Path) -> bool:
     """The cache holds the pretrained scorer, or now a copy of the one shipped for its config
     (copied into a temp folder, then renamed: a reader never sees half of it)."""
