@@ -307,24 +307,30 @@ def _plot(history, baseline, path: Path, selected: int | None = None) -> Path:
 
     fig, axes = plt.subplots(1, 6, figsize=(25, 3.6))
     panels = [
-        ("val_novel_task_top1_probed_sr", "probed SR of the top-1, whole val memory\n(novel_task)"),
-        ("val_decisive_acc", "decisive-pair accuracy"),
-        ("val_top1_regret", "top-1 regret"),
-        ("train_loss", "train BT loss"),
-        ("val_novel_task_top1_same_scene", "top-1 same scene, whole val memory\n(novel_task)"),
-        ("val_with_own_top1_same_scene", "top-1 same scene, whole val memory\n(with_own)"),
+        (
+            ("val_with_own_pick_sr", "val_novel_task_pick_sr"),
+            "measured SR of the pick among the rolled-out\ncandidates (val_pick_sr's two protocols)",
+        ),
+        (("val_novel_task_top1_probed_sr",), "probed SR of the top-1, whole val memory\n(novel_task)"),
+        (("val_decisive_acc",), "decisive-pair accuracy"),
+        (("train_loss",), "train BT loss"),
+        (("val_novel_task_top1_same_scene",), "top-1 same scene, whole val memory\n(novel_task)"),
+        (("val_with_own_top1_same_scene",), "top-1 same scene, whole val memory\n(with_own)"),
     ]
-    for ax, (key, title) in zip(axes, panels):
-        pts = history.get(key, [])
-        if pts:
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label="MART scorer")
-        if key in baseline:
-            ax.axhline(baseline[key], color="tab:red", linestyle="--", label="text similarity (MiniLM)")
+    for ax, (keys, title) in zip(axes, panels):
+        for key in keys:
+            pts = history.get(key, [])
+            if pts:
+                label = "MART scorer" if len(keys) == 1 else key.removeprefix("val_").removesuffix("_pick_sr")
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=label)
+            if key in baseline:
+                ax.axhline(baseline[key], color="tab:red", linestyle="--", label="text similarity (MiniLM)")
         if selected is not None:
             ax.axvline(selected, color="tab:green", linestyle=":", label=f"kept (optim.select): epoch {selected}")
         ax.set_xlabel("epoch (0 = untrained)")
         ax.set_title(title, fontsize=9)
     axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
