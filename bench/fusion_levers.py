@@ -7,6 +7,7 @@ rolled-out candidates, under both protocols (epoch 0 is stage 1's order). ::
 
     python bench/fusion_levers.py run runs/interaction/<hash> runs/study/<name> '<json overrides>' [scene_encoder]
     python bench/fusion_levers.py table runs/study/* [--scaling docs/images/fusion_scaling.png --series NAME]
+    python bench/fusion_levers.py linear runs/interaction/<hash> [--top 6]
 
 ``run`` prints the training's time; ``table`` prints one Markdown row per variant (the epoch the
 selection keeps, its val_pick_sr on both protocols, against epoch 0) and plots val_pick_sr against
@@ -123,6 +124,73 @@ def table(folders: list[Path], scaling: Path | None, series: str = "") -> None:
     print(f"plot: {scaling}")
 
 
+FEATURES = ("prior", "task.ref", "task.m max", "task.m mean", "obs.m max", "obs.m mean", "obs.ref")
+
+
+def linear(data: Path, scene_encoder: Path, top: int | None) -> None:
+    """A linear Bradley-Terry model on stage 1's logit and the frozen tower's six cosines (the
+    fusion's fixed features), fitted on the train homes' pairs (all, or those among each task's
+    ``top`` by stage 1) and judged by the pick's measured SR on the held-out homes."""
+    import numpy as np
+    import torch
+
+    from mart_dist.config import TrainRetrieverConfig
+    from mart_dist.retrieval.data import training_data
+    from mart_dist.retrieval.fusion import SHIPPED_TOWER, cosine_features, load_featurizer
+    from mart_dist.retrieval.scene_encoder import stage1_prior
+    from mart_dist.train.loop import picked_srs
+
+    cfg = TrainRetrieverConfig.model_validate(
+        {
+            "memory_dir": str(data),
+            "collect_dir": str(data / "collect"),
+            "output_dir": "unused",
+            "scene_encoder": str(scene_encoder),
+            "model": BASE_MODEL,
+            "optim": {"val_fraction": BASE_OPTIM["val_fraction"], "pairs_within_stage1_top": top},
+            "mlflow": {"enabled": False},
+        }
+    )
+    train, val, _ = training_data(cfg, stage1_prior(cfg))
+    featurizer = load_featurizer(SHIPPED_TOWER, cfg.model)
+
+    def features(groups):
+        out = []
+        for g in groups:
+            b = featurizer(g.prompts)
+            cos = cosine_features(b["query"], b["candidate"], b["candidate_mask"]).numpy()
+            out.append(np.column_stack([np.asarray(g.prior), cos]))
+        return out
+
+    xt, xv = features(train), features(val)
+    print(f"pairs: {'all' if top is None else f'within the top {top}'}; {len(train)} train / {len(val)} validation tasks")
+    for cols in ([0], [0, 1], [0, 2], [0, 1, 2], list(range(7))):
+        d = np.array([x[w, cols] - x[lo, cols] for g, x in zip(train, xt) for w, lo in g.pairs])
+        full = np.zeros(7)
+        full[cols] = _fit_bt(torch.tensor(d))
+        picks = picked_srs([x @ full for x in xv], val)
+        weights = ", ".join(f"{FEATURES[c]} {full[c]:.2f}" for c in cols)
+        own, novel = picks["val_with_own_pick_sr"], picks["val_novel_task_pick_sr"]
+        print(f"  {weights}: val pick with_own {own:.3f}, novel_task {novel:.3f}")
+
+
+def _fit_bt(d, l2: float = 1e-3):
+    """The weights minimising mean softplus(-d . w) + l2 |w|^2 (L-BFGS)."""
+    import torch
+
+    w = torch.zeros(d.shape[1], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w], max_iter=300)
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.softplus(-(d @ w)).mean() + l2 * (w**2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return w.detach().numpy()
+
+
 def _sized(name: str, series: str) -> bool:
     return name.startswith(series + "_n") and name[len(series) + 2 :].isdigit()
 
@@ -139,7 +207,13 @@ def main() -> None:
     t.add_argument("folders", nargs="+", type=Path)
     t.add_argument("--scaling", type=Path, help="plot the series' val_pick_sr by pretraining tasks here")
     t.add_argument("--series", default="", help="the scaling series: the variant <series> and <series>_n<tasks>")
+    lin = sub.add_parser("linear", help="a linear BT fit on the fusion's fixed features (stage 1 + the tower's cosines)")
+    lin.add_argument("data", type=Path)
+    lin.add_argument("--top", type=int, help="fit on the pairs among each task's top-k by stage 1 only")
+    lin.add_argument("--scene-encoder", type=Path)
     a = p.parse_args()
+    if a.cmd == "linear":
+        return linear(a.data, a.scene_encoder or _encoder_of(a.data), a.top)
     if a.cmd == "run":
         encoder = a.scene_encoder or _encoder_of(a.data)
         run(a.data, a.out, json.loads(a.overrides), encoder)
