@@ -280,3 +280,49 @@ def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash():
 
     job = load_config(Path(__file__).resolve().parent.parent / "jobs" / "pretrain_retriever_interaction.yaml", PretrainConfig)
     assert shipped_name(pretrained_dir(job)) == shipped.name  # the job config reproduces the shipped scorer
+
+
+def test_a_shipped_pretrained_scorer_is_used_without_collecting_or_training(tmp_path, monkeypatch):
+    """The pretrain stage finds the scorer shipped for its config: it is copied into the cache
+    (whole, by a rename) and handed to the run; nothing is collected or trained. `ship` writes
+    one without this machine's paths."""
+    import json
+
+    from conftest import untrained_scene_encoder
+
+    from mart_dist.config import PretrainConfig
+    from mart_dist.jobs import pretrain
+
+    encoder = untrained_scene_encoder(tmp_path / "encoder")
+    cfg = PretrainConfig.model_validate(
+        {
+            "output_dir": str(tmp_path / "run"),
+            "labels": "interaction",
+            "scene_encoder": str(encoder),
+            "cache_dir": str(tmp_path / "cache"),
+            "model": {**FUSION, "use_images": False, "stage1_prior": True},
+            "mlflow": {"enabled": False},
+        }
+    )
+    trained = pretrain.pretrained_dir(cfg)  # a finished pretraining elsewhere: the one to ship
+    scorer, featurizer = build_scorer(SHIPPED_TOWER, cfg.model)
+    from mart_dist.retrieval.scene_encoder import Stage1Prior
+
+    save_scorer(scorer, featurizer, trained / "scorer", SHIPPED_TOWER, cfg.model, Stage1Prior(encoder))
+    (trained / "scorer" / "mlflow_run_id.txt").write_text("abc")
+    (trained / "learning_curve.png").write_bytes(b"png")
+    (trained / "summary.json").write_text(json.dumps({"train_tasks": 3, "mlflow_run_id": "abc", "model_uri": "runs:/abc"}))
+    monkeypatch.setattr(pretrain, "SHIPPED", tmp_path / "shipped")
+    shipped = pretrain.ship(trained)
+    assert shipped.name == pretrain.shipped_name(trained) and not (shipped / "scorer" / "mlflow_run_id.txt").exists()
+    assert json.loads((shipped / "summary.json").read_text()) == {"train_tasks": 3}
+    assert json.loads((shipped / "scorer" / "stage1_prior.json").read_text())["scene_encoder"] == "scene_encoder"
+
+    import shutil
+
+    shutil.rmtree(tmp_path / "cache")  # a fresh clone: no cache
+    monkeypatch.setattr(pretrain, "interaction_data", lambda cfg: pytest.fail("collected although a scorer is shipped"))
+    assert pretrain.pretrain_retriever(cfg) == {"train_tasks": 3}
+    assert (pretrain.pretrained_dir(cfg) / "summary.json").exists()
+    loaded, _, _ = load_scorer(tmp_path / "run" / "pretrain_retriever" / "scorer")
+    assert loaded.prior_weight is not None
