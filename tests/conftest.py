@@ -54,6 +54,24 @@ def small_memory_images(tmp_path_factory, ray_local):
     return build_small_memory(tmp_path_factory.mktemp("memory_images"), 3, 2, store_images=True)
 
 
+@pytest.fixture(scope="session")
+def collected(small_memory, tmp_path_factory):
+    """small_memory's collection: 4 references per task, 2 repeats (the scorers' training data)."""
+    from mart_dist.config import CollectConfig
+    from mart_dist.jobs.collect import collect_preferences
+
+    out = tmp_path_factory.mktemp("collected") / "collect"
+    cfg = {
+        "memory_dir": str(small_memory),
+        "output_dir": str(out),
+        "mlflow": {"enabled": False},
+        "plan": {"references_per_task": 4, "repeats": 2},
+        "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
+    }
+    collect_preferences(CollectConfig.model_validate(cfg))
+    return out
+
+
 def untrained_scene_encoder(path):
     """A stage-1 encoder with its initial weights (a real encoder, not trained: for plumbing tests)."""
     from mart_dist.retrieval.scene_encoder import ViewEncoder, save_encoder

@@ -23,26 +23,9 @@ def _cfg(**over) -> ScorerModelConfig:
 
 
 @pytest.fixture(scope="module")
-def fusion_groups(small_memory, collected_fusion):
-    train, val, _ = load_groups(small_memory, collected_fusion, _cfg(), 0, 0.34)
+def fusion_groups(small_memory, collected):
+    train, val, _ = load_groups(small_memory, collected, _cfg(), 0, 0.34)
     return train, val
-
-
-@pytest.fixture(scope="module")
-def collected_fusion(small_memory, tmp_path_factory):
-    from mart_dist.config import CollectConfig
-    from mart_dist.jobs.collect import collect_preferences
-
-    out = tmp_path_factory.mktemp("collected_fusion") / "collect"
-    cfg = {
-        "memory_dir": str(small_memory),
-        "output_dir": str(out),
-        "mlflow": {"enabled": False},
-        "plan": {"references_per_task": 4, "repeats": 2},
-        "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
-    }
-    collect_preferences(CollectConfig.model_validate(cfg))
-    return out
 
 
 def _with_prior(groups: list[Group]) -> list[Group]:
@@ -89,7 +72,7 @@ def test_the_tower_is_the_shipped_minilm_and_embeds_each_text_once():
     assert np.allclose((first * reference).sum(-1), 1.0, atol=1e-4)
 
 
-def test_the_untrained_scorer_ranks_as_stage1_and_training_moves_the_fusion(fusion_groups, small_memory, collected_fusion):
+def test_the_untrained_scorer_ranks_as_stage1_and_training_moves_the_fusion(fusion_groups, small_memory, collected):
     train, _ = fusion_groups
     train = _with_prior(train)
     cfg = _cfg(stage1_prior=True)
@@ -101,7 +84,7 @@ def test_the_untrained_scorer_ranks_as_stage1_and_training_moves_the_fusion(fusi
     from mart_dist.config import TrainRetrieverConfig
 
     tcfg = TrainRetrieverConfig.model_validate(
-        {"memory_dir": str(small_memory), "collect_dir": str(collected_fusion), "output_dir": "x", "model": cfg.model_dump()}
+        {"memory_dir": str(small_memory), "collect_dir": str(collected), "output_dir": "x", "model": cfg.model_dump()}
         | {"scene_encoder": "enc", "mlflow": {"enabled": False}}
     )
     opt = torch.optim.Adam([p for p in scorer.parameters() if p.requires_grad], lr=1e-2)

@@ -10,31 +10,13 @@ import pytest
 import torch
 
 from mart_dist import schemas
-from mart_dist.config import CollectConfig, ScorerModelConfig, TrainRetrieverConfig
-from mart_dist.jobs.collect import collect_preferences
+from mart_dist.config import ScorerModelConfig, TrainRetrieverConfig
 from mart_dist.jobs.train import train_retriever
 from mart_dist.records import Task
 from mart_dist.retrieval.data import DataError, encode, load_groups
 from mart_dist.retrieval.local_model import build_local_model
 from mart_dist.retrieval.scorer import build_scorer, last_token_index, load_scorer, save_scorer
 from mart_dist.train.loop import NonFiniteLoss, Ranks, _check_finite, batch_loss, evaluate
-
-
-@pytest.fixture(scope="module")
-def collected(small_memory, tmp_path_factory):
-    out = tmp_path_factory.mktemp("collected") / "collect"
-    collect_preferences(
-        CollectConfig.model_validate(
-            {
-                "memory_dir": str(small_memory),
-                "output_dir": str(out),
-                "mlflow": {"enabled": False},
-                "plan": {"references_per_task": 4, "repeats": 2},
-                "ray": {"num_actors": 2, "actor_num_cpus": 0.5},
-            }
-        )
-    )
-    return out
 
 
 def _train_cfg(small_memory, collected, out, **over) -> TrainRetrieverConfig:
