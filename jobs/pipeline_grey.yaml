@@ -6,34 +6,34 @@ ray: {num_cpus: 2, num_actors: 2}
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: false}
 scene_encoder: {seed: 0, steps: 600, batch_scenes: 48, images: all, regions: 3, eval_every: 200, final_distractors: [2000]}
-# the re-ranker's pretraining on interaction with generated homes (issue 30): 200 homes of their own
-# seed (no layout shared with a benchmark split), stage 1's candidates rolled out by the collect
-# section's agent and plan, the measured SRs as Bradley-Terry labels; the rollouts are cached by
-# config in runs/interaction/<hash>/ (grey homes here: the
-# rendering is the benchmark's) and reused by every pipeline there
+# the re-ranker's pretraining on interaction with generated homes: 200 homes of their own seed (no
+# layout shared with a benchmark split), stage 1's candidates rolled out by the collect section's
+# agent and plan, the measured SRs as Bradley-Terry labels; the rollouts are cached by config in
+# runs/interaction/<hash>/ and the scorer beside them. The scorer pretrained on the default config
+# ships with the package for the coloured default only: here the grey homes' interaction is collected
+# and the scorer trained on the first run (grey's stage 1 and rendering make another cache).
+# The scorer: frozen pretrained towers (all-MiniLM-L6-v2 for text, stage 1's logit) and a trained
+# cross-attention fusion (model.backbone text_fusion); trained on the pairs among stage 1's top 6
+# (what it re-ranks), kept at the epoch best on val_pick_sr (epoch 0: stage 1's order)
 pretrain:
   labels: interaction
   benchmark: {seed: 1000003, train_scenes: 200, test_scenes: 1, tasks_per_scene: 4}
-  model: {template: fused, use_images: false, lora: {enabled: false}, stage1_prior: true, no_reference_item: false}
-  # small batches: an update every 2 tasks a worker (4 epochs of 8-task batches, 120 steps, left the
-  # scorer at stage 1's order: epoch 0 was kept); the last epoch is kept, selection is the fine-tuning's
-  optim: {epochs: 8, lr: 1.0e-3, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 2, loss: listwise,
-          val_fraction: 0.1, select: last}
+  model: {backbone: text_fusion, template: fusion, use_images: false, lora: {enabled: false}, stage1_prior: true,
+          no_reference_item: false}
+  optim: {epochs: 4, lr: 1.0e-4, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 8, loss: listwise,
+          val_fraction: 0.25, pairs_within_stage1_top: 6, select: val_pick_sr}
   distributed: {num_workers: 2, strategy: ddp}
 collect:
   # stage 1's top-6 over the train memory plus 2 random others: the re-ranker's candidate sets
   plan: {references_per_task: 8, random_references: 2, repeats: 4, strategy: stage1, seed: 0}
   ray: {num_cpus: 2, num_actors: 2, actor_num_cpus: 1.0}
 train:
-  # stage 1's logit joins the score (q = w.h + b + a * s1 / tau, a learned from 1): the scorer learns
-  # what stage 1 misses; abstention is stage 1's calibrated threshold, so no 'no reference' item
-  # what stage 1 misses, from text in one spelling (fused: red_ball in the instruction and the milestones);
-  # the eye is stage 1's logit (the tiny LLaVA's random ViT sees nothing: off). Fine-tuned from the
-  # pretrained scorer; the epoch kept is the best on the whole validation memory (epoch 0 = stage 1's order)
-  model: {backbone: llava, template: fused, use_images: false, lora: {enabled: true, r: 16, alpha: 32, dropout: 0.0},
-          stage1_prior: true, no_reference_item: false}
-  optim: {epochs: 16, lr: 5.0e-4, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 4, loss: listwise,
-          select: val_novel_task_top1_probed_sr}
+  # fine-tuned from the pretrained scorer on the benchmark's own collection, the same input and pairs;
+  # abstention is stage 1's calibrated threshold, so no 'no reference' item
+  model: {backbone: text_fusion, template: fusion, use_images: false, lora: {enabled: false}, stage1_prior: true,
+          no_reference_item: false}
+  optim: {epochs: 4, lr: 1.0e-4, warmup_ratio: 0.05, scheduler: cosine, tasks_per_batch: 4, loss: listwise,
+          pairs_within_stage1_top: 6, select: val_pick_sr}
   distributed: {num_workers: 2, strategy: ddp}
 evaluate:
   repeats: 5
