@@ -243,13 +243,12 @@ class FusionEngine:
 
     @torch.no_grad()
     def scores(self, prompts: list[Prompt]) -> np.ndarray:
-        out = np.zeros(len(prompts))
-        for i in range(0, len(prompts), self.batch_size):
-            batch = self.featurizer(prompts[i : i + self.batch_size])
+        def score(batch: dict) -> torch.Tensor:
             if self.scorer.eye is None:
                 batch.pop("eye_images", None)
-            out[i : i + self.batch_size] = self.scorer.head_scores(**batch).double().numpy()
-        return out
+            return self.scorer.head_scores(**batch)
+
+        return _batched(self.featurizer, prompts, self.batch_size, score)
 
 
 class ZeroShotEngine:
@@ -261,12 +260,19 @@ class ZeroShotEngine:
         self.featurizer, self.batch_size = featurizer, batch_size
 
     def scores(self, prompts: list[Prompt]) -> np.ndarray:
-        out = np.zeros(len(prompts))
-        for i in range(0, len(prompts), self.batch_size):
-            b = self.featurizer(prompts[i : i + self.batch_size])
+        def score(b: dict) -> torch.Tensor:
             cos = cosine_features(b["query"], b["candidate"], b["candidate_mask"])
-            out[i : i + self.batch_size] = (cos[:, 0] + cos[:, 1]).double().numpy()
-        return out
+            return cos[:, 0] + cos[:, 1]
+
+        return _batched(self.featurizer, prompts, self.batch_size, score)
+
+
+def _batched(featurizer: FusionFeaturizer, prompts: list[Prompt], size: int, score) -> np.ndarray:
+    """``score`` of each batch of ``size`` featurized prompts, as one array in prompt order."""
+    out = np.zeros(len(prompts))
+    for i in range(0, len(prompts), size):
+        out[i : i + size] = score(featurizer(prompts[i : i + size])).double().numpy()
+    return out
 
 
 def cosine_features(query: torch.Tensor, cand: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
