@@ -304,7 +304,53 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("job", choices=[*JOBS, "pipeline", "all"], help="a job, or all (docs/configuration.md, in Markdown)")
     p.add_argument("--markdown", action="store_true", help="as the Markdown table docs/configuration.md holds")
+    p = sub.add_parser(
+        "cache",
+        help="the shared caches: list, verify or remove their entries",
+        description=plain(cache_command.__doc__),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("action", choices=["list", "verify", "remove"])
+    p.add_argument("paths", nargs="*", type=Path, help="cache roots (list, verify; default runs/) or entries (remove)")
     return parser
+
+
+def cache_command(action: str, paths: list[Path]) -> int:
+    """The caches that pipelines share (scene encoders, distractor homes, interaction, pretrained
+    scorers): every entry is a folder with an ENTRY.json written last.
+
+      mart cache list [ROOT ...]       the entries under each root (default runs/), and builds in progress
+      mart cache verify [ROOT ...]     check every entry's files against its marker (exit 1: a corrupt one)
+      mart cache remove ENTRY ...      take entries out (under their lock); the next job that needs one rebuilds it
+    """
+    from . import cache
+
+    if action == "remove":
+        if not paths:
+            raise InputError("mart cache remove: name the entries to remove (folders holding ENTRY.json)")
+        for path in paths:
+            if not (path / cache.MARKER).exists() and not path.is_dir():
+                raise InputError(f"{path}: not a cache entry (no {cache.MARKER})")
+            cache.remove(path, say)
+        return 0
+    bad = 0
+    for root in paths or [Path("runs")]:
+        if not root.is_dir():
+            raise InputError(f"{root}: no such folder")
+        for path, marker in cache.entries(root):
+            if action == "verify":
+                try:
+                    cache.check(path)
+                except cache.CacheCorrupt as e:
+                    bad += 1
+                    say(f"CORRUPT {e}")
+                    continue
+            size = sum(marker["files"].values()) / 2**20
+            built = marker["built_by"]["command"]
+            say(f"{path}  {marker['what']}, {len(marker['files'])} files, {size:.1f} MiB, built by {built}")
+        for owner in sorted(root.rglob(f"{cache.LOCKS}/*.owner.json")):
+            say(f"building: {owner.parent.parent / owner.name.removesuffix('.owner.json')}: {cache.describe_owner(owner)}")
+    return 1 if bad else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -316,6 +362,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(e.code or 0)
     if args.command == "ui":
         return ui(args.root, args.port, args.host, args.workers)
+    if args.command == "cache":
+        try:
+            return cache_command(args.action, args.paths)
+        except (InputError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     if args.command == "config":
         from .config_reference import document, reference
 

@@ -438,6 +438,9 @@ class PretrainConfig(_Strict):
     # labels interaction: a config's rollouts are kept in <cache_dir>/<hash of benchmark, planner,
     # collect and the encoder>/ and reused (default: <output_dir>/interaction)
     cache_dir: Path | None = None
+    # shared durable storage for the cache (s3://bucket/prefix, gs://..., file:///...): an entry missing
+    # in cache_dir is fetched from there, one built here is uploaded there (marker last); null: local only
+    cache_uri: str | None = None
     scene_encoder: Path | None = None  # labels interaction: stage 1 (the candidates; model.stage1_prior)
     benchmark: BenchmarkConfig = BenchmarkConfig(
         seed=1_000_003, train_scenes=400, test_scenes=1
@@ -532,6 +535,9 @@ class SceneEncoderConfig(_Strict):
     eval_distractors: list[int] = Field(default_factory=list, max_length=4)
     # ... and these sizes at the last curve point only (20,000 take minutes of embedding a point)
     final_distractors: list[int] = Field(default_factory=list, max_length=4)
+    # shared durable storage for the cache (s3://bucket/prefix, gs://..., file:///...): an encoder
+    # missing in cache_dir is fetched from there, one trained here is uploaded there; null: local only
+    cache_uri: str | None = None
     ray: RayConfig = RayConfig()
     mlflow: MlflowConfig = MlflowConfig()
 
@@ -539,6 +545,7 @@ class SceneEncoderConfig(_Strict):
         # the planner's time limit is not part of it: it drops no task that finishes
         exclude = {
             "cache_dir": True,
+            "cache_uri": True,
             "export_dir": True,
             "eval_memory_dir": True,
             "eval_distractors": True,

@@ -138,10 +138,13 @@ def create_run(
     from mlflow.entities import Param
 
     uri = tracking_uri(cfg, run_root)
-    if resume_file is not None and resume_file.exists():
-        return RunRef(uri, resume_file.read_text().strip())
-    Path(run_root).mkdir(parents=True, exist_ok=True)
     client = MlflowClient(tracking_uri=uri)
+    if resume_file is not None and resume_file.exists():
+        run_id = resume_file.read_text().strip()
+        if _exists(client, run_id):
+            return RunRef(uri, run_id)
+        # another job's run (a cache entry's build resumed by a job with its own store): a run of ours
+    Path(run_root).mkdir(parents=True, exist_ok=True)
     exp_id = _experiment(client, cfg.experiment, run_root)
     tags = dict(_CONTEXT.tags)
     if _CONTEXT.parent is not None and _CONTEXT.parent.uri == uri:
@@ -154,6 +157,16 @@ def create_run(
         resume_file.parent.mkdir(parents=True, exist_ok=True)
         resume_file.write_text(run_id)
     return RunRef(uri, run_id)
+
+
+def _exists(client, run_id: str) -> bool:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        client.get_run(run_id)
+    except MlflowException:
+        return False
+    return True
 
 
 @contextmanager

@@ -25,10 +25,8 @@ this pipeline made).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +34,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from .. import profiling, storage
+from .. import storage
 from ..config import (
     BuildMemoryConfig,
     CollectConfig,
@@ -53,6 +51,7 @@ from ..config import (
 )
 from ..errors import InputError
 from ..tracking import create_run, run_context
+from . import steps
 from .index_memory import INDEX_DIR, index_path
 
 MARKER = "pipeline.json"
@@ -96,6 +95,9 @@ class PipelineConfig(_Strict):
     # mirror of output_dir on durable storage (s3://bucket/prefix, gs://..., file:///...): synced after
     # every stage, restored from when output_dir is empty; Ray Train checkpoints go there directly
     storage_uri: str | None = None
+    # shared durable storage for the caches that pipelines share (scene encoders, interaction, pretrained
+    # scorers): a cache entry missing beside output_dir is fetched from there, one built is uploaded there
+    cache_uri: str | None = None
     ray: RayConfig = RayConfig()  # for every stage that does not set its own
     mlflow: MlflowConfig = MlflowConfig()
     # the evaluated scorer, logged as an MLflow model by its training run, becomes a version of this
@@ -216,6 +218,7 @@ def encoder_paths(cfg: PipelineConfig, shared: dict, tracked: dict) -> dict:
     stream = {"seed": 0, "train_scenes": 32, "test_scenes": 1, **_mapping(section, "benchmark", "scene_encoder")}
     return {
         "cache_dir": out.parent / "scene_encoders",
+        "cache_uri": cfg.cache_uri,
         "export_dir": out / ENCODER,
         "eval_memory_dir": out,
         "benchmark": {**rendering, **stream},
@@ -236,7 +239,7 @@ def pretrain_paths(cfg: PipelineConfig, stage1: dict, shared: dict, tracked: dic
     collect = {k: v for k, v in cfg.collect.items() if not k.endswith("_dir") and k not in ("memory_index", "scene_encoder")}
     paths = {"output_dir": cfg.output_dir, "benchmark": benchmark, "collect": collect, **shared, **tracked}
     if section.get("labels") == "interaction":
-        paths.update({"cache_dir": cfg.output_dir.parent / "interaction", **stage1})
+        paths.update({"cache_dir": cfg.output_dir.parent / "interaction", "cache_uri": cfg.cache_uri, **stage1})
     return paths
 
 
@@ -324,28 +327,20 @@ def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], 
     idents: dict[str, str] = {}
     with run_context(parent):
         for stage, node in stages.items():
-            stage_cfg = node.config
-            ident = idents[stage] = identity(stage_cfg, [idents.get(d, "") for d in node.reads])
-            if _done(out, stage, ident):
-                log(f"[{stage}] complete for this config, skipped ({_marker(out, stage)})")
-                timings[stage] = 0.0
+            run = steps.run_step(
+                out, stage, node.config, [idents.get(d, "") for d in node.reads], node.writes, RUNNERS[node.job], log
+            )
+            idents[stage], timings[stage] = run.identity, run.seconds
+            if run.skipped:
                 if stage == "evaluate":
-                    results = json.loads((Path(stage_cfg.output_dir) / "results.json").read_text())
+                    results = json.loads((Path(node.config.output_dir) / "results.json").read_text())
                 continue
-            _start(out, stage, node.writes, ident, log)
-            log(f"[{stage}] running")
-            profiling.take()  # what the stage's phases hold is this stage's only
-            t0 = time.monotonic()
-            value = RUNNERS[node.job](stage_cfg)
-            timings[stage] = time.monotonic() - t0
-            phases[stage] = profiling.take()
-            _mark(out, stage, stage_cfg, ident, timings[stage], phases[stage])
-            log(f"[{stage}] done in {timings[stage]:.0f} s")
+            phases[stage] = run.phases
             if cfg.storage_uri:
                 storage.upload(out, cfg.storage_uri)
                 log(f"[{stage}] synced to {cfg.storage_uri}")
             if stage == "evaluate":
-                results = value
+                results = run.value
     if parent is not None:
         _log_parent(parent, stages, timings, phases)
         if cfg.registered_model:
@@ -424,42 +419,6 @@ def remove_output(out: Path) -> None:
     if not (out / MARKER).exists() and any(out.iterdir()):
         raise InputError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
     shutil.rmtree(out)
-
-
-def identity(cfg: BaseModel, upstream: list[str]) -> str:
-    """A stage's config and everything it was fed, as one hash."""
-    blob = json.dumps({"config": cfg.model_dump(mode="json"), "upstream": upstream}, sort_keys=True)
-    return hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
-
-
-def _marker(out: Path, stage: str, suffix: str = "") -> Path:
-    return out / "stages" / f"{stage}{suffix}.json"
-
-
-def _done(out: Path, stage: str, ident: str) -> bool:
-    path = _marker(out, stage)
-    return path.exists() and json.loads(path.read_text()).get("identity") == ident
-
-
-def _start(out: Path, stage: str, writes: tuple[str, ...], ident: str, log: Callable[[str], None]) -> None:
-    """Record what this stage is about to run; delete what a run with another identity left."""
-    started, done = _marker(out, stage, ".started"), _marker(out, stage)
-    previous = json.loads(started.read_text()).get("identity") if started.exists() else None
-    if previous != ident and (previous is not None or done.exists()):
-        stale = [out / name for name in writes if (out / name).exists()]
-        for path in stale:
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-        done.unlink(missing_ok=True)
-        if stale:
-            log(f"[{stage}] inputs or config changed: removed the stale {', '.join(p.name for p in stale)}")
-    started.parent.mkdir(parents=True, exist_ok=True)
-    started.write_text(json.dumps({"identity": ident}))
-
-
-def _mark(out: Path, stage: str, cfg: BaseModel, ident: str, seconds: float, phases: dict[str, float]) -> None:
-    path = _marker(out, stage)
-    record = {"identity": ident, "config": cfg.model_dump(mode="json"), "seconds": seconds, "phases": phases}
-    path.write_text(json.dumps(record, indent=2))
 
 
 def _index(cfg: IndexMemoryConfig):

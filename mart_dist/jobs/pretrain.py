@@ -27,7 +27,9 @@ import json
 import shutil
 from pathlib import Path
 
+from .. import cache
 from ..config import BuildMemoryConfig, IndexMemoryConfig, PretrainConfig, TrainRetrieverConfig
+from . import steps
 
 MEMORY, RETRIEVER, INTERACTION = "pretrain_memory", "pretrain_retriever", "interaction"
 SUMMARY = "summary.json"  # in a finished pretraining's folder
@@ -49,13 +51,10 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
     uri = tracking_uri(cfg.mlflow, out)
     cfg = cfg.model_copy(update={"mlflow": cfg.mlflow.model_copy(update={"tracking_uri": uri})})
     interaction = cfg.labels == "interaction"
-    cached = pretrained_dir(cfg) if interaction else None
-    if cached is not None and _from_shipped(cached):
-        return _hand_over(cached, out)
-    memory = interaction_data(cfg) if interaction else _generated_memory(cfg, out / MEMORY)
-    labelled = {"collect_dir": memory / "collect"} if interaction else {"collect_dir": memory, "data": "generated"}
+    memory = None if interaction else _generated_memory(cfg, out / MEMORY)
     train = TrainRetrieverConfig(
-        memory_dir=memory,
+        memory_dir=memory or out,
+        collect_dir=memory or out,
         output_dir=out / RETRIEVER,
         model=cfg.model,
         optim=cfg.optim,
@@ -64,23 +63,48 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
         mlflow=cfg.mlflow.model_copy(update={"run_name": cfg.mlflow.run_name or "pretrain-retriever"}),
         generated_references=cfg.references_per_task,
         scene_encoder=cfg.scene_encoder,
-        **labelled,
+        data="collection" if interaction else "generated",
     )
     if not interaction:
         return train_retriever(train)
-    if not (cached / SUMMARY).exists():
-        train_retriever(train.model_copy(update={"output_dir": cached}))
-    else:
-        print(f"pretrained scorer: cached in {cached}")
-    return _hand_over(cached, out)
+    entry = pretrained_entry(cfg)
+
+    def build(folder: Path) -> None:
+        """The shipped copy of this config's scorer, else a training on the cached interaction."""
+        shipped = SHIPPED / entry.key
+        if (shipped / SUMMARY).exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            shutil.copytree(shipped, folder)
+            print(f"pretrained scorer: shipped with the package ({shipped.name}), nothing collected or trained")
+            return
+        data = interaction_data(cfg)
+        train_retriever(train.model_copy(update={"memory_dir": data, "collect_dir": data / "collect", "output_dir": folder}))
+
+    if cache.published(entry):
+        print(f"pretrained scorer: cached in {entry.path}")
+    return _hand_over(cache.ensure(entry, build, remote=cfg.cache_uri), out)
+
+
+def pretrained_entry(cfg: PretrainConfig) -> cache.Entry:
+    """Where the scorer pretrained on this config's interaction lives: trained once per
+    (interaction, model, optimiser, workers), in ``<cache_dir>/pretrained/<interaction>-<training>/``
+    (the name a shipped copy has too)."""
+    from ..retrieval.scene_encoder import config_hash
+
+    interaction = interaction_entry(cfg)
+    training = training_identity(cfg)
+    return cache.Entry(
+        interaction.root / "pretrained",
+        f"{interaction.key}-{config_hash(training)}",
+        {"interaction": interaction.key, "training": training},
+        "pretrained scorer",
+        "rerun `mart pretrain-retriever` (or the pipeline) with this config",
+        legacy=lambda path: (path / SUMMARY).exists(),
+    )
 
 
 def pretrained_dir(cfg: PretrainConfig) -> Path:
-    """Where the scorer pretrained on this config's interaction lives: trained once per
-    (interaction, model, optimiser, workers), beside the cached rollouts."""
-    from ..retrieval.scene_encoder import config_hash
-
-    return interaction_folder(cfg) / "pretrained" / config_hash(training_identity(cfg))
+    return pretrained_entry(cfg).path
 
 
 def training_identity(cfg: PretrainConfig) -> dict:
@@ -88,14 +112,13 @@ def training_identity(cfg: PretrainConfig) -> dict:
 
 
 def shipped_name(cached: Path) -> str:
-    """A shipped scorer's folder name: the interaction's hash, then the training's."""
-    return f"{cached.parent.parent.name}-{cached.name}"
+    """A shipped scorer's folder name: its cache entry's (the interaction's hash, then the training's)."""
+    return Path(cached).name
 
 
 def ship(cached: Path) -> Path:
     """Copy a finished pretraining (``pretrained_dir``) into the package's shipped scorers, without
-    what names this machine (its MLflow run, the prior's recorded encoder path: the scorer holds
-    its own copy of the encoder)."""
+    what names this machine (its MLflow run, the cache's marker)."""
     target = SHIPPED / shipped_name(cached)
     tmp = target.with_name(target.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -103,29 +126,9 @@ def ship(cached: Path) -> Path:
     shutil.copy2(cached / "learning_curve.png", tmp / "learning_curve.png")
     summary = {k: v for k, v in json.loads((cached / SUMMARY).read_text()).items() if k not in ("mlflow_run_id", "model_uri")}
     (tmp / SUMMARY).write_text(json.dumps(summary, indent=2))
-    prior = tmp / "scorer" / "stage1_prior.json"
-    if prior.exists():
-        prior.write_text(json.dumps({**json.loads(prior.read_text()), "scene_encoder": "scene_encoder"}, indent=2))
     shutil.rmtree(target, ignore_errors=True)
     tmp.rename(target)
     return target
-
-
-def _from_shipped(cached: Path) -> bool:
-    """The cache holds the pretrained scorer, or now a copy of the one shipped for its config
-    (copied into a temp folder, then renamed: a reader never sees half of it)."""
-    if (cached / SUMMARY).exists():
-        return True
-    shipped = SHIPPED / shipped_name(cached)
-    if not (shipped / SUMMARY).exists():
-        return False
-    tmp = cached.with_name(cached.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(shipped, tmp)
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    tmp.rename(cached)
-    print(f"pretrained scorer: shipped with the package ({shipped.name}), nothing collected or trained")
-    return True
 
 
 def _hand_over(cached: Path, out: Path) -> dict:
@@ -166,32 +169,56 @@ def interaction_identity(cfg: PretrainConfig) -> dict:
     }
 
 
-def interaction_folder(cfg: PretrainConfig) -> Path:
+def interaction_entry(cfg: PretrainConfig) -> cache.Entry:
     from ..retrieval.scene_encoder import config_hash
 
-    return Path(cfg.cache_dir or Path(cfg.output_dir) / INTERACTION) / config_hash(interaction_identity(cfg))
+    ident = interaction_identity(cfg)
+    root = Path(cfg.cache_dir or Path(cfg.output_dir) / INTERACTION)
+
+    def legacy(path: Path) -> bool:  # older versions wrote their done file last, without a marker
+        done = path / DONE_FILE
+        return done.exists() and json.loads(done.read_text())["identity"] == ident
+
+    rebuild = "rerun `mart pretrain-retriever` (or the pipeline) with this config"
+    return cache.Entry(root, config_hash(ident), ident, "interaction on generated homes", rebuild, legacy)
+
+
+def interaction_folder(cfg: PretrainConfig) -> Path:
+    return interaction_entry(cfg).path
 
 
 def interaction_data(cfg: PretrainConfig) -> Path:
     """The generated homes' memory, index and collection (``collect/``) for this config: found in
-    the cache, else built there (an interrupted build resumes its collection)."""
+    the cache, else built there once, however many jobs ask at once (an interrupted build resumes
+    its steps and its collection)."""
+    entry = interaction_entry(cfg)
+    if cache.published(entry):
+        print(f"interaction on generated homes: cached in {entry.path}")
+        return entry.path
+    return cache.ensure(entry, lambda folder: _build_interaction(cfg, entry, folder), remote=cfg.cache_uri)
+
+
+def _build_interaction(cfg: PretrainConfig, entry: cache.Entry, folder: Path) -> None:
+    """build-memory, index-memory and collect-preferences as the steps of one cache entry, in its
+    private build folder. Their identities leave out the run's own paths (its copy of stage 1,
+    which the entry's identity names by hash): another job resumes what a dead builder left."""
     from .build_memory import build_memory
     from .collect import collect_preferences
-    from .index_memory import index_memory, index_path
+    from .index_memory import INDEX_DIR, index_memory, index_path
 
-    ident = interaction_identity(cfg)
-    folder = interaction_folder(cfg)
-    done = folder / DONE_FILE
-    if done.exists() and json.loads(done.read_text())["identity"] == ident:
-        print(f"interaction on generated homes: cached in {folder}")
-        return folder
-    manifest = folder / "manifest.json"
-    if not manifest.exists() or json.loads(manifest.read_text())["benchmark"] != ident["benchmark"]:
-        shutil.rmtree(folder / "collect", ignore_errors=True)  # episodes of another memory
-        build_memory(BuildMemoryConfig(output_dir=folder, benchmark=cfg.benchmark, planner=cfg.planner, ray=cfg.ray))
-    index_memory(IndexMemoryConfig(memory_dir=folder, scene_encoder=cfg.scene_encoder, splits=["train"], ray=cfg.ray))
+    folder = Path(folder).resolve()
+    own = {"scene_encoder", "ray", "mlflow"}
+    memory = BuildMemoryConfig(output_dir=folder, benchmark=cfg.benchmark, planner=cfg.planner, ray=cfg.ray)
+    index = IndexMemoryConfig(memory_dir=folder, scene_encoder=cfg.scene_encoder, splits=["train"], ray=cfg.ray)
     collect = cfg.interaction_collect(folder, index_path(folder, "train"))
     collect = collect.model_copy(update={"mlflow": collect.mlflow.model_copy(update={"run_name": "collect-interaction"})})
-    summary = collect_preferences(collect)
-    done.write_text(json.dumps({"identity": ident, "summary": summary.__dict__}, indent=2, default=float))
-    return folder
+    done = [entry.key]
+    for step, job_cfg, writes, job in (
+        ("memory", memory, ("manifest.json", "memory", "tasks", "expert"), build_memory),
+        ("index", index, (INDEX_DIR,), index_memory),
+        ("collect", collect, ("collect",), collect_preferences),
+    ):
+        run = steps.run_step(folder, step, job_cfg, done, writes, job, identity_of=job_cfg.model_dump(mode="json", exclude=own))
+        done.append(run.identity)
+    summary = json.loads(steps.marker(folder, "collect").read_text())
+    (folder / DONE_FILE).write_text(json.dumps({"identity": entry.identity, "collect_seconds": summary["seconds"]}, indent=2))

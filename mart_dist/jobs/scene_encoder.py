@@ -17,12 +17,13 @@ import json
 import os
 import shutil
 from collections.abc import Iterator
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 
 import ray
 
-from .. import schemas
+from .. import cache, schemas
 from ..config import SceneEncoderConfig
 from ..console import progress
 from ..errors import InputError
@@ -73,46 +74,69 @@ def expert_chunk(
     return trajs, {t.task_id: t.targets for t in tasks}
 
 
+def encoder_entry(cfg: SceneEncoderConfig) -> cache.Entry:
+    ident = cfg.identity()
+    return cache.Entry(
+        Path(cfg.cache_dir),
+        config_hash(ident),
+        ident,
+        "scene encoder",
+        "rerun `mart pretrain-scene-encoder` (or the pipeline) with this config",
+        legacy=lambda path: (path / META_FILE).exists(),  # older versions published by rename, unmarked
+    )
+
+
 def encoder_dir(cfg: SceneEncoderConfig) -> Path:
-    return Path(cfg.cache_dir) / config_hash(cfg.identity())
+    return encoder_entry(cfg).path
 
 
 def cached_encoder(cfg: SceneEncoderConfig) -> Path | None:
-    """The trained encoder of this config: the cache's, else a shipped one (copied to the cache)."""
-    target = encoder_dir(cfg)
-    if (target / META_FILE).exists():
-        return target
-    shipped = SHIPPED / target.name
-    if (shipped / META_FILE).exists():
-        shutil.copytree(shipped, target, dirs_exist_ok=True)
-        return target
+    """The folder of this config's trained encoder when nothing has to be trained for it: in the
+    cache, or shipped with the package (then copied into the cache)."""
+    entry = encoder_entry(cfg)
+    if cache.published(entry) or (SHIPPED / entry.key / META_FILE).exists():
+        return cache.ensure(entry, lambda folder: _copy_shipped(entry.key, folder), remote=cfg.cache_uri)
     return None
+
+
+def _copy_shipped(key: str, folder: Path) -> None:
+    shutil.rmtree(folder, ignore_errors=True)
+    shutil.copytree(SHIPPED / key, folder)
 
 
 def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
     """The trained encoder's folder (the cache's; ``export_dir`` when set, a copy). One MLflow run
     either way (in the store beside ``export_dir``, else the cache's): the pretraining curves,
-    logged as they are measured or, for a cached encoder, from its history."""
+    logged as they are measured or, for a cached encoder, from its history. Concurrent jobs with
+    one config train it once (:func:`mart_dist.cache.ensure`)."""
     with mlflow_run(cfg.mlflow, cfg.run_root, cfg.model_dump(mode="json"), default_name="pretrain-scene-encoder") as run:
         log = _metric_logger(run)
-        cached = cached_encoder(cfg)
-        if cached is None:
-            path = _train(cfg, log)
-        else:
-            path = cached
+        entry, trained = encoder_entry(cfg), []
+
+        def build(folder: Path) -> None:
+            if (SHIPPED / entry.key / META_FILE).exists():
+                _copy_shipped(entry.key, folder)
+            else:
+                _train(cfg, log, folder)
+                trained.append(folder)
+
+        path = cache.ensure(entry, build, remote=cfg.cache_uri)
+        if not trained:
             _replay(path, cfg, log)
-        print(f"scene encoder {path.name}: {'cached (nothing trained)' if cached else 'trained now'}, in {path}")  # the job's log
+        print(
+            f"scene encoder {path.name}: {'trained now' if trained else 'cached (nothing trained)'}, in {path}"
+        )  # the job's log
         if run is not None:
             import mlflow
 
-            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({'cached' if cached else 'trained now'})")
+            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({'trained now' if trained else 'cached'})")
             mlflow.log_artifact(str(path / CURVES_FILE))
             mlflow.log_artifact(str(path / META_FILE))
     if cfg.export_dir is None:
         return path
     target = Path(cfg.export_dir)
     shutil.rmtree(target, ignore_errors=True)
-    shutil.copytree(path, target)
+    shutil.copytree(path, target, ignore=shutil.ignore_patterns(cache.MARKER))
     return target
 
 
@@ -140,7 +164,7 @@ def _replay(path: Path, cfg: SceneEncoderConfig, log) -> None:
         log(history[-1]["step"], {f"current.{k}": v for k, v in quality.items() if k != "n_queries"})
 
 
-def _train(cfg: SceneEncoderConfig, log) -> Path:
+def _train(cfg: SceneEncoderConfig, log, folder: Path) -> None:
     import torch
 
     # the stream's planner is a Ray task at Ray's worker niceness: a trainer on every core of this
@@ -148,16 +172,15 @@ def _train(cfg: SceneEncoderConfig, log) -> Path:
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
     try:
-        return _train_on(cfg, log, threads)
+        _train_on(cfg, log, threads, folder)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train_on(cfg: SceneEncoderConfig, log, eval_threads: int) -> Path:
+def _train_on(cfg: SceneEncoderConfig, log, eval_threads: int, folder: Path) -> None:
     from ..ray_runtime import init_ray
     from ..train.scene_encoder import TrainSettings, Window, memory_quality, train_scene_encoder
 
-    target = encoder_dir(cfg)
     init_ray(cfg.ray)
     heldout_ref = expert_chunk.remote(cfg, "heldout")
     stream = _stream(cfg)
@@ -214,46 +237,84 @@ def _train_on(cfg: SceneEncoderConfig, log, eval_threads: int) -> Path:
     finally:
         bar.close()
     history = [untrained, *history]
-    tmp = target.with_name(target.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_encoder(model, tmp, cfg.identity(), history)
-    plot_curves(history, tmp / CURVES_FILE)
-    shutil.rmtree(target, ignore_errors=True)
-    tmp.replace(target)
-    return target
+    save_encoder(model, folder, cfg.identity(), history)  # the cache's private build folder: published by ensure
+    plot_curves(history, folder / CURVES_FILE)
 
 
 def distractor_memory(cfg: SceneEncoderConfig, n: int) -> list[Trajectory]:
     """The first ``n`` expert trajectories of generated homes of their own (chunks of ``benchmark``'s
     size at seeds no stream, held-out chunk or benchmark uses), built by Ray tasks once per
-    rendering into ``<cache_dir>/distractors/<hash>/``, a Parquet shard per chunk (written
-    atomically as it lands, so an interrupted build resumes). Chunk i is the same for every size:
-    a larger ``n`` later adds the chunks it lacks."""
+    rendering into ``<cache_dir>/distractors/<hash>/chunk-<i>/``, one cache entry per chunk
+    (published as it lands, so an interrupted build resumes, and concurrent jobs build each chunk
+    once). Chunk i is the same for every size: a larger ``n`` later adds the chunks it lacks."""
     if n == 0:
         return []
     per_chunk = cfg.benchmark.train_scenes * cfg.benchmark.tasks_per_scene
     chunks = -(-n // per_chunk) + 1  # one spare: the planner drops a task now and then
-    folder = Path(cfg.cache_dir) / DISTRACTORS / config_hash(cfg.benchmark.model_dump(mode="json", exclude={"seed"}))
-    shard = lambda i: folder / f"chunk-{i:05d}.parquet"  # noqa: E731
-    todo = [i for i in range(chunks) if not shard(i).exists()]
+    entries = [distractor_entry(cfg, i) for i in range(chunks)]
+    todo = [e for e in entries if not cache.published(e)]
     if todo:
-        from ..ray_runtime import init_ray
+        _build_chunks(cfg, todo)
+    trajs = [t for e in entries for t in schemas.read_records("memory", e.path / CHUNK_FILE, Trajectory)]
+    if len(trajs) < n:
+        raise InputError(f"{entries[0].root}: {len(trajs)} distractor trajectories, eval_distractors asks for {n}")
+    return trajs[:n]
 
-        init_ray(cfg.ray)
-        folder.mkdir(parents=True, exist_ok=True)
-        pending = {expert_chunk.remote(cfg, i, DISTRACTORS): i for i in todo}
-        bar = progress(total=len(todo), desc="distractor homes", unit="chunk")
+
+CHUNK_FILE = "memory.parquet"  # in a distractor chunk's entry
+
+
+def distractor_entry(cfg: SceneEncoderConfig, chunk: int) -> cache.Entry:
+    rendering = cfg.benchmark.model_dump(mode="json", exclude={"seed"})
+    return cache.Entry(
+        Path(cfg.cache_dir) / DISTRACTORS / config_hash(rendering),
+        f"chunk-{chunk:05d}",
+        {"benchmark": rendering, "chunk": chunk},
+        "distractor homes",
+        "rerun the job that asked for distractors",
+    )
+
+
+def _build_chunks(cfg: SceneEncoderConfig, todo: list[cache.Entry]) -> None:
+    """Ray tasks for the chunks whose locks this job gets at once, each published as it lands;
+    then the chunks other jobs were building, waited for (or built here if their builder died)."""
+    from ..ray_runtime import init_ray
+
+    init_ray(cfg.ray)
+    held: dict[str, ExitStack] = {}
+    built: set[str] = set()
+    bar = progress(total=len(todo), desc="distractor homes", unit="chunk")
+    try:
+        for entry in todo:
+            stack = ExitStack()
+            if stack.enter_context(cache.holding(entry, blocking=False)):
+                held[entry.key] = stack
+            else:
+                stack.close()
+        pending = {expert_chunk.remote(cfg, _chunk(e), DISTRACTORS): e for e in todo if e.key in held}
         while pending:
             (ref,), _ = ray.wait(list(pending))
-            i = pending.pop(ref)
-            renamed = [_distractor(t, i) for t in ray.get(ref)[0]]
-            schemas.write_records("memory", renamed, shard(i))
+            entry = pending.pop(ref)
+            _write_chunk(entry, ray.get(ref)[0])
+            cache.publish(entry, 0.0)
+            held.pop(entry.key).close()  # the lock goes as soon as the chunk is there
+            built.add(entry.key)
             bar.update(1)
-        bar.close()
-    trajs = [t for i in range(chunks) for t in schemas.read_records("memory", shard(i), Trajectory)]
-    if len(trajs) < n:
-        raise InputError(f"{folder}: {len(trajs)} distractor trajectories, eval_distractors asks for {n}")
-    return trajs[:n]
+    finally:
+        for stack in held.values():
+            stack.close()
+    for entry in (e for e in todo if e.key not in built):  # another job was building it: wait, or build it if it died
+        cache.ensure(entry, lambda _, e=entry: _write_chunk(e, ray.get(expert_chunk.remote(cfg, _chunk(e), DISTRACTORS))[0]))
+        bar.update(1)
+    bar.close()
+
+
+def _chunk(entry: cache.Entry) -> int:
+    return entry.identity["chunk"]
+
+
+def _write_chunk(entry: cache.Entry, trajs: list[Trajectory]) -> None:
+    schemas.write_records("memory", [_distractor(t, _chunk(entry)) for t in trajs], entry.staging / CHUNK_FILE)
 
 
 def _distractor(t: Trajectory, chunk: int) -> Trajectory:

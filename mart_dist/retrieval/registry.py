@@ -160,10 +160,18 @@ def register(tracking_uri: str, model_uri: str, name: str, tags: dict[str, str])
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri, registry_uri=tracking_uri)
+    from mlflow.exceptions import MlflowException
+
     try:
         client.get_registered_model(name)
-    except Exception:  # noqa: BLE001 - mlflow raises its RestException for a missing name
-        client.create_registered_model(name, description="MART's Bradley-Terry scorer (mart-dist), one version per pipeline run")
+    except MlflowException:  # missing: made now, unless another pipeline made it since (both race here)
+        try:
+            client.create_registered_model(
+                name, description="MART's Bradley-Terry scorer (mart-dist), one version per pipeline run"
+            )
+        except MlflowException as e:
+            if e.error_code != "RESOURCE_ALREADY_EXISTS":
+                raise
     with tracking_store(tracking_uri):  # the registry finds the logged model through the fluent store
         version = client.create_model_version(name, model_uri, tags=tags)
     return int(version.version)

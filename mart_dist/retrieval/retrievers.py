@@ -125,8 +125,8 @@ def _trained_prior(scorer_dir: Path, scene_encoder: str | Path | None):
     meta = prior_meta(scorer_dir)
     if meta is None:
         raise InputError(f"{scorer_dir / PRIOR_FILE}: missing (the scorer was trained with model.stage1_prior)")
-    own = scorer_dir / ENCODER_DIR  # the copy saved with the scorer; older scorers recorded a path
-    prior = Stage1Prior(Path(scene_encoder or (own if own.exists() else meta["scene_encoder"])))
+    own = scorer_dir / ENCODER_DIR  # the copy saved with the scorer; older scorers recorded an absolute path
+    prior = Stage1Prior(Path(scene_encoder or (own if own.exists() else scorer_dir / meta["scene_encoder"])))
     if prior.encoder_hash != meta["encoder_hash"]:
         raise InputError(
             f"{prior.path}: scene encoder {prior.encoder_hash}, but the scorer in {scorer_dir} was trained with "

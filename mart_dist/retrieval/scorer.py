@@ -326,7 +326,9 @@ def save_scorer(
         if prior is None:
             raise ValueError("save_scorer: a scorer with model.stage1_prior is saved with its Stage1Prior")
         weight = float(scorer.prior_weight.detach())
-        meta = {"weight": weight, "scene_encoder": str(prior.path), "encoder_hash": prior.encoder_hash, "tau": prior.tau}
+        # the encoder is the copy saved beside the scorer: a path relative to it, so the folder can
+        # move, and a cache entry on shared storage reads the same from every mount point
+        meta = {"weight": weight, "scene_encoder": ENCODER_DIR, "encoder_hash": prior.encoder_hash, "tau": prior.tau}
         (out / PRIOR_FILE).write_text(json.dumps(meta, indent=2))
     encoders = {prior.encoder_hash: prior.path} if prior is not None and cfg.stage1_prior else {}
     if scorer.eye is not None:
