@@ -231,9 +231,12 @@ def _heartbeat(owner_path: Path, stop: threading.Event) -> None:
 
 
 def _terminal(message: str) -> None:
-    from .console import say
+    """On the terminal, and in the job's log when the job sends its output there."""
+    from .console import say, terminal
 
     say(message)
+    if terminal(err=False) is not sys.stdout:
+        print(message, flush=True)
 
 
 def _me() -> dict:

@@ -92,11 +92,21 @@ def run_context(parent: RunRef | None = None, tags: dict[str, str] | None = None
         _CONTEXT = saved
 
 
-def _experiment(client, name: str, run_root: Path) -> str:
+def _experiment(client, name: str, run_root: Path, uri: str = "") -> str:
+    """The experiment's id, made if absent (a tracking server keeps the artifacts it serves; a local
+    store's go beside the run). Concurrent pipelines on one store may both try to make it."""
+    from mlflow.exceptions import MlflowException
+
     exp = client.get_experiment_by_name(name)
     if exp is None:
-        artifacts = (Path(run_root) / "mlartifacts").resolve().as_uri()
-        return client.create_experiment(name, artifact_location=artifacts, tags=dict([EXPERIMENT_KIND]))
+        served = uri.startswith(("http://", "https://"))
+        artifacts = None if served else (Path(run_root) / "mlartifacts").resolve().as_uri()
+        try:
+            return client.create_experiment(name, artifact_location=artifacts, tags=dict([EXPERIMENT_KIND]))
+        except MlflowException as e:
+            if e.error_code != "RESOURCE_ALREADY_EXISTS":
+                raise
+            exp = client.get_experiment_by_name(name)
     _tag_for_training(client, exp)
     return exp.experiment_id
 
@@ -145,7 +155,7 @@ def create_run(
             return RunRef(uri, run_id)
         # another job's run (a cache entry's build resumed by a job with its own store): a run of ours
     Path(run_root).mkdir(parents=True, exist_ok=True)
-    exp_id = _experiment(client, cfg.experiment, run_root)
+    exp_id = _experiment(client, cfg.experiment, run_root, uri)
     tags = dict(_CONTEXT.tags)
     if _CONTEXT.parent is not None and _CONTEXT.parent.uri == uri:
         tags["mlflow.parentRunId"] = _CONTEXT.parent.run_id

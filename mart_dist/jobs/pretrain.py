@@ -78,6 +78,7 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
             print(f"pretrained scorer: shipped with the package ({shipped.name}), nothing collected or trained")
             return
         data = interaction_data(cfg)
+        print(f"pretrained scorer: training on the interaction in {data}")
         train_retriever(train.model_copy(update={"memory_dir": data, "collect_dir": data / "collect", "output_dir": folder}))
 
     if cache.published(entry):
@@ -218,7 +219,8 @@ def _build_interaction(cfg: PretrainConfig, entry: cache.Entry, folder: Path) ->
         ("index", index, (INDEX_DIR,), index_memory),
         ("collect", collect, ("collect",), collect_preferences),
     ):
-        run = steps.run_step(folder, step, job_cfg, done, writes, job, identity_of=job_cfg.model_dump(mode="json", exclude=own))
+        ident = job_cfg.model_dump(mode="json", exclude=own)
+        run = steps.run_step(folder, step, job_cfg, done, writes, job, lambda m: print(f"interaction {m}"), ident)
         done.append(run.identity)
     summary = json.loads(steps.marker(folder, "collect").read_text())
     (folder / DONE_FILE).write_text(json.dumps({"identity": entry.identity, "collect_seconds": summary["seconds"]}, indent=2))

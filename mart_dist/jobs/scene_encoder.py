@@ -111,25 +111,25 @@ def pretrain_scene_encoder(cfg: SceneEncoderConfig) -> Path:
     one config train it once (:func:`mart_dist.cache.ensure`)."""
     with mlflow_run(cfg.mlflow, cfg.run_root, cfg.model_dump(mode="json"), default_name="pretrain-scene-encoder") as run:
         log = _metric_logger(run)
-        entry, trained = encoder_entry(cfg), []
+        entry, built = encoder_entry(cfg), []
 
         def build(folder: Path) -> None:
             if (SHIPPED / entry.key / META_FILE).exists():
                 _copy_shipped(entry.key, folder)
+                built.append("shipped with the package, copied into the cache")
             else:
                 _train(cfg, log, folder)
-                trained.append(folder)
+                built.append("trained now")
 
         path = cache.ensure(entry, build, remote=cfg.cache_uri)
-        if not trained:
+        if built != ["trained now"]:
             _replay(path, cfg, log)
-        print(
-            f"scene encoder {path.name}: {'trained now' if trained else 'cached (nothing trained)'}, in {path}"
-        )  # the job's log
+        how = built[0] if built else "cached (nothing trained)"
+        print(f"scene encoder {path.name}: {how}, in {path}")  # the job's log
         if run is not None:
             import mlflow
 
-            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({'trained now' if trained else 'cached'})")
+            mlflow.set_tag("mart.scene_encoder", f"{path.name} ({how})")
             mlflow.log_artifact(str(path / CURVES_FILE))
             mlflow.log_artifact(str(path / META_FILE))
     if cfg.export_dir is None:

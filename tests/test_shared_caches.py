@@ -1,0 +1,243 @@
+"""Many pipelines at once on the caches they share (scene encoder, interaction on generated homes,
+pretrained scorer): the drills of mart_dist/cache.py with whole pipelines in fresh processes.
+
+Every drill runs the same small pipeline (the smoke preset plus an interaction pretraining on 6
+generated homes, no rounds, five methods), and compares with one run of it alone on its own cold caches."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+METHODS = ["PA", "RAP", "Scene encoder", "Scene encoder + RAP", "MART", "Oracle"]
+
+pytestmark = pytest.mark.slow
+
+
+def _config(root: Path, name: str, **more) -> Path:
+    cfg = yaml.safe_load((REPO / "jobs" / "pipeline_smoke.yaml").read_text())
+    cfg.update(output_dir=str(root / name), rounds=0)
+    model = cfg["train"]["model"]
+    cfg["pretrain"] = {
+        "labels": "interaction",
+        "benchmark": {"train_scenes": 6, "tasks_per_scene": 3},
+        "model": {**model, "lora": {"enabled": False}},
+        "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.34},
+        "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
+    }
+    cfg["evaluate"].update(repeats=1, methods=METHODS)
+    for key, value in more.items():
+        section, _, field = key.partition(".")
+        if field:
+            cfg.setdefault(section, {})[field] = value
+        else:
+            cfg[key] = value
+    path = root / f"{name}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def _start(path: Path, **popen) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")}
+    return subprocess.Popen(
+        [sys.executable, "-m", "mart_dist", "pipeline", "--config", str(path)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **popen,
+    )
+
+
+def _results(root: Path, name: str) -> dict:
+    return json.loads((root / name / "evaluation" / "results.json").read_text())
+
+
+def _log(root: Path, name: str) -> str:
+    return (root / name / "logs" / "pipeline.log").read_text()
+
+
+def _entries(root: Path) -> list[Path]:
+    return sorted(p.parent for p in root.rglob("ENTRY.json"))
+
+
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory):
+    """The drill pipeline alone, on its own cold caches: (results.json, seconds, its folder)."""
+    root = tmp_path_factory.mktemp("alone")
+    t0 = time.monotonic()
+    job = _start(_config(root, "R"))
+    out, err = job.communicate(timeout=900)
+    assert job.returncode == 0, err[-3000:]
+    return _results(root, "R"), time.monotonic() - t0, root
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tracking_server(root: Path) -> tuple[subprocess.Popen, str]:
+    port = _free_port()
+    server = subprocess.Popen(
+        [
+            str(Path(sys.executable).with_name("mlflow")),
+            "server",
+            "--backend-store-uri",
+            f"sqlite:///{root / 'server.db'}",
+            "--artifacts-destination",
+            str(root / "served"),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    uri = f"http://127.0.0.1:{port}"
+    from mlflow import MlflowClient
+
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            MlflowClient(uri).search_experiments()
+            return server, uri
+        except Exception:  # noqa: BLE001 - not up yet
+            assert time.monotonic() < deadline and server.poll() is None, "the tracking server did not come up"
+            time.sleep(1)
+
+
+def _registrations(uri: str, root: Path, names: list[str]) -> dict[str, int]:
+    """Each pipeline's registered version, checked against the store: the version's tag names the
+    pipeline's own run, and that run links it."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(uri, registry_uri=uri)
+    versions = {v.tags["pipeline_run_id"]: int(v.version) for v in client.search_model_versions("name='mart-scorer'")}
+    linked = {}
+    for name in names:
+        run_id = (root / name / "mlflow_run_id.txt").read_text().strip()
+        tag = client.get_run(run_id).data.tags["mart.registered_model"]
+        assert tag == f"models:/mart-scorer/{versions[run_id]}", (name, tag)
+        linked[name] = versions[run_id]
+    return linked
+
+
+def test_four_pipelines_at_once_build_each_cache_once_and_register_their_own_versions(alone, tmp_path):
+    """Four pipelines started 1 s apart on cold shared caches (two tracking into a tracking server
+    the test starts, two into one sqlite store): all exit 0, every results.json equals the run
+    alone's, each cache entry was built by one of them, and the two registrations in each store
+    are versions 1 and 2, each linked from its own pipeline's run."""
+    reference, alone_s, _ = alone
+    root = tmp_path / "par"
+    server, server_uri = _tracking_server(tmp_path)
+    sqlite_uri = f"sqlite:///{tmp_path / 'shared.db'}"
+    stores = {"A": server_uri, "B": server_uri, "C": sqlite_uri, "D": sqlite_uri}
+    try:
+        t0 = time.monotonic()
+        jobs = {}
+        for name, uri in stores.items():
+            jobs[name] = _start(_config(root, name, **{"mlflow.tracking_uri": uri}))
+            time.sleep(1)
+        outs = {name: job.communicate(timeout=1500) for name, job in jobs.items()}
+        wall = time.monotonic() - t0
+        codes = {name: job.returncode for name, job in jobs.items()}
+        assert codes == dict.fromkeys(stores, 0), {n: outs[n][1][-2000:] for n in stores}
+        assert all(_results(root, name) == reference for name in stores)
+        logs = {name: _log(root, name) for name in stores}
+        # one build of each shared entry: the encoder's copy, the interaction's steps, the scorer's training
+        built = {
+            "encoder": sum(log.count("copied into the cache") + log.count(": trained now") for log in logs.values()),
+            "interaction": sum(log.count("interaction [collect] running") for log in logs.values()),
+            "pretrained": sum(log.count("pretrained scorer: training on") for log in logs.values()),
+        }
+        entries = _entries(tmp_path)
+        report = {"exit codes": codes, "built": built, "wall_s": round(wall), "alone_s": round(alone_s), "entries": len(entries)}
+        waits = [line for out, _ in outs.values() for line in out.splitlines() if line.startswith("cache: waiting for")]
+        report["waiting lines"] = waits[:4]
+        assert built == {"encoder": 1, "interaction": 1, "pretrained": 1}, report
+        assert len(entries) == 3 and not any((tmp_path / "interaction" / ".building").glob("*")), report
+        assert waits and all("being built by pid" in w for w in waits), report
+        report["versions"] = {**_registrations(server_uri, root, ["A", "B"]), **_registrations(sqlite_uri, root, ["C", "D"])}
+        assert sorted(report["versions"][n] for n in "AB") == [1, 2] == sorted(report["versions"][n] for n in "CD")
+        print(json.dumps(report, indent=2))
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
+
+
+def _wait_for(predicate, what: str, timeout: float = 600) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.5)
+
+
+def test_a_builder_killed_mid_build_on_a_2_node_cluster_leaves_its_waiter_to_resume_and_finish(alone, tmp_path):
+    """Two pipelines as jobs of one 2-node Ray cluster: the first is SIGKILLed half-way through the
+    interaction's collection while the second waits for it; the second resumes that build (the
+    steps the first finished are skipped, its episodes kept) and ends with the run alone's results."""
+    reference, _, _ = alone
+    cluster = subprocess.Popen(
+        [sys.executable, str(REPO / "tests" / "two_node_cluster.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        address = cluster.stdout.readline().strip()
+        assert address, "the cluster did not start"
+        root = tmp_path / "kill"
+        ray = {"address": address, "num_actors": 2, "actor_num_cpus": 0.5}
+        first = _start(_config(root, "P1", ray=ray), start_new_session=True)
+        staging = tmp_path / "interaction" / ".building"
+        _wait_for(lambda: any(staging.glob("*/collect/episodes/part-*.parquet")), "the first pipeline's collection")
+        second = _start(_config(root, "P2", ray=ray))
+        _wait_for(lambda: "cache: waiting for" in (root / "P2" / "logs" / "pipeline.log").read_text("utf-8", "ignore")
+                  if (root / "P2" / "logs" / "pipeline.log").exists() else False, "the second pipeline to wait")  # fmt: skip
+        kept = len(list(staging.glob("*/collect/episodes/part-*.parquet")))
+        os.killpg(first.pid, signal.SIGKILL)
+        first.communicate()
+        out, err = second.communicate(timeout=900)
+        assert second.returncode == 0, err[-3000:]
+        assert _results(root, "P2") == reference
+        log = _log(root, "P2")
+        assert "interaction [memory] complete for this config, skipped" in log  # the dead build, resumed
+        assert "interaction [collect] running" in log and kept > 0
+        assert "cache: waiting for pretrained scorer" in out
+        print(json.dumps({"first": first.returncode, "second": second.returncode, "episode shards the dead build left": kept}))
+    finally:
+        cluster.stdin.close()
+        cluster.wait(timeout=60)
+
+
+def test_a_truncated_shard_in_the_cached_collection_is_a_named_corrupt_entry_not_a_result(alone, tmp_path):
+    """A cached interaction whose episode shard lost its tail: a pipeline that needs it (another
+    pretraining on it) stops with exit 1, naming the entry, the file and the rebuild command."""
+    source = next(p for p in _entries(alone[2]) if (p / "collect").exists())
+    cache_root = tmp_path / "interaction"
+    shutil.copytree(source.parent, cache_root, ignore=shutil.ignore_patterns("pretrained"))
+    shard = sorted((cache_root / source.name / "collect" / "episodes").glob("part-*.parquet"))[0]
+    size = shard.stat().st_size
+    with open(shard, "r+b") as f:
+        f.truncate(size // 2)
+    job = _start(_config(tmp_path, "P", **{"pretrain.optim": {"epochs": 2, "tasks_per_batch": 2, "val_fraction": 0.34}}))
+    out, err = job.communicate(timeout=900)
+    assert job.returncode == 1, err[-3000:]
+    relative = shard.relative_to(cache_root / source.name)
+    assert f"corrupt cache entry (interaction on generated homes): {relative} holds {size // 2} bytes" in err
+    assert f"mart cache remove {cache_root / source.name}" in err and "Traceback" not in err
+    assert not (tmp_path / "P" / "stages" / "pretrain.json").exists()
