@@ -46,17 +46,26 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .errors import JobFailed
+from .errors import CacheCorrupt, FolderBusy
+
+__all__ = [  # CacheCorrupt and FolderBusy live in errors.py, with the other kinds
+    "CacheCorrupt",
+    "Entry",
+    "FolderBusy",
+    "check",
+    "ensure",
+    "entries",
+    "holding",
+    "publish",
+    "published",
+    "remove",
+    "sole_writer",
+]
 
 MARKER = "ENTRY.json"
 BUILDING, LOCKS, TRASH = ".building", ".locks", ".trash"
 LEASE_S = 60.0  # MART_CACHE_LOCK=lease: a claim unrenewed this long is stale
 WAIT_REPORT_S = 30.0  # a waiting job says so again this often
-
-
-class CacheCorrupt(JobFailed):
-    """A published cache entry fails its check (a missing or truncated file, another identity):
-    nothing was read from it; the message names it and the command that rebuilds it."""
 
 
 @dataclass(frozen=True)
@@ -286,6 +295,30 @@ def _held(entry: Entry, log: Callable[[str], None]) -> Iterator[None]:
     try:
         yield
     finally:
+        lock.release()
+
+
+@contextmanager
+def sole_writer(folder: Path, what: str) -> Iterator[None]:
+    """Hold ``folder``'s own lock (``<folder>/.lock``) while the block runs: a second job in the
+    same folder stops at once with :class:`FolderBusy` naming the first (their outputs would mix)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock, owner = _lock(folder / ".lock"), folder / ".lock.owner.json"
+    import filelock
+
+    try:
+        lock.acquire(timeout=0)
+    except filelock.Timeout:
+        raise FolderBusy(
+            f"{folder}: another {what} is running in this folder ({describe_owner(owner).removeprefix('being built by ')}); "
+            f"wait for it to finish, or give this one another output_dir"
+        ) from None
+    try:
+        _write_json(owner, _me())
+        yield
+    finally:
+        owner.unlink(missing_ok=True)
         lock.release()
 
 

@@ -12,6 +12,11 @@ kind                   handling                                                 
 :class:`JobFailed`     a job started and cannot go on (no simulator build on this  1
                        machine, a training that diverged); the message says what
                        was kept
+:class:`FolderBusy`    another job runs in the same output folder: named (pid,     1
+                       host, command); nothing was started or deleted
+:class:`CacheCorrupt`  a shared cache entry fails its check (a truncated or         1
+                       missing file, another identity): named with the command
+                       that rebuilds it; nothing was read from it
 PlannerGaveUp          the expert planner could not solve a task: it is dropped     (counted)
 anything else          a bug: the job stops with the traceback                     1
 =====================  ==========================================================  ============
@@ -48,3 +53,12 @@ class JobFailed(RuntimeError):
 class SimulatorUnavailable(JobFailed):
     """The simulator cannot start on this machine at all (no build, no display): a setup problem
     that retries cannot fix, so jobs stop with this message instead of recording infra errors."""
+
+
+class CacheCorrupt(JobFailed):
+    """A published cache entry (:mod:`mart_dist.cache`) fails its check: a missing or truncated
+    file, another identity. Nothing was read from it; the message names it and its rebuild."""
+
+
+class FolderBusy(JobFailed):
+    """Another job is running in this output folder (two writers would mix their outputs)."""

@@ -50,7 +50,27 @@ def tracking_uri(cfg: MlflowConfig, run_root: Path) -> str:
     a local store's relative path made absolute here, on the driver (Ray Train's workers run in
     another directory, like the data paths they are given)."""
     uri = cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(run_root) / 'mlflow.db'}"
-    return absolute_store(uri)
+    return ready_store(absolute_store(uri))
+
+
+_READY: set[str] = set()  # the sqlite stores this process has made sure of
+
+
+def ready_store(uri: str) -> str:
+    """``uri``, its sqlite store made first (tables created) under a file lock beside it: MLflow's
+    first-use migration fails when another process makes the same store at that moment (seen
+    with two pipelines started together on one store: "table trace_info already exists")."""
+    if not uri.startswith("sqlite:///") or uri in _READY:
+        return uri
+    from filelock import FileLock
+    from mlflow import MlflowClient
+
+    db = Path(uri[len("sqlite:///") :])
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(f"{db}.lock"):
+        MlflowClient(tracking_uri=uri)  # makes or upgrades the tables, one process at a time
+    _READY.add(uri)
+    return uri
 
 
 def absolute_store(uri: str) -> str:
@@ -103,10 +123,10 @@ def _experiment(client, name: str, run_root: Path, uri: str = "") -> str:
         artifacts = None if served else (Path(run_root) / "mlartifacts").resolve().as_uri()
         try:
             return client.create_experiment(name, artifact_location=artifacts, tags=dict([EXPERIMENT_KIND]))
-        except MlflowException as e:
-            if e.error_code != "RESOURCE_ALREADY_EXISTS":
-                raise
+        except MlflowException:  # a tracking server reports the race as an internal error: is it there now?
             exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise
     _tag_for_training(client, exp)
     return exp.experiment_id
 

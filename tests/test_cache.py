@@ -131,3 +131,26 @@ def test_the_remote_tier_uploads_its_marker_last_and_a_node_without_it_fetches_o
     built = []
     cache.ensure(_entry(tmp_path / "node3" / "node1"), lambda f: (built.append(f), _fill(f)), remote=remote)
     assert built and (uploaded / cache.MARKER).exists()
+
+
+def test_a_second_job_in_the_same_output_folder_stops_naming_the_first(tmp_path):
+    from mart_dist.errors import FolderBusy
+    from mart_dist.jobs.pipeline import remove_output
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"from mart_dist import cache\nwith cache.sole_writer({str(tmp_path)!r}, 'pipeline'):\n"
+         "    print('held', flush=True)\n    input()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(FolderBusy, match=rf"another pipeline is running in this folder \(pid {holder.pid} on "):
+            with cache.sole_writer(tmp_path, "pipeline"):
+                pass
+        with pytest.raises(FolderBusy):  # --fresh deletes nothing under it
+            remove_output(tmp_path)
+        assert tmp_path.exists()
+    finally:
+        holder.communicate("\n")
+    with cache.sole_writer(tmp_path, "pipeline"):  # free once its holder is done
+        pass

@@ -157,6 +157,8 @@ def test_four_pipelines_at_once_build_each_cache_once_and_register_their_own_ver
             time.sleep(1)
         outs = {name: job.communicate(timeout=1500) for name, job in jobs.items()}
         wall = time.monotonic() - t0
+        for name, (_, err) in outs.items():  # for a failure's post-mortem
+            (root / f"{name}.stderr").write_text(err)
         codes = {name: job.returncode for name, job in jobs.items()}
         assert codes == dict.fromkeys(stores, 0), {n: outs[n][1][-2000:] for n in stores}
         assert all(_results(root, name) == reference for name in stores)

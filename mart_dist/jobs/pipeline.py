@@ -15,12 +15,16 @@ paths all derive from ``output_dir``::
 
 The pipeline is a graph of :class:`Stage` s, built in one place (:func:`stage_graph`): each
 holds its job's config, the stages it reads and what it writes. A stage's identity is its config
-plus the identities of the stages it reads, so a
-change upstream (e.g. the benchmark seed) reruns every stage below it. A stage whose marker matches its identity
-is skipped; otherwise it runs and resumes what an interrupted run with the same identity left on
-disk (episodes, checkpoints). Outputs left by a run with another identity are stale (old pairs
-would attach to new trajectories) and are deleted before the stage runs. ``fresh`` deletes ``output_dir`` first (only a folder
-this pipeline made).
+plus the identities of the stages it reads, so a change upstream (e.g. the benchmark seed) reruns
+every stage below it. Stages run as :func:`mart_dist.jobs.steps.run_step`: skipped when their
+marker matches their identity, else run, resuming what an interrupted run with the same identity
+left (episodes, checkpoints), after deleting what a run with another identity left. ``fresh``
+deletes ``output_dir`` first (only a folder this pipeline made).
+
+What pipelines share lives beside ``output_dir`` in caches (:mod:`mart_dist.cache`): the scene
+encoder (``../scene_encoders/``), the interaction on generated homes and the scorer pretrained on
+it (``../interaction/``). Each entry is built once, by one job, however many pipelines need it
+at once, and read by all; ``cache_uri`` adds a durable copy on shared storage.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from .. import storage
+from .. import cache, storage
 from ..config import (
     BuildMemoryConfig,
     CollectConfig,
@@ -310,9 +314,15 @@ def _with_rounds(cfg: PipelineConfig, built: dict[str, Stage]) -> dict[str, Stag
 
 
 def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print) -> dict:
-    out = cfg.output_dir
+    """Every stage in order, in ``cfg.output_dir``, which this pipeline holds alone while it runs."""
     if fresh:
-        remove_output(out)
+        remove_output(cfg.output_dir)
+    with cache.sole_writer(cfg.output_dir, "pipeline"):
+        return _run_stages(cfg, log)
+
+
+def _run_stages(cfg: PipelineConfig, log: Callable[[str], None]) -> dict:
+    out = cfg.output_dir
     if cfg.storage_uri and not (out / MARKER).exists() and storage.exists(cfg.storage_uri, MARKER):
         log(f"restoring {out} from {cfg.storage_uri}")
         storage.download(cfg.storage_uri, out)
@@ -416,8 +426,10 @@ def remove_output(out: Path) -> None:
     """``--fresh``: delete ``out``, only a folder this pipeline made (or an empty one)."""
     if not out.exists():
         return
-    if not (out / MARKER).exists() and any(out.iterdir()):
+    if not (out / MARKER).exists() and any(p.name not in (".lock", ".lock.owner.json") for p in out.iterdir()):
         raise InputError(f"{out}: not a pipeline output folder (no {MARKER}); refusing to delete it for --fresh")
+    with cache.sole_writer(out, "pipeline"):  # never under a pipeline that runs there
+        pass
     shutil.rmtree(out)
 
 

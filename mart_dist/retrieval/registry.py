@@ -37,6 +37,7 @@ from .scorer import LOCAL_PATHS, RELATIVE, SCORER_FILE, _field, read_meta
 
 BUNDLE = "bundle"  # the model's one artifact: bundle/scorer/ (+ bundle/base_model/, bundle/init_from/)
 MODEL_NAME = "scorer"  # the logged model's name in its run
+DESCRIPTION = "MART's Bradley-Terry scorer (mart-dist), one version per pipeline run"
 COLUMNS = ("task", "feedback", "start_image", "reference")
 
 
@@ -158,22 +159,21 @@ def log_scorer(run_id: str, tracking_uri: str, scorer_dir: Path, example: tuple 
 def register(tracking_uri: str, model_uri: str, name: str, tags: dict[str, str]) -> int:
     """A new version of registered model ``name`` (made if absent) from ``model_uri``."""
     from mlflow import MlflowClient
-
-    client = MlflowClient(tracking_uri, registry_uri=tracking_uri)
     from mlflow.exceptions import MlflowException
 
+    client = MlflowClient(tracking_uri, registry_uri=tracking_uri)
     try:
         client.get_registered_model(name)
     except MlflowException:  # missing: made now, unless another pipeline made it since (both race here)
         try:
-            client.create_registered_model(
-                name, description="MART's Bradley-Terry scorer (mart-dist), one version per pipeline run"
-            )
+            client.create_registered_model(name, description=DESCRIPTION)
         except MlflowException as e:
             if e.error_code != "RESOURCE_ALREADY_EXISTS":
                 raise
+    # a logged model's id as well as its URI: a tracking server asks for both (a local store finds it)
+    model_id = model_uri.removeprefix("models:/") if model_uri.startswith("models:/m-") else None
     with tracking_store(tracking_uri):  # the registry finds the logged model through the fluent store
-        version = client.create_model_version(name, model_uri, tags=tags)
+        version = client.create_model_version(name, model_uri, tags=tags, model_id=model_id)
     return int(version.version)
 
 
