@@ -379,8 +379,8 @@ def test_pretraining_streams_homes_caches_by_config_and_learns(ray_local, tmp_pa
     assert all("heldout.top1_same_scene" in h and "benchmark.recall_at_8" in h for h in meta["history"])
     assert all(0 <= h["benchmark:8.top1_same_scene"] <= 1 for h in meta["history"])  # beside 8 distractor trajectories
     assert ["benchmark:12.recall_at_8" in h for h in meta["history"]] == [False, False, True]  # the last point only
-    (distractors,) = (tmp_path / "cache" / "distractors").glob("*")
-    others = schemas.read_records("memory", distractors, Trajectory)
+    chunks = sorted((tmp_path / "cache" / "distractors").glob("*/chunk-*/memory.parquet"))  # a cache entry per chunk
+    others = [t for chunk in chunks for t in schemas.read_records("memory", chunk, Trajectory)]
     assert len(others) >= 8 and all(t.scene_id.startswith("distractor") for t in others)
     assert not {t.scene_id for t in others} & {t.scene_id for t in benchmark}
     assert meta["history"][-1]["homes_seen"] == 6 * (2 + 24 // 8)  # 2 chunks to start, then one every 8 steps
@@ -426,7 +426,7 @@ def test_the_pretraining_command_exports_the_shipped_encoder(tmp_path):
     assert (run / "logs" / "pretrain-scene-encoder.log").exists()
     client = mlflow.MlflowClient(f"sqlite:///{run / 'mlflow.db'}")
     (r,) = client.search_runs([client.get_experiment_by_name("mart-dist").experiment_id])
-    assert r.data.tags["mart.scene_encoder"].endswith("(cached)")  # the shipped one: nothing trained
+    assert r.data.tags["mart.scene_encoder"].endswith("(shipped with the package, copied into the cache)")  # nothing trained
 
 
 def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views_are_embedded(small_memory_images, tmp_path):

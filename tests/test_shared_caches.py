@@ -4,6 +4,7 @@ pretrained scorer): the drills of mart_dist/cache.py with whole pipelines in fre
 Every drill runs the same small pipeline (the smoke preset plus an interaction pretraining on 6
 generated homes, no rounds, five methods), and compares with one run of it alone on its own cold caches."""
 
+import importlib.util
 import json
 import os
 import shutil
@@ -24,16 +25,11 @@ pytestmark = pytest.mark.slow
 
 
 def _config(root: Path, name: str, **more) -> Path:
-    cfg = yaml.safe_load((REPO / "jobs" / "pipeline_smoke.yaml").read_text())
+    spec = importlib.util.spec_from_file_location("concurrent_pipelines", REPO / "bench" / "concurrent_pipelines.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg = bench.interaction_smoke(homes=6)  # the bench's config: the issue's reproduction
     cfg.update(output_dir=str(root / name), rounds=0)
-    model = cfg["train"]["model"]
-    cfg["pretrain"] = {
-        "labels": "interaction",
-        "benchmark": {"train_scenes": 6, "tasks_per_scene": 3},
-        "model": {**model, "lora": {"enabled": False}},
-        "optim": {"epochs": 1, "tasks_per_batch": 2, "val_fraction": 0.34},
-        "distributed": {"num_workers": 2, "cpus_per_worker": 0.5},
-    }
     cfg["evaluate"].update(repeats=1, methods=METHODS)
     for key, value in more.items():
         section, _, field = key.partition(".")
@@ -192,9 +188,9 @@ def _wait_for(predicate, what: str, timeout: float = 600) -> None:
 
 
 def test_a_builder_killed_mid_build_on_a_2_node_cluster_leaves_its_waiter_to_resume_and_finish(alone, tmp_path):
-    """Two pipelines as jobs of one 2-node Ray cluster: the first is SIGKILLed half-way through the
-    interaction's collection while the second waits for it; the second resumes that build (the
-    steps the first finished are skipped, its episodes kept) and ends with the run alone's results."""
+    """Two pipelines as jobs of one 2-node Ray cluster, started 1 s apart on cold caches: whichever
+    builds the interaction is SIGKILLed once its first step is done and the other waits for it;
+    the other takes the build over (the finished step skipped) and ends with the run alone's results."""
     reference, _, _ = alone
     cluster = subprocess.Popen(
         [sys.executable, str(REPO / "tests" / "two_node_cluster.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
@@ -202,28 +198,42 @@ def test_a_builder_killed_mid_build_on_a_2_node_cluster_leaves_its_waiter_to_res
     try:
         address = cluster.stdout.readline().strip()
         assert address, "the cluster did not start"
-        root = tmp_path / "kill"
-        ray = {"address": address, "num_actors": 2, "actor_num_cpus": 0.5}
-        first = _start(_config(root, "P1", ray=ray), start_new_session=True)
-        staging = tmp_path / "interaction" / ".building"
-        _wait_for(lambda: any(staging.glob("*/collect/episodes/part-*.parquet")), "the first pipeline's collection")
-        second = _start(_config(root, "P2", ray=ray))
-        _wait_for(lambda: "cache: waiting for" in (root / "P2" / "logs" / "pipeline.log").read_text("utf-8", "ignore")
-                  if (root / "P2" / "logs" / "pipeline.log").exists() else False, "the second pipeline to wait")  # fmt: skip
-        kept = len(list(staging.glob("*/collect/episodes/part-*.parquet")))
-        os.killpg(first.pid, signal.SIGKILL)
-        first.communicate()
-        out, err = second.communicate(timeout=900)
-        assert second.returncode == 0, err[-3000:]
-        assert _results(root, "P2") == reference
-        log = _log(root, "P2")
-        assert "interaction [memory] complete for this config, skipped" in log  # the dead build, resumed
-        assert "interaction [collect] running" in log and kept > 0
-        assert "cache: waiting for pretrained scorer" in out
-        print(json.dumps({"first": first.returncode, "second": second.returncode, "episode shards the dead build left": kept}))
+        root, ray = tmp_path / "kill", {"address": address, "num_actors": 2, "actor_num_cpus": 0.5}
+        jobs = {}
+        for name in ("P1", "P2"):
+            jobs[name] = _start(_config(root, name, ray=ray), start_new_session=True)
+            time.sleep(1)
+        owners = root / "interaction" / ".locks"
+        building = root / "interaction" / ".building"
+
+        def builder_half_way() -> bool:
+            waiting = any("cache: waiting for" in _log_so_far(root, n) for n in jobs)
+            return waiting and any(owners.glob("*.owner.json")) and any(building.glob("*/stages/memory.json"))
+
+        _wait_for(builder_half_way, "one pipeline half-way through the interaction while the other waits")
+        (owner,) = owners.glob("*.owner.json")
+        pid = json.loads(owner.read_text())["pid"]
+        killed = next(n for n, job in jobs.items() if job.pid == pid)
+        survivor = next(n for n in jobs if n != killed)
+        os.killpg(pid, signal.SIGKILL)
+        jobs[killed].communicate()
+        out, err = jobs[survivor].communicate(timeout=900)
+        assert jobs[survivor].returncode == 0, err[-3000:]
+        assert _results(root, survivor) == reference
+        log = _log(root, survivor)
+        assert "interaction [memory] complete for this config, skipped" in log  # the dead build, taken over
+        assert "interaction [collect] running" in log and "cache: waiting for" in out
+        assert not any(building.glob("*")) and len(_entries(root)) == 3
+        report = {"killed": killed, "exit": jobs[killed].returncode, "survivor": survivor}
+        print(json.dumps({**report, "waited": [line for line in out.splitlines() if line.startswith("cache:")][:3]}, indent=2))
     finally:
         cluster.stdin.close()
         cluster.wait(timeout=60)
+
+
+def _log_so_far(root: Path, name: str) -> str:
+    path = root / name / "logs" / "pipeline.log"
+    return path.read_text("utf-8", "ignore") if path.exists() else ""
 
 
 def test_a_truncated_shard_in_the_cached_collection_is_a_named_corrupt_entry_not_a_result(alone, tmp_path):

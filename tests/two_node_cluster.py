@@ -8,6 +8,7 @@ prints the cluster's address on its first line, then holds the cluster until std
 tests run it as a subprocess: its cluster must not meet the test session's local Ray.
 """
 
+import signal
 import sys
 
 from ray.cluster_utils import Cluster
@@ -15,11 +16,15 @@ from ray.cluster_utils import Cluster
 
 def main() -> None:
     cluster = Cluster(initialize_head=True, connect=False, head_node_args={"num_cpus": 1})
-    cluster.add_node(num_cpus=1)
-    cluster.wait_for_nodes()
-    print(cluster.address, flush=True)
-    sys.stdin.read()  # until the test closes it
-    cluster.shutdown()
+    # a test that is itself stopped terminates this script: the cluster's processes go with it
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        print(cluster.address, flush=True)
+        sys.stdin.read()  # until the test closes it
+    finally:
+        cluster.shutdown()
 
 
 if __name__ == "__main__":
