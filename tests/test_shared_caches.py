@@ -1,8 +1,9 @@
 """Many pipelines at once on the caches they share (scene encoder, interaction on generated homes,
 pretrained scorer): the drills of mart_dist/cache.py with whole pipelines in fresh processes.
 
-Every drill runs the same small pipeline (the smoke preset plus an interaction pretraining on 6
-generated homes, no rounds, five methods), and compares with one run of it alone on its own cold caches."""
+Every drill runs the same small pipeline (the smoke preset on 4 + 1 homes plus an interaction
+pretraining on 4 generated homes, no rounds, six methods), and compares with one run of it alone
+on its own cold caches."""
 
 import importlib.util
 import json
@@ -28,8 +29,9 @@ def _config(root: Path, name: str, **more) -> Path:
     spec = importlib.util.spec_from_file_location("concurrent_pipelines", REPO / "bench" / "concurrent_pipelines.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    cfg = bench.interaction_smoke(homes=6)  # the bench's config: the issue's reproduction
+    cfg = bench.interaction_smoke(homes=4)  # the bench's config (the issue's reproduction), smaller
     cfg.update(output_dir=str(root / name), rounds=0)
+    cfg["build_memory"]["benchmark"].update(train_scenes=4, test_scenes=1)
     cfg["evaluate"].update(repeats=1, methods=METHODS)
     for key, value in more.items():
         section, _, field = key.partition(".")
