@@ -462,3 +462,36 @@ def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views
     assert out["centroids"].shape == (3, 4 * 64)
     eye = SceneEye(tmp_path / "enc", hidden=8)
     assert eye.tokens(panorama) == len(q) and eye([panorama])[0].shape == (len(q), 8)
+
+
+@pytest.mark.slow
+def test_the_view_store_streams_the_scores_the_embedder_gives_and_float16_keeps_the_ranking(small_memory_images, tmp_path):
+    """Stage 1's exact scores over a view store on disk (chunks of 2 trajectories) equal the
+    in-memory embedder's within float32 rounding; float16 storage keeps every query's top 3;
+    a rerun keeps the chunks it finds, and a store that is not there is a named error."""
+    from mart_dist.errors import InputError
+    from mart_dist.images import decode_png
+    from mart_dist.retrieval import view_store
+
+    memory = _encoder_memory(small_memory_images)
+    embedder = SceneEmbedder(ViewEncoder().eval(), "all")
+    views = [embedder.query(decode_png(t.steps[0].image)) for t in memory]
+    batches = [memory[i : i + 2] for i in range(0, len(memory), 2)]
+    full = view_store.build_store(embedder, batches, tmp_path / "f32", "h", "float32")
+    ids, scenes, scores = view_store.all_scores(full, views)
+    assert ids == [t.traj_id for t in memory] and scenes == [t.scene_id for t in memory]
+    for q, image_views in enumerate(views):
+        assert np.allclose(scores[q], embedder.view_scores(image_views, memory), atol=1e-5)
+    half = view_store.build_store(embedder, batches, tmp_path / "f16", "h", "float16")
+    _, _, approx = view_store.all_scores(half, views)
+    for q, t in enumerate(memory):
+        own = {t.traj_id}
+        assert view_store.top_k(ids, approx[q], 3, own) == view_store.top_k(ids, scores[q], 3, own)
+        assert t.traj_id not in view_store.top_k(ids, scores[q], len(ids), own)
+    among = set(ids[:3])
+    assert set(view_store.top_k(ids, scores[0], 8, among=among)) <= among
+    mtime = (full / "chunk-00000.npy").stat().st_mtime
+    view_store.build_store(embedder, batches, full, "h", "float32")
+    assert (full / "chunk-00000.npy").stat().st_mtime == mtime
+    with pytest.raises(InputError, match="no view store here"):
+        list(view_store.chunks(tmp_path / "none"))

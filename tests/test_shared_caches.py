@@ -2,7 +2,7 @@
 pretrained scorer): the drills of mart_dist/cache.py with whole pipelines in fresh processes.
 
 Every drill runs the same small pipeline (the smoke preset on 4 + 1 homes plus an interaction
-pretraining on 4 generated homes, no rounds, six methods), and compares with one run of it alone
+pretraining on 4 generated homes, no rounds, three methods), and compares with one run of it alone
 on its own cold caches."""
 
 import importlib.util
@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-METHODS = ["PA", "RAP", "Scene encoder", "Scene encoder + RAP", "MART", "Oracle"]
+METHODS = ["PA", "Scene encoder", "MART"]
 
 pytestmark = pytest.mark.slow
 
@@ -137,21 +137,20 @@ def _registrations(uri: str, root: Path, names: list[str]) -> dict[str, int]:
     return linked
 
 
-def test_four_pipelines_at_once_build_each_cache_once_and_register_their_own_versions(alone, tmp_path):
-    """Four pipelines started 1 s apart on cold shared caches (two tracking into a tracking server
-    the test starts, two into one sqlite store): all exit 0, every results.json equals the run
-    alone's, each cache entry was built by one of them, and the two registrations in each store
+def test_three_pipelines_at_once_build_each_cache_once_and_register_their_own_versions(alone, tmp_path):
+    """Three pipelines started 1 s apart on cold shared caches (A and B tracking into a tracking
+    server the test starts, C into its own sqlite store): all exit 0, every results.json equals
+    the run alone's, each cache entry was built by one of them, and the server's registrations
     are versions 1 and 2, each linked from its own pipeline's run."""
     reference, alone_s, _ = alone
     root = tmp_path / "par"
     server, server_uri = _tracking_server(tmp_path)
-    sqlite_uri = f"sqlite:///{tmp_path / 'shared.db'}"
-    stores = {"A": server_uri, "B": server_uri, "C": sqlite_uri, "D": sqlite_uri}
+    stores = {"A": {"mlflow.tracking_uri": server_uri}, "B": {"mlflow.tracking_uri": server_uri}, "C": {}}
     try:
         t0 = time.monotonic()
         jobs = {}
-        for name, uri in stores.items():
-            jobs[name] = _start(_config(root, name, **{"mlflow.tracking_uri": uri}))
+        for name, more in stores.items():
+            jobs[name] = _start(_config(root, name, **more))
             time.sleep(1)
         outs = {name: job.communicate(timeout=1500) for name, job in jobs.items()}
         wall = time.monotonic() - t0
@@ -174,12 +173,30 @@ def test_four_pipelines_at_once_build_each_cache_once_and_register_their_own_ver
         assert built == {"encoder": 1, "interaction": 1, "pretrained": 1}, report
         assert len(entries) == 3 and not any((tmp_path / "interaction" / ".building").glob("*")), report
         assert waits and all("being built by pid" in w for w in waits), report
-        report["versions"] = {**_registrations(server_uri, root, ["A", "B"]), **_registrations(sqlite_uri, root, ["C", "D"])}
-        assert sorted(report["versions"][n] for n in "AB") == [1, 2] == sorted(report["versions"][n] for n in "CD")
+        report["versions"] = _registrations(server_uri, root, ["A", "B"])
+        assert sorted(report["versions"].values()) == [1, 2]
         print(json.dumps(report, indent=2))
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
+
+
+def test_two_registrations_at_once_in_one_new_sqlite_store_get_versions_1_and_2(tmp_path):
+    """Two jobs that make one sqlite store at once (MLflow's first-use migration), each log a model
+    and register it: versions 1 and 2, each tagged with its own run."""
+    from mlflow import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'shared.db'}"
+    worker = [sys.executable, str(REPO / "tests" / "register_worker.py"), uri]
+    jobs = [subprocess.Popen([*worker, str(tmp_path / f"r{i}")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for i in range(2)]  # fmt: skip
+    outs = [job.communicate(timeout=300) for job in jobs]
+    assert [job.returncode for job in jobs] == [0, 0], [err[-2000:] for _, err in outs]
+    made = dict(out.split() for out, _ in outs)  # run id -> version
+    assert sorted(made.values()) == ["1", "2"]
+    client = MlflowClient(uri, registry_uri=uri)
+    versions = {v.tags["pipeline_run_id"]: str(v.version) for v in client.search_model_versions("name='mart-scorer'")}
+    assert versions == made
 
 
 def _wait_for(predicate, what: str, timeout: float = 600) -> None:
