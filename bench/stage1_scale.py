@@ -13,7 +13,9 @@ trajectory a candidate (novel_task); a query whose home has no other test trajec
   (``OUT/store_<dtype>/``: the test memory, then the distractors, embedded once, ``CHUNK``
   trajectories a chunk; a smaller size reads the store's first chunks);
 * index: ``mart index-memory`` of the same memory (``OUT/d<size>/``), its shortlist of 256 per
-  query, re-scored exactly: what the Scene encoder retriever does in ``evaluate``.
+  query, re-scored exactly: what the Scene encoder retriever does in ``evaluate``;
+* homes (a lever): the homes ranked by the late interaction with the union of their
+  trajectories' views (the query's own left out), then each home's trajectories by their own.
 
 Prints top-1 same home and recall@8 for both at each size, and writes ``OUT/stage1_scale.json``.
 """
@@ -83,7 +85,7 @@ def _batches(run: Path, distractors: Path, rows: np.ndarray):
 def measure(run: Path, distractors: Path, sizes: list[int], encoder: Path, out: Path, dtype: str) -> dict:
     from mart_dist.images import decode_png
     from mart_dist.retrieval.scene_encoder import encoder_meta, load_stage1
-    from mart_dist.retrieval.view_store import all_scores, build_store, top_k
+    from mart_dist.retrieval.view_store import all_scores, build_store, home_first, top_k
 
     embedder = load_stage1(encoder)
     test = _test_memory(run)
@@ -97,20 +99,21 @@ def measure(run: Path, distractors: Path, sizes: list[int], encoder: Path, out: 
     queries = [t for t in test if homes[t.scene_id] > 1]
     views = [embedder.query(decode_png(t.steps[0].image)) for t in queries]
     t0 = time.perf_counter()
-    ids, scenes, scores = all_scores(store, views)
+    scored = all_scores(store, views, [t.traj_id for t in queries])
+    ids, scores = scored.ids, scored.trajectories
     report["score_s"] = round(time.perf_counter() - t0, 1)
-    scene_of = dict(zip(ids, scenes))
+    scene_of = dict(zip(ids, scored.scenes))
     for d in sizes:
         n = len(test) + d
         row = {"trajectories": n, "n_queries": len(queries)}
         index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views) if n > SHORTLIST else None
-        for name, shortlists in (("exact", None), ("index", index)):
-            if name == "index" and index is None:
-                continue
-            tops = [
-                top_k(ids[:n], scores[q, :n], 8, {t.traj_id}, None if shortlists is None else shortlists[q])
-                for q, t in enumerate(queries)
-            ]
+        ranked = {
+            "exact": [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}) for q, t in enumerate(queries)],
+            "homes": [home_first(scored, q, 8, {t.traj_id}, n) for q, t in enumerate(queries)],
+        }
+        if index is not None:
+            ranked["index"] = [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}, index[q]) for q, t in enumerate(queries)]
+        for name, tops in ranked.items():
             row[f"{name}.top1_same_scene"] = float(np.mean([scene_of[top[0]] == t.scene_id for top, t in zip(tops, queries)]))
             row[f"{name}.recall_at_8"] = float(
                 np.mean([any(scene_of[i] == t.scene_id for i in top) for top, t in zip(tops, queries)])

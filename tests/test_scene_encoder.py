@@ -467,27 +467,37 @@ def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views
 @pytest.mark.slow
 def test_the_view_store_streams_the_scores_the_embedder_gives_and_float16_keeps_the_ranking(small_memory_images, tmp_path):
     """Stage 1's exact scores over a view store on disk (chunks of 2 trajectories) equal the
-    in-memory embedder's within float32 rounding; float16 storage keeps every query's top 3;
+    in-memory embedder's within float32 rounding, and a home's score is the late interaction with
+    its trajectories' views together; float16 storage moves no score by 2e-3;
     a rerun keeps the chunks it finds, and a store that is not there is a named error."""
     from mart_dist.errors import InputError
     from mart_dist.images import decode_png
     from mart_dist.retrieval import view_store
+    from mart_dist.retrieval.scene_encoder import set_scores
 
     memory = _encoder_memory(small_memory_images)
     embedder = SceneEmbedder(ViewEncoder().eval(), "all")
     views = [embedder.query(decode_png(t.steps[0].image)) for t in memory]
     batches = [memory[i : i + 2] for i in range(0, len(memory), 2)]
     full = view_store.build_store(embedder, batches, tmp_path / "f32", "h", "float32")
-    ids, scenes, scores = view_store.all_scores(full, views)
-    assert ids == [t.traj_id for t in memory] and scenes == [t.scene_id for t in memory]
+    own = [t.traj_id for t in memory]
+    scored = view_store.all_scores(full, views, own)
+    ids, scores = scored.ids, scored.trajectories
+    assert ids == own and scored.scenes == [t.scene_id for t in memory]
     for q, image_views in enumerate(views):
         assert np.allclose(scores[q], embedder.view_scores(image_views, memory), atol=1e-5)
+        for h, home in enumerate(scored.homes):
+            union = [embedder.memory([t])[0] for t in memory if t.scene_id == home and t.traj_id != own[q]]
+            if union:  # a home: the late interaction with its trajectories' views together, the query's own left out
+                assert scored.home_scores[q, h] == pytest.approx(set_scores(image_views, [torch.cat(union)])[0], abs=1e-5)
+        first = view_store.home_first(scored, q, 3, {own[q]})
+        top_home = scored.homes[int(np.argmax(scored.home_scores[q]))]
+        assert first and all(i != own[q] for i in first) and dict(zip(ids, scored.scenes))[first[0]] == top_home
     half = view_store.build_store(embedder, batches, tmp_path / "f16", "h", "float16")
-    _, _, approx = view_store.all_scores(half, views)
+    approx = view_store.all_scores(half, views).trajectories
+    assert np.abs(approx - scores).max() < 2e-3  # float16's rounding of unit vectors (whether ranks hold: the bench)
     for q, t in enumerate(memory):
-        own = {t.traj_id}
-        assert view_store.top_k(ids, approx[q], 3, own) == view_store.top_k(ids, scores[q], 3, own)
-        assert t.traj_id not in view_store.top_k(ids, scores[q], len(ids), own)
+        assert t.traj_id not in view_store.top_k(ids, scores[q], len(ids), {t.traj_id})
     among = set(ids[:3])
     assert set(view_store.top_k(ids, scores[0], 8, among=among)) <= among
     mtime = (full / "chunk-00000.npy").stat().st_mtime

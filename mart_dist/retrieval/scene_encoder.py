@@ -158,6 +158,12 @@ def set_scores(q: torch.Tensor, sets: list[torch.Tensor]) -> np.ndarray:
     a short product is widened with zero rows that no set owns."""
     if not sets:
         return np.zeros(0)
+    return (set_maxima(q, sets).sum(-1) / float(q.shape[0])).double().numpy()
+
+
+def set_maxima(q: torch.Tensor, sets: list[torch.Tensor]) -> torch.Tensor:
+    """(len(sets), nq): each query view's best match in each set (:func:`set_scores` averages it;
+    a union of sets takes its maximum over them)."""
     if any(s.shape[0] == 0 for s in sets):  # reduceat would hand an empty set its neighbour's view
         raise ValueError("set_scores: a view set is empty")
     starts = np.cumsum([0] + [s.shape[0] for s in sets[:-1]])
@@ -166,8 +172,7 @@ def set_scores(q: torch.Tensor, sets: list[torch.Tensor]) -> np.ndarray:
     if n < MIN_PRODUCT_COLUMNS:
         views = torch.cat([views, views.new_zeros(MIN_PRODUCT_COLUMNS - n, views.shape[1])])
     sim = (q @ views.T).numpy()[:, :n]
-    best = torch.from_numpy(np.ascontiguousarray(np.maximum.reduceat(sim, starts, axis=1).T))
-    return (best.sum(-1) / float(q.shape[0])).double().numpy()
+    return torch.from_numpy(np.ascontiguousarray(np.maximum.reduceat(sim, starts, axis=1).T))
 
 
 def info_nce(scores: torch.Tensor, tau: float) -> torch.Tensor:

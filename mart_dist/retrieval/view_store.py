@@ -26,7 +26,7 @@ import torch
 
 from ..errors import InputError
 from ..records import Trajectory
-from .scene_encoder import SceneEmbedder, set_scores, trajectory_views
+from .scene_encoder import SceneEmbedder, set_maxima, trajectory_views
 
 STORE_FILE = "store.json"
 
@@ -89,14 +89,60 @@ def chunks(folder: Path) -> Iterator[Chunk]:
         yield Chunk(record["ids"], record["scenes"], sets)
 
 
-def all_scores(folder: Path, queries: list[torch.Tensor]) -> tuple[list[str], list[str], np.ndarray]:
-    """Every trajectory of the store scored for each query: (ids, homes, scores (queries, trajectories))."""
+@dataclass
+class Scores:
+    """A store scored for a batch of queries: per trajectory (late interaction with its views)
+    and per home (with the union of the views of the home's trajectories, the query's own left out)."""
+
+    ids: list[str]
+    scenes: list[str]
+    trajectories: np.ndarray  # (queries, trajectories)
+    homes: list[str]
+    home_of: np.ndarray  # (trajectories,): its home's column in home_scores
+    home_scores: np.ndarray  # (queries, homes)
+
+
+def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None = None) -> Scores:
+    """Every trajectory and every home of the store scored for each query, in one pass over the
+    chunks; ``own[q]``: the trajectory query q comes from (not part of its home's union)."""
+    own = own or [""] * len(queries)
     ids, scenes, columns = [], [], []
+    home_index: dict[str, int] = {}
+    best: list[dict[int, torch.Tensor]] = [{} for _ in queries]  # per query: home -> best match per query view
     for chunk in chunks(folder):
         ids += chunk.ids
         scenes += chunk.scenes
-        columns.append(np.stack([set_scores(views, chunk.sets) for views in queries]))
-    return ids, scenes, np.concatenate(columns, axis=1) if columns else np.zeros((len(queries), 0))
+        homes = [home_index.setdefault(s, len(home_index)) for s in chunk.scenes]
+        column = []
+        for q, views in enumerate(queries):
+            maxima = set_maxima(views, chunk.sets)
+            column.append((maxima.sum(-1) / float(views.shape[0])).double().numpy())
+            for j, h in enumerate(homes):
+                if chunk.ids[j] != own[q]:
+                    best[q][h] = torch.maximum(best[q][h], maxima[j]) if h in best[q] else maxima[j]
+        columns.append(np.stack(column))
+    home_scores = np.full((len(queries), len(home_index)), -np.inf)
+    for q, by_home in enumerate(best):
+        for h, m in by_home.items():
+            home_scores[q, h] = float(m.double().mean())
+    scores = np.concatenate(columns, axis=1) if columns else np.zeros((len(queries), 0))
+    home_of = np.array([home_index[s] for s in scenes], dtype=np.int64)
+    return Scores(ids, scenes, scores, list(home_index), home_of, home_scores)
+
+
+def home_first(scores: Scores, q: int, k: int, exclude: set[str], n: int | None = None) -> list[str]:
+    """Query q's ``k`` best trajectories, homes first: the homes ranked by their union's score,
+    each home's trajectories by their own (among the store's first ``n`` trajectories)."""
+    n = len(scores.ids) if n is None else n
+    homes = scores.home_of[:n]
+    present = np.unique(homes)
+    out: list[str] = []
+    for h in present[np.argsort(-scores.home_scores[q, present], kind="stable")]:
+        members = [j for j in np.flatnonzero(homes == h) if scores.ids[j] not in exclude]
+        out += [scores.ids[j] for j in sorted(members, key=lambda j: -scores.trajectories[q, j])]
+        if len(out) >= k:
+            break
+    return out[:k]
 
 
 def top_k(ids: list[str], scores: np.ndarray, k: int, exclude: set[str] = frozenset(), among=None) -> list[str]:
