@@ -15,7 +15,9 @@ trajectory a candidate (novel_task); a query whose home has no other test trajec
 * index: ``mart index-memory`` of the same memory (``OUT/d<size>/``), its shortlist of 256 per
   query, re-scored exactly: what the Scene encoder retriever does in ``evaluate``;
 * homes (a lever): the homes ranked by the late interaction with the union of their
-  trajectories' views (the query's own left out), then each home's trajectories by their own.
+  trajectories' views (the query's own left out), then each home's trajectories by their own;
+* contrast (a lever): each query view's best-match scores standardised over the candidates
+  before the mean (a view that matches everywhere stops dominating).
 
 Prints top-1 same home and recall@8 for both at each size, and writes ``OUT/stage1_scale.json``.
 """
@@ -82,7 +84,9 @@ def _batches(run: Path, distractors: Path, rows: np.ndarray):
         yield [from_row(Trajectory, r) for r in table.to_pylist()]
 
 
-def measure(run: Path, distractors: Path, sizes: list[int], encoder: Path, out: Path, dtype: str) -> dict:
+def measure(
+    run: Path, distractors: Path, sizes: list[int], encoder: Path, out: Path, dtype: str, shortlist: int = SHORTLIST
+) -> dict:
     from mart_dist.images import decode_png
     from mart_dist.retrieval.scene_encoder import encoder_meta, load_stage1
     from mart_dist.retrieval.view_store import all_scores, build_store, home_first, top_k
@@ -99,16 +103,18 @@ def measure(run: Path, distractors: Path, sizes: list[int], encoder: Path, out: 
     queries = [t for t in test if homes[t.scene_id] > 1]
     views = [embedder.query(decode_png(t.steps[0].image)) for t in queries]
     t0 = time.perf_counter()
-    scored = all_scores(store, views, [t.traj_id for t in queries])
+    scored = all_scores(store, views, [t.traj_id for t in queries], keep_maxima=True)
     ids, scores = scored.ids, scored.trajectories
     report["score_s"] = round(time.perf_counter() - t0, 1)
     scene_of = dict(zip(ids, scored.scenes))
     for d in sizes:
         n = len(test) + d
         row = {"trajectories": n, "n_queries": len(queries)}
-        index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views) if n > SHORTLIST else None
+        index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views, shortlist) if n > shortlist else None
+        contrast = [_contrast(scored.maxima[q][:n]) for q in range(len(queries))]
         ranked = {
             "exact": [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}) for q, t in enumerate(queries)],
+            "contrast": [top_k(ids[:n], contrast[q], 8, {t.traj_id}) for q, t in enumerate(queries)],
             "homes": [home_first(scored, q, 8, {t.traj_id}, n) for q, t in enumerate(queries)],
         }
         if index is not None:
@@ -123,7 +129,17 @@ def measure(run: Path, distractors: Path, sizes: list[int], encoder: Path, out: 
     return report
 
 
-def _index(run: Path, distractors: Path, rows: np.ndarray, encoder: Path, root: Path, queries, views) -> list[set[str]]:
+def _contrast(maxima: np.ndarray) -> np.ndarray:
+    """A lever against burstiness: each query view's best-match scores standardised over the
+    candidates before they are averaged, so that a view every home matches (a grey wall, a door)
+    weighs what a distinctive one does."""
+    z = (maxima - maxima.mean(0)) / (maxima.std(0) + 1e-6)
+    return z.mean(1)
+
+
+def _index(
+    run: Path, distractors: Path, rows: np.ndarray, encoder: Path, root: Path, queries, views, shortlist: int = SHORTLIST
+) -> list[set[str]]:
     """``mart index-memory`` of the test memory plus these distractors; each query's shortlist."""
     from mart_dist import schemas
     from mart_dist.retrieval.index import MemoryIndex
@@ -137,7 +153,7 @@ def _index(run: Path, distractors: Path, rows: np.ndarray, encoder: Path, root: 
         cmd = [sys.executable, "-m", "mart_dist", "index-memory", "--config", "jobs/index_memory.yaml"]
         subprocess.run([*cmd, f"memory_dir={root}", f"scene_encoder={encoder}", "splits=[test]"], check=True)
     index = MemoryIndex.load(root / "index" / "test")
-    return [{i for i, _ in index.search(v.numpy(), SHORTLIST, {t.traj_id})} for v, t in zip(views, queries)]
+    return [{i for i, _ in index.search(v.numpy(), shortlist, {t.traj_id})} for v, t in zip(views, queries)]
 
 
 def main() -> int:
@@ -148,6 +164,7 @@ def main() -> int:
     p.add_argument("--sizes", default="0,2000,20000", help="distractor trajectories (default 0,2000,20000)")
     p.add_argument("--dtype", default="float16", choices=["float16", "float32"], help="the view store's (default float16)")
     p.add_argument("--encoder", type=Path, default=None, help="stage 1's encoder (default RUN/scene_encoder)")
+    p.add_argument("--shortlist", type=int, default=SHORTLIST, help=f"the index's candidates per query (default {SHORTLIST})")
     a = p.parse_args()
     encoder = a.encoder or a.run / "scene_encoder"
     needs = (
@@ -160,8 +177,8 @@ def main() -> int:
             print(f"error: {path}: missing (build it with {command})", file=sys.stderr)
             return 2
     a.out.mkdir(parents=True, exist_ok=True)
-    report = measure(a.run, a.distractors, [int(s) for s in a.sizes.split(",")], encoder, a.out, a.dtype)
-    (a.out / f"stage1_scale_{a.dtype}.json").write_text(json.dumps(report, indent=2))
+    report = measure(a.run, a.distractors, [int(s) for s in a.sizes.split(",")], encoder, a.out, a.dtype, a.shortlist)
+    (a.out / f"stage1_scale_{a.dtype}_shortlist{a.shortlist}.json").write_text(json.dumps(report, indent=2))
     return 0
 
 

@@ -100,13 +100,15 @@ class Scores:
     homes: list[str]
     home_of: np.ndarray  # (trajectories,): its home's column in home_scores
     home_scores: np.ndarray  # (queries, homes)
+    maxima: list[np.ndarray] | None = None  # keep_maxima: per query, (trajectories, query views) best matches
 
 
-def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None = None) -> Scores:
+def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None = None, keep_maxima: bool = False) -> Scores:
     """Every trajectory and every home of the store scored for each query, in one pass over the
     chunks; ``own[q]``: the trajectory query q comes from (not part of its home's union)."""
     own = own or [""] * len(queries)
     ids, scenes, columns = [], [], []
+    kept: list[list[np.ndarray]] = [[] for _ in queries]
     home_index: dict[str, int] = {}
     best: list[dict[int, torch.Tensor]] = [{} for _ in queries]  # per query: home -> best match per query view
     for chunk in chunks(folder):
@@ -117,6 +119,8 @@ def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None 
         for q, views in enumerate(queries):
             maxima = set_maxima(views, chunk.sets)
             column.append((maxima.sum(-1) / float(views.shape[0])).double().numpy())
+            if keep_maxima:
+                kept[q].append(maxima.numpy())
             for j, h in enumerate(homes):
                 if chunk.ids[j] != own[q]:
                     best[q][h] = torch.maximum(best[q][h], maxima[j]) if h in best[q] else maxima[j]
@@ -127,7 +131,8 @@ def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None 
             home_scores[q, h] = float(m.double().mean())
     scores = np.concatenate(columns, axis=1) if columns else np.zeros((len(queries), 0))
     home_of = np.array([home_index[s] for s in scenes], dtype=np.int64)
-    return Scores(ids, scenes, scores, list(home_index), home_of, home_scores)
+    maxima = [np.concatenate(k) for k in kept] if keep_maxima and ids else None
+    return Scores(ids, scenes, scores, list(home_index), home_of, home_scores, maxima)
 
 
 def home_first(scores: Scores, q: int, k: int, exclude: set[str], n: int | None = None) -> list[str]:
