@@ -220,11 +220,16 @@ def _acquire(lock, entry: Entry, log: Callable[[str], None], blocking: bool) -> 
 
 
 def describe_owner(owner_path: Path) -> str:
-    """Who builds an entry, as a waiting job reports it."""
-    try:
-        owner = json.loads(owner_path.read_text())
-    except (OSError, ValueError):
-        return "another job holds its lock"
+    """Who builds an entry, as a waiting job reports it (a holder writes its file just after it
+    takes the lock: a waiter that comes in between gives it a moment)."""
+    for attempt in range(10):
+        try:
+            owner = json.loads(owner_path.read_text())
+            break
+        except (OSError, ValueError):
+            if attempt == 9:
+                return "another job holds its lock"
+            time.sleep(0.2)
     beat = time.time() - owner.get("heartbeat", owner["since"])
     who = f"pid {owner['pid']} on {owner['host']} ({owner['command']})"
     return f"being built by {who} since {owner['started']}, last heartbeat {beat:.0f} s ago"

@@ -81,8 +81,9 @@ def pretrain_retriever(cfg: PretrainConfig) -> dict:
         print(f"pretrained scorer: training on the interaction in {data}")
         train_retriever(train.model_copy(update={"memory_dir": data, "collect_dir": data / "collect", "output_dir": folder}))
 
-    if cache.published(entry):
+    if cache.published(entry):  # checked once: ensure's own check is for the entry that is not there yet
         print(f"pretrained scorer: cached in {entry.path}")
+        return _hand_over(entry.path, out)
     return _hand_over(cache.ensure(entry, build, remote=cfg.cache_uri), out)
 
 

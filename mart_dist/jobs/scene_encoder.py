@@ -94,7 +94,9 @@ def cached_encoder(cfg: SceneEncoderConfig) -> Path | None:
     """The folder of this config's trained encoder when nothing has to be trained for it: in the
     cache, or shipped with the package (then copied into the cache)."""
     entry = encoder_entry(cfg)
-    if cache.published(entry) or (SHIPPED / entry.key / META_FILE).exists():
+    if cache.published(entry):
+        return entry.path
+    if (SHIPPED / entry.key / META_FILE).exists():
         return cache.ensure(entry, lambda folder: _copy_shipped(entry.key, folder), remote=cfg.cache_uri)
     return None
 
