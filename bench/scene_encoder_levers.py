@@ -86,18 +86,16 @@ def top1_by_start_room(embedder, memory) -> dict:
     import torch
 
     from mart_dist.images import decode_png
-    from mart_dist.retrieval.scene_encoder import image_indices, late_interaction, pad_sets
+    from mart_dist.retrieval.quality import sibling_entered
+    from mart_dist.retrieval.scene_encoder import late_interaction, pad_sets
 
-    room = lambda t, i: tuple(t.steps[i].meta.get("room") or ())  # noqa: E731
     r, rmask = pad_sets(embedder.memory(memory))
     q, qmask = pad_sets([embedder.query(decode_png(t.steps[0].image)) for t in memory])
     scores = torch.cat([late_interaction(q[a : a + 16], qmask[a : a + 16], r, rmask) for a in range(0, len(memory), 16)])
     scores.fill_diagonal_(-float("inf"))
     out: dict = {"entered": [], "not_entered": []}
     for qt, top in zip(memory, scores.argmax(1).tolist()):
-        sibs = [t for t in memory if t.scene_id == qt.scene_id and t is not qt]
-        entered = any(room(qt, 0) in {room(t, i) for i in image_indices(t, "all")} for t in sibs)
-        out["entered" if entered else "not_entered"].append(memory[top].scene_id == qt.scene_id)
+        out["entered" if sibling_entered(qt, memory) else "not_entered"].append(memory[top].scene_id == qt.scene_id)
     return {k: {"share": len(v) / len(memory), "top1": sum(v) / max(1, len(v))} for k, v in out.items()}
 
 

@@ -1,6 +1,6 @@
 """Stage 1 as the memory grows, exact against the index: which error is the encoder's, which the index's.
 
-    python bench/stage1_scale.py RUN DISTRACTORS OUT [--sizes 0,2000,20000] [--dtype float16]
+    python bench/stage1_scale.py RUN DISTRACTORS OUT [--sizes 0,2000,20000] [--sr PIPELINE] [--no-index]
 
 ``RUN`` holds a benchmark memory (``memory/test.parquet``, ``tasks/``, ``manifest.json``: a
 pipeline's output_dir, or build-memory's) and its stage-1 encoder (``RUN/scene_encoder``, or
@@ -19,7 +19,15 @@ trajectory a candidate (novel_task); a query whose home has no other test trajec
 * contrast (a lever): each query view's best-match scores standardised over the candidates
   before the mean (a view that matches everywhere stops dominating).
 
-Prints top-1 same home and recall@8 for both at each size, and writes ``OUT/stage1_scale.json``.
+Every row also splits top-1 by whether a sibling of the query entered its start room (the
+generator's room facts, for the split only). With ``--sr PIPELINE`` (a finished default
+pipeline on the same benchmark) each size with distractors is also evaluated: ``mart evaluate``
+with the pipeline's settings on ``OUT/d<size>/``'s index, PA, Scene encoder and MART on both
+protocols (at 0 the pipeline's own evaluation). 100,000 distractors: ``DISTRACTORS`` from
+``mart build-memory --config jobs/build_memory_100k.yaml`` (other seeds: no test home).
+
+Prints each size's row, writes ``OUT/stage1_scale_<dtype>_shortlist<n>[_<encoder>].json`` and the
+curve beside it (``.png``), and logs both to MLflow (``OUT/mlflow.db``, experiment stage1-scale).
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import numpy as np
 
 CHUNK = 256  # trajectories per chunk of the view store
 SHORTLIST = 256  # the index's candidates per query (evaluate's default)
+METHODS = ["PA", "Scene encoder", "MART"]  # PA gives o_1 (the probe)
 
 
 def _test_memory(run: Path) -> list:
@@ -85,9 +94,18 @@ def _batches(run: Path, distractors: Path, rows: np.ndarray):
 
 
 def measure(
-    run: Path, distractors: Path, sizes: list[int], encoder: Path, out: Path, dtype: str, shortlist: int = SHORTLIST
+    run: Path,
+    distractors: Path,
+    sizes: list[int],
+    encoder: Path,
+    out: Path,
+    dtype: str,
+    shortlist: int = SHORTLIST,
+    with_index: bool = True,
+    pipeline: Path | None = None,
 ) -> dict:
     from mart_dist.images import decode_png
+    from mart_dist.retrieval.quality import sibling_entered
     from mart_dist.retrieval.scene_encoder import encoder_meta, load_stage1
     from mart_dist.retrieval.view_store import all_scores, build_store, home_first, top_k
 
@@ -102,6 +120,8 @@ def measure(
     homes = {s: sum(t.scene_id == s for t in test) for s in {t.scene_id for t in test}}
     queries = [t for t in test if homes[t.scene_id] > 1]
     views = [embedder.query(decode_png(t.steps[0].image)) for t in queries]
+    entered = np.array([sibling_entered(t, test) for t in queries])
+    report["entered_share"] = float(entered.mean())
     t0 = time.perf_counter()
     scored = all_scores(store, views, [t.traj_id for t in queries], keep_maxima=True)
     ids, scores = scored.ids, scored.trajectories
@@ -110,7 +130,8 @@ def measure(
     for d in sizes:
         n = len(test) + d
         row = {"trajectories": n, "n_queries": len(queries)}
-        index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views, shortlist) if n > shortlist else None
+        use_index = with_index and n > shortlist
+        index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views, shortlist) if use_index else None
         contrast = [_contrast(scored.maxima[q][:n]) for q in range(len(queries))]
         ranked = {
             "exact": [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}) for q, t in enumerate(queries)],
@@ -120,13 +141,87 @@ def measure(
         if index is not None:
             ranked["index"] = [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}, index[q]) for q, t in enumerate(queries)]
         for name, tops in ranked.items():
-            row[f"{name}.top1_same_scene"] = float(np.mean([scene_of[top[0]] == t.scene_id for top, t in zip(tops, queries)]))
+            hit = np.array([scene_of[top[0]] == t.scene_id for top, t in zip(tops, queries)])
+            row[f"{name}.top1_same_scene"] = float(hit.mean())
+            row[f"{name}.top1.entered"] = float(hit[entered].mean())
+            row[f"{name}.top1.not_entered"] = float(hit[~entered].mean())
             row[f"{name}.recall_at_8"] = float(
                 np.mean([any(scene_of[i] == t.scene_id for i in top) for top, t in zip(tops, queries)])
             )
+        if pipeline is not None:
+            row["sr"] = _success_rates(pipeline, out / f"d{d}", d)
         report["sizes"][str(d)] = row
         print(json.dumps({d: row}), flush=True)
     return report
+
+
+def _success_rates(pipeline: Path, root: Path, d: int) -> dict:
+    """SR of each method on both protocols with this memory: ``mart evaluate`` with the
+    pipeline's evaluate settings (memory_scale's config) on the index of ``root``; at 0 distractors
+    the pipeline's own evaluation, which is that same run."""
+    if d == 0:
+        results = json.loads((pipeline / "evaluation" / "results.json").read_text())
+    else:
+        from memory_scale import _evaluate_config  # the bench beside this one: one way to write it
+
+        if not (root / "evaluation" / "results.json").exists():
+            cmd = [sys.executable, "-m", "mart_dist", "evaluate", "--config"]
+            subprocess.run([*cmd, str(_evaluate_config(pipeline, root, METHODS))], check=True)
+        results = json.loads((root / "evaluation" / "results.json").read_text())
+    return {p: {m: results[p][m]["sr"] for m in METHODS if m in results[p]} for p in ("novel_task", "with_own")}
+
+
+def plot(report: dict, path: Path) -> Path:
+    """The curve: stage 1's top-1 and recall@8 (exact and index) and SR against the distractors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report["sizes"]
+    xs = [int(d) for d in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for key, style, label in (
+        ("exact.top1_same_scene", "o-", "top-1 same home, exact"),
+        ("index.top1_same_scene", "o--", "top-1, index"),
+        ("exact.recall_at_8", "s-", "recall@8, exact"),
+        ("index.recall_at_8", "s--", "recall@8, index"),
+        ("exact.top1.entered", "^:", "top-1 exact, a sibling entered the start room"),
+        ("exact.top1.not_entered", "v:", "top-1 exact, no sibling entered it"),
+    ):
+        pts = [(x, r[key]) for x, r in zip(xs, rows.values()) if key in r]
+        if pts:
+            a.plot(*zip(*pts), style, label=label)
+    a.set(xscale="symlog", xlabel="distractor trajectories", ylim=(0, 1), title="stage 1, novel_task queries")
+    a.legend(fontsize=7)
+    for method, style in (("Scene encoder", "^-"), ("MART", "o-"), ("PA", "k:")):
+        pts = [(x, r["sr"]["novel_task"][method]) for x, r in zip(xs, rows.values()) if "sr" in r]
+        if pts:
+            b.plot(*zip(*pts), style, label=method)
+    b.set(xscale="symlog", xlabel="distractor trajectories", ylabel="SR", title="novel_task SR (160 tasks)")
+    b.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def log_to_mlflow(report: dict, png: Path, out: Path, params: dict) -> str:
+    """One run in experiment ``stage1-scale`` of ``OUT/mlflow.db`` (or MLFLOW_TRACKING_URI): each
+    size a step of every metric, the curve as an artifact."""
+    import mlflow
+
+    from mart_dist.config import MlflowConfig
+    from mart_dist.tracking import mlflow_run
+
+    with mlflow_run(MlflowConfig(experiment="stage1-scale"), out, params, f"stage1-scale-{out.name}") as run:
+        for d, row in report["sizes"].items():
+            flat = {k: v for k, v in row.items() if isinstance(v, float)}
+            for p, srs in row.get("sr", {}).items():
+                flat.update({f"sr.{p}.{m}".replace(" ", "_"): v for m, v in srs.items()})
+            mlflow.log_metrics(flat, step=int(d))
+        mlflow.log_artifact(str(png))
+        return run.info.run_id
 
 
 def _contrast(maxima: np.ndarray) -> np.ndarray:
@@ -165,6 +260,15 @@ def main() -> int:
     p.add_argument("--dtype", default="float16", choices=["float16", "float32"], help="the view store's (default float16)")
     p.add_argument("--encoder", type=Path, default=None, help="stage 1's encoder (default RUN/scene_encoder)")
     p.add_argument("--shortlist", type=int, default=SHORTLIST, help=f"the index's candidates per query (default {SHORTLIST})")
+    p.add_argument("--no-index", action="store_true", help="exact and the levers only (another encoder's levers)")
+    p.add_argument(
+        "--sr",
+        type=Path,
+        default=None,
+        metavar="PIPELINE",
+        help="also SR at each size: mart evaluate with this finished pipeline's settings (its own evaluation at 0)",
+    )
+    p.add_argument("--no-mlflow", action="store_true", help="no MLflow run (default: OUT/mlflow.db, experiment stage1-scale)")
     a = p.parse_args()
     encoder = a.encoder or a.run / "scene_encoder"
     needs = (
@@ -172,13 +276,22 @@ def main() -> int:
         (encoder / "scene_encoder.json", "mart pretrain-scene-encoder with export_dir RUN/scene_encoder"),
         (a.distractors / "memory" / "train.parquet", "mart build-memory --config jobs/build_memory.yaml, 5,050 train scenes"),
     )
+    if a.sr is not None:
+        needs += ((a.sr / "stages" / "evaluate.json", "mart pipeline --config jobs/pipeline.yaml, output_dir PIPELINE"),)
     for path, command in needs:
         if not path.exists():
             print(f"error: {path}: missing (build it with {command})", file=sys.stderr)
             return 2
     a.out.mkdir(parents=True, exist_ok=True)
-    report = measure(a.run, a.distractors, [int(s) for s in a.sizes.split(",")], encoder, a.out, a.dtype, a.shortlist)
-    (a.out / f"stage1_scale_{a.dtype}_shortlist{a.shortlist}.json").write_text(json.dumps(report, indent=2))
+    sizes = [int(s) for s in a.sizes.split(",")]
+    report = measure(a.run, a.distractors, sizes, encoder, a.out, a.dtype, a.shortlist, not a.no_index, a.sr)
+    name = f"stage1_scale_{a.dtype}_shortlist{a.shortlist}{'' if encoder == a.run / 'scene_encoder' else '_' + encoder.name}"
+    (a.out / f"{name}.json").write_text(json.dumps(report, indent=2))
+    png = plot(report, a.out / f"{name}.png")
+    print(f"curve: {png}")
+    if not a.no_mlflow:
+        params = {"run": a.run, "distractors": a.distractors, "encoder": encoder, "sizes": a.sizes, "shortlist": a.shortlist}
+        print(f"mlflow run: {log_to_mlflow(report, png, a.out, params)}")
     return 0
 
 

@@ -512,6 +512,9 @@ class SceneEncoderConfig(_Strict):
     # mine_every steps; this many kept per query (0: the hard negatives share its instruction)
     mined_negatives: int = Field(0, ge=0, le=1024)
     mine_every: int = Field(50, ge=1, le=100_000)
+    # the mined negatives' pool: every home of the last this many chunks of the stream, not only
+    # the window's (0: the window); mining at the scale a large memory has
+    mine_bank_chunks: int = Field(0, ge=0, le=100_000)
     # a batch's positive: room (a sibling that shows o_1's room, where the home has one) | home (any sibling)
     positives: Literal["room", "home"] = "room"
     lr: float = Field(1e-3, gt=0)  # peak learning rate (one-cycle)
@@ -553,7 +556,7 @@ class SceneEncoderConfig(_Strict):
         }
         out = self.model_dump(mode="json", exclude={**exclude, "ray": True, "mlflow": True, "planner": {"timeout_s"}})
         # levers added after encoders were shipped: at their defaults they leave an encoder's name as it was
-        for key in ("mined_negatives", "mine_every", "positives", "regions"):
+        for key in ("mined_negatives", "mine_every", "mine_bank_chunks", "positives", "regions"):
             if out[key] == type(self).model_fields[key].default:
                 del out[key]
         return out

@@ -505,3 +505,37 @@ def test_the_view_store_streams_the_scores_the_embedder_gives_and_float16_keeps_
     assert (full / "chunk-00000.npy").stat().st_mtime == mtime
     with pytest.raises(InputError, match="no view store here"):
         list(view_store.chunks(tmp_path / "none"))
+
+
+def test_mining_reaches_the_bank_beyond_the_window():
+    """With a bank, the window's samples are queries and every home of the last ``bank`` chunks a
+    candidate negative: a home that has left the window is still mined, one older is not."""
+    from mart_dist.train.scene_encoder import Sample, Window, mine_negatives
+
+    rng = np.random.default_rng(1)
+
+    def chunk(c):
+        return [
+            Sample(
+                f"chunk{c}/home{h}",
+                "go to the red ball",
+                [],
+                rng.integers(0, 255, (4, 56, 56, 3), dtype=np.uint8),
+                rng.integers(0, 255, (6, 56, 56, 3), dtype=np.uint8),
+                "",
+            )
+            for h in range(2)
+            for _ in range(2)
+        ]
+
+    window = Window(1, bank=3)
+    for c in range(4):
+        window.add(chunk(c))
+    assert {s.scene_id.split("/")[0] for s in window.samples()} == {"chunk3"}
+    assert {s.scene_id.split("/")[0] for s in window.bank_samples()} == {"chunk1", "chunk2", "chunk3"}
+    mined = mine_negatives(ViewEncoder(), window.samples(), keep=12, views=0, rng=rng, bank=window.bank_samples())
+    for s in window.samples():
+        negs = mined[id(s)]
+        assert all(n.scene_id != s.scene_id for n in negs)
+        assert {n.scene_id.split("/")[0] for n in negs} == {"chunk1", "chunk2", "chunk3"}  # 10 others, all kept
+    assert Window(2).bank.maxlen == 2  # no bank: the window's own chunks

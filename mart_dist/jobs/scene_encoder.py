@@ -230,12 +230,15 @@ def _train_on(cfg: SceneEncoderConfig, log, eval_threads: int, folder: Path) -> 
         positives=cfg.positives,
         mined_negatives=cfg.mined_negatives,
         mine_every=cfg.mine_every,
+        mine_bank_chunks=cfg.mine_bank_chunks,
     )
     untrained = {"step": 0, **evaluate(0)}
     log(0, untrained)
     bar = progress(total=cfg.steps, desc="scene encoder", unit="step")
     try:
-        history = train_scene_encoder(model, stream, Window(cfg.window_chunks), settings, evaluate, log, bar)
+        history = train_scene_encoder(
+            model, stream, Window(cfg.window_chunks, cfg.mine_bank_chunks), settings, evaluate, log, bar
+        )
     finally:
         bar.close()
     history = [untrained, *history]

@@ -26,3 +26,14 @@ def same_scene_quality(rankings: dict, scene_of_task: dict[str, str], scene_of_t
         f"recall_at_{k}": float(np.mean(recall)) if recall else float("nan"),
         "n_queries": len(top1),
     }
+
+
+def sibling_entered(query, memory) -> bool:
+    """Whether another trajectory of the query's home shows the room its start panorama shows
+    (generator facts in the steps' meta; for splitting a measurement, never for ranking)."""
+    from .scene_encoder import image_indices
+
+    room = lambda t, i: tuple(t.steps[i].meta.get("room") or ())  # noqa: E731
+    start = room(query, 0)
+    sibs = (t for t in memory if t.scene_id == query.scene_id and t is not query)
+    return any(start in {room(t, i) for i in image_indices(t, "all")} for t in sibs)

@@ -46,6 +46,13 @@ def build_store(
         raise InputError(f"view store: dtype must be float16 or float32, got {dtype!r}")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    if (folder / STORE_FILE).exists():
+        held = json.loads((folder / STORE_FILE).read_text())
+        if (held["encoder"], held["dtype"]) != (encoder, dtype):
+            raise InputError(
+                f"{folder / STORE_FILE}: encoder {held['encoder']} ({held['dtype']}) holds this view store, "
+                f"not {encoder} ({dtype}); give another folder"
+            )
     meta = {"encoder": encoder, "images": embedder.images, "dtype": dtype, "chunks": 0, "trajectories": 0}
     for i, batch in enumerate(batches):
         if not (folder / f"chunk-{i:05d}.json").exists():

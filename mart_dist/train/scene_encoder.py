@@ -7,8 +7,9 @@ other reference in the batch is a negative; ``hard_negatives`` more are added: f
 with the same instruction where the window holds them or, with ``mined_negatives``, ANCE-style
 from the encoder's own ranking (:func:`mine_negatives`: every ``mine_every`` steps each sample of
 the window is scored, as a query, against every other home's references by the current encoder;
-a batch's query brings one of the other-home references it ranks highest). Loss: InfoNCE over
-the batch (:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
+a batch's query brings one of the other-home references it ranks highest; ``mine_bank_chunks``
+widens the references mined from to the homes of that many recent chunks, beyond the window).
+Loss: InfoNCE over the batch (:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
 
 ``positives: room`` picks a positive that shows o_1's room where the home has one; ``home`` picks
 any sibling of the home, as the test memory offers them (about one query in five has no sibling
@@ -78,18 +79,24 @@ def _room(t: Trajectory, i: int) -> tuple:
 
 
 class Window:
-    """The most recent ``size`` chunks of the stream, grouped by home."""
+    """The most recent ``size`` chunks of the stream, grouped by home; ``bank``: the most recent
+    chunks kept for mining negatives (at least the window's)."""
 
-    def __init__(self, size: int):
+    def __init__(self, size: int, bank: int = 0):
         self.chunks: deque[list[Sample]] = deque(maxlen=size)
+        self.bank: deque[list[Sample]] = deque(maxlen=max(size, bank))
         self.homes_seen = 0
 
     def add(self, chunk: list[Sample]) -> None:
         self.chunks.append(chunk)
+        self.bank.append(chunk)
         self.homes_seen += len({s.scene_id for s in chunk})
 
     def samples(self) -> list[Sample]:
         return [s for chunk in self.chunks for s in chunk]
+
+    def bank_samples(self) -> list[Sample]:
+        return [s for chunk in self.bank for s in chunk]
 
     def batch(
         self,
@@ -156,23 +163,31 @@ def embed_sets(model: ViewEncoder, sets: list[np.ndarray]) -> tuple[torch.Tensor
 
 @torch.no_grad()
 def mine_negatives(
-    model: ViewEncoder, pool: list[Sample], keep: int, views: int, rng: np.random.Generator
+    model: ViewEncoder,
+    pool: list[Sample],
+    keep: int,
+    views: int,
+    rng: np.random.Generator,
+    bank: list[Sample] | None = None,
 ) -> dict[int, list[Sample]]:
     """ANCE-style hard negatives: each sample of ``pool`` as a query (its start panorama) against
-    every reference of another home (``views`` random views each, as in training) by the current
-    encoder; its ``keep`` best-scored other-home samples, by the sample's id."""
+    every reference of another home in ``bank`` (default: the pool; ``views`` random views each,
+    as in training) by the current encoder; its ``keep`` best-scored other-home samples, by the
+    sample's id."""
+    bank = pool if bank is None else bank
     was_training = model.training
     embedder = SceneEmbedder(model)  # eval mode, no gradients, in batches
     q, qmask = pad_sets(embedder.embed_sets([s.query for s in pool]))
-    r, rmask = pad_sets(embedder.embed_sets([_subset(s.views, views, rng) for s in pool]))
+    r, rmask = pad_sets(embedder.embed_sets([_subset(s.views, views, rng) for s in bank]))
     scene = np.array([s.scene_id for s in pool])
+    ref_scene = np.array([s.scene_id for s in bank])
     out: dict[int, list[Sample]] = {}
     block = _query_block(q, r)
     for a0 in range(0, len(pool), block):
         scores = late_interaction(q[a0 : a0 + block], qmask[a0 : a0 + block], r, rmask)
-        scores.masked_fill_(torch.from_numpy(scene[a0 : a0 + block, None] == scene[None, :]), -float("inf"))
-        top = scores.topk(min(keep, len(pool)), dim=1).indices.tolist()
-        out.update((id(pool[a0 + a]), [pool[j] for j in row if scene[j] != scene[a0 + a]]) for a, row in enumerate(top))
+        scores.masked_fill_(torch.from_numpy(scene[a0 : a0 + block, None] == ref_scene[None, :]), -float("inf"))
+        top = scores.topk(min(keep, len(bank)), dim=1).indices.tolist()
+        out.update((id(pool[a0 + a]), [bank[j] for j in row if ref_scene[j] != scene[a0 + a]]) for a, row in enumerate(top))
     model.train(was_training)
     return out
 
@@ -227,6 +242,7 @@ class TrainSettings:
     positives: str = "room"  # room | home (see the module's docstring)
     mined_negatives: int = 0  # other-home references kept per sample by mine_negatives (0: instruction traps)
     mine_every: int = 50  # steps between two minings
+    mine_bank_chunks: int = 0  # chunks whose homes are mined from (0: the window's)
 
 
 def train_scene_encoder(
@@ -252,7 +268,8 @@ def train_scene_encoder(
         if step % settings.steps_per_chunk == 0:
             window.add(next(stream))
         if settings.mined_negatives and (step - 1) % settings.mine_every == 0:
-            mined = mine_negatives(model, window.samples(), settings.mined_negatives, settings.train_views, rng)
+            bank = window.bank_samples() if settings.mine_bank_chunks else None
+            mined = mine_negatives(model, window.samples(), settings.mined_negatives, settings.train_views, rng, bank)
         model.train()
         queries, refs = window.batch(
             rng, settings.batch_scenes, settings.hard_negatives, settings.train_views, settings.positives, mined
