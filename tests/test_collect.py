@@ -332,3 +332,28 @@ def test_a_references_plan_runs_exactly_those_references_without_the_plain_agent
     assert sorted((e.task_id, e.reference_id) for e in plan) == [("a", "m1"), ("a", "m1"), ("a", "m2"), ("a", "m2")]
     seeds = {(e.task_id, e.repeat): e.seed for e in full}
     assert all(e.seed == seeds[(e.task_id, e.repeat)] for e in plan)  # the same starts as the main collection
+
+
+def test_a_time_limit_holds_when_its_first_alarm_is_swallowed():
+    """A planner that drops the first timeout (as an exception raised inside a __del__ or a GC
+    callback is dropped) is still stopped: the alarm fires again until the call returns, and none
+    is left pending after it."""
+    from mart_dist.rollout.guarded_env import SimulatorTimeout, time_limited
+
+    swallowed, start = [], time.monotonic()
+
+    def looping():
+        while time.monotonic() - start < 3:  # then the test fails rather than hangs
+            try:
+                while time.monotonic() - start < 3:
+                    time.sleep(0.01)
+            except SimulatorTimeout:
+                if swallowed:
+                    raise
+                swallowed.append(time.monotonic())
+
+    with pytest.raises(SimulatorTimeout, match="within 0.3 s"):
+        time_limited(0.3, looping)
+    assert len(swallowed) == 1 and time.monotonic() - start < 3
+    assert time_limited(0.3, lambda: "done") == "done"
+    time.sleep(1.5)  # no stray alarm after the call: this test would die of it

@@ -24,6 +24,8 @@ from typing import Any
 from ..envs.base import Environment
 from ..errors import SimulatorError
 
+REPEAT_S = 1.0  # after its deadline the alarm fires again every this many seconds
+
 
 class SimulatorTimeout(SimulatorError):
     """A simulator call or episode ran past its time limit."""
@@ -68,7 +70,9 @@ class _AlarmCaller:
 
     def call(self, timeout: float, fn: Callable, *args: Any) -> Any:
         self._what = f"{_describe(fn)} did not return within {timeout:.1f} s"
-        signal.setitimer(signal.ITIMER_REAL, timeout)
+        # the alarm repeats until the call returns: an exception raised where Python drops it (a
+        # __del__ or a GC callback, as a planner growing its memory runs them) would else be lost
+        signal.setitimer(signal.ITIMER_REAL, timeout, REPEAT_S)
         try:
             return fn(*args)
         finally:
