@@ -149,25 +149,31 @@ def measure(
                 np.mean([any(scene_of[i] == t.scene_id for i in top) for top, t in zip(tops, queries)])
             )
         if pipeline is not None:
-            row["sr"] = _success_rates(pipeline, out / f"d{d}", d)
+            row["sr"] = _success_rates(pipeline, out / f"d{d}", d, shortlist)
         report["sizes"][str(d)] = row
         print(json.dumps({d: row}), flush=True)
     return report
 
 
-def _success_rates(pipeline: Path, root: Path, d: int) -> dict:
+def _success_rates(pipeline: Path, root: Path, d: int, shortlist: int) -> dict:
     """SR of each method on both protocols with this memory: ``mart evaluate`` with the
-    pipeline's evaluate settings (memory_scale's config) on the index of ``root``; at 0 distractors
-    the pipeline's own evaluation, which is that same run."""
+    pipeline's evaluate settings (memory_scale's config) on the index of ``root``, its shortlist
+    ``stage1_candidates``; at 0 distractors the pipeline's own evaluation, which is that same run
+    (a memory of 160 is scored whole whatever the shortlist)."""
+    import yaml
+
     if d == 0:
         results = json.loads((pipeline / "evaluation" / "results.json").read_text())
     else:
         from memory_scale import _evaluate_config  # the bench beside this one: one way to write it
 
-        if not (root / "evaluation" / "results.json").exists():
-            cmd = [sys.executable, "-m", "mart_dist", "evaluate", "--config"]
-            subprocess.run([*cmd, str(_evaluate_config(pipeline, root, METHODS))], check=True)
-        results = json.loads((root / "evaluation" / "results.json").read_text())
+        out = root / f"evaluation_shortlist{shortlist}"
+        if not (out / "results.json").exists():
+            cfg = yaml.safe_load(_evaluate_config(pipeline, root, METHODS).read_text())
+            config = root / f"evaluate_shortlist{shortlist}.yaml"
+            config.write_text(yaml.safe_dump({**cfg, "output_dir": str(out), "stage1_candidates": shortlist}))
+            subprocess.run([sys.executable, "-m", "mart_dist", "evaluate", "--config", str(config)], check=True)
+        results = json.loads((out / "results.json").read_text())
     return {p: {m: results[p][m]["sr"] for m in METHODS if m in results[p]} for p in ("novel_task", "with_own")}
 
 
