@@ -15,6 +15,7 @@ import argparse
 import inspect
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -135,10 +136,10 @@ def _print_evaluation(out: Path) -> None:
     say(f"plots: {out / 'sr_by_method.png'}, {out / 'figure2.png'}")
 
 
-def _pipeline(cfg) -> None:
+def _pipeline(cfg, command: str | None = None) -> None:
     from .jobs.pipeline import run_pipeline
 
-    summary = run_pipeline(cfg, log=say)
+    summary = run_pipeline(cfg, log=say, command=command)
     say("\nstage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in summary["timings"].items()))
     _print_evaluation(summary["evaluation_dir"])
     root = Path(cfg.output_dir)
@@ -305,6 +306,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("job", choices=[*JOBS, "pipeline", "all"], help="a job, or all (docs/configuration.md, in Markdown)")
     p.add_argument("--markdown", action="store_true", help="as the Markdown table docs/configuration.md holds")
     p = sub.add_parser(
+        "report",
+        help="the current results page (docs/results.md) from finished runs",
+        description=plain(report_command.__doc__),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("runs", nargs="+", type=Path, help="finished pipelines' output_dirs (or evaluate output_dirs)")
+    p.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the page (default docs/results.md)")
+    p.add_argument("--readme", type=Path, default=None, help="also put the summary table in this file's results block")
+    p = sub.add_parser(
         "cache",
         help="the shared caches: list, verify or remove their entries",
         description=plain(cache_command.__doc__),
@@ -313,6 +323,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=["list", "verify", "remove"])
     p.add_argument("paths", nargs="*", type=Path, help="cache roots (list, verify; default runs/) or entries (remove)")
     return parser
+
+
+def report_command(runs: list[Path], out: Path, readme: Path | None, argv: list[str]) -> int:
+    """The current results as one page (docs/results.md) and its figure, from finished runs'
+    results.json; with --readme, the summary table in that file's results block too.
+
+      mart report runs/pipeline runs/pipeline_seed1 --readme README.md
+    """
+    from .jobs.report import write_report
+
+    try:
+        page = write_report(runs, out, readme, argv[1:])
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"results: {page}" + (f"; the table in {readme}" if readme else ""))
+    return 0
 
 
 def cache_command(action: str, paths: list[Path]) -> int:
@@ -378,8 +405,11 @@ def main(argv: list[str] | None = None) -> int:
         except BrokenPipeError:  # `mart config pipeline | head`
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    if args.command == "report":
+        return report_command(args.runs, args.out, args.readme, argv if argv is not None else sys.argv[1:])
     if args.command == "pipeline":
-        cls, run = PipelineConfig, _pipeline
+        command = shlex.join(["mart", *(argv if argv is not None else sys.argv[1:])])
+        cls, run = PipelineConfig, lambda cfg: _pipeline(cfg, command)
         path = args.config or Path(f"jobs/pipeline_{args.preset}.yaml" if args.preset else "jobs/pipeline.yaml")
     else:
         job = JOBS[args.command]

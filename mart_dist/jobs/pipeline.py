@@ -313,21 +313,24 @@ def _with_rounds(cfg: PipelineConfig, built: dict[str, Stage]) -> dict[str, Stag
     return {**built, **rounds, "evaluate": evaluate}
 
 
-def run_pipeline(cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print) -> dict:
-    """Every stage in order, in ``cfg.output_dir``, which this pipeline holds alone while it runs."""
+def run_pipeline(
+    cfg: PipelineConfig, fresh: bool = False, log: Callable[[str], None] = print, command: str | None = None
+) -> dict:
+    """Every stage in order, in ``cfg.output_dir``, which this pipeline holds alone while it runs;
+    ``command`` (the CLI's) is recorded in pipeline.json beside the config (``mart report`` cites it)."""
     if fresh:
         remove_output(cfg.output_dir)
     with cache.sole_writer(cfg.output_dir, "pipeline"):
-        return _run_stages(cfg, log)
+        return _run_stages(cfg, log, command)
 
 
-def _run_stages(cfg: PipelineConfig, log: Callable[[str], None]) -> dict:
+def _run_stages(cfg: PipelineConfig, log: Callable[[str], None], command: str | None = None) -> dict:
     out = cfg.output_dir
     if cfg.storage_uri and not (out / MARKER).exists() and storage.exists(cfg.storage_uri, MARKER):
         log(f"restoring {out} from {cfg.storage_uri}")
         storage.download(cfg.storage_uri, out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / MARKER).write_text(json.dumps({"config": cfg.model_dump(mode="json")}, indent=2))
+    (out / MARKER).write_text(json.dumps({"config": cfg.model_dump(mode="json"), "command": command}, indent=2))
     stages = stage_graph(cfg)
     # one parent run per pipeline folder: every stage's run nests under it
     parent = create_run(cfg.mlflow, out, cfg.model_dump(mode="json"), f"pipeline-{out.name}", resume_file=out / PARENT_RUN_FILE)
