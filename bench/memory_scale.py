@@ -1,10 +1,10 @@
-"""How stage 1's memory index holds as the memory grows (issue 22). Run by hand, in this order:
+"""How stage 1's memory index holds as the memory grows. Run by hand, in this order:
 
-    python bench/memory_scale.py quality --run runs/final21 --distractors runs/distractors
-    python bench/memory_scale.py stage1  --run runs/final21 --distractors runs/scene_encoders/distractors/<hash>
-    python bench/memory_scale.py pooling --run runs/final21
-    python bench/memory_scale.py embed   --distractors runs/distractors --n 4000
-    python bench/memory_scale.py cost    --run runs/final21 --distractors runs/distractors
+    python bench/memory_scale.py quality --run RUN --distractors DIR
+    python bench/memory_scale.py stage1  --run RUN --distractors runs/scene_encoders/distractors/<hash>
+    python bench/memory_scale.py pooling --run RUN
+    python bench/memory_scale.py embed   --run RUN --distractors DIR --n 4000
+    python bench/memory_scale.py cost    --run RUN --distractors DIR
     python bench/memory_scale.py report  # the tables, and runs/memory_scale/memory_scale.png
 
 ``--run`` is a finished default pipeline (its memory, scene encoder and scorer). ``--distractors``
@@ -63,6 +63,14 @@ def _memory(path: Path):
     return schemas.read_records("memory", path, Trajectory)
 
 
+def _tasks(run: Path) -> dict:
+    """The run's test tasks by id (a query is a task and its o_1)."""
+    from mart_dist import schemas
+    from mart_dist.records import Task
+
+    return {t.task_id: t for t in schemas.read_records("tasks", run / "tasks" / "test.parquet", Task)}
+
+
 def _write_memory(trajs, path: Path) -> None:
     from mart_dist import schemas
 
@@ -103,11 +111,9 @@ def stage1(run: Path, distractors: Path, sizes: list[int], encoder: Path | None,
     from mart_dist.retrieval.retrievers import Query
     from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
 
-    sys.path.insert(0, "tests")
-    from test_scene_encoder import _task_of
-
     encoder = encoder or run / "scene_encoder"
     test, out = _memory(run / "memory" / "test.parquet"), {}
+    task_of = _tasks(run)
     for d in sizes:
         root = OUT / f"stage1_d{d}{tag}"
         memory = test + (_distractors(distractors, d) if d else [])
@@ -131,7 +137,7 @@ def stage1(run: Path, distractors: Path, sizes: list[int], encoder: Path | None,
             if sum(t.scene_id == traj.scene_id for t in test) < 2:  # no sibling to find
                 continue
             cands = [t for t in memory if t.traj_id != traj.traj_id]
-            top = retriever.rank(Query(_task_of(traj), "", decode_png(traj.steps[0].image)), cands)[:8]
+            top = retriever.rank(Query(task_of[traj.task_id], "", decode_png(traj.steps[0].image)), cands)[:8]
             top1.append(scene[top[0][0]] == traj.scene_id)
             recall.append(any(scene[i] == traj.scene_id for i, _ in top))
         out[str(d)] = {
@@ -209,9 +215,7 @@ def _stage1_variants(run: Path, root: Path, variants=("none", "exact", "faiss"))
     from mart_dist.retrieval.retrievers import Query
     from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
 
-    sys.path.insert(0, "tests")
-    from test_scene_encoder import _task_of
-
+    task_of = _tasks(run)
     built = MemoryIndex.load(root / "index" / "test")
     indexes = {"none": None, "exact": built}
     if "faiss" in variants:
@@ -222,7 +226,7 @@ def _stage1_variants(run: Path, root: Path, variants=("none", "exact", "faiss"))
     scene = {t.traj_id: t.scene_id for t in memory}
     got: dict = {v: [] for v in variants}
     for traj in memory[:160]:
-        query = Query(_task_of(traj), "", decode_png(traj.steps[0].image))
+        query = Query(task_of[traj.task_id], "", decode_png(traj.steps[0].image))
         cands = [t for t in memory if t.traj_id != traj.traj_id]
         for v in variants:
             got[v].append(SceneEncoderRetriever(embedder, indexes[v], 256).rank(query, cands)[:8])
@@ -588,8 +592,8 @@ def _plot(quality_rows, cost_rows) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("part", choices=["quality", "stage1", "pooling", "embed", "cost", "report"])
-    p.add_argument("--run", type=Path, default=Path("runs/final21"))
-    p.add_argument("--distractors", type=Path, default=Path("runs/distractors"))
+    p.add_argument("--run", type=Path, help="a finished default pipeline's output_dir (every part but report)")
+    p.add_argument("--distractors", type=Path, help="a build-memory output of other homes (quality, stage1, embed, cost)")
     p.add_argument("--sizes", default=None, help="quality: distractors (0,2000,20000); cost: trajectories (1000,...,1000000)")
     p.add_argument("--n", type=int, default=4000, help="embed: trajectories")
     p.add_argument("--methods", default=",".join(METHODS), help="quality: the methods evaluated (PA gives o_1)")
@@ -599,6 +603,16 @@ def main() -> None:
     p.add_argument("--index", nargs="*", default=[], help="cost: IndexConfig fields (key=value), e.g. rescore=1024")
     a = p.parse_args()
     import yaml
+    from inputs import DISTRACTORS, PIPELINE, require
+
+    if a.part != "report":
+        if a.run is None:
+            p.error(f"{a.part} needs --run RUN (a finished pipeline: {PIPELINE})")
+        require(*((a.run / f, PIPELINE) for f in ("memory/test.parquet", "scene_encoder/scene_encoder.json")))
+    if a.part in ("quality", "stage1", "embed", "cost"):
+        if a.distractors is None:
+            p.error(f"{a.part} needs --distractors DIR (other homes: {DISTRACTORS})")
+        require((a.distractors, DISTRACTORS))
 
     sizes = [int(float(s)) for s in a.sizes.split(",")] if a.sizes else None
     if a.part == "quality":

@@ -222,11 +222,14 @@ def report(run: Path, rows: list[dict]) -> None:
 
 
 def main() -> None:
+    from inputs import a_pipeline
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", type=Path, default=Path("runs/pipeline"))
     p.add_argument("--variants", nargs="*", default=["run", "pre0", "last"])
     p.add_argument("--report", action="store_true", help="only tabulate and plot the variants that finished")
     args = p.parse_args()
+    a_pipeline(args.run, "stages/evaluate.json")
     bad = [v for v in args.variants if v not in FIXED and not re.fullmatch(r"pre\d+", v)]
     if bad:
         p.error(f"unknown variants {bad}: choose from {', '.join(FIXED)} or preN")

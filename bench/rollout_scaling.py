@@ -111,12 +111,20 @@ def on_ray(spec: RolloutSpec, plan, actors: int) -> tuple[float, float, float, f
 
 
 def main() -> None:
+    from inputs import MEMORY, require
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--tasks", type=int, default=30)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--episodes-per-call", type=int, default=RolloutSpec.model_fields["episodes_per_call"].default)
     args = ap.parse_args()
+    require(
+        (
+            Path(args.memory) / "tasks" / "train.parquet",
+            MEMORY,
+        )
+    )
     spec = RolloutSpec(
         memory_dir=args.memory,
         split="train",

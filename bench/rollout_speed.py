@@ -49,6 +49,8 @@ def episodes(out: Path):
 
 
 def main() -> None:
+    from inputs import a_pipeline
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--commits", default="df83bc9,HEAD")
     ap.add_argument("--memory", type=Path, default=Path("runs/pipeline"))
@@ -57,6 +59,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--actors", type=int, default=2)
     args = ap.parse_args()
+    a_pipeline(args.memory, "tasks/train.parquet")
     commits, memory = args.commits.split(","), args.memory.resolve()
     rates: dict[str, list[float]] = {c: [] for c in commits}
     with tempfile.TemporaryDirectory() as d, ExitStack() as stack:

@@ -203,6 +203,8 @@ def rollouts(variant: str, extra: list[str], runs: list[Path]) -> list[dict]:
 
 
 def main() -> None:
+    from inputs import a_pipeline
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", nargs="+", type=Path, default=[Path("runs/pipeline")])
     p.add_argument("--variants", nargs="*", default=list(VARIANTS))
@@ -211,6 +213,8 @@ def main() -> None:
     p.add_argument("--report", action="store_true")
     p.add_argument("--rollouts", metavar="VARIANT", help="evaluate stage 1 with this variant's encoder (rollouts)")
     args = p.parse_args()
+    for run in args.runs:
+        a_pipeline(run, "memory/test.parquet")
     OUT.mkdir(parents=True, exist_ok=True)
     if args.rollouts:
         rollouts(args.rollouts, args.set, args.runs)

@@ -39,12 +39,21 @@ def _scorer(path: str | None, memory: list[Trajectory], tmp: Path) -> Path:
 
 
 def main() -> None:
+    from inputs import MEMORY, SCORER, require
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--scorer", default="runs/local/retriever/scorer")
     ap.add_argument("--queries", type=int, default=4)
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args()
+    require(
+        (
+            Path(args.memory) / "memory" / "test.parquet",
+            MEMORY,
+        ),
+        (Path(args.scorer), SCORER),
+    )
     memory = schemas.read_records("memory", Path(args.memory) / "memory" / "test.parquet", Trajectory)
     tasks = {t.task_id: t for t in schemas.read_records("tasks", Path(args.memory) / "tasks" / "test.parquet", Task)}
     with tempfile.TemporaryDirectory() as tmp:

@@ -97,12 +97,15 @@ def memory_table(run: Path, encoder: Path) -> str:
 
 
 def main() -> None:
+    from inputs import a_pipeline
+
     from mart_dist.config import EvaluateConfig
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", type=Path, default=Path("runs/pipeline"))
     p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
     args = p.parse_args()
+    a_pipeline(args.run, "stages/evaluate.json")
     base = EvaluateConfig.model_validate(json.loads((args.run / "stages" / "evaluate.json").read_text())["config"])
     (args.run / "ablations").mkdir(parents=True, exist_ok=True)
     quality = memory_table(args.run, Path(base.scene_encoder))

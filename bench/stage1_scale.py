@@ -16,6 +16,10 @@ trajectory a candidate (novel_task); a query whose home has no other test trajec
   query, re-scored exactly: what the Scene encoder retriever does in ``evaluate``;
 * homes (a lever): the homes ranked by the late interaction with the union of their
   trajectories' views (the query's own left out), then each home's trajectories by their own;
+* idf (a lever): each query descriptor weighted by the inverse document frequency of its visual
+  word (k-means of the store's descriptors) among the candidates;
+* hubness (a lever, with ``--background``): each trajectory's score minus its mean score with
+  its 10 best-matching start panoramas of 256 generated homes of their own (CSLS);
 * contrast (a lever): each query view's best-match scores standardised over the candidates
   before the mean (a view that matches everywhere stops dominating).
 
@@ -45,6 +49,8 @@ import numpy as np
 CHUNK = 256  # trajectories per chunk of the view store
 SHORTLIST = 256  # the index's candidates per query (evaluate's default)
 METHODS = ["PA", "Scene encoder", "MART"]  # PA gives o_1 (the probe)
+WORDS = 1024  # the idf lever's visual words
+BACKGROUND = 256  # the hubness lever's background queries
 
 
 def _test_memory(run: Path) -> list:
@@ -103,11 +109,12 @@ def measure(
     shortlist: int = SHORTLIST,
     with_index: bool = True,
     pipeline: Path | None = None,
+    background: Path | None = None,
 ) -> dict:
     from mart_dist.images import decode_png
     from mart_dist.retrieval.quality import sibling_entered
     from mart_dist.retrieval.scene_encoder import encoder_meta, load_stage1
-    from mart_dist.retrieval.view_store import all_scores, build_store, home_first, top_k
+    from mart_dist.retrieval.view_store import all_scores, build_store, chunks, home_first, top_k
 
     embedder = load_stage1(encoder)
     test = _test_memory(run)
@@ -126,6 +133,14 @@ def measure(
     scored = all_scores(store, views, [t.traj_id for t in queries], keep_maxima=True)
     ids, scores = scored.ids, scored.trajectories
     report["score_s"] = round(time.perf_counter() - t0, 1)
+    hubs = _hub_scores(store, _background(background, embedder)) if background else None
+    codebook = _codebook(store)
+    words, n_views = [], []
+    for c in chunks(store):  # one chunk in memory at a time: the store in float32 is ~17 GB at 20,000
+        words += [np.unique(codebook.assign(v)) for v in c.sets]
+        n_views += [len(v) for v in c.sets]
+    n_views = np.array(n_views)
+    query_words = [codebook.assign(v) for v in views]
     scene_of = dict(zip(ids, scored.scenes))
     for d in sizes:
         n = len(test) + d
@@ -133,11 +148,16 @@ def measure(
         use_index = with_index and n > shortlist
         index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views, shortlist) if use_index else None
         contrast = [_contrast(scored.maxima[q][:n]) for q in range(len(queries))]
+        weights = _idf(words, n, query_words)
+        idf = [scored.maxima[q][:n] @ w / w.sum() for q, w in enumerate(weights)]
         ranked = {
             "exact": [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}) for q, t in enumerate(queries)],
             "contrast": [top_k(ids[:n], contrast[q], 8, {t.traj_id}) for q, t in enumerate(queries)],
+            "idf": [top_k(ids[:n], idf[q], 8, {t.traj_id}) for q, t in enumerate(queries)],
             "homes": [home_first(scored, q, 8, {t.traj_id}, n) for q, t in enumerate(queries)],
         }
+        if hubs is not None:
+            ranked["hubness"] = [top_k(ids[:n], scores[q, :n] - hubs[:n], 8, {t.traj_id}) for q, t in enumerate(queries)]
         if index is not None:
             ranked["index"] = [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}, index[q]) for q, t in enumerate(queries)]
         for name, tops in ranked.items():
@@ -148,6 +168,10 @@ def measure(
             row[f"{name}.recall_at_8"] = float(
                 np.mean([any(scene_of[i] == t.scene_id for i in top) for top, t in zip(tops, queries)])
             )
+        position = {i: j for j, i in enumerate(ids[:n])}
+        wrong = [position[top[0]] for top, t in zip(ranked["exact"], queries) if scene_of[top[0]] != t.scene_id]
+        row["views.median"] = float(np.median(n_views[:n]))  # a hub has many: does a wrong top-1?
+        row["views.wrong_top1_median"] = float(np.median(n_views[wrong])) if wrong else float("nan")
         if pipeline is not None:
             row["sr"] = _success_rates(pipeline, out / f"d{d}", d, shortlist)
         report["sizes"][str(d)] = row
@@ -230,6 +254,69 @@ def log_to_mlflow(report: dict, png: Path, out: Path, params: dict) -> str:
         return run.info.run_id
 
 
+def _background(path: Path, embedder, n: int = BACKGROUND) -> list:
+    """The start panoramas of the first ``n`` trajectories of generated homes at seeds of their
+    own (pretrain-scene-encoder's distractor memory: no benchmark home, no distractor home)."""
+    from mart_dist import schemas
+    from mart_dist.images import decode_png
+    from mart_dist.records import Trajectory
+
+    trajs: list = []
+    for f in sorted(path.glob("chunk-*/memory.parquet")):
+        trajs += schemas.read_records("memory", f, Trajectory)
+        if len(trajs) >= n:
+            break
+    if len(trajs) < n:
+        raise SystemExit(f"error: {path}: {len(trajs)} background trajectories, {n} needed")
+    return [embedder.query(decode_png(t.steps[0].image)) for t in trajs[:n]]
+
+
+def _hub_scores(store: Path, background: list, k: int = 10) -> np.ndarray:
+    """A lever against hubs (CSLS, Lample et al. 2018): each trajectory's mean score with its
+    ``k`` best-matching background queries. A trajectory that matches any start panorama well (a
+    long one, hundreds of views, or one of common looks) scores high against every query; ranked
+    by its score minus this, it no longer does."""
+    from mart_dist.retrieval.scene_encoder import set_scores
+    from mart_dist.retrieval.view_store import chunks
+
+    columns = []
+    for c in chunks(store):
+        s = np.stack([set_scores(b, c.sets) for b in background])
+        columns.append(np.sort(s, axis=0)[-k:].mean(0))
+    return np.concatenate(columns)
+
+
+class _Codebook:
+    """Visual words: k-means centroids of the store's local descriptors (faiss)."""
+
+    def __init__(self, sample: np.ndarray, k: int):
+        import faiss
+
+        self.kmeans = faiss.Kmeans(sample.shape[1], k, niter=20, seed=0, spherical=True)
+        self.kmeans.train(np.ascontiguousarray(sample, dtype=np.float32))
+
+    def assign(self, vectors) -> np.ndarray:
+        return self.kmeans.index.search(np.ascontiguousarray(np.asarray(vectors), dtype=np.float32), 1)[1][:, 0]
+
+
+def _codebook(store: Path, k: int = WORDS, every: int = 200) -> _Codebook:
+    """Trained on every ``every``-th descriptor of the whole store."""
+    from mart_dist.retrieval.view_store import chunks
+
+    sample = np.concatenate([np.concatenate(c.sets)[::every] for c in chunks(store)])
+    return _Codebook(sample, k)
+
+
+def _idf(words: list[np.ndarray], n: int, query_words: list[np.ndarray]) -> list[np.ndarray]:
+    """A lever against burstiness: each query descriptor weighted by its visual word's inverse
+    document frequency over the first ``n`` trajectories, log((n + 1) / (df + 1)): a grey wall or
+    a door that every trajectory shows weighs little, a look few trajectories have weighs much.
+    The memory's own content, no labels."""
+    df = np.bincount(np.concatenate(words[:n]), minlength=WORDS)
+    idf = np.log((n + 1) / (df + 1))
+    return [idf[w] + 1e-6 for w in query_words]
+
+
 def _contrast(maxima: np.ndarray) -> np.ndarray:
     """A lever against burstiness: each query view's best-match scores standardised over the
     candidates before they are averaged, so that a view every home matches (a grey wall, a door)
@@ -274,6 +361,12 @@ def main() -> int:
         metavar="PIPELINE",
         help="also SR at each size: mart evaluate with this finished pipeline's settings (its own evaluation at 0)",
     )
+    p.add_argument(
+        "--background",
+        type=Path,
+        default=None,
+        help="the hubness lever's background homes: pretrain-scene-encoder's <cache_dir>/distractors/<hash>/",
+    )
     p.add_argument("--no-mlflow", action="store_true", help="no MLflow run (default: OUT/mlflow.db, experiment stage1-scale)")
     a = p.parse_args()
     encoder = a.encoder or a.run / "scene_encoder"
@@ -290,7 +383,7 @@ def main() -> int:
             return 2
     a.out.mkdir(parents=True, exist_ok=True)
     sizes = [int(s) for s in a.sizes.split(",")]
-    report = measure(a.run, a.distractors, sizes, encoder, a.out, a.dtype, a.shortlist, not a.no_index, a.sr)
+    report = measure(a.run, a.distractors, sizes, encoder, a.out, a.dtype, a.shortlist, not a.no_index, a.sr, a.background)
     name = f"stage1_scale_{a.dtype}_shortlist{a.shortlist}{'' if encoder == a.run / 'scene_encoder' else '_' + encoder.name}"
     (a.out / f"{name}.json").write_text(json.dumps(report, indent=2))
     png = plot(report, a.out / f"{name}.png")

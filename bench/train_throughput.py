@@ -15,6 +15,7 @@ import itertools
 import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import torch
 
@@ -39,11 +40,23 @@ def epoch_seconds(cfg, base, groups) -> float:
 
 
 def main() -> None:
+    from inputs import COLLECTION, MEMORY, require
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--memory", default="runs/local")
     ap.add_argument("--collect", default="runs/local/collect")
     ap.add_argument("--tasks", type=int, default=24)
     args = ap.parse_args()
+    require(
+        (
+            Path(args.memory) / "memory" / "train.parquet",
+            MEMORY,
+        ),
+        (
+            Path(args.collect) / "pairs.parquet",
+            COLLECTION,
+        ),
+    )
     torch.set_num_threads(1)
     base_cfg = TrainRetrieverConfig.model_validate(
         {"memory_dir": args.memory, "collect_dir": args.collect, "output_dir": "unused", "model": {"lora": {"dropout": 0.0}}}
