@@ -134,7 +134,7 @@ def plot(runs: list[RunResults], path: Path) -> None:
         ax.set_yticks(np.arange(len(runs)) + 0.4 - width / 2, [r.folder.name for r in runs], fontsize=8)
         ax.invert_yaxis()
         ax.set(xlim=(0, 1), xlabel="SR (95% task bootstrap)", title=f"unseen tasks, {protocol}")
-        ax.legend(fontsize=7, loc="lower right")
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

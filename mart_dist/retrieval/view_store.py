@@ -81,16 +81,19 @@ def _atomic_json(path: Path, value: dict) -> None:
     os.replace(tmp, path)
 
 
-def chunks(folder: Path) -> Iterator[Chunk]:
-    """The store's chunks, one in memory at a time, as float32."""
+def _records(folder: Path) -> Iterator[dict]:
     folder = Path(folder)
     meta_path = folder / STORE_FILE
     if not meta_path.exists():
-        raise InputError(f"{meta_path}: no view store here (build it with bench/stage1_scale.py store)")
-    meta = json.loads(meta_path.read_text())
-    for i in range(meta["chunks"]):
-        record = json.loads((folder / f"chunk-{i:05d}.json").read_text())
-        views = torch.from_numpy(np.load(folder / f"chunk-{i:05d}.npy").astype(np.float32))
+        raise InputError(f"{meta_path}: no view store here (build it with bench/stage1_scale.py)")
+    for i in range(json.loads(meta_path.read_text())["chunks"]):
+        yield json.loads((folder / f"chunk-{i:05d}.json").read_text())
+
+
+def chunks(folder: Path) -> Iterator[Chunk]:
+    """The store's chunks, one in memory at a time, as float32."""
+    for i, record in enumerate(_records(folder)):
+        views = torch.from_numpy(np.load(Path(folder) / f"chunk-{i:05d}.npy").astype(np.float32))
         bounds = [*record["starts"], record["n"]]
         sets = [views[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
         yield Chunk(record["ids"], record["scenes"], sets)
@@ -112,34 +115,33 @@ class Scores:
 
 def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None = None, keep_maxima: bool = False) -> Scores:
     """Every trajectory and every home of the store scored for each query, in one pass over the
-    chunks; ``own[q]``: the trajectory query q comes from (not part of its home's union)."""
+    chunks; ``own[q]``: the trajectory query q comes from (not part of its home's union).
+
+    What is kept is allocated before the pass: small arrays kept between each chunk's large
+    temporaries fragment the heap (a 20,000-trajectory store went past 24 GB that way)."""
     own = own or [""] * len(queries)
-    ids, scenes, columns = [], [], []
-    kept: list[list[np.ndarray]] = [[] for _ in queries]
+    ids = [i for r in _records(folder) for i in r["ids"]]
+    scenes = [s for r in _records(folder) for s in r["scenes"]]
     home_index: dict[str, int] = {}
-    best: list[dict[int, torch.Tensor]] = [{} for _ in queries]  # per query: home -> best match per query view
+    home_of = np.array([home_index.setdefault(s, len(home_index)) for s in scenes], dtype=np.int64)
+    scores = np.zeros((len(queries), len(ids)))
+    best = [np.full((len(home_index), v.shape[0]), -np.inf, dtype=np.float32) for v in queries]  # per home, per query view
+    kept = [np.zeros((len(ids), v.shape[0]), dtype=np.float32) for v in queries] if keep_maxima else None
+    start = 0
     for chunk in chunks(folder):
-        ids += chunk.ids
-        scenes += chunk.scenes
-        homes = [home_index.setdefault(s, len(home_index)) for s in chunk.scenes]
-        column = []
+        stop = start + len(chunk.ids)
         for q, views in enumerate(queries):
-            maxima = set_maxima(views, chunk.sets)
-            column.append((maxima.sum(-1) / float(views.shape[0])).double().numpy())
-            if keep_maxima:
-                kept[q].append(maxima.numpy())
-            for j, h in enumerate(homes):
-                if chunk.ids[j] != own[q]:
-                    best[q][h] = torch.maximum(best[q][h], maxima[j]) if h in best[q] else maxima[j]
-        columns.append(np.stack(column))
+            maxima = set_maxima(views, chunk.sets).numpy()
+            scores[q, start:stop] = maxima.sum(-1, dtype=np.float64) / float(views.shape[0])
+            if kept is not None:
+                kept[q][start:stop] = maxima
+            maxima[[j for j, i in enumerate(chunk.ids) if i == own[q]]] = -np.inf  # not in its home's union
+            np.maximum.at(best[q], home_of[start:stop], maxima)
+        start = stop
     home_scores = np.full((len(queries), len(home_index)), -np.inf)
-    for q, by_home in enumerate(best):
-        for h, m in by_home.items():
-            home_scores[q, h] = float(m.double().mean())
-    scores = np.concatenate(columns, axis=1) if columns else np.zeros((len(queries), 0))
-    home_of = np.array([home_index[s] for s in scenes], dtype=np.int64)
-    maxima = [np.concatenate(k) for k in kept] if keep_maxima and ids else None
-    return Scores(ids, scenes, scores, list(home_index), home_of, home_scores, maxima)
+    for q, rows in enumerate(best):  # a home holding nothing but the query's own stays -inf
+        home_scores[q] = np.where(np.isinf(rows).any(1), -np.inf, rows.astype(np.float64).mean(1))
+    return Scores(ids, scenes, scores, list(home_index), home_of, home_scores, kept if ids else None)
 
 
 def home_first(scores: Scores, q: int, k: int, exclude: set[str], n: int | None = None) -> list[str]:
