@@ -1,4 +1,4 @@
-# A larger train split (600 tasks) for the data-size experiments of issue 5.
+# A larger train split (600 tasks, the default test split) for data-size studies of the re-ranker.
 output_dir: runs/large
 benchmark:
   seed: 0

@@ -1,4 +1,4 @@
-# A larger train split (1800 tasks) for the data-size experiments of issue 5.
+# A larger train split (1,800 tasks, the default test split) for data-size studies of the re-ranker.
 output_dir: runs/xl
 benchmark:
   seed: 0

@@ -1,5 +1,5 @@
-# Issue 6 with the best scorer issue 5 found: text only, trained on the 1800-task trap-pair
-# collection (runs/xl). runs/xl's test split is the default benchmark's (same seed and scenes).
+# Every method with a scorer trained on the 1,800-task trap-pair collection (runs/xl: build_memory_xl,
+# collect_preferences_xl_similar, train_retriever); runs/xl's test split is the default benchmark's.
 memory_dir: runs/xl
 scorer_dir: runs/xl/sweep_scaling/tasks_1800/scorer
 output_dir: runs/xl/evaluation

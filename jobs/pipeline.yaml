@@ -1,4 +1,4 @@
-# The main job (README's first command): build memory -> scene encoder (stage 1, cached) ->
+# The default pipeline: build memory -> scene encoder (stage 1, cached) ->
 # collect -> train -> evaluate, in Ray local mode on 2 cores. Each section takes the fields of
 # that stage's job config (jobs/<job>.yaml) except the paths, which derive from output_dir.
 # Rerun: finished stages are skipped. Homes have coloured floors (benchmark.room_colours, the
@@ -8,14 +8,13 @@ ray: {num_cpus: 2, num_actors: 2}
 build_memory:
   benchmark: {seed: 0, train_scenes: 50, test_scenes: 40, tasks_per_scene: 4, room_colours: true}
 scene_encoder: {seed: 0, steps: 600, batch_scenes: 48, images: all, regions: 3, eval_every: 200, final_distractors: [2000]}
-# the re-ranker's pretraining on interaction with generated homes: 200 homes of their own seed (no
-# layout shared with a benchmark split), stage 1's candidates rolled out by the collect section's
-# agent and plan, the measured SRs as Bradley-Terry labels; the rollouts are cached by config in
-# runs/interaction/<hash>/ and the scorer beside them. The scorer pretrained on the default config
-# ships with the package (mart_dist/assets/scorers/): a fresh clone collects and trains nothing here.
-# The scorer: frozen pretrained towers (all-MiniLM-L6-v2 for text, stage 1's logit) and a trained
-# cross-attention fusion (model.backbone text_fusion); trained on the pairs among stage 1's top 6
-# (what it re-ranks), kept at the epoch best on val_pick_sr (epoch 0: stage 1's order)
+# pretrain: the re-ranker pretrained on interaction with 200 generated homes of their own seed (no
+# layout shared with a benchmark split): stage 1's candidates rolled out by the collect section's
+# agent and plan, their SRs the Bradley-Terry labels. Rollouts and scorer are cached by config in
+# runs/interaction/; the default config's scorer ships with the package, so a fresh clone trains
+# nothing here. The scorer: frozen towers (all-MiniLM-L6-v2 text, stage 1's logit) and a trained
+# cross-attention fusion (text_fusion), trained on the pairs among stage 1's top 6, kept at the
+# epoch best on val_pick_sr (epoch 0: stage 1's order).
 pretrain:
   labels: interaction
   benchmark: {seed: 1000003, train_scenes: 200, test_scenes: 1, tasks_per_scene: 4}

@@ -2,11 +2,6 @@
 # first 40 test homes are the default's; homes are drawn one seed per index), 120 test homes x 4 =
 # 480 unseen tasks: a paired SR interval about sqrt(3) narrower than the default 160 tasks give
 # (about +-0.025 there). Everything else is jobs/pipeline.yaml's.
-# The main job (README's first command): build memory -> scene encoder (stage 1, cached) ->
-# collect -> train -> evaluate, in Ray local mode on 2 cores. Each section takes the fields of
-# that stage's job config (jobs/<job>.yaml) except the paths, which derive from output_dir.
-# Rerun: finished stages are skipped. Homes have coloured floors (benchmark.room_colours, the
-# default); jobs/pipeline_grey.yaml is the same on the grey benchmark.
 output_dir: runs/pipeline_480
 ray: {num_cpus: 2, num_actors: 2}
 build_memory:

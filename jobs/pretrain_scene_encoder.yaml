@@ -1,7 +1,7 @@
 # Stage 1's scene encoder, pretrained on a stream of generated coloured homes (seeds of their own:
 # disjoint from every benchmark split). Trained once per config: the result lands in
 # <cache_dir>/<config hash>/ and is reused (the default config's encoder ships with the package).
-# regions 3: each 56-px view gives 9 local descriptors (issue 31's lever table, README).
+# regions 3: each 56-px view gives 9 local descriptors (docs/experiments/stage1_levers.md).
 cache_dir: runs/scene_encoders
 seed: 0
 benchmark: {train_scenes: 32, test_scenes: 1, tasks_per_scene: 4, room_colours: true}

@@ -1,4 +1,5 @@
-# Issue 2's measurement: explorer SR/steps with no, same-scene and misleading references.
+# Does a reference help the agent at all? Explorer SR and steps with no reference, a same-home
+# reference and a misleading one (another home), on the test tasks of runs/local.
 memory_dir: runs/local
 split: test
 repeats: 5

@@ -1,4 +1,5 @@
-# Issue 5's experiment programme, first round: input design and model size on the default data.
+# Several trainings of the scorer on one collection, one override set each (input design and
+# model size): mart sweep-retriever writes each under <output_dir>/<name> and sweep.md, the table.
 base: jobs/train_retriever.yaml
 output_dir: runs/local/sweep
 experiments:

@@ -1,4 +1,5 @@
-# Issue 5, data size: the scorer on 600 train tasks with trap pairs.
+# A sweep on the 600-task collection with trap pairs (build_memory_large.yaml, then
+# collect_preferences_large_similar.yaml): how the scorer grows with data.
 base: jobs/train_retriever.yaml
 output_dir: runs/large/sweep
 experiments:

@@ -1,4 +1,4 @@
-# Issue 5, second round: fused object tokens (the compact input that moved the synthetic experiment).
+# A sweep of fused object tokens: the compact text input of the scorer, against the default.
 base: jobs/train_retriever.yaml
 output_dir: runs/local/sweep2
 experiments:

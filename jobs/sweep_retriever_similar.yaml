@@ -1,4 +1,5 @@
-# Issue 5: the scorer on data with trap pairs (collect_preferences_similar.yaml).
+# A sweep on the collection with trap pairs (collect_preferences_similar.yaml: same instruction,
+# other home), the pairs a retriever must learn to rank low.
 base: jobs/train_retriever.yaml
 output_dir: runs/local/sweep_similar
 experiments:

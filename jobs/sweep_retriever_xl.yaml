@@ -1,6 +1,6 @@
-# Issue 5, data size: the same scorer (text only, trap-pair data) on 105, 326 and ~1000 train
-# tasks (runs/local, runs/large, runs/xl: 200, 600 and 1800 train tasks collected with
-# stratified_similar references).
+# The same scorer (text only, trap-pair data) on 105, 326 and about 1,000 train tasks (runs/local,
+# runs/large, runs/xl: 200, 600 and 1,800 train tasks collected with stratified_similar
+# references): the data-size curve.
 base: jobs/train_retriever.yaml
 output_dir: runs/xl/sweep_scaling
 experiments:

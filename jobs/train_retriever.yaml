@@ -1,6 +1,7 @@
-# The default local scorer: a tiny LLaVA from scratch, LoRA on its language model's attention,
-# stage 1's logit in its score,
-# listwise Bradley-Terry over each task's unique references, 2 CPU workers (DDP, gloo).
+# train-retriever on its own, on runs/local's collection: the LLaVA scorer's architecture at a tiny
+# size built from config (CPU; train_retriever_llava_next_7b.yaml is the GPU one with real weights),
+# LoRA on its language model's attention, stage 1's logit in its score, listwise Bradley-Terry over
+# each task's unique references, 2 CPU workers (DDP, gloo).
 memory_dir: runs/local
 collect_dir: runs/local/collect
 output_dir: runs/local/retriever
