@@ -2,7 +2,7 @@
 each later run's SR minus the first's, paired by task (the same benchmark seed gives the same
 tasks; a paired task bootstrap, 95%). Run by hand:
 
-    python bench/compare_runs.py runs/p30 runs/p31            # old stage 1, then the new one
+    python bench/compare_runs.py runs/pipeline runs/pipeline_new   # a baseline run, then another
     python bench/compare_runs.py runs/pipeline runs/pipeline_grey --unpaired   # different benchmarks
 
 Prints a markdown table (and writes it to ``<last run>/evaluation/compare.md``).

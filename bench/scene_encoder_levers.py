@@ -1,7 +1,7 @@
-"""What each lever of the scene encoder's pretraining buys in home identity (issue 31). By hand:
+"""What each lever of the scene encoder's pretraining buys in home identity. By hand:
 
-    python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 [--variants base steps900 ...]
-    python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 --report
+    python bench/scene_encoder_levers.py --runs runs/pipeline runs/pipeline_seed1 [--variants base steps900 ...]
+    python bench/scene_encoder_levers.py --runs runs/pipeline runs/pipeline_seed1 --report
 
 Every variant is ``jobs/pretrain_scene_encoder.yaml`` with one change (``VARIANTS``), trained by
 the job itself into ``runs/scene_encoders/<config hash>/`` (a variant already there, or shipped,
@@ -15,7 +15,7 @@ home, that sibling can match by pixels; the other queries hold the headroom.
 Rows go to ``runs/scene_encoder_levers/levers.json`` as they are measured; ``--report`` writes
 ``levers.md`` and ``curves.png`` (the held-out curves of every variant).
 
-    python bench/scene_encoder_levers.py --runs runs/p30 runs/p30_s1 --rollouts VARIANT
+    python bench/scene_encoder_levers.py --runs runs/pipeline runs/pipeline_seed1 --rollouts VARIANT
 
 re-runs each run's evaluation with that variant's encoder as stage 1 (PA and Scene encoder, the
 run's probe copied in: the same tasks, o_1 and start seeds) into ``<run>/stage1_levers/VARIANT/``
