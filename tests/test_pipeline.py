@@ -366,3 +366,47 @@ def test_rounds_sit_between_training_and_evaluation_each_warm_from_the_last(tmp_
         ("memory", "round2", "encoder", "index"),
     ]
     assert graph["round2"].writes == ("collect_round2", "retriever_round2") and graph["round2"].job == "round"
+
+
+@pytest.mark.slow
+def test_the_results_page_holds_the_runs_numbers(smoke, tmp_path):
+    """`mart report` on the smoke run: the page's summary row and each method's SR cell are the
+    run's results.json, the command that made the run is cited, and the README's block takes the
+    page's own table; a folder without results is an input error (exit 2)."""
+    import re
+
+    from mart_dist.methods import METHODS
+
+    run = smoke[0] / "run"
+    results = json.loads((run / "evaluation" / "results.json").read_text())
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- results:begin -->\nold\n<!-- results:end -->\nend\n")
+    page = tmp_path / "docs" / "results.md"
+    done = _run(["report", str(run), "--out", str(page), "--readme", str(readme)], REPO)
+    assert done.returncode == 0, done.stderr
+    text = page.read_text()
+    assert f"mart pipeline --config {smoke[1]}" in text  # the run's own command, from pipeline.json
+    assert (tmp_path / "docs" / "images" / "results_sr.png").stat().st_size > 10_000
+    for protocol in ("novel_task", "with_own"):
+        row = next(line for line in text.splitlines() if line.startswith("| run:") and line.split(" | ")[0].endswith(protocol))
+        cells = row.split(" | ")
+        for i, method in enumerate(("PA", "RAP", "Scene encoder", "MART", "Oracle")):
+            assert float(cells[2 + i]) == pytest.approx(results[protocol][method]["sr"], abs=5e-4)
+        d = results["differences"][protocol]["MART-Scene encoder"]
+        assert cells[7].startswith(f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]")
+        section = text.split(f"### {protocol}")[1]
+        sr_row = next(line for line in section.splitlines() if line.startswith("| SR ↑"))
+        assert [float(c) for c in re.findall(r"\| (\d\.\d{3}) \[", sr_row)] == pytest.approx(
+            [results[protocol][m]["sr"] for m in METHODS if m in results[protocol]], abs=5e-4
+        )
+    table = text.split("\n\n")[2]
+    assert readme.read_text() == f"intro\n<!-- results:begin -->\n{table}\n<!-- results:end -->\nend\n"
+    empty = _run(["report", str(tmp_path), "--out", str(page)], REPO)
+    assert empty.returncode == 2 and "no results.json" in empty.stderr and "Traceback" not in empty.stderr
+
+
+def test_the_readme_shows_the_results_page_table():
+    """The front page's results table is the one `mart report` wrote into docs/results.md."""
+    readme = (REPO / "README.md").read_text()
+    block = readme.split("<!-- results:begin -->\n")[1].split("\n<!-- results:end -->")[0]
+    assert block.startswith("| run, protocol |") and block in (REPO / "docs" / "results.md").read_text()
