@@ -5,7 +5,7 @@ against every view of a trajectory, about 44 views of 64 floats (11 KB) per traj
 too much to keep, or to scan, for 10^6 trajectories. The index keeps a few vectors per trajectory
 instead: the ``per_trajectory`` centroids of a k-means over its views (:func:`summarise`). A single
 pooled vector (the mean of the views) was measured first and loses the scene: on the default test
-memory its top-1 same-scene rate is 0.29 against late interaction's 0.82 (README, memory index).
+memory its top-1 same-scene rate is 0.29 against late interaction's 0.82 (docs/experiments/memory_index_scale.md).
 
 A query's score for a trajectory is late interaction over the centroids::
 
