@@ -49,6 +49,10 @@ def main() -> None:
     p.add_argument("runs", nargs="+", type=Path)
     p.add_argument("--unpaired", action="store_true", help="runs on different benchmarks: no paired differences")
     args = p.parse_args()
+    from inputs import a_pipeline
+
+    for run in args.runs:
+        a_pipeline(run)
     out = table(args.runs, not args.unpaired)
     print(out)
     (args.runs[-1] / "evaluation" / "compare.md").write_text(out + "\n")

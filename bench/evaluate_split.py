@@ -33,6 +33,10 @@ def main() -> None:
     p.add_argument("--methods", default="PA,RAP,Scene encoder,Scene encoder + RAP,MART,Oracle")
     p.add_argument("--name", default="split")
     a = p.parse_args()
+    from inputs import a_pipeline, require
+
+    require((a.config, "a pipeline config, e.g. jobs/pipeline_480.yaml"))
+    a_pipeline(a.run, "scene_encoder/scene_encoder.json", "retriever/scorer", "collect/sr.parquet")
     stages = stage_configs(load_config(a.config, PipelineConfig, [f"output_dir={a.out}"]))
     t = time.monotonic()
     if not (a.out / "memory" / "test.parquet").exists():

@@ -212,6 +212,13 @@ def main() -> None:
     lin.add_argument("--top", type=int, help="fit on the pairs among each task's top-k by stage 1 only")
     lin.add_argument("--scene-encoder", type=Path)
     a = p.parse_args()
+    from inputs import require
+
+    cache = "mart pretrain-retriever --config jobs/pretrain_retriever_interaction.yaml (runs/interaction/<hash>/)"
+    if a.cmd in ("run", "linear"):
+        require((a.data / "interaction.json", cache))
+    else:
+        require(*((f, "fusion_levers.py run DATA FOLDER") for f in a.folders))
     if a.cmd == "linear":
         return linear(a.data, a.scene_encoder or _encoder_of(a.data), a.top)
     if a.cmd == "run":
