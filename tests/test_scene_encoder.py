@@ -279,24 +279,25 @@ def test_distractors_are_candidates_only_and_a_copy_of_the_query_in_another_home
     assert crowded["recall_at_8"] <= plain["recall_at_8"]
 
 
+def _random_samples(rng, prefix: str, homes: int, per_home: int) -> list:
+    """Samples of random pixels: 4 query views and 6 reference views each, homes ``<prefix>home<h>``."""
+    from mart_dist.train.scene_encoder import Sample
+
+    views = lambda n: rng.integers(0, 255, (n, 56, 56, 3), dtype=np.uint8)  # noqa: E731
+    return [
+        Sample(f"{prefix}home{h}", "go to the red ball", [], views(4), views(6), "")
+        for h in range(homes)
+        for _ in range(per_home)
+    ]
+
+
 def test_mined_negatives_are_other_homes_ranked_by_the_encoder():
     """ANCE mining: a sample's mined negatives are never of its own home, come best first by the
     current encoder's late interaction, and the encoder's train/eval mode is left as it was."""
-    from mart_dist.train.scene_encoder import Sample, mine_negatives
+    from mart_dist.train.scene_encoder import mine_negatives
 
     rng = np.random.default_rng(0)
-    pool = [
-        Sample(
-            f"home{h}",
-            "go to the red ball",
-            [],
-            rng.integers(0, 255, (4, 56, 56, 3), dtype=np.uint8),
-            rng.integers(0, 255, (6, 56, 56, 3), dtype=np.uint8),
-            "",
-        )
-        for h in range(5)
-        for _ in range(3)
-    ]
+    pool = _random_samples(rng, "", homes=5, per_home=3)
     model = ViewEncoder().train()
     mined = mine_negatives(model, pool, keep=6, views=0, rng=rng)
     assert model.training and set(mined) == {id(s) for s in pool}
@@ -510,27 +511,12 @@ def test_the_view_store_streams_the_scores_the_embedder_gives_and_float16_keeps_
 def test_mining_reaches_the_bank_beyond_the_window():
     """With a bank, the window's samples are queries and every home of the last ``bank`` chunks a
     candidate negative: a home that has left the window is still mined, one older is not."""
-    from mart_dist.train.scene_encoder import Sample, Window, mine_negatives
+    from mart_dist.train.scene_encoder import Window, mine_negatives
 
     rng = np.random.default_rng(1)
-
-    def chunk(c):
-        return [
-            Sample(
-                f"chunk{c}/home{h}",
-                "go to the red ball",
-                [],
-                rng.integers(0, 255, (4, 56, 56, 3), dtype=np.uint8),
-                rng.integers(0, 255, (6, 56, 56, 3), dtype=np.uint8),
-                "",
-            )
-            for h in range(2)
-            for _ in range(2)
-        ]
-
     window = Window(1, bank=3)
     for c in range(4):
-        window.add(chunk(c))
+        window.add(_random_samples(rng, f"chunk{c}/", homes=2, per_home=2))
     assert {s.scene_id.split("/")[0] for s in window.samples()} == {"chunk3"}
     assert {s.scene_id.split("/")[0] for s in window.bank_samples()} == {"chunk1", "chunk2", "chunk3"}
     mined = mine_negatives(ViewEncoder(), window.samples(), keep=12, views=0, rng=rng, bank=window.bank_samples())
