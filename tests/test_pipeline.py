@@ -388,7 +388,7 @@ def test_the_results_page_holds_the_runs_numbers(smoke, tmp_path):
     assert f"mart pipeline --config {smoke[1]}" in text  # the run's own command, from pipeline.json
     assert (tmp_path / "docs" / "images" / "results_sr.png").stat().st_size > 10_000
     for protocol in ("novel_task", "with_own"):
-        row = next(line for line in text.splitlines() if line.startswith("| run:") and line.split(" | ")[0].endswith(protocol))
+        row = next(line for line in text.splitlines() if line.startswith("| ") and line.split(" | ")[0].endswith(f", {protocol}"))
         cells = row.split(" | ")
         for i, method in enumerate(("PA", "RAP", "Scene encoder", "MART", "Oracle")):
             assert float(cells[2 + i]) == pytest.approx(results[protocol][method]["sr"], abs=5e-4)

@@ -40,7 +40,7 @@ class RunResults:
             return self.folder.name
         homes = "coloured" if bench.get("room_colours") else "grey"
         tasks = next(iter(self.results.get("novel_task", self.results.get("with_own", {})).values()), {}).get("n_tasks")
-        return f"{self.folder.name}: {homes} homes, seed {bench.get('seed', 0)}, {tasks} test tasks"
+        return f"{homes} homes, seed {bench.get('seed', 0)}, {tasks} test tasks"
 
 
 def _benchmark(config: dict) -> dict:
@@ -85,7 +85,7 @@ def run_section(run: RunResults) -> str:
     from .evaluate import format_quality, format_results
 
     cfg = run.config
-    lines = [f"## {run.label}", ""]
+    lines = [f"## {run.label} (`{run.folder}`)", ""]
     lines.append(f"- made by: `{run.command}`" if run.command else "- made by: (the run recorded no command)")
     if cfg:
         bench = _benchmark(cfg)
