@@ -218,17 +218,20 @@ def plot(report: dict, path: Path) -> Path:
         ("index.recall_at_8", "s--", "recall@8, index"),
         ("exact.top1.entered", "^:", "top-1 exact, a sibling entered the start room"),
         ("exact.top1.not_entered", "v:", "top-1 exact, no sibling entered it"),
+        ("idf.top1_same_scene", "D-", "top-1, idf lever (exact)"),
     ):
         pts = [(x, r[key]) for x, r in zip(xs, rows.values()) if key in r]
         if pts:
             a.plot(*zip(*pts), style, label=label)
-    a.set(xscale="symlog", xlabel="distractor trajectories", ylim=(0, 1), title="stage 1, novel_task queries")
+    a.set_xscale("symlog", linthresh=100)
+    a.set(xlabel="distractor trajectories", ylim=(0, 1), title="stage 1, novel_task queries")
     a.legend(fontsize=7)
     for method, style in (("Scene encoder", "^-"), ("MART", "o-"), ("PA", "k:")):
         pts = [(x, r["sr"]["novel_task"][method]) for x, r in zip(xs, rows.values()) if "sr" in r]
         if pts:
             b.plot(*zip(*pts), style, label=method)
-    b.set(xscale="symlog", xlabel="distractor trajectories", ylabel="SR", title="novel_task SR (160 tasks)")
+    b.set_xscale("symlog", linthresh=100)
+    b.set(xlabel="distractor trajectories", ylabel="SR", title="novel_task SR (160 tasks x 5, through the index)")
     b.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
