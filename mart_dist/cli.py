@@ -405,11 +405,11 @@ def main(argv: list[str] | None = None) -> int:
         except BrokenPipeError:  # `mart config pipeline | head`
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    given = argv if argv is not None else sys.argv[1:]  # cited by what a run records
     if args.command == "report":
-        return report_command(args.runs, args.out, args.readme, argv if argv is not None else sys.argv[1:])
+        return report_command(args.runs, args.out, args.readme, given)
     if args.command == "pipeline":
-        command = shlex.join(["mart", *(argv if argv is not None else sys.argv[1:])])
-        cls, run = PipelineConfig, lambda cfg: _pipeline(cfg, command)
+        cls, run = PipelineConfig, lambda cfg: _pipeline(cfg, shlex.join(["mart", *given]))
         path = args.config or Path(f"jobs/pipeline_{args.preset}.yaml" if args.preset else "jobs/pipeline.yaml")
     else:
         job = JOBS[args.command]

@@ -158,7 +158,17 @@ def set_scores(q: torch.Tensor, sets: list[torch.Tensor]) -> np.ndarray:
     a short product is widened with zero rows that no set owns."""
     if not sets:
         return np.zeros(0)
-    return (set_maxima(q, sets).sum(-1) / float(q.shape[0])).double().numpy()
+    return mean_of_maxima(set_maxima(q, sets))
+
+
+def mean_of_maxima(maxima: torch.Tensor) -> np.ndarray:
+    """:func:`set_maxima`'s rows averaged over the query's views: each set's score, float64."""
+    return (maxima.sum(-1) / float(maxima.shape[1])).double().numpy()
+
+
+def step_room(traj: Trajectory, i: int) -> tuple:
+    """The room step i's image shows (the generator's facts in the step's meta; () if none)."""
+    return tuple(traj.steps[i].meta.get("room") or ())
 
 
 def set_maxima(q: torch.Tensor, sets: list[torch.Tensor]) -> torch.Tensor:

@@ -26,7 +26,7 @@ import torch
 
 from ..errors import InputError
 from ..records import Trajectory
-from .scene_encoder import SceneEmbedder, set_maxima, trajectory_views
+from .scene_encoder import SceneEmbedder, mean_of_maxima, set_maxima, trajectory_views
 
 STORE_FILE = "store.json"
 
@@ -120,8 +120,9 @@ def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None 
     What is kept is allocated before the pass: small arrays kept between each chunk's large
     temporaries fragment the heap (a 20,000-trajectory store went past 24 GB that way)."""
     own = own or [""] * len(queries)
-    ids = [i for r in _records(folder) for i in r["ids"]]
-    scenes = [s for r in _records(folder) for s in r["scenes"]]
+    records = list(_records(folder))
+    ids = [i for r in records for i in r["ids"]]
+    scenes = [s for r in records for s in r["scenes"]]
     home_index: dict[str, int] = {}
     home_of = np.array([home_index.setdefault(s, len(home_index)) for s in scenes], dtype=np.int64)
     scores = np.zeros((len(queries), len(ids)))
@@ -131,8 +132,9 @@ def all_scores(folder: Path, queries: list[torch.Tensor], own: list[str] | None 
     for chunk in chunks(folder):
         stop = start + len(chunk.ids)
         for q, views in enumerate(queries):
-            maxima = set_maxima(views, chunk.sets).numpy()
-            scores[q, start:stop] = maxima.sum(-1, dtype=np.float64) / float(views.shape[0])
+            maxima = set_maxima(views, chunk.sets)
+            scores[q, start:stop] = mean_of_maxima(maxima)  # set_scores' numbers
+            maxima = maxima.numpy()
             if kept is not None:
                 kept[q][start:stop] = maxima
             maxima[[j for j, i in enumerate(chunk.ids) if i == own[q]]] = -np.inf  # not in its home's union

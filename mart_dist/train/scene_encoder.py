@@ -40,6 +40,7 @@ from ..retrieval.scene_encoder import (
     late_interaction,
     pad_sets,
     split_views,
+    step_room,
     trajectory_views,
 )
 
@@ -67,15 +68,11 @@ def samples(trajs: list[Trajectory], targets: dict[str, list[str]], images: str,
             np.stack(split_views(decode_png(t.steps[0].image), view_px)),
             trajectory_views(t, images, view_px),
             "\n".join(s.feedback for s in t.steps),
-            _room(t, 0),
-            frozenset(_room(t, i) for i in image_indices(t, images)),
+            step_room(t, 0),
+            frozenset(step_room(t, i) for i in image_indices(t, images)),
         )
         for t in trajs
     ]
-
-
-def _room(t: Trajectory, i: int) -> tuple:
-    return tuple(t.steps[i].meta.get("room") or ())
 
 
 class Window:
