@@ -22,6 +22,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from operator import attrgetter
 from pathlib import Path
 
@@ -42,10 +43,10 @@ from .errors import InputError, JobFailed
 from .tracking import run_context
 
 
-def _build_memory(cfg: BuildMemoryConfig) -> None:
+def _build_memory(cfg: BuildMemoryConfig, retry_dropped: bool = False) -> None:
     from .jobs.build_memory import build_memory, format_summary
 
-    summaries = build_memory(cfg)
+    summaries = build_memory(cfg, retry_dropped)
     say(f"\nexpert memory written to {cfg.output_dir}")
     say(format_summary(summaries))
     test = next(s for s in summaries if s.split == "test")
@@ -213,11 +214,12 @@ class Job:
     config: type
     run: Callable
     dry_run: bool = False  # takes --dry-run (an MLLM agent's cost, nothing sent)
+    retry_dropped: bool = False  # takes --retry-dropped (run the tasks the planner dropped again)
     folder: Callable = attrgetter("output_dir")  # the folder whose logs/ gets the job's log file
 
 
 JOBS = {
-    "build-memory": Job(BuildMemoryConfig, _build_memory),
+    "build-memory": Job(BuildMemoryConfig, _build_memory, retry_dropped=True),
     "collect-preferences": Job(CollectConfig, _collect_preferences, dry_run=True),
     "pretrain-retriever": Job(PretrainConfig, _pretrain_retriever),
     "pretrain-scene-encoder": Job(SceneEncoderConfig, _pretrain_scene_encoder, folder=attrgetter("run_root")),
@@ -277,6 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
         if job.dry_run:
             p.add_argument(
                 "--dry-run", action="store_true", help="print the MLLM requests, images and tokens it would need; send nothing"
+            )
+        if job.retry_dropped:
+            p.add_argument(
+                "--retry-dropped",
+                action="store_true",
+                help="run the tasks the planner dropped again (a resume keeps them dropped)",
             )
     p = sub.add_parser(
         "pipeline",
@@ -414,6 +422,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         job = JOBS[args.command]
         cls, run, path = job.config, _dry_run if getattr(args, "dry_run", False) else job.run, args.config
+        if getattr(args, "retry_dropped", False):
+            run = partial(job.run, retry_dropped=True)
     # errors by kind (mart_dist.errors): bad config or input data -> 2; a job that failed -> 1 with
     # its message; anything else is a bug and leaves with its traceback (exit 1)
     try:

@@ -18,7 +18,7 @@ from .envs.babyai.settings import BenchmarkConfig, FamilyWeights
 from .envs.faults import FaultInjection
 from .errors import InputError
 from .methods import NAMES
-from .strict import Strict
+from .strict import JUDGES_ONLY, Strict, identity_dump
 
 __all__ = ["BenchmarkConfig", "FamilyWeights", "FaultInjection", "ThorSettings"]  # backend schemas, composed here
 
@@ -45,6 +45,14 @@ class PlannerConfig(_Strict):
     # a planner rollout running longer than this drops the task (BabyAIBot's drop-position search
     # was seen to loop for minutes on one task of 20,000, its memory growing)
     timeout_s: float = Field(60.0, gt=0)
+    # the share of a split's tasks the planner may drop (gave up, too long, raised inside its own
+    # code) before the build stops with the count and the first reasons: a broken planner must not
+    # leave a silently thin memory
+    max_dropped_share: float = Field(0.01, ge=0, le=1, json_schema_extra=JUDGES_ONLY)
+
+    def identity(self) -> dict:
+        """What shapes a planner episode's outcome (the drop limit only judges them)."""
+        return identity_dump(self)
 
 
 class ExplorerConfig(_Strict):
@@ -554,7 +562,8 @@ class SceneEncoderConfig(_Strict):
             "eval_distractors": True,
             "final_distractors": True,
         }
-        out = self.model_dump(mode="json", exclude={**exclude, "ray": True, "mlflow": True, "planner": {"timeout_s"}})
+        planner_limits = {"timeout_s", "max_dropped_share"}
+        out = self.model_dump(mode="json", exclude={**exclude, "ray": True, "mlflow": True, "planner": planner_limits})
         # levers added after encoders were shipped: at their defaults they leave an encoder's name as it was
         for key in ("mined_negatives", "mine_every", "mine_bank_chunks", "positives", "regions"):
             if out[key] == type(self).model_fields[key].default:

@@ -33,6 +33,11 @@ def progress(iterable=None, **kwargs: Any) -> tqdm:
     return tqdm(iterable, file=terminal(), dynamic_ncols=True, **kwargs)
 
 
+def note(message: str) -> None:
+    """A line on the terminal's stderr above the progress bars (which stay whole)."""
+    tqdm.write(message, file=terminal())
+
+
 def say(message: str = "") -> None:
     """A line on the terminal's stdout (stage lines, results)."""
     print(message, file=terminal(err=False), flush=True)

@@ -18,6 +18,10 @@ kind                   handling                                                 
                        missing file, another identity): named with the command
                        that rebuilds it; nothing was read from it
 PlannerGaveUp          the expert planner could not solve a task: it is dropped     (counted)
+                       (so is an exception raised inside the planner's own code)
+:class:`TooManyDropped`  the planner dropped more than ``planner.max_dropped_share``  1
+                       of a split's tasks: the count and the first reasons; the
+                       episodes so far are kept
 anything else          a bug: the job stops with the traceback                     1
 =====================  ==========================================================  ============
 
@@ -58,6 +62,11 @@ class SimulatorUnavailable(JobFailed):
 class CacheCorrupt(JobFailed):
     """A published cache entry (:mod:`mart_dist.cache`) fails its check: a missing or truncated
     file, another identity. Nothing was read from it; the message names it and its rebuild."""
+
+
+class TooManyDropped(JobFailed):
+    """The expert planner dropped more of a split's tasks than ``planner.max_dropped_share``
+    allows: a broken planner must not leave a silently thin memory."""
 
 
 class FolderBusy(JobFailed):

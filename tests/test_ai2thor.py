@@ -368,3 +368,32 @@ def test_controller_settings_come_from_config(monkeypatch):
     assert kw["server_start_timeout"] == 300.0
     monkeypatch.delenv("CUDA_VISIBLE_DEVICES")
     assert "gpu_device" not in ThorEnv(platform="Linux64", x_display=":0").controller_kwargs
+
+
+def test_the_metadata_planner_failing_drops_the_task_and_an_error_in_the_env_stops_the_job(tmp_path):
+    """The rule of every backend, on recorded metadata: a KeyError raised in the metadata
+    planner's own search (a coffee machine recorded without its position) drops the task with
+    that frame, and the simulator is rebuilt; the same KeyError raised in ThorEnv (an object
+    recorded without its type) is a bug, which propagates."""
+    from mart_dist.config import PlannerConfig
+    from mart_dist.rollout.plan import expert_plan
+    from mart_dist.rollout.spec import RolloutSpec
+    from mart_dist.rollout.worker import EpisodeRunner
+
+    path = tmp_path / "tasks.yaml"
+    path.write_text("tasks:\n  - {id: t1, scene: FloorPlan1, type: pick_and_place, object: Mug, receptacle: CoffeeMachine}\n")
+    task = load_tasks(path)[0]
+    (ep,) = expert_plan([task.task_id])
+    spec = RolloutSpec(memory_dir=tmp_path, split=task.split, form="expert", planner=PlannerConfig())
+    runner = EpisodeRunner(spec, "ai2thor", {}, [], 0)
+    no_position = copy.deepcopy(META)
+    next(o for o in no_position["objects"] if o["objectType"] == "CoffeeMachine").pop("position")
+    runner.env.env.controller = RecordingController(no_position)
+    record, traj = runner.run_expert(ep, task)
+    assert traj is None and record.status.value == "failure" and runner.env.restarts == 1
+    assert record.error.startswith("planner error: KeyError: 'position' at mart_dist.envs.ai2thor.planner:")
+    no_type = copy.deepcopy(META)
+    no_type["objects"][-1].pop("objectType")
+    runner.env.env.controller = RecordingController(no_type)
+    with pytest.raises(KeyError, match="objectType"):
+        runner.run_expert(ep, task)

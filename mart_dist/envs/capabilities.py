@@ -47,6 +47,9 @@ class Capabilities:
     env: str  # "module:Class" of the Environment
     planner: str  # "module:function" of the expert planner: (env, task, seed, max_steps) -> (obs, actions, success)
     planner_source: str  # the memory trajectories' ``source``
+    # modules (or packages) of the planner's own code: an exception raised there is the planner
+    # failing on that task, which drops it (:func:`planner_failure`); elsewhere in this project, a bug
+    planner_code: tuple[str, ...]
     vocabulary: Vocabulary
     policies: tuple[str, ...]  # the policies that can act in it ("explorer", "mllm")
     start_timeout_s: Callable[[dict[str, Any]], float]  # env kwargs -> how long a (re)start may take
@@ -75,6 +78,38 @@ def load(target: str) -> Any:
     """The object a "module:name" target names (imports the simulator: only below this layer)."""
     module, name = target.split(":")
     return getattr(importlib.import_module(module), name)
+
+
+PROJECT = __name__.split(".")[0]
+
+
+def _within(module: str, prefixes: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+def planner_failure(exc: BaseException, planner_code: tuple[str, ...]) -> str | None:
+    """The reason to drop the task when ``exc`` was raised inside the planner's own code, else
+    None (a bug: it propagates).
+
+    Where it was raised decides: from the innermost frame outwards, frames of libraries the code
+    called (the standard library, numpy, the simulator's core) are passed over; the first frame
+    in ``planner_code`` makes it the planner's failure, the first in this project's other code a
+    bug. So minigrid's bot asserting inside its own search drops the task, while an error in the
+    environment wrapper the bot drives, or in the job around it, stops the job."""
+    frames = []
+    tb = exc.__traceback__
+    while tb is not None:
+        frames.append(tb)
+        tb = tb.tb_next
+    for tb in reversed(frames):
+        module = tb.tb_frame.f_globals.get("__name__", "")
+        if _within(module, planner_code):
+            code = tb.tb_frame.f_code
+            message = str(exc) or "(no message)"
+            return f"planner error: {type(exc).__name__}: {message} at {module}:{tb.tb_lineno} in {code.co_name}"
+        if _within(module, (PROJECT,)):
+            return None
+    return None
 
 
 def expert_planner(backend: str) -> tuple[Callable, str]:

@@ -31,6 +31,13 @@ class FaultInjection(Strict):
     kill_actor_once: list[str] = []  # episode ids whose first attempt kills the actor process
     bug_once: list[str] = []  # episode ids whose first attempt raises a plain error: a bug, which stops the job
     slow_step_s: float = Field(0.0, ge=0)  # added to every step (to interrupt jobs mid-way)
+    # form expert: the planner raises an AssertionError inside its own code on every attempt, as
+    # minigrid's bot did on one task of 13,000
+    planner_error: list[str] = []  # task ids whose planner fails (form expert)
+    planner_error_share: float = Field(0.0, ge=0, le=1)  # the share of all tasks whose planner fails (by a stable hash)
+
+    def fails_planner(self) -> bool:
+        return bool(self.planner_error) or self.planner_error_share > 0
 
 
 @dataclass

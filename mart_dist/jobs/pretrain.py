@@ -165,7 +165,7 @@ def interaction_identity(cfg: PretrainConfig) -> dict:
     )
     return {
         "benchmark": cfg.benchmark.model_dump(mode="json"),
-        "planner": cfg.planner.model_dump(mode="json"),
+        "planner": cfg.planner.identity(),
         "collect": collect,
         "encoder": encoder_meta(cfg.scene_encoder)[1]["config_hash"],
     }

@@ -23,11 +23,12 @@ from typing import Any
 from pydantic import BaseModel
 
 from .. import profiling
+from ..strict import identity_dump
 
 
 def identity(cfg: BaseModel | dict, upstream: list[str]) -> str:
     """A step's config and everything it was fed, as one hash."""
-    config = cfg.model_dump(mode="json") if isinstance(cfg, BaseModel) else cfg
+    config = identity_dump(cfg) if isinstance(cfg, BaseModel) else cfg
     blob = json.dumps({"config": config, "upstream": upstream}, sort_keys=True, default=str)
     return hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
 

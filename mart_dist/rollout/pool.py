@@ -14,6 +14,10 @@ any point and rerun ends with exactly one record per planned episode. A dead act
 and its in-flight episodes are rescheduled; an episode that keeps killing actors ends as
 ``infra_error``. A worker that raises anything but an infrastructure error is a bug: the records
 so far are flushed and the error propagates with the worker's traceback.
+
+Under ``form: expert`` a task the planner dropped is an episode on disk like any other (a
+``failure`` with its reason), so a resume does not run it again; each drop is logged with its
+task id, and past ``planner.max_dropped_share`` of the plan the run stops (:class:`DropLimit`).
 """
 
 from __future__ import annotations
@@ -31,9 +35,9 @@ from ray.exceptions import RayActorError, RayTaskError
 
 from .. import console, profiling, schemas
 from ..envs.capabilities import capabilities
-from ..errors import InputError, SimulatorUnavailable
+from ..errors import InputError, SimulatorUnavailable, TooManyDropped
 from ..ray_runtime import ActorSlots, actor_count, actor_options, init_ray
-from ..records import EpisodeRecord, MllmUsage, Task, Trajectory
+from ..records import EpisodeRecord, EpisodeStatus, MllmUsage, Task, Trajectory
 from .plan import PlannedEpisode
 from .spec import RolloutSpec
 from .task_table import TaskTable
@@ -86,11 +90,42 @@ def existing_episodes(directory: Path) -> list[EpisodeRecord]:
     return schemas.read_records("episodes", directory, EpisodeRecord)
 
 
+DONE_COLUMNS = ["episode_id", "task_id", "status", "error", "mllm"]
+
+
 def _done_episodes(directory: Path) -> pa.Table:
-    """The ids and MLLM usage of the episodes already in ``directory``."""
+    """The ids, outcomes and MLLM usage of the episodes already in ``directory``."""
     if not directory.exists() or not any(directory.glob("*.parquet")):
-        return schemas.to_arrow("episodes", []).select(["episode_id", "mllm"])
-    return schemas.read_columns("episodes", directory, ["episode_id", "mllm"])
+        return schemas.to_arrow("episodes", []).select(DONE_COLUMNS)
+    return schemas.read_columns("episodes", directory, DONE_COLUMNS)
+
+
+class DropLimit:
+    """Form expert: the tasks the planner dropped (status ``failure``, with the reason), against
+    ``planner.max_dropped_share`` of the planned tasks. Past it, :meth:`check` raises
+    :class:`~mart_dist.errors.TooManyDropped`; the drops on disk count, so a resume past the
+    limit stops before it runs anything (raising the share, which names no output, lets it go on)."""
+
+    def __init__(self, planned: int, share: float, episodes: Path, done: pa.Table):
+        self.planned, self.share, self.episodes = planned, share, episodes
+        self.allowed = int(share * planned + 1e-9)
+        failed = done.filter(pc.equal(done.column("status"), EpisodeStatus.FAILURE.value))
+        self.dropped = list(zip(failed.column("task_id").to_pylist(), failed.column("error").to_pylist()))
+
+    def add(self, record: EpisodeRecord) -> None:
+        if record.status == EpisodeStatus.FAILURE:
+            self.dropped.append((record.task_id, record.error))
+            console.note(f"dropped {record.task_id}: {record.error}")
+
+    def check(self) -> None:
+        if len(self.dropped) <= self.allowed:
+            return
+        first = "\n".join(f"  {task_id}: {reason}" for task_id, reason in self.dropped[:5])
+        raise TooManyDropped(
+            f"the planner dropped {len(self.dropped)} of {self.planned} tasks, more than planner.max_dropped_share = "
+            f"{self.share:g} allows ({self.allowed}); the first:\n{first}\nThe episodes so far are kept in {self.episodes}. "
+            "Fix the planner and rerun with --retry-dropped, or raise planner.max_dropped_share to accept the drops."
+        )
 
 
 def usage_totals(records: list[EpisodeRecord]) -> dict[str, int]:
@@ -191,12 +226,16 @@ class RolloutPool:
         todo = [e for e in plan if e.episode_id not in done_ids]
         # what this output_dir's episodes already asked the MLLM
         spent = pc.sum(pc.struct_field(done.column("mllm"), "requests")).as_py() or 0
+        drops = None
+        if self.spec.form == "expert":
+            drops = DropLimit(len(plan), self.spec.planner.max_dropped_share, out / "episodes", done)
+            drops.check()
         del done
         ran, replacements, steps, seconds = (0, 0, 0, 0.0)
         if todo:
             init_ray(self.spec.ray)  # its own phase, "ray start", when this starts Ray
             t0 = time.perf_counter()
-            ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), spent, desc)
+            ran, replacements, steps, seconds = self._run(todo, out, len(plan), len(done_ids), spent, desc, drops)
             profiling.add("actor start-up", time.perf_counter() - t0 - seconds)
             profiling.add("rollouts", seconds)
         stats = RunStats(len(plan), len(done_ids), ran, replacements, steps, seconds)
@@ -223,7 +262,7 @@ class RolloutPool:
         path.write_text(json.dumps(ident, indent=2))
 
     def _run(
-        self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, spent: int, desc: str
+        self, todo: list[PlannedEpisode], out: Path, planned: int, skipped: int, spent: int, desc: str, drops: DropLimit | None
     ) -> tuple[int, int, int, float]:
         """Run ``todo``; returns (episodes run, actor replacements, env steps, seconds since the first actor was up).
 
@@ -289,6 +328,10 @@ class RolloutPool:
                     writer.add(records, trajectories)  # a batch goes to one shard with its trajectories
                     for record in records:
                         progress.add(record)
+                        if drops is not None:
+                            drops.add(record)
+                    if drops is not None:
+                        drops.check()
         finally:
             writer.flush()  # whatever completed is kept, also on Ctrl-C or a bug
             progress.bar.close()

@@ -48,7 +48,7 @@ class RolloutSpec(_Strict):
         """What shapes an episode's outcome: episodes on disk are reused only under the same one.
         Explorer plans keep the identity they always had; MLLM budgets and retries may change."""
         if self.form == "expert":
-            return {"form": "expert", "split": self.split, "planner": self.planner.model_dump(mode="json"),
+            return {"form": "expert", "split": self.split, "planner": self.planner.identity(),
                     "store_images": self.store_images}  # fmt: skip
         ident = {
             "split": self.split,

@@ -2,9 +2,12 @@
 
 Under ``form: expert`` the policy is the backend's expert planner (build-memory): a solved episode
 also yields its memory trajectory (milestones abstracted), and an episode the planner cannot
-finish (it gave up, ran past ``planner.max_steps`` or ``planner.timeout_s``) is a ``failure``
-with its reason: a dropped task. A looping planner leaves the simulator in an unknown state, so it
-is rebuilt; simulator errors are retried and then ``infra_error``, as for every policy.
+finish (it gave up, ran past ``planner.max_steps`` or ``planner.timeout_s``, or raised inside its
+own code: minigrid's bot asserting on one task of 13,000) is a ``failure`` with its reason: a
+dropped task. A looping or failed planner leaves the simulator in an unknown state, so it is
+rebuilt; simulator errors are retried and then ``infra_error``, as for every policy. Whether an
+exception was raised in the planner's code or in this project's is read off its traceback
+(:func:`~mart_dist.envs.capabilities.planner_failure`).
 
 Errors by kind (:mod:`mart_dist.errors`): a :class:`~mart_dist.errors.SimulatorError` (a crash,
 a hang past its timeout) restarts the simulator inside the actor and retries the episode, up to
@@ -35,7 +38,7 @@ from ..agents.base import Reference
 from ..agents.explorer import ReferenceFollowingExplorer
 from ..config import AgentSettings
 from ..envs import make_env
-from ..envs.capabilities import Capabilities, capabilities, expert_planner
+from ..envs.capabilities import Capabilities, capabilities, expert_planner, planner_failure
 from ..envs.faults import Attempt, FaultInjectingEnv
 from ..episode import EpisodeResult, run_episode
 from ..errors import EndpointError, PlannerGaveUp, SimulatorError
@@ -112,6 +115,12 @@ class EpisodeRunner:
         self.env = GuardedEnv(factory, f.step_timeout_s, f.episode_timeout_s, caps.start_timeout_s(env_kwargs))
         if spec.form == "expert":
             self.planner, self.policy_name = expert_planner(env_name)
+            self.planner_code = caps.planner_code
+            if spec.fault_injection is not None and spec.fault_injection.fails_planner():
+                from ..envs.planner_faults import FailingPlanner
+
+                self.planner = FailingPlanner(self.planner, spec.fault_injection)
+                self.planner_code = (*self.planner_code, FailingPlanner.__module__)
             self.agent, self.abstractor = Agent(None), MilestoneAbstractor()
         else:
             self.agent = make_agent(spec.agent, caps, self.env.action_templates(), cache_dir, budget)
@@ -163,6 +172,12 @@ class EpisodeRunner:
                 errors.append(f"attempt {attempt}: {type(e).__name__}: {e}")
                 self.env.restart()
                 continue
+            except Exception as e:  # the planner's own code failing on this task, or a bug
+                reason = planner_failure(e, self.planner_code)
+                if reason is None:
+                    raise
+                self.env.restart()
+                return self._expert_record(ep, task, attempt, start, [], reason), None
             if not success:
                 return self._expert_record(
                     ep, task, attempt, start, actions, f"planner did not finish within {p.max_steps} steps"

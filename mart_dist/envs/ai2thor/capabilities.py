@@ -11,6 +11,9 @@ CAPABILITIES = Capabilities(
     env="mart_dist.envs.ai2thor.env:ThorEnv",
     planner="mart_dist.envs.ai2thor.planner:run_planner",
     planner_source="thor_planner",
+    # the metadata planner is this project's code, but a planner: its search over one scene's
+    # metadata failing (an object without a display id, a missing field) is that task's failure
+    planner_code=("mart_dist.envs.ai2thor.planner",),
     vocabulary=Vocabulary(
         # ThorEnv numbers each object type's instances: 'Mug 1', 'CoffeeMachine 2' (lower-cased here)
         object_id=re.compile(r"\b([a-z][a-z0-9]* \d+)\b"),

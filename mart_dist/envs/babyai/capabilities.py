@@ -13,6 +13,7 @@ CAPABILITIES = Capabilities(
     env="mart_dist.envs.babyai.env:BabyAIEnv",
     planner="mart_dist.envs.babyai.planner:run_bot",
     planner_source="babyai_bot",
+    planner_code=("minigrid.utils.baby_ai_bot",),  # minigrid's BabyAIBot (its asserts fail on a task now and then)
     vocabulary=Vocabulary(
         object_id=re.compile(r"\b([a-z]+ (?:ball|box|key|door) \d+)\b"),
         object_name=re.compile(r"\b(?:the )?([a-z]+) (ball|box|key|door)\b"),
