@@ -137,7 +137,7 @@ def linear(data: Path, scene_encoder: Path, top: int | None) -> None:
     from mart_dist.config import TrainRetrieverConfig
     from mart_dist.retrieval.data import training_data
     from mart_dist.retrieval.fusion import SHIPPED_TOWER, cosine_features, load_featurizer
-    from mart_dist.retrieval.scene_encoder import stage1_prior
+    from mart_dist.retrieval.stage1.encoder import stage1_prior
     from mart_dist.train.loop import picked_srs
 
     cfg = TrainRetrieverConfig.model_validate(

@@ -107,9 +107,9 @@ def _mart(*args: str) -> None:
 # ---------------------------------------------------------------- stage 1
 def stage1(run: Path, distractors: Path, sizes: list[int], encoder: Path | None, tag: str = "") -> dict:
     from mart_dist.images import decode_png
-    from mart_dist.retrieval.index import MemoryIndex
     from mart_dist.retrieval.retrievers import Query
-    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+    from mart_dist.retrieval.stage1.encoder import SceneEncoderRetriever, load_stage1
+    from mart_dist.retrieval.stage1.index import MemoryIndex
 
     encoder = encoder or run / "scene_encoder"
     test, out = _memory(run / "memory" / "test.parquet"), {}
@@ -211,9 +211,9 @@ def _stage1_variants(run: Path, root: Path, variants=("none", "exact", "faiss"))
     whole memory), through the index as built (exact scan below its threshold), and through a
     FAISS index of the same centroids: top-1 same home, and the top-8 overlap with no index."""
     from mart_dist.images import decode_png
-    from mart_dist.retrieval.index import MemoryIndex
     from mart_dist.retrieval.retrievers import Query
-    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+    from mart_dist.retrieval.stage1.encoder import SceneEncoderRetriever, load_stage1
+    from mart_dist.retrieval.stage1.index import MemoryIndex
 
     task_of = _tasks(run)
     built = MemoryIndex.load(root / "index" / "test")
@@ -256,8 +256,8 @@ def pooling(run: Path) -> dict:
     import torch
 
     from mart_dist.images import decode_png
-    from mart_dist.retrieval.index import late_interaction_scores, summarise
-    from mart_dist.retrieval.scene_encoder import late_interaction, load_stage1, pad_sets
+    from mart_dist.retrieval.stage1.encoder import late_interaction, load_stage1, pad_sets
+    from mart_dist.retrieval.stage1.index import late_interaction_scores, summarise
 
     test = _memory(run / "memory" / "test.parquet")
     memory = test + _memory(run / "memory" / "train.parquet")
@@ -324,8 +324,8 @@ def real_distribution(run: Path, distractors: Path, encoder: Path | None = None)
     """(home means (H, D), residuals of real trajectories' centroids (T, m, D), residuals of real
     o_1 views (Q, 4, D)); a residual is a vector minus the mean of its home's centroids."""
     from mart_dist.images import decode_png
-    from mart_dist.retrieval.index import summarise
-    from mart_dist.retrieval.scene_encoder import load_stage1
+    from mart_dist.retrieval.stage1.encoder import load_stage1
+    from mart_dist.retrieval.stage1.index import summarise
 
     trajs = _memory(run / "memory" / "test.parquet") + _memory(run / "memory" / "train.parquet") + _distractors(distractors, 2000)
     embedder = load_stage1(encoder or run / "scene_encoder")
@@ -366,7 +366,7 @@ def cost(
     import faiss
 
     from mart_dist.config import IndexConfig
-    from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores
+    from mart_dist.retrieval.stage1.index import MemoryIndex, late_interaction_scores
 
     faiss.omp_set_num_threads(2)
     homes, residuals, q_res = real_distribution(run, distractors, encoder)

@@ -59,7 +59,7 @@ def measure(name: str, extra: list[str], runs: list[Path], distractors: int) -> 
     from mart_dist import schemas
     from mart_dist.jobs.scene_encoder import distractor_memory, encoder_dir, pretrain_scene_encoder
     from mart_dist.records import Trajectory
-    from mart_dist.retrieval.scene_encoder import META_FILE, load_stage1
+    from mart_dist.retrieval.stage1.encoder import META_FILE, load_stage1
     from mart_dist.train.scene_encoder import memory_quality
 
     cfg = variant_config(name, extra)
@@ -87,7 +87,7 @@ def top1_by_start_room(embedder, memory) -> dict:
 
     from mart_dist.images import decode_png
     from mart_dist.retrieval.quality import sibling_entered
-    from mart_dist.retrieval.scene_encoder import late_interaction, pad_sets
+    from mart_dist.retrieval.stage1.encoder import late_interaction, pad_sets
 
     r, rmask = pad_sets(embedder.memory(memory))
     q, qmask = pad_sets([embedder.query(decode_png(t.steps[0].image)) for t in memory])
@@ -102,7 +102,7 @@ def top1_by_start_room(embedder, memory) -> dict:
 def _split(encoder: Path, run: Path) -> dict:
     from mart_dist import schemas
     from mart_dist.records import Trajectory
-    from mart_dist.retrieval.scene_encoder import load_stage1
+    from mart_dist.retrieval.stage1.encoder import load_stage1
 
     return top1_by_start_room(load_stage1(encoder), schemas.read_records("memory", run / "memory" / "test.parquet", Trajectory))
 

@@ -44,7 +44,7 @@ def untrained_encoder(trained: Path, target: Path) -> Path:
     """The trained encoder's architecture and config with its initial (random) weights."""
     import torch
 
-    from mart_dist.retrieval.scene_encoder import META_FILE, EncoderShape, ViewEncoder, save_encoder
+    from mart_dist.retrieval.stage1.encoder import META_FILE, EncoderShape, ViewEncoder, save_encoder
 
     meta = json.loads((trained / META_FILE).read_text())
     torch.manual_seed(meta["config"]["seed"])
@@ -72,7 +72,7 @@ def memory_table(run: Path, encoder: Path) -> str:
     from mart_dist.records import Task, Trajectory
     from mart_dist.retrieval.quality import same_scene_quality
     from mart_dist.retrieval.retrievers import Query, SimilarityRetriever
-    from mart_dist.retrieval.scene_encoder import load_stage1
+    from mart_dist.retrieval.stage1.encoder import load_stage1
     from mart_dist.train.scene_encoder import memory_quality
 
     lines = ["| memory | ranker | top-1 same home | recall@8 |", "|---|---|---|---|"]

@@ -113,8 +113,8 @@ def measure(
 ) -> dict:
     from mart_dist.images import decode_png
     from mart_dist.retrieval.quality import sibling_entered
-    from mart_dist.retrieval.scene_encoder import encoder_meta, load_stage1
-    from mart_dist.retrieval.view_store import all_scores, build_store, chunks, home_first, top_k
+    from mart_dist.retrieval.stage1.encoder import encoder_meta, load_stage1
+    from mart_dist.retrieval.stage1.view_store import all_scores, build_store, chunks, home_first, top_k
 
     embedder = load_stage1(encoder)
     test = _test_memory(run)
@@ -279,8 +279,8 @@ def _hub_scores(store: Path, background: list, k: int = 10) -> np.ndarray:
     ``k`` best-matching background queries. A trajectory that matches any start panorama well (a
     long one, hundreds of views, or one of common looks) scores high against every query; ranked
     by its score minus this, it no longer does."""
-    from mart_dist.retrieval.scene_encoder import set_scores
-    from mart_dist.retrieval.view_store import chunks
+    from mart_dist.retrieval.stage1.encoder import set_scores
+    from mart_dist.retrieval.stage1.view_store import chunks
 
     columns = []
     for c in chunks(store):
@@ -304,7 +304,7 @@ class _Codebook:
 
 def _codebook(store: Path, k: int = WORDS, every: int = 200) -> _Codebook:
     """Trained on every ``every``-th descriptor of the whole store."""
-    from mart_dist.retrieval.view_store import chunks
+    from mart_dist.retrieval.stage1.view_store import chunks
 
     sample = np.concatenate([np.concatenate(c.sets)[::every] for c in chunks(store)])
     return _Codebook(sample, k)
@@ -333,7 +333,7 @@ def _index(
 ) -> list[set[str]]:
     """``mart index-memory`` of the test memory plus these distractors; each query's shortlist."""
     from mart_dist import schemas
-    from mart_dist.retrieval.index import MemoryIndex
+    from mart_dist.retrieval.stage1.index import MemoryIndex
 
     if not (root / "index" / "test").exists():
         test_table = schemas.read_table("memory", run / "memory" / "test.parquet")

@@ -90,7 +90,7 @@ def _pretrain_scene_encoder(cfg: SceneEncoderConfig) -> None:
     import json
 
     from .jobs.scene_encoder import pretrain_scene_encoder
-    from .retrieval.scene_encoder import META_FILE
+    from .retrieval.stage1.encoder import META_FILE
 
     path = pretrain_scene_encoder(cfg)
     history = json.loads((path / META_FILE).read_text())["history"]

@@ -577,7 +577,7 @@ class SceneEncoderConfig(_Strict):
 
 
 class IndexConfig(_Strict):
-    """Stage 1's memory index (:mod:`mart_dist.retrieval.index`): a few k-means centroids of each
+    """Stage 1's memory index (:mod:`mart_dist.retrieval.stage1.index`): a few k-means centroids of each
     trajectory's views, scanned exactly below ``exact_below`` trajectories, in FAISS above."""
 
     per_trajectory: int = Field(4, ge=1, le=64)  # centroids kept per trajectory

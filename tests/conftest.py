@@ -74,7 +74,7 @@ def collected(small_memory, tmp_path_factory):
 
 def untrained_scene_encoder(path):
     """A stage-1 encoder with its initial weights (a real encoder, not trained: for plumbing tests)."""
-    from mart_dist.retrieval.scene_encoder import ViewEncoder, save_encoder
+    from mart_dist.retrieval.stage1.encoder import ViewEncoder, save_encoder
 
     save_encoder(ViewEncoder(), path, {"images": "all", "seed": 0, "tau": 0.05}, [])
     return path

@@ -467,7 +467,7 @@ def test_a_stage1_prior_scorer_starts_at_stage1s_order_and_keeps_its_encoder(sma
     from mart_dist.images import decode_png
     from mart_dist.retrieval.data import encode
     from mart_dist.retrieval.local_model import build_local_model as build
-    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, Stage1Prior, ViewEncoder, load_stage1, save_encoder
+    from mart_dist.retrieval.stage1.encoder import SceneEncoderRetriever, Stage1Prior, ViewEncoder, load_stage1, save_encoder
 
     torch.manual_seed(0)
     memory = schemas.read_records("memory", small_memory_images / "memory" / "test.parquet", Trajectory)
@@ -537,7 +537,7 @@ def test_the_scene_encoder_eye_scores_alike_in_training_and_the_engine_and_trave
     shutil.rmtree(encoder)  # the scorer's folder is complete by itself
     mart = MartRetriever(scorer_dir)
     prompts = mart.prompts(query, memory)
-    from mart_dist.retrieval.scene_encoder import split_views
+    from mart_dist.retrieval.stage1.encoder import split_views
 
     assert scorer.eye.tokens(prompts[0].images[0]) == 4  # o_1's panorama: 4 headings
     assert all(scorer.eye.tokens(i) == len(split_views(i, 56)) for p in prompts for i in p.images)

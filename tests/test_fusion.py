@@ -247,8 +247,8 @@ def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash():
     from mart_dist.jobs.pipeline import PipelineConfig, stage_configs
     from mart_dist.jobs.pretrain import SHIPPED, pretrained_dir, shipped_name
     from mart_dist.jobs.scene_encoder import SHIPPED as ENCODERS
-    from mart_dist.retrieval.scene_encoder import config_hash
     from mart_dist.retrieval.scorer import PRIOR_FILE, read_meta
+    from mart_dist.retrieval.stage1.encoder import config_hash
 
     stages = stage_configs(load_config(Path(__file__).resolve().parent.parent / "jobs" / "pipeline.yaml", PipelineConfig))
     encoder = config_hash(stages["encoder"].identity())
@@ -289,7 +289,7 @@ def test_a_shipped_pretrained_scorer_is_used_without_collecting_or_training(tmp_
     )
     trained = pretrain.pretrained_dir(cfg)  # a finished pretraining elsewhere: the one to ship
     scorer, featurizer = build_scorer(SHIPPED_TOWER, cfg.model)
-    from mart_dist.retrieval.scene_encoder import Stage1Prior
+    from mart_dist.retrieval.stage1.encoder import Stage1Prior
 
     save_scorer(scorer, featurizer, trained / "scorer", SHIPPED_TOWER, cfg.model, Stage1Prior(encoder))
     (trained / "scorer" / "mlflow_run_id.txt").write_text("abc")

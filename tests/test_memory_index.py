@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from mart_dist.config import IndexConfig
 from mart_dist.errors import InputError
-from mart_dist.retrieval.index import MemoryIndex, late_interaction_scores, summarise, summarise_query
+from mart_dist.retrieval.stage1.index import MemoryIndex, late_interaction_scores, summarise, summarise_query
 
 DIM, M = 16, 4
 
@@ -323,8 +323,8 @@ def test_at_the_default_size_the_faiss_index_ranks_like_exact_search(default_tes
     from mart_dist import schemas
     from mart_dist.images import decode_png
     from mart_dist.records import Trajectory
-    from mart_dist.retrieval.index import ENTRY_FIELDS
-    from mart_dist.retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+    from mart_dist.retrieval.stage1.encoder import SceneEncoderRetriever, load_stage1
+    from mart_dist.retrieval.stage1.index import ENTRY_FIELDS
 
     memory_dir, encoder = default_test_memory
     memory = schemas.read_records("memory", memory_dir / "memory" / "test.parquet", Trajectory)

@@ -12,7 +12,7 @@ from mart_dist.config import BenchmarkConfig, PlanConfig, SceneEncoderConfig
 from mart_dist.envs.babyai.benchmark import generate_benchmark
 from mart_dist.retrieval.abstention import calibrate_threshold
 from mart_dist.retrieval.quality import same_scene_quality
-from mart_dist.retrieval.scene_encoder import (
+from mart_dist.retrieval.stage1.encoder import (
     META_FILE,
     SceneEmbedder,
     SceneEncoderRetriever,
@@ -89,7 +89,7 @@ def test_set_scores_equal_the_padded_late_interaction_bit_for_bit_whatever_else_
     """Inference scores one query against ragged sets without padding: the numbers must be the
     padded form's exactly (memory-sized sets), and a set's score must not depend on which sets
     it is scored with, however few views they hold (the embedder memoises per trajectory)."""
-    from mart_dist.retrieval.scene_encoder import set_scores
+    from mart_dist.retrieval.stage1.encoder import set_scores
 
     g = torch.Generator().manual_seed(0)
     q = torch.nn.functional.normalize(torch.randn(36, 64, generator=g), dim=-1)
@@ -437,7 +437,7 @@ def test_local_descriptors_give_each_view_regions_squared_vectors_wherever_views
     from mart_dist.jobs.index_memory import embed_centroids
     from mart_dist.records import Trajectory
     from mart_dist.retrieval.eye import SceneEye
-    from mart_dist.retrieval.scene_encoder import EncoderShape, load_stage1, save_encoder, trajectory_views
+    from mart_dist.retrieval.stage1.encoder import EncoderShape, load_stage1, save_encoder, trajectory_views
 
     torch.manual_seed(0)
     model = ViewEncoder(EncoderShape(regions=2)).eval()
@@ -474,7 +474,7 @@ def test_the_view_store_streams_the_scores_the_embedder_gives_and_float16_keeps_
     from mart_dist.errors import InputError
     from mart_dist.images import decode_png
     from mart_dist.retrieval import view_store
-    from mart_dist.retrieval.scene_encoder import set_scores
+    from mart_dist.retrieval.stage1.encoder import set_scores
 
     memory = _encoder_memory(small_memory_images)
     embedder = SceneEmbedder(ViewEncoder().eval(), "all")

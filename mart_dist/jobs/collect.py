@@ -88,9 +88,9 @@ def stage1_candidates(cfg: CollectConfig, pool: RolloutPool) -> dict[str, list[s
     the plan is made before any rollout."""
     from ..images import decode_png
     from ..records import Trajectory
-    from ..retrieval.index import load_for
     from ..retrieval.retrievers import Query
-    from ..retrieval.scene_encoder import SceneEncoderRetriever, load_stage1
+    from ..retrieval.stage1.encoder import SceneEncoderRetriever, load_stage1
+    from ..retrieval.stage1.index import load_for
     from ..rollout.plan import stage1_references
 
     # the pool's memory has no images (the explorer reads none): stage 1 reads them from the table

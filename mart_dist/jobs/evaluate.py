@@ -41,8 +41,8 @@ from ..profiling import phase
 from ..records import EpisodeRecord, Task, Trajectory
 from ..retrieval.actors import TaskQueries, rank_all
 from ..retrieval.data import start_observations
-from ..retrieval.index import load_for
 from ..retrieval.retrievers import Query
+from ..retrieval.stage1.index import load_for
 from ..rollout.plan import PlannedEpisode, episode_id, make_plan
 from ..rollout.pool import RolloutPool, usage_totals
 from ..rollout.spec import RolloutSpec

@@ -3,7 +3,7 @@
 The memory's Parquet is read with ``ray.data.read_parquet`` and embedded by ``map_batches`` in
 tasks (:func:`embed_centroids`, the scene encoder loaded once per worker process): each batch of
 trajectories becomes their views' embeddings and then ``index.per_trajectory`` centroids. The
-driver gathers the centroids and writes :class:`~mart_dist.retrieval.index.MemoryIndex` to
+driver gathers the centroids and writes :class:`~mart_dist.retrieval.stage1.index.MemoryIndex` to
 ``<memory_dir>/index/<split>/``. On a cluster the tasks spread over the nodes, and those on a
 lost node run again on the others. Fewer new trajectories than ``in_process_below`` are embedded
 by the same function in the driver's process: no Ray Data start-up for a small memory.
@@ -27,7 +27,7 @@ from ..config import IndexMemoryConfig
 from ..errors import InputError
 from ..profiling import phase
 from ..ray_runtime import init_ray
-from ..retrieval.index import ENTRY_FIELDS, META_FILE, MemoryIndex
+from ..retrieval.stage1.index import ENTRY_FIELDS, META_FILE, MemoryIndex
 
 INDEX_DIR = "index"
 
@@ -40,7 +40,7 @@ def index_path(memory_dir: Path, split: str) -> Path:
 def _stage1(encoder: str, images: str | None, identity: str):
     """The encoder, loaded once per worker process (``identity`` keys it: a retrained file at
     the same path is loaded anew)."""
-    from ..retrieval.scene_encoder import load_stage1
+    from ..retrieval.stage1.encoder import load_stage1
 
     return load_stage1(Path(encoder), images)
 
@@ -53,8 +53,8 @@ def embed_centroids(batch, encoder: str, images: str | None, identity: str, per_
     import torch
 
     from ..records import Trajectory, from_row
-    from ..retrieval.index import summarise
-    from ..retrieval.scene_encoder import trajectory_views
+    from ..retrieval.stage1.encoder import trajectory_views
+    from ..retrieval.stage1.index import summarise
 
     torch.set_num_threads(threads)
     e = _stage1(encoder, images, identity)
@@ -69,7 +69,7 @@ def embed_centroids(batch, encoder: str, images: str | None, identity: str, per_
 
 def encoder_identity(cfg: IndexMemoryConfig) -> tuple[str, int]:
     """What the index's vectors depend on (the encoder's config hash and the images it sees), and their size."""
-    from ..retrieval.scene_encoder import encoder_meta
+    from ..retrieval.stage1.encoder import encoder_meta
 
     shape, meta = encoder_meta(cfg.scene_encoder)
     return f"{meta['config_hash']}:{cfg.images or meta['config']['images']}", shape.dim

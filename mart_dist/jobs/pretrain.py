@@ -91,7 +91,7 @@ def pretrained_entry(cfg: PretrainConfig) -> cache.Entry:
     """Where the scorer pretrained on this config's interaction lives: trained once per
     (interaction, model, optimiser, workers), in ``<cache_dir>/pretrained/<interaction>-<training>/``
     (the name a shipped copy has too)."""
-    from ..retrieval.scene_encoder import config_hash
+    from ..retrieval.stage1.encoder import config_hash
 
     interaction = interaction_entry(cfg)
     training = training_identity(cfg)
@@ -158,7 +158,7 @@ def _generated_memory(cfg: PretrainConfig, memory: Path) -> Path:
 def interaction_identity(cfg: PretrainConfig) -> dict:
     """What the generated homes' interaction depends on: the homes, the planner, the collection's
     agent and plan, and stage 1 (by its config hash)."""
-    from ..retrieval.scene_encoder import encoder_meta
+    from ..retrieval.stage1.encoder import encoder_meta
 
     collect = cfg.interaction_collect(Path("."), None).model_dump(
         mode="json", exclude={"memory_dir", "output_dir", "memory_index", "scene_encoder", "ray", "mlflow"}
@@ -172,7 +172,7 @@ def interaction_identity(cfg: PretrainConfig) -> dict:
 
 
 def interaction_entry(cfg: PretrainConfig) -> cache.Entry:
-    from ..retrieval.scene_encoder import config_hash
+    from ..retrieval.stage1.encoder import config_hash
 
     ident = interaction_identity(cfg)
     root = Path(cfg.cache_dir or Path(cfg.output_dir) / INTERACTION)

@@ -28,7 +28,7 @@ from ..config import SceneEncoderConfig
 from ..console import progress
 from ..errors import InputError
 from ..records import Task, Trajectory
-from ..retrieval.scene_encoder import (
+from ..retrieval.stage1.encoder import (
     META_FILE,
     EncoderShape,
     SceneEmbedder,
@@ -154,7 +154,7 @@ def _metric_logger(run):
 
 def _replay(path: Path, cfg: SceneEncoderConfig, log) -> None:
     """A cached encoder's curves, and its quality on this run's benchmark memory (``current.*``)."""
-    from ..retrieval.scene_encoder import META_FILE as META
+    from ..retrieval.stage1.encoder import META_FILE as META
     from ..train.scene_encoder import memory_quality
 
     history = json.loads((path / META).read_text())["history"]

@@ -26,8 +26,8 @@ from ..profiling import phase
 from ..records import Task, Trajectory
 from ..retrieval.data import DataError, deployment_groups, training_data
 from ..retrieval.prompting import PLAIN_QUESTION, load_template
-from ..retrieval.scene_encoder import stage1_prior
 from ..retrieval.scorer import init_base, make_portable
+from ..retrieval.stage1.encoder import stage1_prior
 from ..tracking import create_run, log_once
 from ..train.loop import (
     FAILURE_FILE,

@@ -160,7 +160,7 @@ def training_data(cfg, prior=None) -> tuple[list[Group], list[Group], dict]:
     """(train groups, validation groups, o_1 per task) for a TrainRetrieverConfig: from the
     collection's measured SR (``data: collection``), or labelled by the generator
     (``data: generated``, pretraining only). ``prior``: the config's stage-1 prior
-    (:func:`~.scene_encoder.stage1_prior`), whose logits every item then holds."""
+    (:func:`~.stage1.encoder.stage1_prior`), whose logits every item then holds."""
     o = cfg.optim
     if cfg.data == "generated":
         groups, starts = generated_groups(cfg.memory_dir, cfg.model, cfg.generated_references, o.seed)

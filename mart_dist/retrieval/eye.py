@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .scene_encoder import load_encoder, split_views
+from .stage1.encoder import load_encoder, split_views
 
 PROJECTOR_FILE = "eye_projector.safetensors"
 

@@ -20,8 +20,8 @@ from .retrievers import (
     ScoreMemo,
     SimilarityRetriever,
 )
-from .scene_encoder import SceneEncoderRetriever
 from .scorer import read_meta
+from .stage1.encoder import SceneEncoderRetriever
 
 
 def scorer_meta(scorer_dir: Path) -> tuple[str, ScorerModelConfig]:
@@ -49,13 +49,13 @@ def build_retrievers(
 
 
 def stage1_embedder(cfg: EvaluateConfig):
-    from .scene_encoder import load_stage1
+    from .stage1.encoder import load_stage1
 
     return load_stage1(cfg.scene_encoder, cfg.stage1_images)
 
 
 def load_index(path: Path):
-    from .index import MemoryIndex
+    from .stage1.index import MemoryIndex
 
     return MemoryIndex.load(path)
 

@@ -31,7 +31,7 @@ def same_scene_quality(rankings: dict, scene_of_task: dict[str, str], scene_of_t
 def sibling_entered(query, memory) -> bool:
     """Whether another trajectory of the query's home shows the room its start panorama shows
     (generator facts in the steps' meta; for splitting a measurement, never for ranking)."""
-    from .scene_encoder import image_indices, step_room
+    from .stage1.encoder import image_indices, step_room
 
     start = step_room(query, 0)
     sibs = (t for t in memory if t.scene_id == query.scene_id and t is not query)

@@ -118,9 +118,9 @@ class MartRetriever(_PromptScorer):
 
 
 def _trained_prior(scorer_dir: Path, scene_encoder: str | Path | None):
-    """The :class:`~.scene_encoder.Stage1Prior` a scorer was trained with, checked by config hash."""
-    from .scene_encoder import Stage1Prior
+    """The :class:`~.stage1.encoder.Stage1Prior` a scorer was trained with, checked by config hash."""
     from .scorer import ENCODER_DIR, PRIOR_FILE, prior_meta
+    from .stage1.encoder import Stage1Prior
 
     meta = prior_meta(scorer_dir)
     if meta is None:

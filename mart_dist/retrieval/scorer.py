@@ -309,7 +309,7 @@ def prior_meta(path: str | Path) -> dict | None:
 def save_scorer(
     scorer: BTScorer, processor: Any, out_dir: str | Path, base_model: str, cfg: ScorerModelConfig, prior=None
 ) -> Path:
-    """``prior``: the :class:`~mart_dist.retrieval.scene_encoder.Stage1Prior` the scorer was trained
+    """``prior``: the :class:`~mart_dist.retrieval.stage1.encoder.Stage1Prior` the scorer was trained
     with (required with ``cfg.stage1_prior``): its encoder is recorded beside the weight."""
     from safetensors.torch import save_file
 
@@ -349,7 +349,7 @@ def save_scorer(
 def _copy_encoder(source: Path, target: Path) -> None:
     import shutil
 
-    from .scene_encoder import META_FILE, WEIGHTS_FILE
+    from .stage1.encoder import META_FILE, WEIGHTS_FILE
 
     if source.resolve() == target.resolve():
         return

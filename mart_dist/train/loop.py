@@ -33,8 +33,8 @@ import torch
 
 from ..config import TrainRetrieverConfig
 from ..retrieval.data import Group, deployment_groups, encode, training_data
-from ..retrieval.scene_encoder import stage1_prior
 from ..retrieval.scorer import BTScorer, build_scorer, freeze_unused, save_scorer
+from ..retrieval.stage1.encoder import stage1_prior
 from .losses import bt_loss, gather_pairs
 
 STATE_FILE = "train_state.pt"

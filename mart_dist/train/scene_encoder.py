@@ -1,4 +1,4 @@
-"""Pretraining of the scene encoder on a stream of generated homes (see retrieval/scene_encoder.py).
+"""Pretraining of the scene encoder on a stream of generated homes (see retrieval/stage1/encoder.py).
 
 A step draws ``batch_scenes`` homes from a sliding window of the most recent chunks of the
 stream. For each home one trajectory is the query (its start panorama, as o_1 is) and another
@@ -9,7 +9,7 @@ from the encoder's own ranking (:func:`mine_negatives`: every ``mine_every`` ste
 the window is scored, as a query, against every other home's references by the current encoder;
 a batch's query brings one of the other-home references it ranks highest; ``mine_bank_chunks``
 widens the references mined from to the homes of that many recent chunks, beyond the window).
-Loss: InfoNCE over the batch (:func:`~mart_dist.retrieval.scene_encoder.info_nce`).
+Loss: InfoNCE over the batch (:func:`~mart_dist.retrieval.stage1.encoder.info_nce`).
 
 ``positives: room`` picks a positive that shows o_1's room where the home has one; ``home`` picks
 any sibling of the home, as the test memory offers them (about one query in five has no sibling
@@ -32,7 +32,7 @@ import torch
 
 from ..abstraction import mentions
 from ..records import Trajectory
-from ..retrieval.scene_encoder import (
+from ..retrieval.stage1.encoder import (
     SceneEmbedder,
     ViewEncoder,
     image_indices,

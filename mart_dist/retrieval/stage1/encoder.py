@@ -31,9 +31,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import InputError
-from ..images import decode_png, image_key
-from ..records import Trajectory
+from ...errors import InputError
+from ...images import decode_png, image_key
+from ...records import Trajectory
 
 WEIGHTS_FILE, META_FILE = "scene_encoder.safetensors", "scene_encoder.json"
 
@@ -326,7 +326,7 @@ class SceneEncoderRetriever:
         self.embedder, self.index, self.candidates = embedder, index, candidates
 
     def rank(self, query, memory: list[Trajectory]):
-        from .ranking import ranked
+        from ..ranking import ranked
 
         if query.image is None:
             raise InputError("the scene encoder needs the query's o_1 image")

@@ -1,6 +1,6 @@
 """The memory index: stage 1's candidate generation over a memory of any size.
 
-Stage 1 scores a query by late interaction over views (:mod:`.scene_encoder`): every view of o_1
+Stage 1 scores a query by late interaction over views (:mod:`.encoder`): every view of o_1
 against every view of a trajectory, about 44 views of 64 floats (11 KB) per trajectory. That is
 too much to keep, or to scan, for 10^6 trajectories. The index keeps a few vectors per trajectory
 instead: the ``per_trajectory`` centroids of a k-means over its views (:func:`summarise`). A single
@@ -43,9 +43,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from .. import schemas
-from ..config import IndexConfig
-from ..errors import InputError
+from ... import schemas
+from ...config import IndexConfig
+from ...errors import InputError
 
 META_FILE, ENTRIES_FILE, FAISS_FILE = "index.json", "entries.parquet", "centroids.faiss"
 CODES_FILE, CODER_FILE = "codes.npy", "coder.faiss"

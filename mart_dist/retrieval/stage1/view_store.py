@@ -1,5 +1,5 @@
 """Stage 1's exact ranking over a memory too large to hold: every trajectory's view descriptors
-on disk, chunk by chunk, scored against each query with :func:`~.scene_encoder.set_scores` (the
+on disk, chunk by chunk, scored against each query with :func:`~.encoder.set_scores` (the
 late interaction the Scene encoder retriever uses), the top k kept.
 
 Layout of a store's folder::
@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..records import Trajectory
-from .scene_encoder import SceneEmbedder, mean_of_maxima, set_maxima, trajectory_views
+from ...errors import InputError
+from ...records import Trajectory
+from .encoder import SceneEmbedder, mean_of_maxima, set_maxima, trajectory_views
 
 STORE_FILE = "store.json"
 
