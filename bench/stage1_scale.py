@@ -53,11 +53,11 @@ WORDS = 1024  # the idf lever's visual words
 BACKGROUND = 256  # the hubness lever's background queries
 
 
-def _test_memory(run: Path) -> list:
+def _test_memory(run: Path, split: str = "test") -> list:
     from mart_dist import schemas
     from mart_dist.records import Trajectory
 
-    return schemas.read_records("memory", run / "memory" / "test.parquet", Trajectory)
+    return schemas.read_records("memory", run / "memory" / f"{split}.parquet", Trajectory)
 
 
 def _distractor_rows(distractors: Path, n: int) -> np.ndarray:
@@ -90,10 +90,10 @@ def _distractor_tables(distractors: Path, rows: np.ndarray):
         yield pa.concat_tables(parts)
 
 
-def _batches(run: Path, distractors: Path, rows: np.ndarray):
+def _batches(run: Path, distractors: Path, rows: np.ndarray, split: str = "test"):
     from mart_dist.records import Trajectory, from_row
 
-    test = _test_memory(run)
+    test = _test_memory(run, split)
     yield from (test[i : i + CHUNK] for i in range(0, len(test), CHUNK))
     for table in _distractor_tables(distractors, rows):
         yield [from_row(Trajectory, r) for r in table.to_pylist()]
@@ -110,6 +110,8 @@ def measure(
     with_index: bool = True,
     pipeline: Path | None = None,
     background: Path | None = None,
+    split: str = "test",
+    asmk: list[str] = (),
 ) -> dict:
     from mart_dist.images import decode_png
     from mart_dist.retrieval.quality import sibling_entered
@@ -117,12 +119,11 @@ def measure(
     from mart_dist.retrieval.stage1.view_store import all_scores, build_store, chunks, home_first, top_k
 
     embedder = load_stage1(encoder)
-    test = _test_memory(run)
+    test = _test_memory(run, split)
     rows = _distractor_rows(distractors, max(sizes)) if max(sizes) else np.zeros(0, dtype=int)
     t0 = time.perf_counter()
-    store = build_store(
-        embedder, _batches(run, distractors, rows), out / f"store_{dtype}", encoder_meta(encoder)[1]["config_hash"], dtype
-    )
+    folder = out / (f"store_{dtype}" if split == "test" else f"store_{split}_{dtype}")
+    store = build_store(embedder, _batches(run, distractors, rows, split), folder, encoder_meta(encoder)[1]["config_hash"], dtype)
     report = {"store_s": round(time.perf_counter() - t0, 1), "dtype": dtype, "sizes": {}}
     homes = {s: sum(t.scene_id == s for t in test) for s in {t.scene_id for t in test}}
     queries = [t for t in test if homes[t.scene_id] > 1]
@@ -137,11 +138,12 @@ def measure(
     codebook = _codebook(store)
     words, n_views = [], []
     for c in chunks(store):  # one chunk in memory at a time: the store in float32 is ~17 GB at 20,000
-        words += [np.unique(codebook.assign(v)) for v in c.sets]
+        words += [np.unique(codebook.assign(v)[:, 0]) for v in c.sets]
         n_views += [len(v) for v in c.sets]
     n_views = np.array(n_views)
-    query_words = [codebook.assign(v) for v in views]
+    query_words = [codebook.assign(v)[:, 0] for v in views]
     scene_of = dict(zip(ids, scored.scenes))
+    kernels = _asmk_levers(store, views, queries, [len(test) + d for d in sizes], asmk, embedder.model.per_view, report)
     for d in sizes:
         n = len(test) + d
         row = {"trajectories": n, "n_queries": len(queries)}
@@ -156,6 +158,7 @@ def measure(
             "idf": [top_k(ids[:n], idf[q], 8, {t.traj_id}) for q, t in enumerate(queries)],
             "homes": [home_first(scored, q, 8, {t.traj_id}, n) for q, t in enumerate(queries)],
         }
+        ranked.update({name: tops[n] for name, tops in kernels.items()})
         if hubs is not None:
             ranked["hubness"] = [top_k(ids[:n], scores[q, :n] - hubs[:n], 8, {t.traj_id}) for q, t in enumerate(queries)]
         if index is not None:
@@ -289,25 +292,15 @@ def _hub_scores(store: Path, background: list, k: int = 10) -> np.ndarray:
     return np.concatenate(columns)
 
 
-class _Codebook:
-    """Visual words: k-means centroids of the store's local descriptors (faiss)."""
-
-    def __init__(self, sample: np.ndarray, k: int):
-        import faiss
-
-        self.kmeans = faiss.Kmeans(sample.shape[1], k, niter=20, seed=0, spherical=True)
-        self.kmeans.train(np.ascontiguousarray(sample, dtype=np.float32))
-
-    def assign(self, vectors) -> np.ndarray:
-        return self.kmeans.index.search(np.ascontiguousarray(np.asarray(vectors), dtype=np.float32), 1)[1][:, 0]
-
-
-def _codebook(store: Path, k: int = WORDS, every: int = 200) -> _Codebook:
-    """Trained on every ``every``-th descriptor of the whole store."""
+def _codebook(store: Path, k: int = WORDS, every: int = 200):
+    """Visual words (k-means of the store's descriptors, no labels) trained on every ``every``-th
+    descriptor of the whole store, or on more where that is too few for ``k`` words."""
+    from mart_dist.retrieval.stage1.asmk import Codebook
     from mart_dist.retrieval.stage1.view_store import chunks
 
-    sample = np.concatenate([np.concatenate(c.sets)[::every] for c in chunks(store)])
-    return _Codebook(sample, k)
+    total = sum(len(s) for c in chunks(store) for s in c.sets)
+    every = every if total >= every * 39 * k else max(1, total // (39 * k))
+    return Codebook.train(np.concatenate([np.concatenate(c.sets)[::every] for c in chunks(store)]), k)
 
 
 def _idf(words: list[np.ndarray], n: int, query_words: list[np.ndarray]) -> list[np.ndarray]:
@@ -318,6 +311,65 @@ def _idf(words: list[np.ndarray], n: int, query_words: list[np.ndarray]) -> list
     df = np.bincount(np.concatenate(words[:n]), minlength=WORDS)
     idf = np.log((n + 1) / (df + 1))
     return [idf[w] + 1e-6 for w in query_words]
+
+
+# the aggregated-kernel levers (mart_dist/retrieval/stage1/asmk.py): name -> settings, item unit
+ASMK = {
+    "asmk_256": ({"words": 256}, "trajectory"),
+    "asmk": ({"words": 1024}, "trajectory"),
+    "asmk_alpha1": ({"words": 1024, "alpha": 1.0}, "trajectory"),
+    "asmk_tau0.2": ({"words": 1024, "tau": 0.2}, "trajectory"),
+    "asmk_no_idf": ({"words": 1024, "idf": False}, "trajectory"),
+    "asmk_binary": ({"words": 1024, "binary": True}, "trajectory"),
+    "asmk_ma3": ({"words": 1024, "multiple_assignment": 3}, "trajectory"),
+    "asmk_image": ({"words": 1024}, "image"),
+    "asmk_8k": ({"words": 8192}, "trajectory"),
+    "asmk_8k_image": ({"words": 8192}, "image"),
+}
+
+
+def _images(views, per_view: int) -> list:
+    """A trajectory's descriptors cut per image: the start panorama's 4 views, then one view per
+    milestone frame (the embedded benchmark's first_observation: panorama)."""
+    first = 4 * per_view
+    if len(views) < first or (len(views) - first) % per_view:
+        raise SystemExit(f"error: a trajectory of {len(views)} descriptors is not a panorama plus frames of {per_view}")
+    return [views[:first], *(views[a : a + per_view] for a in range(first, len(views), per_view))]
+
+
+def _asmk_levers(
+    store: Path, views: list, queries: list, sizes: list[int], levers: list[str], per_view: int, report: dict
+) -> dict:
+    """Each lever's top 8 per query at each memory size (the store's first n trajectories): an
+    inverted file grown chunk by chunk, every trajectory scored exactly over its aggregated
+    kernel. One codebook per number of words, learned from about 64 descriptors a word drawn
+    evenly from the whole store (the memory's own views, no labels), shared by the levers."""
+    from mart_dist.retrieval.stage1.asmk import Codebook, InvertedFile, KernelSettings
+    from mart_dist.retrieval.stage1.view_store import chunks
+
+    out: dict[str, dict[int, list]] = {}
+    books: dict[int, Codebook] = {}
+    timings = report.setdefault("asmk_s", {})
+    for name in levers:
+        settings, unit = ASMK[name]
+        k = settings["words"]
+        t0 = time.perf_counter()
+        if k not in books:
+            books[k] = _codebook(store, k, every=1 + sum(len(s) for c in chunks(store) for s in c.sets) // (64 * k))
+        ivf = InvertedFile(books[k], KernelSettings(**settings))
+        out[name], n = {}, 0
+        for c in chunks(store):
+            for traj_id, v in zip(c.ids, c.sets):
+                if n in sizes:
+                    out[name][n] = [[i for i, _ in ivf.search(q.numpy(), 8, {t.traj_id})] for q, t in zip(views, queries)]
+                items = _images(v.numpy(), per_view) if unit == "image" else [v.numpy()]
+                ivf.add([traj_id] * len(items), items)
+                n += 1
+        if n in sizes:
+            out[name][n] = [[i for i, _ in ivf.search(q.numpy(), 8, {t.traj_id})] for q, t in zip(views, queries)]
+        timings[name] = {"seconds": round(time.perf_counter() - t0, 1), "bytes_per_trajectory": round(ivf.bytes_per_group())}
+        print(json.dumps({name: timings[name]}), flush=True)
+    return out
 
 
 def _contrast(maxima: np.ndarray) -> np.ndarray:
@@ -370,6 +422,8 @@ def main() -> int:
         default=None,
         help="the hubness lever's background homes: pretrain-scene-encoder's <cache_dir>/distractors/<hash>/",
     )
+    p.add_argument("--split", default="test", help="whose trajectories are the queries: test, or train to choose levers on")
+    p.add_argument("--asmk", default="", help=f"aggregated-kernel levers to add, comma-separated ({', '.join(ASMK)}, or all)")
     p.add_argument("--no-mlflow", action="store_true", help="no MLflow run (default: OUT/mlflow.db, experiment stage1-scale)")
     a = p.parse_args()
     encoder = a.encoder or a.run / "scene_encoder"
@@ -386,8 +440,17 @@ def main() -> int:
             return 2
     a.out.mkdir(parents=True, exist_ok=True)
     sizes = [int(s) for s in a.sizes.split(",")]
-    report = measure(a.run, a.distractors, sizes, encoder, a.out, a.dtype, a.shortlist, not a.no_index, a.sr, a.background)
+    levers = list(ASMK) if a.asmk == "all" else [x for x in a.asmk.split(",") if x]
+    unknown = [x for x in levers if x not in ASMK]
+    if unknown:
+        print(f"error: --asmk {','.join(unknown)}: no such lever (one of {', '.join(ASMK)})", file=sys.stderr)
+        return 2
+    report = measure(
+        a.run, a.distractors, sizes, encoder, a.out, a.dtype, a.shortlist, not a.no_index, a.sr, a.background, a.split, levers
+    )
     name = f"stage1_scale_{a.dtype}_shortlist{a.shortlist}{'' if encoder == a.run / 'scene_encoder' else '_' + encoder.name}"
+    name += "" if a.split == "test" else f"_{a.split}"
+    name += "_asmk" if levers else ""
     (a.out / f"{name}.json").write_text(json.dumps(report, indent=2))
     png = plot(report, a.out / f"{name}.png")
     print(f"curve: {png}")
