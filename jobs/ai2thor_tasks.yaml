@@ -1,4 +1,4 @@
-# Example AI2-THOR tasks (ALFRED-style task types; format in mart_dist/envs/ai2thor_tasks.py).
+# Example AI2-THOR tasks (ALFRED-style task types; format in mart_dist/envs/ai2thor/tasks.py).
 # Kitchens are FloorPlan1-30; sub-tasks default to the type's decomposition.
 tasks:
   - {id: fp1-mug-coffeemachine, split: train, scene: FloorPlan1, type: pick_and_place, object: Mug, receptacle: CoffeeMachine}
