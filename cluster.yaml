@@ -3,8 +3,8 @@
 #   ray dashboard cluster.yaml            # forwards the dashboard to http://127.0.0.1:8265
 #   ray job submit --address http://127.0.0.1:8265 --working-dir . -- \
 #       mart pipeline --config jobs/pipeline.yaml
-# Point output_dir / memory_dir at shared storage (/mnt/shared below, or an s3:// / gs:// URI)
-# so every node reads and writes the same files. Validated against ray/autoscaler/ray-schema.json
+# Point output_dir / memory_dir at shared storage (/mnt/shared below: an NFS/EFS export mounted on
+# every node), or set storage_uri (s3:// / gs://) as the run's durable copy. Validated against ray/autoscaler/ray-schema.json
 # by tests/test_cluster.py.
 #
 # What to change: provider (type, region; gcp/azure work the same way), the instance types,
@@ -59,13 +59,15 @@ setup_commands:
   # Vulkan for AI2-THOR CloudRendering (headless, no X server)
   - sudo apt-get update -y && sudo apt-get install -y libvulkan1 mesa-vulkan-drivers vulkan-tools
   - python3 -m pip install -U pip
-  # torch first and pinned (a bare requirement may pull another CUDA build), then the package
-  - python3 -m pip install "torch>=2.4,<2.15"
+  # torch first and pinned, from the CUDA index of the AMI's driver (here CUDA 12.8), then the package
+  - python3 -m pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128
   - python3 -m pip install -e "/home/ubuntu/mart-dist[ai2thor,gpu]"
   # pre-fetch the AI2-THOR build once per node (~1 GB to ~/.ai2thor); harmless where no GPU is present
   - python3 -c "from ai2thor.controller import Controller; from ai2thor.platform import CloudRendering; Controller(platform=CloudRendering).stop()" || true
-  # shared storage for memory, episodes, checkpoints and the MLflow store (change: your EFS id, or use s3://)
-  - sudo mkdir -p /mnt/shared && sudo chown ubuntu /mnt/shared
+  # shared storage for memory, episodes, checkpoints and the MLflow store: an NFS/EFS export mounted
+  # on every node (change fs-CHANGE-ME to your file system; `ray up` fails here until you do), or
+  # drop this line and give pipelines storage_uri instead
+  - sudo mkdir -p /mnt/shared && (mountpoint -q /mnt/shared || sudo mount -t nfs4 -o nfsvers=4.1 fs-CHANGE-ME.efs.us-west-2.amazonaws.com:/ /mnt/shared) && sudo chown ubuntu /mnt/shared
 
 head_start_ray_commands:
   - ray stop

@@ -1,4 +1,4 @@
-# Stage 1's memory index (docs/experiments/memory_index_scale.md): embedded with Ray Data on 2 actors, written to
+# Stage 1's memory index (docs/experiments/memory_index_scale.md): embedded with Ray Data in 2 tasks at once, written to
 # <memory_dir>/index/<split>/. Rerun after the memory changed: new trajectories are appended,
 # deleted ones removed.
 memory_dir: runs/local

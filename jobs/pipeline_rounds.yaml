@@ -1,7 +1,9 @@
-# jobs/pipeline.yaml plus one round of the interactive loop (the scorer's top-2 over the whole
-# train memory rolled out, training continued warm on all collections). Same output_dir: memory,
-# encoder, collection and first training are reused; the round and the evaluation run.
-output_dir: runs/pipeline
+# One round of the paper's interactive loop (the scorer's top-2 over the whole train memory rolled
+# out, training continued warm on all collections), on a pipeline of its own: the default
+# benchmark, but another encoder (300 steps, one vector a view), the tiny LLaVA + LoRA scorer
+# trained from scratch and no pretraining, so it is not jobs/pipeline.yaml plus a round. Its own
+# output_dir: it shares only the caches beside it with the default run.
+output_dir: runs/pipeline_rounds
 ray: {num_cpus: 2, num_actors: 2}
 rounds: 1
 build_memory:

@@ -1,11 +1,13 @@
 # The paper's retriever on a GPU cluster: llava-v1.6-mistral-7b + LoRA r16/alpha32, cosine, warmup 0.05,
-# bf16, gradient checkpointing, DeepSpeed ZeRO-2. Weights come from the hub or a pre-fetched directory.
+# bf16, gradient checkpointing, DeepSpeed ZeRO-2. The weights are read from a directory fetched once
+# (huggingface-cli download llava-hf/llava-v1.6-mistral-7b-hf --local-dir /shared/models/llava-v1.6-mistral-7b-hf);
+# the memory comes from jobs/build_memory_ai2thor.yaml, the collection from a collect-preferences run on it.
 memory_dir: /shared/mart/runs/thor
 collect_dir: /shared/mart/runs/thor/collect
 output_dir: /shared/mart/runs/thor/retriever
 model:
   backbone: llava_next
-  model_name_or_path: llava-hf/llava-v1.6-mistral-7b-hf
+  model_name_or_path: /shared/models/llava-v1.6-mistral-7b-hf
   template: paper
   max_milestone_images: 8
   max_length: 8192

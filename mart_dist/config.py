@@ -216,7 +216,8 @@ class MlflowConfig(_Strict):
     """Tracking: one MLflow run per job (nested under the pipeline's run in a pipeline)."""
 
     enabled: bool = True  # false: no runs (curves and tables are still written to the output folders)
-    tracking_uri: str | None = None  # default: sqlite:///<output_dir>/../mlflow.db
+    # default: sqlite:///<output_dir>/../mlflow.db (a pipeline's: <output_dir>/mlflow.db, which its stages share)
+    tracking_uri: str | None = None
     experiment: str = "mart-dist"  # the experiment the runs go to
     run_name: str | None = None  # default: <job>-<folder name>
 
@@ -318,7 +319,7 @@ class ScorerModelConfig(_Strict):
     # its InfoNCE temperature; the scorer then learns what stage 1 misses. Needs the training's
     # scene_encoder; the saved scorer records it and scores with it wherever it runs
     stage1_prior: bool = False
-    # a pretrained scorer to start from (pretrain-retriever's output_dir/retriever/scorer, full
+    # a pretrained scorer to start from (pretrain-retriever's output_dir/pretrain_retriever/scorer, full
     # fine-tuning): its backbone weights and score head, and its base model (the same tokenizer)
     init_from: Path | None = None
     # a LoRA scorer of an earlier round to continue from (its adapter, score head and base model)

@@ -181,7 +181,9 @@ def test_every_job_config_header_names_only_files_that_exist(config):
     header = "".join(ln for ln in config.read_text().splitlines(True) if ln.startswith("#"))
     named = [t.rstrip(".,:;)") for t in re.findall(r"[\w./-]+\.(?:py|yaml|md|json|parquet)\b", header)]
     missing = [n for n in named if "/" in n and n.startswith(TOP) and not _exists(n)]
-    missing += [n for n in named if "/" not in n and n.endswith(".yaml") and not (ROOT / "jobs" / n).exists()]
+    missing += [
+        n for n in named if "/" not in n and n.endswith(".yaml") and not any((d / n).exists() for d in (ROOT, ROOT / "jobs"))
+    ]
     assert not missing, f"{config.name} names {missing}"
 
 

@@ -77,7 +77,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, dict[str, dict]]:
         differences = {p: mart_differences(by_m, horizon) for p, by_m in episodes.items()}
         corr = figure2(probe_sr, rankings[cfg.protocols[0]], out / "figure2.png")
         quality = retrieval_quality(cfg, tasks, pool.memory, rankings)
-        save_results(results, differences, corr, out, untrained_base(cfg), quality)
+        save_results(results, differences, corr, out, lm_base(cfg), quality)
         usage = usage_totals([*probe_rows, *rows])
         if usage["mllm_requests"]:  # what the MLLM agent cost, and how often its judge disagreed with the verifier
             (out / "mllm_usage.json").write_text(json.dumps(usage, indent=2))
@@ -137,15 +137,18 @@ def mart_differences(episodes: dict[str, list[EpisodeRecord]], horizon: int) -> 
     return out
 
 
-def untrained_base(cfg: EvaluateConfig) -> bool:
-    """LP and SL score with the base model's own LM head: locally that base is random."""
+def lm_base(cfg: EvaluateConfig) -> str | None:
+    """What LP and SL judge with, where it is not the paper's LLaVA: the base model's own LM head
+    is random for the local model, and the fusion scorer's text tower answers zero-shot."""
     from ..retrieval.factory import scorer_meta
 
     try:
         base, model_cfg = scorer_meta(cfg.scorer_dir)
     except FileNotFoundError:
-        return False
-    return model_cfg.model_name_or_path is None
+        return None
+    if model_cfg.backbone == "text_fusion":
+        return "MiniLM tower, zero-shot"
+    return "untrained base" if model_cfg.model_name_or_path is None else None
 
 
 def dry_run(cfg: EvaluateConfig) -> str:
@@ -332,7 +335,7 @@ def save_results(
     differences: dict,
     corr: dict[str, float],
     out: Path,
-    untrained: bool = False,
+    base: str | None = None,
     quality: dict | None = None,
 ) -> None:
     rows = [{"protocol": p, "method": m, **r} for p, by_m in results.items() for m, r in by_m.items()]
@@ -352,11 +355,12 @@ def save_results(
     }
     compact["differences"] = differences
     compact["retrieval"] = quality or {}
+    compact["lm_base"] = base  # what LP and SL judged with (method_label)
     (out / "results.json").write_text(json.dumps(compact, indent=2))
     tables = [
         f"### memory protocol: {p}\n\n"
-        + format_results(by_m, differences.get(p), untrained)
-        + format_quality((quality or {}).get(p, {}), untrained)
+        + format_results(by_m, differences.get(p), base)
+        + format_quality((quality or {}).get(p, {}), base)
         for p, by_m in results.items()
     ]
     (out / "results.md").write_text(
@@ -364,22 +368,22 @@ def save_results(
         + ("\n\nfigure 2, Pearson r of SR with: " + ", ".join(f"{m} {v:.3f}" for m, v in corr.items()) if corr else "")
         + "\n"
     )
-    _plot_sr(results, out / "sr_by_method.png", untrained)
+    _plot_sr(results, out / "sr_by_method.png", base)
 
 
-def method_label(method: str, untrained: bool) -> str:
-    """LP and SL read the base model's LM head: say so where that base is the random local one."""
-    return f"{method} (untrained base)" if untrained and METHODS[method].lm_head else method
+def method_label(method: str, base: str | None) -> str:
+    """LP and SL read the base model's LM head: say what judged in its place (:func:`lm_base`)."""
+    return f"{method} ({base})" if base and METHODS[method].lm_head else method
 
 
-def format_quality(quality: dict[str, dict], untrained: bool = False) -> str:
+def format_quality(quality: dict[str, dict], base: str | None = None) -> str:
     """Retrieval quality of the methods that rank the memory (no rollouts needed)."""
     if not quality:
         return ""
     lines = [
         "",
         "",
-        "| retrieval | " + " | ".join(method_label(m, untrained) for m in quality) + " |",
+        "| retrieval | " + " | ".join(method_label(m, base) for m in quality) + " |",
         "|---|" + "---|" * len(quality),
     ]
     for key, label in (
@@ -391,11 +395,11 @@ def format_quality(quality: dict[str, dict], untrained: bool = False) -> str:
     return "\n".join(lines)
 
 
-def format_results(results: dict[str, dict], differences: dict | None = None, untrained: bool = False) -> str:
+def format_results(results: dict[str, dict], differences: dict | None = None, base: str | None = None) -> str:
     """The paper's table layout: metrics as rows, methods as columns, 95% task intervals; then
     MART's paired differences."""
     methods = [m for m in METHODS if m in results]
-    lines = ["| metric | " + " | ".join(method_label(m, untrained) for m in methods) + " |", "|---|" + "---|" * len(methods)]
+    lines = ["| metric | " + " | ".join(method_label(m, base) for m in methods) + " |", "|---|" + "---|" * len(methods)]
     for key, label, fmt in (
         ("sr", "SR ↑", ".3f"),
         ("sr_sub", "SR-Sub ↑", ".3f"),
@@ -416,7 +420,7 @@ def format_results(results: dict[str, dict], differences: dict | None = None, un
     return "\n".join(lines)
 
 
-def _plot_sr(results: dict[str, dict[str, dict]], path: Path, untrained: bool = False) -> None:
+def _plot_sr(results: dict[str, dict[str, dict]], path: Path, base: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -431,7 +435,7 @@ def _plot_sr(results: dict[str, dict[str, dict]], path: Path, untrained: bool = 
         err = np.array([[by_m[m]["sr"] - by_m[m]["sr_lo"] for m in methods], [by_m[m]["sr_hi"] - by_m[m]["sr"] for m in methods]])
         colours = [{"ours": "tab:green", "bound": "tab:grey", "baseline": "tab:blue"}[METHODS[m].role] for m in methods]
         ax.barh(range(len(methods)), np.nan_to_num(sr), xerr=np.nan_to_num(err), capsize=3, color=colours)
-        ax.set_yticks(range(len(methods)), [method_label(m, untrained) for m in methods], fontsize=8)
+        ax.set_yticks(range(len(methods)), [method_label(m, base) for m in methods], fontsize=8)
         ax.invert_yaxis()
         ax.set_xlabel("SR (95% task bootstrap)")
         ax.set_xlim(0, 1)

@@ -24,6 +24,15 @@ from ..errors import InputError
 
 SUMMARY_METHODS = ["PA", "RAP", "Scene encoder", "MART", "Oracle"]
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+METHODS_LEGEND = (
+    "Methods: **PA**, the agent with no reference; **LP** and **SL**, the paper's LLaVA-Plain and similarity + LLaVA "
+    "baselines, judged here by what the column names (the shipped scorer's MiniLM text tower, zero-shot, in LLaVA's "
+    "place); **RAP**, MiniLM text plus colour-histogram image similarity; **Scene encoder**, stage 1's top-1; "
+    "**Scene encoder + RAP**, stage 1's top 8 re-ranked by RAP; **MART**, stage 1's top 8 re-ranked by the "
+    "Bradley-Terry scorer trained on rollouts, with its ablations (one-stage over the whole memory, +Abstain, "
+    "Sim+FTM, w/o Abstraction); **Oracle**, the candidate with the best SR in a noisy probe (so it can sit below "
+    "RAP). Seed: the benchmark generator's (homes, tasks, start poses).\n"
+)
 
 
 @dataclass
@@ -32,6 +41,11 @@ class RunResults:
     results: dict  # results.json
     config: dict  # the pipeline's (or the evaluate job's) config, as recorded with the run
     command: str | None  # the command that made it, where the run recorded one
+
+    @property
+    def lm_base(self) -> str | None:
+        """What LP and SL judged with, where not LLaVA (recorded since results.json has the key)."""
+        return self.results.get("lm_base")
 
     @property
     def label(self) -> str:
@@ -85,11 +99,13 @@ def run_section(run: RunResults) -> str:
     from .evaluate import format_quality, format_results
 
     cfg = run.config
-    lines = [f"## {run.label} (`{run.folder}`)", ""]
-    lines.append(f"- made by: `{run.command}`" if run.command else "- made by: (the run recorded no command)")
+    lines = [f"## {run.label}", ""]
+    # the command without its output folder (where a developer's run went is no reader's business)
+    command = " ".join(t for t in (run.command or "").split() if not t.startswith("output_dir="))
+    lines.append(f"- made by: `{command}`" if command else "- made by: (the run recorded no command)")
     if cfg:
         bench = _benchmark(cfg)
-        shown = {"output_dir": cfg.get("output_dir")}
+        shown = {}
         shown.update({f"benchmark.{k}": bench[k] for k in ("seed", "train_scenes", "test_scenes", "room_colours") if k in bench})
         lines.append("- config (recorded with the run, `pipeline.json`): " + ", ".join(f"`{k}={v}`" for k, v in shown.items()))
     for protocol in ("with_own", "novel_task"):
@@ -98,19 +114,21 @@ def run_section(run: RunResults) -> str:
                 "",
                 f"### {protocol}",
                 "",
-                format_results(run.results[protocol], run.results.get("differences", {}).get(protocol)),
+                format_results(run.results[protocol], run.results.get("differences", {}).get(protocol), run.lm_base),
             ]
-            lines.append(format_quality(run.results.get("retrieval", {}).get(protocol, {})))
+            lines.append(format_quality(run.results.get("retrieval", {}).get(protocol, {}), run.lm_base))
     return "\n".join(lines)
 
 
 def page(runs: list[RunResults], command: str, figure: str) -> str:
     intro = (
         "# Current results\n\n"
-        f"Written by `{command}` on {date.today().isoformat()} from each run's `results.json`; rerun that "
-        "command to regenerate this page, its figure and the README's table. SR is over unseen test tasks x "
-        "repeats. `with_own`: the test memory holds the task's own trajectory (the paper's protocol); "
-        "`novel_task`: it does not. Intervals are 95% task bootstraps; differences are paired by task.\n"
+        f"Written by `mart report` on {date.today().isoformat()} from the `results.json` of {len(runs)} runs (each "
+        "run's command is below; `mart report RUN... --readme README.md` regenerates this page, its figure and the "
+        "README's table). SR is over unseen test tasks x repeats of the embedded scripted explorer following the "
+        "reference it is handed. `with_own`: the test memory holds the task's own trajectory (the paper's "
+        "protocol); `novel_task`: it does not. Intervals are 95% task bootstraps; differences are paired by task.\n\n"
+        + METHODS_LEGEND
     )
     return "\n".join([intro, summary_table(runs), "", f"![SR by method and run]({figure})", "", *map(run_section, runs)]) + "\n"
 

@@ -49,7 +49,7 @@ class BenchmarkConfig(Strict):
 
     # panorama: o_1 shows the start room from four headings; egocentric: one view
     first_observation: Literal["panorama", "egocentric"] = "panorama"
-    # homes with a visual identity (the default since issue 20): each room's floor has a colour
+    # homes with a visual identity (the default): each room's floor has a colour
     # fixed by the scene seed, as AI2-THOR homes differ in their floors and walls; false: the grey
     # BabyAI rooms, alike across scenes (jobs/pipeline_grey.yaml). A benchmark change, not a
     # method change: every method, RAP included, sees the same renders
