@@ -49,6 +49,11 @@ def _build_memory(cfg: BuildMemoryConfig, retry_dropped: bool = False) -> None:
     summaries = build_memory(cfg, retry_dropped)
     say(f"\nexpert memory written to {cfg.output_dir}")
     say(format_summary(summaries))
+    for s in summaries:
+        for task_id, reason in s.first_dropped:
+            say(f"dropped ({s.split}) {task_id}: {reason}")
+        if s.dropped > len(s.first_dropped):
+            say(f"... and {s.dropped - len(s.first_dropped)} more {s.split} tasks: {cfg.output_dir}/expert/{s.split}/episodes")
     test = next(s for s in summaries if s.split == "test")
     say(f"abstraction on the test memory: {test.mean_steps:.2f} steps -> {test.mean_milestones:.2f} milestones")
 

@@ -182,7 +182,7 @@ def test_drill_one_planner_failure_in_500_is_dropped_named_kept_and_retried_on_r
     path.write_text(yaml.safe_dump(_drill(out, planner_error=[bad])))
     summaries = build_memory(BuildMemoryConfig.model_validate(yaml.safe_load(path.read_text())))
     train = summaries[0]
-    assert (train.tasks, train.solved, train.dropped) == (500, 499, 1)
+    assert (train.tasks, train.solved, train.dropped) == (500, 499, 1) and train.first_dropped[0][0] == bad
     episodes = existing_episodes(out / ROLLOUTS / "train" / "episodes")
     (dropped,) = [e for e in episodes if not e.success]
     assert dropped.task_id == bad and dropped.valid
@@ -193,6 +193,7 @@ def test_drill_one_planner_failure_in_500_is_dropped_named_kept_and_retried_on_r
     before = _files(out)
     assert main(["build-memory", "--config", str(path)]) == 0
     assert _files(out) == before  # a no-op: the dropped task is not run again
+    assert f"dropped (train) {bad}: planner error: AssertionError" in capsys.readouterr().out  # named in the summary
     path.write_text(yaml.safe_dump(_drill(out)))  # the planner fixed
     assert main(["build-memory", "--config", str(path), "--retry-dropped"]) == 0
     order = [t.task_id for t in schemas.read_records("tasks", out / "tasks" / "train.parquet", Task)]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -56,6 +56,7 @@ class SplitSummary:
     mean_steps: float
     mean_milestones: float
     instruction_overlap: float
+    first_dropped: list[tuple[str, str]] = field(default_factory=list)  # (task id, reason), the first 10 in task order
 
     @property
     def planner_success(self) -> float:
@@ -123,8 +124,6 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, retry_dropped: b
     outcomes = schemas.read_columns("episodes", rollouts / "episodes", ["task_id", "success", "error", "steps"])
     failed = outcomes.filter(pc.invert(outcomes.column("success")))
     dropped = sorted(zip(failed.column("task_id").to_pylist(), failed.column("error").to_pylist()))
-    for task_id, err in dropped[:10]:
-        print(f"dropped {task_id}: {err}")
     solved = outcomes.filter(outcomes.column("success"))
     steps, milestones = 0.0, 0.0
     if len(solved):
@@ -132,7 +131,7 @@ def _build_split(cfg: BuildMemoryConfig, out: Path, split: str, retry_dropped: b
         milestones = _mean_milestones(table)
     text = schemas.read_columns("tasks", pool.task_table.path, ["instruction", "scene_id"])
     overlap = instruction_overlap(text.column("instruction").to_pylist(), text.column("scene_id").to_pylist())
-    return SplitSummary(split, len(task_ids), len(solved), len(dropped), steps, milestones, overlap)
+    return SplitSummary(split, len(task_ids), len(solved), len(dropped), steps, milestones, overlap, dropped[:10])
 
 
 def forget_dropped(episodes: Path) -> int:
