@@ -24,7 +24,10 @@ trajectory a candidate (novel_task); a query whose home has no other test trajec
   before the mean (a view that matches everywhere stops dominating).
 
 Every row also splits top-1 by whether a sibling of the query entered its start room (the
-generator's room facts, for the split only). With ``--sr PIPELINE`` (a finished default
+generator's room facts, for the split only), and gives recall@8, @16 and @32: what a re-ranker of
+that many candidates could gain over top-1. ``--asmk`` adds the aggregated-kernel levers
+(:data:`ASMK`, ``mart_dist/retrieval/stage1/asmk.py``); ``--split train`` takes the train
+trajectories as queries and memory, to choose levers on validation, never on the test split. With ``--sr PIPELINE`` (a finished default
 pipeline on the same benchmark) each size with distractors is also evaluated: ``mart evaluate``
 with the pipeline's settings on ``OUT/d<size>/``'s index, PA, Scene encoder and MART on both
 protocols (at 0 the pipeline's own evaluation). 100,000 distractors: ``DISTRACTORS`` from
@@ -47,6 +50,8 @@ from pathlib import Path
 import numpy as np
 
 CHUNK = 256  # trajectories per chunk of the view store
+RECALL_AT = (8, 16, 32)  # recall@k of each ranking (a re-ranker's room at k: recall@k - top-1)
+DEPTH = max(RECALL_AT)
 SHORTLIST = 256  # the index's candidates per query (evaluate's default)
 METHODS = ["PA", "Scene encoder", "MART"]  # PA gives o_1 (the probe)
 WORDS = 1024  # the idf lever's visual words
@@ -153,24 +158,25 @@ def measure(
         weights = _idf(words, n, query_words)
         idf = [scored.maxima[q][:n] @ w / w.sum() for q, w in enumerate(weights)]
         ranked = {
-            "exact": [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}) for q, t in enumerate(queries)],
-            "contrast": [top_k(ids[:n], contrast[q], 8, {t.traj_id}) for q, t in enumerate(queries)],
-            "idf": [top_k(ids[:n], idf[q], 8, {t.traj_id}) for q, t in enumerate(queries)],
-            "homes": [home_first(scored, q, 8, {t.traj_id}, n) for q, t in enumerate(queries)],
+            "exact": [top_k(ids[:n], scores[q, :n], DEPTH, {t.traj_id}) for q, t in enumerate(queries)],
+            "contrast": [top_k(ids[:n], contrast[q], DEPTH, {t.traj_id}) for q, t in enumerate(queries)],
+            "idf": [top_k(ids[:n], idf[q], DEPTH, {t.traj_id}) for q, t in enumerate(queries)],
+            "homes": [home_first(scored, q, DEPTH, {t.traj_id}, n) for q, t in enumerate(queries)],
         }
         ranked.update({name: tops[n] for name, tops in kernels.items()})
         if hubs is not None:
-            ranked["hubness"] = [top_k(ids[:n], scores[q, :n] - hubs[:n], 8, {t.traj_id}) for q, t in enumerate(queries)]
+            ranked["hubness"] = [top_k(ids[:n], scores[q, :n] - hubs[:n], DEPTH, {t.traj_id}) for q, t in enumerate(queries)]
         if index is not None:
-            ranked["index"] = [top_k(ids[:n], scores[q, :n], 8, {t.traj_id}, index[q]) for q, t in enumerate(queries)]
+            ranked["index"] = [top_k(ids[:n], scores[q, :n], DEPTH, {t.traj_id}, index[q]) for q, t in enumerate(queries)]
         for name, tops in ranked.items():
             hit = np.array([scene_of[top[0]] == t.scene_id for top, t in zip(tops, queries)])
             row[f"{name}.top1_same_scene"] = float(hit.mean())
             row[f"{name}.top1.entered"] = float(hit[entered].mean())
             row[f"{name}.top1.not_entered"] = float(hit[~entered].mean())
-            row[f"{name}.recall_at_8"] = float(
-                np.mean([any(scene_of[i] == t.scene_id for i in top) for top, t in zip(tops, queries)])
-            )
+            for k in RECALL_AT:  # the room a re-ranker of the top k has: recall@k - top-1
+                row[f"{name}.recall_at_{k}"] = float(
+                    np.mean([any(scene_of[i] == t.scene_id for i in top[:k]) for top, t in zip(tops, queries)])
+                )
         position = {i: j for j, i in enumerate(ids[:n])}
         wrong = [position[top[0]] for top, t in zip(ranked["exact"], queries) if scene_of[top[0]] != t.scene_id]
         row["views.median"] = float(np.median(n_views[:n]))  # a hub has many: does a wrong top-1?
@@ -361,12 +367,12 @@ def _asmk_levers(
         for c in chunks(store):
             for traj_id, v in zip(c.ids, c.sets):
                 if n in sizes:
-                    out[name][n] = [[i for i, _ in ivf.search(q.numpy(), 8, {t.traj_id})] for q, t in zip(views, queries)]
+                    out[name][n] = [[i for i, _ in ivf.search(q.numpy(), DEPTH, {t.traj_id})] for q, t in zip(views, queries)]
                 items = _images(v.numpy(), per_view) if unit == "image" else [v.numpy()]
                 ivf.add([traj_id] * len(items), items)
                 n += 1
         if n in sizes:
-            out[name][n] = [[i for i, _ in ivf.search(q.numpy(), 8, {t.traj_id})] for q, t in zip(views, queries)]
+            out[name][n] = [[i for i, _ in ivf.search(q.numpy(), DEPTH, {t.traj_id})] for q, t in zip(views, queries)]
         timings[name] = {"seconds": round(time.perf_counter() - t0, 1), "bytes_per_trajectory": round(ivf.bytes_per_group())}
         print(json.dumps({name: timings[name]}), flush=True)
     return out
