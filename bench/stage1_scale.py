@@ -27,7 +27,8 @@ Every row also splits top-1 by whether a sibling of the query entered its start 
 generator's room facts, for the split only), and gives recall@8, @16 and @32: what a re-ranker of
 that many candidates could gain over top-1. ``--asmk`` adds the aggregated-kernel levers
 (:data:`ASMK`, ``mart_dist/retrieval/stage1/asmk.py``); ``--split train`` takes the train
-trajectories as queries and memory, to choose levers on validation, never on the test split. With ``--sr PIPELINE`` (a finished default
+trajectories as queries and memory, to choose levers on validation, never on the test split.
+With ``--sr PIPELINE`` (a finished default
 pipeline on the same benchmark) each size with distractors is also evaluated: ``mart evaluate``
 with the pipeline's settings on ``OUT/d<size>/``'s index, PA, Scene encoder and MART on both
 protocols (at 0 the pipeline's own evaluation). 100,000 distractors: ``DISTRACTORS`` from
