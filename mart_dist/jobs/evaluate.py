@@ -10,7 +10,7 @@ handling, infra errors excluded from every metric)::
                   every (task, repeat)
     rollouts/     per (task, repeat, method's top-1 reference) one episode, on the same start
                   seeds as PA (methods and protocols that pick the same reference share it)
-    results.parquet, results.json, results.md, sr_by_method.png, figure2.png
+    results.parquet, results.json, results.md, sr_by_method.png, figure2.png, method_labels.json (what LP and SL judged with)
 
 Memory protocols (``protocols``): ``with_own`` is the paper's (the test memory holds each test
 task's own expert trajectory); ``novel_task`` removes the task's own trajectory from its
@@ -355,8 +355,8 @@ def save_results(
     }
     compact["differences"] = differences
     compact["retrieval"] = quality or {}
-    compact["lm_base"] = base  # what LP and SL judged with (method_label)
     (out / "results.json").write_text(json.dumps(compact, indent=2))
+    (out / LABELS_FILE).write_text(json.dumps({"lm_base": base}))  # what LP and SL judged with (method_label)
     tables = [
         f"### memory protocol: {p}\n\n"
         + format_results(by_m, differences.get(p), base)
@@ -369,6 +369,9 @@ def save_results(
         + "\n"
     )
     _plot_sr(results, out / "sr_by_method.png", base)
+
+
+LABELS_FILE = "method_labels.json"
 
 
 def method_label(method: str, base: str | None) -> str:

@@ -42,10 +42,7 @@ class RunResults:
     config: dict  # the pipeline's (or the evaluate job's) config, as recorded with the run
     command: str | None  # the command that made it, where the run recorded one
 
-    @property
-    def lm_base(self) -> str | None:
-        """What LP and SL judged with, where not LLaVA (recorded since results.json has the key)."""
-        return self.results.get("lm_base")
+    lm_base: str | None = None  # what LP and SL judged with, where not LLaVA (evaluate's method_labels.json)
 
     @property
     def label(self) -> str:
@@ -64,6 +61,8 @@ def _benchmark(config: dict) -> dict:
 
 def load_run(folder: Path) -> RunResults:
     """A finished run: ``<folder>/evaluation/results.json`` (a pipeline) or ``<folder>/results.json``."""
+    from .evaluate import LABELS_FILE
+
     folder = Path(folder)
     for results, marker in ((folder / "evaluation" / "results.json", folder / "pipeline.json"), (folder / "results.json", None)):
         if results.exists():
@@ -74,7 +73,9 @@ def load_run(folder: Path) -> RunResults:
                 raise InputError(f"{results}: not JSON ({e})") from None
             if not any(p in data for p in ("with_own", "novel_task")):
                 raise InputError(f"{results}: no protocol table (with_own or novel_task): not an evaluation's results.json")
-            return RunResults(folder, data, recorded.get("config", {}), recorded.get("command"))
+            labels = results.with_name(LABELS_FILE)  # written beside results.json since it exists
+            base = json.loads(labels.read_text()).get("lm_base") if labels.exists() else None
+            return RunResults(folder, data, recorded.get("config", {}), recorded.get("command"), base)
     raise InputError(f"{folder}: no results.json (evaluation/results.json of a pipeline, or results.json of mart evaluate)")
 
 
