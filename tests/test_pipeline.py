@@ -399,7 +399,7 @@ def test_the_results_page_holds_the_runs_numbers(smoke, tmp_path):
         assert [float(c) for c in re.findall(r"\| (\d\.\d{3}) \[", sr_row)] == pytest.approx(
             [results[protocol][m]["sr"] for m in METHODS if m in results[protocol]], abs=5e-4
         )
-    table = text.split("\n\n")[2]
+    table = next(block for block in text.split("\n\n") if block.startswith("| run, protocol"))
     assert readme.read_text() == f"intro\n<!-- results:begin -->\n{table}\n<!-- results:end -->\nend\n"
     empty = _run(["report", str(tmp_path), "--out", str(page)], REPO)
     assert empty.returncode == 2 and "no results.json" in empty.stderr and "Traceback" not in empty.stderr
