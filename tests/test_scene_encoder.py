@@ -473,7 +473,7 @@ def test_the_view_store_streams_the_scores_the_embedder_gives_and_float16_keeps_
     a rerun keeps the chunks it finds, and a store that is not there is a named error."""
     from mart_dist.errors import InputError
     from mart_dist.images import decode_png
-    from mart_dist.retrieval import view_store
+    from mart_dist.retrieval.stage1 import view_store
     from mart_dist.retrieval.stage1.encoder import set_scores
 
     memory = _encoder_memory(small_memory_images)
