@@ -136,7 +136,8 @@ class InvertedFile:
     def add(self, groups: list[str], items: list[np.ndarray]) -> None:
         """Items (each an (n, D) set of descriptors: a trajectory's, or one image's) of ``groups``
         (their trajectories, one per item; several items may share one), assigned in one search."""
-        removed = {g for g in groups if g in self._group_row and not self._group_alive()[self._group_row[g]]}
+        alive = self._group_alive()  # once: it walks every item
+        removed = {g for g in groups if g in self._group_row and not alive[self._group_row[g]]}
         if removed:
             raise ValueError(f"inverted file: {sorted(removed)[:5]} were removed; add them under new ids")
         assigned = self.codebook.assign(np.concatenate(items)) if items else None
