@@ -299,13 +299,15 @@ def _hub_scores(store: Path, background: list, k: int = 10) -> np.ndarray:
     return np.concatenate(columns)
 
 
-def _codebook(store: Path, k: int = WORDS, every: int = 200):
+def _codebook(store: Path, k: int = WORDS, every: int = 200, per_word: int | None = None):
     """Visual words (k-means of the store's descriptors, no labels) trained on every ``every``-th
-    descriptor of the whole store, or on more where that is too few for ``k`` words."""
+    descriptor of the whole store (with ``per_word``: on about that many a word), or on more where
+    that is too few for ``k`` words."""
     from mart_dist.retrieval.stage1.asmk import Codebook
     from mart_dist.retrieval.stage1.view_store import chunks
 
     total = sum(len(s) for c in chunks(store) for s in c.sets)
+    every = 1 + total // (per_word * k) if per_word else every
     every = every if total >= every * 39 * k else max(1, total // (39 * k))
     return Codebook.train(np.concatenate([np.concatenate(c.sets)[::every] for c in chunks(store)]), k)
 
@@ -362,7 +364,7 @@ def _asmk_levers(
         k = settings["words"]
         t0 = time.perf_counter()
         if k not in books:
-            books[k] = _codebook(store, k, every=1 + sum(len(s) for c in chunks(store) for s in c.sets) // (64 * k))
+            books[k] = _codebook(store, k, per_word=64)
         ivf = InvertedFile(books[k], KernelSettings(**settings))
         out[name], n = {}, 0
         for c in chunks(store):
