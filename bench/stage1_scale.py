@@ -325,6 +325,7 @@ def _idf(words: list[np.ndarray], n: int, query_words: list[np.ndarray]) -> list
 # the aggregated-kernel levers (mart_dist/retrieval/stage1/asmk.py): name -> settings, item unit
 ASMK = {
     "asmk_256": ({"words": 256}, "trajectory"),
+    "asmk_256_alpha1_ma3": ({"words": 256, "alpha": 1.0, "multiple_assignment": 3}, "trajectory"),
     "asmk": ({"words": 1024}, "trajectory"),
     "asmk_alpha1": ({"words": 1024, "alpha": 1.0}, "trajectory"),
     "asmk_tau0.2": ({"words": 1024, "tau": 0.2}, "trajectory"),

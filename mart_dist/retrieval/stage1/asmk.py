@@ -136,18 +136,22 @@ class InvertedFile:
     def add(self, groups: list[str], items: list[np.ndarray]) -> None:
         """Items (each an (n, D) set of descriptors: a trajectory's, or one image's) of ``groups``
         (their trajectories, one per item; several items may share one), assigned in one search."""
+        assigned = self.codebook.assign(np.concatenate(items)) if items else None
+        bounds = np.cumsum([0] + [len(x) for x in items])
+        self.add_aggregated(
+            groups, [aggregate(x, self.codebook, assigned=assigned[a:b]) for x, a, b in zip(items, bounds, bounds[1:])]
+        )
+
+    def add_aggregated(self, groups: list[str], aggregated: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Items already aggregated (:func:`aggregate`'s words and unit residuals, one per item) of ``groups``."""
         alive = self._group_alive()  # once: it walks every item
         removed = {g for g in groups if g in self._group_row and not alive[self._group_row[g]]}
         if removed:
             raise ValueError(f"inverted file: {sorted(removed)[:5]} were removed; add them under new ids")
-        assigned = self.codebook.assign(np.concatenate(items)) if items else None
-        start = 0
-        for group, x in zip(groups, items):
+        for group, (words, residuals) in zip(groups, aggregated):
             row = self._group_row.setdefault(group, len(self.groups))
             if row == len(self.groups):
                 self.groups.append(group)
-            words, residuals = aggregate(x, self.codebook, assigned=assigned[start : start + len(x)])
-            start += len(x)
             codes = pack_signs(residuals) if self.settings.binary else residuals.astype(np.float16)
             self._item_group.append(row)
             self._alive.append(True)
