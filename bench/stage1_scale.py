@@ -57,6 +57,7 @@ SHORTLIST = 256  # the index's candidates per query (evaluate's default)
 METHODS = ["PA", "Scene encoder", "MART"]  # PA gives o_1 (the probe)
 WORDS = 1024  # the idf lever's visual words
 BACKGROUND = 256  # the hubness lever's background queries
+VERIFY = 100  # spatial verification re-ranks exact late interaction's top 100
 
 
 def _test_memory(run: Path, split: str = "test") -> list:
@@ -149,6 +150,13 @@ def measure(
     n_views = np.array(n_views)
     query_words = [codebook.assign(v)[:, 0] for v in views]
     scene_of = dict(zip(ids, scored.scenes))
+    shortlists = {
+        d: [top_k(ids[: len(test) + d], scores[q, : len(test) + d], VERIFY, {t.traj_id}) for q, t in enumerate(queries)]
+        for d in sizes
+    }
+    verified = _verify(
+        store, views, [set().union(*(shortlists[d][q] for d in sizes)) for q in range(len(queries))], embedder.model.per_view
+    )
     kernels = _asmk_levers(store, views, queries, [len(test) + d for d in sizes], asmk, embedder.model.per_view, report)
     for d in sizes:
         n = len(test) + d
@@ -165,6 +173,10 @@ def measure(
             "homes": [home_first(scored, q, DEPTH, {t.traj_id}, n) for q, t in enumerate(queries)],
         }
         ranked.update({name: tops[n] for name, tops in kernels.items()})
+        for j, name in enumerate(("views", "aligned")):  # sorted() is stable: ties keep exact's order
+            ranked[f"{name}@{VERIFY}"] = [
+                sorted(shortlists[d][q], key=lambda i: -verified[q][i][j])[:DEPTH] for q in range(len(queries))
+            ]
         if hubs is not None:
             ranked["hubness"] = [top_k(ids[:n], scores[q, :n] - hubs[:n], DEPTH, {t.traj_id}) for q, t in enumerate(queries)]
         if index is not None:
@@ -380,6 +392,37 @@ def _asmk_levers(
         timings[name] = {"seconds": round(time.perf_counter() - t0, 1), "bytes_per_trajectory": round(ivf.bytes_per_group())}
         print(json.dumps({name: timings[name]}), flush=True)
     return out
+
+
+def _verify(store: Path, views: list, wanted: list[set[str]], per_view: int) -> list[dict[str, tuple[float, float]]]:
+    """Spatial verification of each query's ``wanted`` trajectories (Philbin et al. 2007, at the
+    granularity of a view): late interaction lets each of a query's 36 region descriptors take its
+    best match from any of a trajectory's hundreds of views, so a long trajectory explains any
+    panorama by chance. Here each query view must be explained by one view of the trajectory:
+
+    * ``views``: per query view, its best candidate view by the mean over its 9 regions of each
+      region's best match within that one view; the mean of that over the query's views;
+    * ``aligned``: the same with each region compared only with the region at its own place in
+      the candidate view (a view of the same wall from the same heading keeps its layout).
+
+    Both are computed for the ``wanted`` ids only (one pass over the store)."""
+    from mart_dist.retrieval.stage1.view_store import chunks
+
+    out: list[dict[str, tuple[float, float]]] = [{} for _ in views]
+    qs = [v.numpy() for v in views]
+    for c in chunks(store):
+        for q, want in enumerate(wanted):
+            for traj_id, cand in zip(c.ids, c.sets):
+                if traj_id in want:
+                    out[q][traj_id] = _view_scores(qs[q], cand.numpy(), per_view)
+    return out
+
+
+def _view_scores(q: np.ndarray, c: np.ndarray, per_view: int) -> tuple[float, float]:
+    s = (q @ c.T).reshape(len(q) // per_view, per_view, len(c) // per_view, per_view)  # query view, region, view, region
+    views = s.max(-1).mean(1).max(-1).mean()
+    aligned = np.einsum("vrjr->vrj", s).mean(1).max(-1).mean()
+    return float(views), float(aligned)
 
 
 def _contrast(maxima: np.ndarray) -> np.ndarray:
