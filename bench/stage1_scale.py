@@ -1,6 +1,6 @@
 """Stage 1 as the memory grows, exact against the index: which error is the encoder's, which the index's.
 
-    python bench/stage1_scale.py RUN DISTRACTORS OUT [--sizes 0,2000,20000] [--sr PIPELINE] [--no-index]
+    python bench/stage1_scale.py RUN DISTRACTORS OUT [--sizes 0,2000,20000] [--sr PIPELINE] [--no-index | --index-sizes 2000,20000]
 
 ``RUN`` holds a benchmark memory (``memory/test.parquet``, ``tasks/``, ``manifest.json``: a
 pipeline's output_dir, or build-memory's) and its stage-1 encoder (``RUN/scene_encoder``, or
@@ -119,6 +119,7 @@ def measure(
     background: Path | None = None,
     split: str = "test",
     asmk: list[str] = (),
+    index_sizes: list[int] | None = None,
 ) -> dict:
     from mart_dist.images import decode_png
     from mart_dist.retrieval.quality import sibling_entered
@@ -161,7 +162,7 @@ def measure(
     for d in sizes:
         n = len(test) + d
         row = {"trajectories": n, "n_queries": len(queries)}
-        use_index = with_index and n > shortlist
+        use_index = with_index and n > shortlist and (index_sizes is None or d in index_sizes)
         index = _index(run, distractors, rows[:d], encoder, out / f"d{d}", queries, views, shortlist) if use_index else None
         contrast = [_contrast(scored.maxima[q][:n]) for q in range(len(queries))]
         weights = _idf(words, n, query_words)
@@ -194,7 +195,7 @@ def measure(
         wrong = [position[top[0]] for top, t in zip(ranked["exact"], queries) if scene_of[top[0]] != t.scene_id]
         row["views.median"] = float(np.median(n_views[:n]))  # a hub has many: does a wrong top-1?
         row["views.wrong_top1_median"] = float(np.median(n_views[wrong])) if wrong else float("nan")
-        if pipeline is not None:
+        if pipeline is not None and (d == 0 or index is not None):
             row["sr"] = _success_rates(pipeline, out / f"d{d}", d, shortlist)
         report["sizes"][str(d)] = row
         print(json.dumps({d: row}), flush=True)
@@ -475,6 +476,7 @@ def main() -> int:
         default=None,
         help="the hubness lever's background homes: pretrain-scene-encoder's <cache_dir>/distractors/<hash>/",
     )
+    p.add_argument("--index-sizes", default=None, help="the sizes that get the index (and --sr) too (default: every size)")
     p.add_argument("--split", default="test", help="whose trajectories are the queries: test, or train to choose levers on")
     p.add_argument("--asmk", default="", help=f"aggregated-kernel levers to add, comma-separated ({', '.join(ASMK)}, or all)")
     p.add_argument("--no-mlflow", action="store_true", help="no MLflow run (default: OUT/mlflow.db, experiment stage1-scale)")
@@ -499,7 +501,19 @@ def main() -> int:
         print(f"error: --asmk {','.join(unknown)}: no such lever (one of {', '.join(ASMK)})", file=sys.stderr)
         return 2
     report = measure(
-        a.run, a.distractors, sizes, encoder, a.out, a.dtype, a.shortlist, not a.no_index, a.sr, a.background, a.split, levers
+        a.run,
+        a.distractors,
+        sizes,
+        encoder,
+        a.out,
+        a.dtype,
+        a.shortlist,
+        not a.no_index,
+        a.sr,
+        a.background,
+        a.split,
+        levers,
+        [int(s) for s in a.index_sizes.split(",")] if a.index_sizes else None,
     )
     name = f"stage1_scale_{a.dtype}_shortlist{a.shortlist}{'' if encoder == a.run / 'scene_encoder' else '_' + encoder.name}"
     name += "" if a.split == "test" else f"_{a.split}"
