@@ -119,3 +119,18 @@ def test_binarised_residuals_compare_by_hamming_distance(homes, codebook):
         ivf.add([f"t{h}" for h in range(40)], [homes(h, 30, 3000 + h) for h in range(40)])
     assert files[True].search(homes(11, 16, 4), 1)[0][0] == "t11"
     assert files[True].bytes_per_group() < files[False].bytes_per_group() / 4
+
+
+def test_items_aggregated_once_score_as_items_added_whole(homes, codebook):
+    """A repeated trajectory (the speed bench's growth to 10^6) reuses its aggregates: the same
+    scores as adding its descriptors again, and the removed one stays removed."""
+    items = [homes(h, 20 + h, 500 + h) for h in range(12)]
+    whole, once = InvertedFile(codebook), InvertedFile(codebook)
+    whole.add([f"t{i}" for i in range(12)], items)
+    once.add_aggregated([f"t{i}" for i in range(12)], [aggregate(x, codebook) for x in items])
+    query = homes(5, 16, 9)
+    np.testing.assert_array_equal(whole.scores(query), once.scores(query))
+    once.remove({"t5"})
+    with pytest.raises(ValueError, match="removed"):
+        once.add_aggregated(["t5"], [aggregate(items[5], codebook)])
+    assert once.search(query, 12)[0][0] != "t5"
