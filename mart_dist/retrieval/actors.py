@@ -13,6 +13,7 @@ single process to float32 rounding (thread count and batch shapes change summati
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -22,6 +23,7 @@ from ray.exceptions import RayActorError, RayTaskError
 from ..config import EvaluateConfig
 from ..console import progress
 from ..errors import InputError, JobFailed
+from ..profiling import add
 from ..ray_runtime import ActorSlots, init_ray
 from ..records import Task, Trajectory
 from .retrievers import Query, Ranking
@@ -45,6 +47,7 @@ def protocol_candidates(protocol: str, task: Task, memory: list[Trajectory]) -> 
 @ray.remote
 class RankingWorker:
     def __init__(self, cfg: EvaluateConfig, methods, probe_sr, probe_steps, memory: list[Trajectory], calibration=None):
+        t0 = time.perf_counter()  # the imports below are part of an actor's start-up
         import torch
         from transformers.utils import logging as hf_logging
 
@@ -56,19 +59,24 @@ class RankingWorker:
         hf_logging.disable_progress_bar()
         self.protocols, self.memory, self.keep = cfg.protocols, memory, cfg.keep_ranks
         self.retrievers = build_retrievers(cfg, methods, probe_sr, probe_steps, calibration)
+        self.seconds = {"actor start-up": time.perf_counter() - t0}  # handed over with the first task ranked
 
     def ready(self) -> bool:
         return True
 
-    def rank(self, item: TaskQueries) -> dict[tuple[str, str, int], Ranking]:
-        """(protocol, method, repeat) -> ranking of ``item``'s task."""
-        out = {}
+    def rank(self, item: TaskQueries) -> tuple[dict[tuple[str, str, int], Ranking], dict[str, float]]:
+        """(protocol, method, repeat) -> ranking of ``item``'s task, and the seconds each retriever
+        took (a retriever that reuses another's memoised scores is charged only its own work)."""
+        out, seconds = {}, self.seconds
+        self.seconds = {}
         for repeat, query in enumerate(item.queries):
             for protocol in self.protocols:
                 candidates = protocol_candidates(protocol, item.task, self.memory)
                 for name, retriever in self.retrievers.items():
+                    t0 = time.perf_counter()
                     out[(protocol, name, repeat)] = retriever.rank(query, candidates)[: self.keep] if query else []
-        return out
+                    seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - t0
+        return out, seconds
 
 
 def rank_all(
@@ -78,7 +86,10 @@ def rank_all(
     ``calibration``: MART+Abstain's threshold, calibrated once by the caller.
 
     A task whose actor died (its process or its node lost) goes back to the queue; the actor's
-    replacement is asked for, not waited on (:class:`~mart_dist.ray_runtime.ActorSlots`)."""
+    replacement is asked for, not waited on (:class:`~mart_dist.ray_runtime.ActorSlots`).
+
+    Each retriever's seconds, summed over the actors (which run side by side), are added to the
+    open profiling phase as ``actors: <retriever>``."""
     init_ray(cfg.ray)
     memory_ref = ray.put(memory)
     options = {"num_cpus": cfg.retrieval.num_cpus}
@@ -109,7 +120,7 @@ def rank_all(
                     continue
                 s, gen, i = inflight.pop(ref)
                 try:
-                    done[i] = ray.get(ref)
+                    done[i], seconds = ray.get(ref)
                 except RayActorError as e:
                     slots.died(s, gen)
                     deaths[i] += 1
@@ -121,6 +132,8 @@ def rank_all(
                     if isinstance(e.cause, InputError):  # a config problem (e.g. RAP without images): exit 2, no traceback
                         raise e.cause from None
                     raise
+                for name, sec in seconds.items():
+                    add(f"actors: {name}", sec)
                 bar.update(len(items[i].queries))
     finally:
         bar.close()
