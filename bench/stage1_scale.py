@@ -1,6 +1,6 @@
 """Stage 1 as the memory grows, exact against the index: which error is the encoder's, which the index's.
 
-    python bench/stage1_scale.py RUN DISTRACTORS OUT [--sizes 0,2000,20000] [--sr PIPELINE] [--no-index | --index-sizes 2000,20000]
+    python bench/stage1_scale.py RUN DISTRACTORS OUT [--sizes 0,2000,20000] [--sr PIPELINE] [--no-index | --index-sizes S]
 
 ``RUN`` holds a benchmark memory (``memory/test.parquet``, ``tasks/``, ``manifest.json``: a
 pipeline's output_dir, or build-memory's) and its stage-1 encoder (``RUN/scene_encoder``, or
