@@ -272,7 +272,7 @@ def log_to_mlflow(report: dict, png: Path, out: Path, params: dict) -> str:
 
     with mlflow_run(MlflowConfig(experiment="stage1-scale"), out, params, f"stage1-scale-{out.name}") as run:
         for d, row in report["sizes"].items():
-            flat = {k: v for k, v in row.items() if isinstance(v, float)}
+            flat = {k.replace("@", "_at_"): v for k, v in row.items() if isinstance(v, float)}  # MLflow names take no @
             for p, srs in row.get("sr", {}).items():
                 flat.update({f"sr.{p}.{m}".replace(" ", "_"): v for m, v in srs.items()})
             mlflow.log_metrics(flat, step=int(d))
