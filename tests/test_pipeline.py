@@ -78,9 +78,14 @@ def test_smoke_pipeline_runs_every_stage_then_skips_them(smoke):
     # where each stage's time went (mart_dist.profiling), in its marker and on the pipeline's run
     phases = {s: json.loads((tmp_path / "run" / "stages" / f"{s}.json").read_text())["phases"] for s in ("evaluate", "train")}
     assert {"probe", "probe/actor start-up", "probe/rollouts", "retrieval", "method rollouts"} <= set(phases["evaluate"])
+    # the ranking actors' seconds by retriever (side by side, so their sum may pass the phase's wall time)
+    by_retriever = {p: v for p, v in phases["evaluate"].items() if p.startswith("retrieval/actors: ")}
+    assert "retrieval/actors: actor start-up" in by_retriever and all(v > 0 for v in by_retriever.values())
+    assert {p.removeprefix("retrieval/actors: ") for p in by_retriever} > {"RAP", "Oracle"}
     # the smoke's training is small: every rank in the driver (distributed.in_process_below)
     assert 0 < phases["train"]["in-process fit/training steps"] < phases["train"]["in-process fit"]
-    assert "phase_seconds.evaluate.retrieval" in parent.data.metrics
+    logged = {"phase_seconds.evaluate.retrieval", "phase_seconds.evaluate.retrieval/actors__MART_Abstain"}
+    assert logged <= set(parent.data.metrics)  # MLflow's names: the phase's "+", ":" and " " become "_"
     parent_artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert {
         "results_table.json",

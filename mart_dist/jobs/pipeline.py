@@ -368,10 +368,12 @@ def _log_parent(parent, stages: dict[str, Stage], timings: dict[str, float], pha
     from mlflow import MlflowClient
 
     from ..tracking import metric_batch
+    from .evaluate import metric_key
 
     client = MlflowClient(parent.uri)
     seconds = {f"stage_seconds.{k}": v for k, v in timings.items()}
-    seconds |= {f"phase_seconds.{s}.{p}": v for s, by_phase in phases.items() for p, v in by_phase.items()}
+    # a phase may name a method ("retrieval/actors: MART+Abstain"): MLflow takes no "+"
+    seconds |= {f"phase_seconds.{s}.{metric_key(p)}": v for s, by_phase in phases.items() for p, v in by_phase.items()}
     client.log_batch(parent.run_id, metrics=metric_batch(seconds, 0))
     evaluation = Path(stages["evaluate"].config.output_dir)
     last_train = [s.config for s in stages.values() if s.job in ("train", "round")][-1]
