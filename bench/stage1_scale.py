@@ -268,13 +268,14 @@ def log_to_mlflow(report: dict, png: Path, out: Path, params: dict) -> str:
     import mlflow
 
     from mart_dist.config import MlflowConfig
+    from mart_dist.jobs.evaluate import metric_key
     from mart_dist.tracking import mlflow_run
 
     with mlflow_run(MlflowConfig(experiment="stage1-scale"), out, params, f"stage1-scale-{out.name}") as run:
         for d, row in report["sizes"].items():
-            flat = {k.replace("@", "_at_"): v for k, v in row.items() if isinstance(v, float)}  # MLflow names take no @
+            flat = {metric_key(k): v for k, v in row.items() if isinstance(v, float)}  # MLflow names take no @
             for p, srs in row.get("sr", {}).items():
-                flat.update({f"sr.{p}.{m}".replace(" ", "_"): v for m, v in srs.items()})
+                flat.update({metric_key(f"sr.{p}.{m}"): v for m, v in srs.items()})
             mlflow.log_metrics(flat, step=int(d))
         mlflow.log_artifact(str(png))
         return run.info.run_id
