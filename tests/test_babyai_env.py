@@ -218,3 +218,23 @@ def test_what_the_agent_sees_and_its_render_are_minigrids_own(room_colours):
                 assert np.array_equal(env._pov(view), lv.get_pov_render(env.tile_size))
             obs, _ = env.step(str(rng.choice(["MoveAhead", "RotateLeft_90", "RotateRight_90"])))
             assert [c[:2] for c in obs.metadata["cells"]] == [list(c) for c in _seen_by_view_coords(lv)]
+
+
+@pytest.mark.parametrize("room_colours", [True, False])
+def test_a_step_image_drawn_late_is_the_one_seen_then(room_colours):
+    """A step's image is drawn on first use: drawn after the episode (doors opened, objects
+    carried and dropped, the agent elsewhere) it equals the render made at the step itself."""
+    from mart_dist.envs.babyai.env import BabyAIEnv
+
+    tasks = generate_benchmark(BenchmarkConfig(train_scenes=3, test_scenes=1, room_colours=room_colours))["train"]
+    env, checked = BabyAIEnv(), 0
+    for task in tasks[:6]:
+        _, actions, _ = run_bot(make_env("babyai"), task, 3, 256)
+        env.reset(task, 3)
+        seen = []
+        for a in actions:
+            obs, _ = env.step(a)
+            seen.append((obs, env._pov(env.level.gen_obs_grid())))
+        checked += sum(a.startswith(("Open", "Pick", "Put")) for a in actions)
+        assert all(np.array_equal(obs.image, now) for obs, now in seen), task.task_id
+    assert checked > 0  # the episodes changed the world after some of their views

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -49,6 +50,22 @@ class Observation:
 
     def metadata_json(self) -> str:
         return json.dumps(self.metadata, sort_keys=True, separators=(",", ":"))
+
+
+class DeferredObservation(Observation):
+    """An observation whose image is drawn on first use. A rollout keeps o_1's image and, unless
+    it stores every frame or shows them to an MLLM, reads no other one. ``draw`` must depend
+    only on what it captured when the observation was made, not on the simulator's later state."""
+
+    def __init__(self, draw: Callable[[], np.ndarray], feedback: str, metadata: dict[str, Any]):
+        self._draw, self._image = draw, None
+        self.feedback, self.metadata = feedback, metadata
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            self._image, self._draw = self._draw(), None
+        return self._image
 
 
 @dataclass

@@ -22,7 +22,7 @@ from minigrid.envs.babyai.core.verifier import (
 )
 
 from ...records import Task
-from ..base import Observation, StepInfo, match_action
+from ..base import DeferredObservation, Observation, StepInfo, match_action
 from .capabilities import CAPABILITIES
 
 CELLS = CAPABILITIES.grid_cells
@@ -103,6 +103,11 @@ class SceneLevel(RoomGridLevel):
     def validate_instrs(self, instr):
         # Layouts were validated at generation time (connectivity, unique targets).
         return None
+
+    def gen_obs(self):
+        # minigrid's own observation, made on every step and reset: BabyAIEnv reads none of it
+        # (its observation comes from gen_obs_grid), and encoding it is a fifth of a rollout's time
+        return {}
 
 
 class BabyAIEnv:
@@ -329,10 +334,23 @@ class BabyAIEnv:
         c = self.level.carrying
         return f"You are holding {self._describe(c)}." if c is not None else "You are holding nothing."
 
-    def _pov(self, view: tuple) -> np.ndarray:
+    def _pose(self) -> tuple:
+        lv = self.level
+        return tuple(int(v) for v in (*lv.dir_vec, *lv.right_vec, *lv.agent_pos))
+
+    def _pov_later(self, view: tuple):
+        """``_pov`` of this view, drawn when asked: the view's cells as they are now (a door
+        opened later stays closed here) and the agent's pose."""
+        from minigrid.core.grid import Grid
+
+        grid, visible = view
+        cells, pose = grid.encode(), self._pose()
+        return lambda: self._pov((Grid.decode(cells)[0], visible), pose)
+
+    def _pov(self, view: tuple, pose: tuple | None = None) -> np.ndarray:
         """The egocentric render of ``view`` (gen_obs_grid's grid and mask, as minigrid's
-        get_pov_render draws it); with the spec's ``floors`` (benchmark ``room_colours``) every
-        visible empty floor tile takes its room's colour."""
+        get_pov_render draws it) from ``pose`` (the agent's now by default); with the spec's
+        ``floors`` (benchmark ``room_colours``) every visible empty floor tile takes its room's colour."""
         lv, ts = self.level, self.tile_size
         grid, visible = view
         n = lv.agent_view_size
@@ -340,9 +358,8 @@ class BabyAIEnv:
         floors = lv.spec.get("floors")
         if not floors:
             return image
-        (dx, dy), (rx, ry) = lv.dir_vec, lv.right_vec
+        dx, dy, rx, ry, ax, ay = pose or self._pose()
         size, half = lv.agent_view_size, lv.agent_view_size // 2
-        ax, ay = lv.agent_pos
         tx, ty = ax + dx * (size - 1) - rx * half, ay + dy * (size - 1) - ry * half  # view (0, 0) in the world
         step = lv.spec["room_size"] - 1
         image = image.copy()
@@ -358,10 +375,10 @@ class BabyAIEnv:
     def _observe(self, first_line: str) -> Observation:
         view = self.level.gen_obs_grid()  # once: for what is seen and for the render
         objects, cells = self._visible(view[1])
-        image = self._pov(view)
         facing = DIR_NAMES[self.level.agent_dir]
         feedback = f"{first_line} You face {facing}. {self._objects_text(objects)} {self._holding_text()}"
-        return Observation(np.ascontiguousarray(image, dtype=np.uint8), feedback, self._metadata(objects, cells))
+        draw = self._pov_later(view)
+        return DeferredObservation(lambda: np.ascontiguousarray(draw(), dtype=np.uint8), feedback, self._metadata(objects, cells))
 
     def _panorama(self) -> Observation:
         """The first observation looks around once (front, right, back, left), as a THOR first
