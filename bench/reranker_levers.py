@@ -110,26 +110,17 @@ def distracted_collection(run: Path, name: str) -> dict:
     """The run's collection again, with its plan and budget, its candidates drawn by stage 1 from
     the train memory plus N thousand distractors (``<run>/levers/errsN/memory``, indexed as
     evaluate's memory is): the train config's fields that point at it."""
-    import subprocess
-    import sys
 
-    from stage1_scale import _distractor_rows, _distractor_tables  # the bench beside this one
+    from stage1_scale import _distractor_rows, distracted_memory  # the bench beside this one
 
-    from mart_dist import schemas
     from mart_dist.config import CollectConfig
     from mart_dist.jobs.collect import collect_preferences
 
     base = stage_config(run, "collect", CollectConfig)
     root = run / "levers" / name / "memory"
     if not (root / "index" / "train" / "index.json").exists():
-        train = schemas.read_table("memory", run / "memory" / "train.parquet")
         rows = _distractor_rows(DISTRACTORS, TEST_DISTRACTORS + int(name[4:]) * 1000)[TEST_DISTRACTORS:]
-        tables = [train, *(t.select(train.column_names) for t in _distractor_tables(DISTRACTORS, rows))]
-        schemas.write_batches("memory", iter(tables), root / "memory" / "train.parquet")
-        shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
-        shutil.copy(run / "manifest.json", root / "manifest.json")
-        cmd = [sys.executable, "-m", "mart_dist", "index-memory", "--config", "jobs/index_memory.yaml"]
-        subprocess.run([*cmd, f"memory_dir={root}", f"scene_encoder={base.scene_encoder}", "splits=[train]"], check=True)
+        distracted_memory(run, "train", DISTRACTORS, rows, base.scene_encoder, root)
     collect = run / "levers" / name / "collect"
     if not (collect / "pairs.parquet").exists():
         fields = {"memory_dir": root, "output_dir": collect, "memory_index": root / "index" / "train"}

@@ -435,21 +435,28 @@ def _contrast(maxima: np.ndarray) -> np.ndarray:
     return z.mean(1)
 
 
+def distracted_memory(run: Path, split: str, distractors: Path, rows: np.ndarray, encoder: Path, root: Path) -> None:
+    """The run's ``split`` memory plus these distractor rows, written into ``root`` with the
+    run's tasks and manifest, and indexed there by ``mart index-memory`` (as evaluate indexes)."""
+    from mart_dist import schemas
+
+    own = schemas.read_table("memory", run / "memory" / f"{split}.parquet")
+    tables = [own, *(t.select(own.column_names) for t in _distractor_tables(distractors, rows))]
+    schemas.write_batches("memory", iter(tables), root / "memory" / f"{split}.parquet")
+    shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
+    shutil.copy(run / "manifest.json", root / "manifest.json")
+    cmd = [sys.executable, "-m", "mart_dist", "index-memory", "--config", "jobs/index_memory.yaml"]
+    subprocess.run([*cmd, f"memory_dir={root}", f"scene_encoder={encoder}", f"splits=[{split}]"], check=True)
+
+
 def _index(
     run: Path, distractors: Path, rows: np.ndarray, encoder: Path, root: Path, queries, views, shortlist: int = SHORTLIST
 ) -> list[set[str]]:
     """``mart index-memory`` of the test memory plus these distractors; each query's shortlist."""
-    from mart_dist import schemas
     from mart_dist.retrieval.stage1.index import MemoryIndex
 
     if not (root / "index" / "test").exists():
-        test_table = schemas.read_table("memory", run / "memory" / "test.parquet")
-        tables = [test_table, *(t.select(test_table.column_names) for t in _distractor_tables(distractors, rows))]
-        schemas.write_batches("memory", iter(tables), root / "memory" / "test.parquet")
-        shutil.copytree(run / "tasks", root / "tasks", dirs_exist_ok=True)
-        shutil.copy(run / "manifest.json", root / "manifest.json")
-        cmd = [sys.executable, "-m", "mart_dist", "index-memory", "--config", "jobs/index_memory.yaml"]
-        subprocess.run([*cmd, f"memory_dir={root}", f"scene_encoder={encoder}", "splits=[test]"], check=True)
+        distracted_memory(run, "test", distractors, rows, encoder, root)
     index = MemoryIndex.load(root / "index" / "test")
     return [{i for i, _ in index.search(v.numpy(), shortlist, {t.traj_id})} for v, t in zip(views, queries)]
 
