@@ -9,9 +9,9 @@ scene_encoder: {seed: 0, steps: 600, batch_scenes: 48, images: all, regions: 3, 
 # the re-ranker's pretraining on interaction with generated homes: 200 homes of their own seed (no
 # layout shared with a benchmark split), stage 1's candidates rolled out by the collect section's
 # agent and plan, the measured SRs as Bradley-Terry labels; the rollouts are cached by config in
-# runs/interaction/<hash>/ and the scorer beside them. The scorer pretrained on the default config
-# ships with the package for the coloured default only: here the grey homes' interaction is collected
-# and the scorer trained on the first run (grey's stage 1 and rendering make another cache).
+# runs/interaction/<hash>/ and the scorer beside them. The scorer this config pretrains (grey's own
+# stage 1 and rendering make their own interaction) ships with the package, as the coloured
+# default's does, so a fresh clone collects and trains nothing here either.
 # The scorer: frozen pretrained towers (all-MiniLM-L6-v2 for text, stage 1's logit) and a trained
 # cross-attention fusion (model.backbone text_fusion); trained on the pairs among stage 1's top 6
 # (what it re-ranks), kept at the epoch best on val_pick_sr (epoch 0: stage 1's order)

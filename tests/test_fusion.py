@@ -236,11 +236,12 @@ def test_pairs_within_stage1s_top_need_the_prior(tmp_path):
         TrainRetrieverConfig.model_validate({**base, "optim": {"pairs_within_stage1_top": 6}})
 
 
-def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash():
-    """The pretrain stage of jobs/pipeline.yaml finds its scorer in the package (a fresh clone
-    collects and trains nothing there): named by the interaction's and the training's hashes,
-    holding that model config and stage 1's encoder; `mart pretrain-retriever` on the same config
-    (with an empty cache) reproduces it."""
+@pytest.mark.parametrize("pipeline", ["pipeline.yaml", "pipeline_grey.yaml"])
+def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash(pipeline):
+    """The pretrain stage of jobs/pipeline.yaml, and of its grey variant, finds its scorer in the
+    package (a fresh clone collects and trains nothing there): named by the interaction's and the
+    training's hashes, holding that model config and stage 1's encoder; for the coloured default,
+    `mart pretrain-retriever` on its own job config (with an empty cache) reproduces it."""
     import json
 
     from mart_dist.config import load_config
@@ -250,7 +251,7 @@ def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash():
     from mart_dist.retrieval.scorer import PRIOR_FILE, read_meta
     from mart_dist.retrieval.stage1.encoder import config_hash
 
-    stages = stage_configs(load_config(Path(__file__).resolve().parent.parent / "jobs" / "pipeline.yaml", PipelineConfig))
+    stages = stage_configs(load_config(Path(__file__).resolve().parent.parent / "jobs" / pipeline, PipelineConfig))
     encoder = config_hash(stages["encoder"].identity())
     pretrain = stages["pretrain"].model_copy(update={"scene_encoder": ENCODERS / encoder})
     shipped = SHIPPED / shipped_name(pretrained_dir(pretrain))
@@ -261,6 +262,8 @@ def test_the_default_pipelines_pretrained_scorer_ships_under_its_config_hash():
     assert size < 3e6, f"the shipped scorer is {size} bytes"
     from mart_dist.config import PretrainConfig
 
+    if pipeline != "pipeline.yaml":
+        return
     job = load_config(Path(__file__).resolve().parent.parent / "jobs" / "pretrain_retriever_interaction.yaml", PretrainConfig)
     assert shipped_name(pretrained_dir(job)) == shipped.name  # the job config reproduces the shipped scorer
 
