@@ -79,3 +79,17 @@ def test_torch_is_pinned_and_first_and_a_second_run_reuses_the_install(tmp_path,
     (tree / ".venv" / "calls").unlink()
     assert _run(tree, "pipeline", TORCH_INDEX_URL=index).returncode == 0
     assert _calls(tree)[:2] == [f"pip install -q torch==2.13.0{extra}", "pip install -q -e ."]
+
+
+def test_dev_installs_the_dev_extras_and_lints_without_the_tests(tmp_path):
+    """``.ci/run``'s first step: the test target's install and lint, then it runs the README's
+    test command itself."""
+    tree = _tree(tmp_path)
+    assert _run(tree, "dev", TORCH_INDEX_URL="").returncode == 0
+    assert _calls(tree) == [
+        "pip install -q torch==2.13.0",
+        "pip install -q -e .[dev,gpu,ai2thor]",
+        "ruff check .",
+        "ruff format --check .",
+    ]
+    assert "exec .venv/bin/python -m pytest -q" in (REPO / ".ci" / "run").read_text()
