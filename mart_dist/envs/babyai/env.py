@@ -339,13 +339,13 @@ class BabyAIEnv:
         return tuple(int(v) for v in (*lv.dir_vec, *lv.right_vec, *lv.agent_pos))
 
     def _pov_later(self, view: tuple):
-        """``_pov`` of this view, drawn when asked: the view's cells as they are now (a door
-        opened later stays closed here) and the agent's pose."""
+        """``_pov`` of this view as a contiguous uint8 image, drawn when asked: the view's cells as
+        they are now (a door opened later stays closed here) and the agent's pose."""
         from minigrid.core.grid import Grid
 
         grid, visible = view
         cells, pose = grid.encode(), self._pose()
-        return lambda: self._pov((Grid.decode(cells)[0], visible), pose)
+        return lambda: np.ascontiguousarray(self._pov((Grid.decode(cells)[0], visible), pose), dtype=np.uint8)
 
     def _pov(self, view: tuple, pose: tuple | None = None) -> np.ndarray:
         """The egocentric render of ``view`` (gen_obs_grid's grid and mask, as minigrid's
@@ -377,8 +377,7 @@ class BabyAIEnv:
         objects, cells = self._visible(view[1])
         facing = DIR_NAMES[self.level.agent_dir]
         feedback = f"{first_line} You face {facing}. {self._objects_text(objects)} {self._holding_text()}"
-        draw = self._pov_later(view)
-        return DeferredObservation(lambda: np.ascontiguousarray(draw(), dtype=np.uint8), feedback, self._metadata(objects, cells))
+        return DeferredObservation(self._pov_later(view), feedback, self._metadata(objects, cells))
 
     def _panorama(self) -> Observation:
         """The first observation looks around once (front, right, back, left), as a THOR first
